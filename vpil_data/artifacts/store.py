@@ -1,0 +1,274 @@
+"""A folder of immutable, versioned artifacts.
+
+Layout: ``<root>/<kind>/<name>/<version>/`` holds ``manifest.json`` and the data files.
+A stage writes into a :class:`Draft` under ``<root>/.tmp/`` and the draft is renamed into
+place only after every file is hashed and the manifest validates, so a stage that fails
+or is killed leaves no half artifact; an existing version is never overwritten.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import tempfile
+import uuid
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable
+
+import jsonschema
+
+import vpil_schemas
+from vpil_data import __version__
+from vpil_data.artifacts.hashing import canonical_json, sha256_file, sha256_json
+from vpil_data.errors import InputError
+
+KINDS = ("demonstrators", "pool", "annotation", "occupancy", "alpha-estimate", "policy")
+MANIFEST = "manifest.json"
+_NAME = re.compile(r"^[a-z0-9][a-z0-9._-]*$")
+_REF = re.compile(r"^(?:(?P<kind>[a-z-]+)/)?(?P<name>[a-z0-9][a-z0-9._-]*)(?:@(?P<version>\d+))?$")
+
+
+def parse_ref(ref: str) -> tuple[str | None, str, int | None]:
+    """Split ``[kind/]name[@version]`` into its parts; raise :class:`InputError` if malformed."""
+    match = _REF.match(ref.strip())
+    if not match or (match["kind"] and match["kind"] not in KINDS):
+        raise InputError(f"malformed ref {ref!r}: expected [kind/]name[@version], e.g. hopper-v5-ppo@1")
+    version = int(match["version"]) if match["version"] else None
+    return match["kind"], match["name"], version
+
+
+def slug(text: str) -> str:
+    """A valid artifact name made from any text (``Hopper-v5`` -> ``hopper-v5``)."""
+    name = re.sub(r"[^a-z0-9._-]+", "-", text.lower()).strip("-._")
+    return name or "artifact"
+
+
+@dataclass(frozen=True)
+class Artifact:
+    """A committed artifact: read-only folder plus its parsed manifest."""
+
+    kind: str
+    name: str
+    version: int
+    path: Path
+    manifest: dict[str, Any]
+
+    @property
+    def ref(self) -> str:
+        return f"{self.name}@{self.version}"
+
+    @property
+    def config(self) -> dict[str, Any]:
+        return self.manifest["config"]
+
+    @property
+    def metrics(self) -> dict[str, Any]:
+        return self.manifest["metrics"]
+
+    def file(self, relative: str) -> Path:
+        """Path of a data file listed in the manifest."""
+        if relative not in self.manifest["files"]:
+            raise InputError(f"{self.kind} {self.ref} has no file {relative!r}")
+        return self.path / relative
+
+    @property
+    def manifest_sha256(self) -> str:
+        return sha256_file(self.path / MANIFEST)
+
+
+class Draft:
+    """An artifact being written. Write files under :attr:`path`, set :attr:`metrics`."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.metrics: dict[str, Any] = {}
+
+
+class Store:
+    """The artifact store rooted at a folder (``--store``, ``$VPIL_STORE`` or ``./vpil-store``)."""
+
+    def __init__(self, root: str | os.PathLike[str] | None = None) -> None:
+        self.root = Path(root or os.environ.get("VPIL_STORE") or "vpil-store").absolute()
+
+    # -- reading -----------------------------------------------------------------------
+
+    def _load(self, kind: str, name: str, version: int) -> Artifact:
+        path = self.root / kind / name / str(version)
+        try:
+            manifest = json.loads((path / MANIFEST).read_text())
+            vpil_schemas.validate("manifest", manifest)
+        except FileNotFoundError:
+            raise InputError(f"{kind} {name}@{version} has no manifest at {path}") from None
+        except (json.JSONDecodeError, jsonschema.ValidationError) as error:
+            first_line = str(error).splitlines()[0]
+            raise InputError(f"corrupt manifest in {path}: {first_line}") from None
+        return Artifact(kind, name, version, path, manifest)
+
+    def versions(self, kind: str, name: str) -> list[int]:
+        folder = self.root / kind / name
+        if not folder.is_dir():
+            return []
+        return sorted(int(p.name) for p in folder.iterdir() if p.name.isdigit())
+
+    def resolve(self, ref: str, kind: str | None = None) -> Artifact:
+        """Find the artifact ``ref`` names (newest version when none is given).
+
+        ``kind`` narrows the search; without it every kind is searched and a name that
+        exists under two kinds must be written ``kind/name``.
+        """
+        ref_kind, name, version = parse_ref(ref)
+        if ref_kind and kind and ref_kind != kind:
+            raise InputError(f"{ref!r} is a {ref_kind} ref, but a {kind} is needed here")
+        kinds = [ref_kind or kind] if (ref_kind or kind) else [k for k in KINDS if self.versions(k, name)]
+        found = [(k, self.versions(k, name)) for k in kinds]
+        found = [(k, v) for k, v in found if v]
+        wanted = kind or ref_kind or "artifact"
+        if not found:
+            raise InputError(f"unknown {wanted} {ref!r} in store {self.root}")
+        if len(found) > 1:
+            raise InputError(f"{ref!r} is ambiguous: write one of " + ", ".join(f"{k}/{name}" for k, _ in found))
+        found_kind, available = found[0]
+        if version is None:
+            version = available[-1]
+        elif version not in available:
+            raise InputError(f"unknown {wanted} {name}@{version}: versions are {available}")
+        return self._load(found_kind, name, version)
+
+    def list(self, kind: str | None = None) -> list[Artifact]:
+        result = []
+        for k in [kind] if kind else KINDS:
+            folder = self.root / k
+            if not folder.is_dir():
+                continue
+            for name_dir in sorted(folder.iterdir()):
+                for version in self.versions(k, name_dir.name):
+                    result.append(self._load(k, name_dir.name, version))
+        return result
+
+    def find_fingerprint(self, kind: str, name: str, fingerprint: str) -> Artifact | None:
+        """The newest version of ``kind/name`` a stage made from the same config and inputs."""
+        for version in reversed(self.versions(kind, name)):
+            artifact = self._load(kind, name, version)
+            if artifact.manifest["fingerprint"] == fingerprint:
+                return artifact
+        return None
+
+    def verify(self, artifact: Artifact) -> list[str]:
+        """Re-hash every file; return one line per problem (empty when intact)."""
+        problems = []
+        present = {str(p.relative_to(artifact.path)) for p in artifact.path.rglob("*") if p.is_file()}
+        for relative, record in artifact.manifest["files"].items():
+            path = artifact.path / relative
+            if not path.is_file():
+                problems.append(f"missing file {relative}")
+            elif path.stat().st_size != record["size"]:
+                problems.append(f"{relative}: size {path.stat().st_size} != {record['size']}")
+            elif sha256_file(path) != record["sha256"]:
+                problems.append(f"{relative}: sha256 differs from the manifest")
+        for extra in sorted(present - set(artifact.manifest["files"]) - {MANIFEST}):
+            problems.append(f"unlisted file {extra}")
+        for entry in artifact.manifest["inputs"]:
+            try:
+                parent = self.resolve(entry["ref"], entry["kind"])
+            except InputError as error:
+                problems.append(f"input {entry['kind']} {entry['ref']}: {error}")
+                continue
+            if parent.manifest_sha256 != entry["manifest_sha256"]:
+                problems.append(f"input {entry['kind']} {entry['ref']}: manifest changed since use")
+        return problems
+
+    def lineage(self, artifact: Artifact) -> list[tuple[int, Artifact]]:
+        """The artifact and its inputs, depth first, each with its depth."""
+        result = [(0, artifact)]
+        for entry in artifact.manifest["inputs"]:
+            parent = self.resolve(entry["ref"], entry["kind"])
+            result.extend((depth + 1, a) for depth, a in self.lineage(parent))
+        return result
+
+    # -- writing -----------------------------------------------------------------------
+
+    @staticmethod
+    def fingerprint(kind: str, config: dict[str, Any], inputs: list[Artifact]) -> str:
+        return sha256_json({"kind": kind, "config": config, "inputs": [a.manifest_sha256 for a in inputs]})
+
+    def create(
+        self,
+        kind: str,
+        name: str,
+        config: dict[str, Any],
+        inputs: list[Artifact],
+        write: Callable[[Draft], None],
+        environment: dict[str, str] | None = None,
+    ) -> Artifact:
+        """Run ``write(draft)`` in a fresh temporary folder, then commit the result.
+
+        The new artifact gets the next free version of ``kind/name``. If ``write`` raises
+        (or the process dies) the temporary folder is removed and nothing is committed.
+        """
+        if kind not in KINDS:
+            raise ValueError(f"unknown artifact kind {kind!r}")
+        if not _NAME.match(name):
+            raise InputError(f"invalid artifact name {name!r}: use lower-case letters, digits, '.', '_' and '-'")
+        canonical_json(config)  # fail early on a config that cannot be serialised
+        tmp_root = self.root / ".tmp"
+        try:
+            tmp_root.mkdir(parents=True, exist_ok=True)
+            draft_dir = Path(tempfile.mkdtemp(prefix=f"{kind}-{name}-", dir=tmp_root))
+        except OSError as error:
+            raise InputError(f"cannot write to store {self.root}: {error.strerror}") from None
+        try:
+            draft = Draft(draft_dir)
+            write(draft)
+            files = {
+                str(p.relative_to(draft_dir)): {"size": p.stat().st_size, "sha256": sha256_file(p)}
+                for p in sorted(draft_dir.rglob("*"))
+                if p.is_file()
+            }
+            return self._commit(kind, name, config, inputs, draft, files, environment or {})
+        finally:
+            shutil.rmtree(draft_dir, ignore_errors=True)
+
+    def _commit(self, kind, name, config, inputs, draft, files, environment) -> Artifact:
+        parent = self.root / kind / name
+        parent.mkdir(parents=True, exist_ok=True)
+        while True:
+            version = (self.versions(kind, name) or [0])[-1] + 1
+            manifest = {
+                "schema_version": 1,
+                "kind": kind,
+                "name": name,
+                "version": version,
+                "ref": f"{name}@{version}",
+                "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                "vpil_version": __version__,
+                "fingerprint": self.fingerprint(kind, config, inputs),
+                "config": config,
+                "inputs": [{"kind": a.kind, "ref": a.ref, "manifest_sha256": a.manifest_sha256} for a in inputs],
+                "files": files,
+                "metrics": _jsonable(draft.metrics),
+                "environment": environment,
+            }
+            vpil_schemas.validate("manifest", manifest)
+            staged = draft.path / MANIFEST
+            staged.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+            # A unique staging name, then rename to the version folder: rename of a folder
+            # onto an existing non-empty one fails, so a concurrent writer never clobbers.
+            staging = parent / f".{uuid.uuid4().hex}"
+            os.rename(draft.path, staging)
+            try:
+                os.rename(staging, parent / str(version))
+            except OSError:
+                os.rename(staging, draft.path)
+                continue
+            draft.path.mkdir()  # so the caller's cleanup finds a folder to remove
+            return self._load(kind, name, version)
+
+
+def _jsonable(value: Any) -> Any:
+    """Metrics as plain JSON (numpy scalars and arrays become numbers and lists)."""
+    return json.loads(json.dumps(value, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+

@@ -1,0 +1,90 @@
+"""An environment as an id plus keyword arguments, checked once and recorded with versions.
+
+Minari's users are bitten by env specs serialised as raw JSON that break across gymnasium
+versions; vpil stores only the id, the kwargs and the versions of the packages that
+define the dynamics.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from vpil_data.errors import InputError
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """A gymnasium env id and its ``gym.make`` keyword arguments.
+
+    Attributes:
+        env_id: a registered gymnasium id, e.g. ``"Hopper-v5"``.
+        kwargs: extra ``gym.make`` arguments (sorted key/value pairs, so the spec is hashable).
+    """
+
+    env_id: str
+    kwargs: tuple[tuple[str, Any], ...] = field(default=())
+
+    def make(self) -> gym.Env:
+        """Build the env; raise :class:`InputError` for an unknown id or a non-Box action space."""
+        try:
+            env = gym.make(self.env_id, disable_env_checker=True, **dict(self.kwargs))
+        except gym.error.Error as error:
+            raise InputError(f"unknown env id {self.env_id!r}: {str(error).splitlines()[0]}") from None
+        except TypeError as error:
+            raise InputError(f"bad kwargs for env {self.env_id!r}: {error}") from None
+        if not isinstance(env.action_space, gym.spaces.Box):
+            env.close()
+            raise InputError(
+                f"env {self.env_id!r} has a {type(env.action_space).__name__} action space; vpil needs a Box (continuous) one"
+            )
+        if not isinstance(env.observation_space, gym.spaces.Box) or len(env.observation_space.shape) != 1:
+            env.close()
+            raise InputError(f"env {self.env_id!r} needs a flat Box observation space, got {env.observation_space}")
+        return env
+
+    def describe(self) -> "EnvInfo":
+        env = self.make()
+        try:
+            return EnvInfo(
+                obs_dim=int(env.observation_space.shape[0]),
+                act_dim=int(env.action_space.shape[0]),
+                action_low=np.asarray(env.action_space.low, dtype=np.float64),
+                action_high=np.asarray(env.action_space.high, dtype=np.float64),
+                max_episode_steps=env.spec.max_episode_steps if env.spec else None,
+            )
+        finally:
+            env.close()
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"env_id": self.env_id, "kwargs": dict(self.kwargs)}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "EnvSpec":
+        return cls(data["env_id"], tuple(sorted(data.get("kwargs", {}).items())))
+
+
+@dataclass(frozen=True)
+class EnvInfo:
+    obs_dim: int
+    act_dim: int
+    action_low: np.ndarray
+    action_high: np.ndarray
+    max_episode_steps: int | None
+
+
+def environment_versions() -> dict[str, str]:
+    """Versions of the packages that define dynamics and numerics, for manifests."""
+    versions = {}
+    for package in ("gymnasium", "mujoco", "numpy", "torch", "h5py", "pyarrow"):
+        try:
+            versions[package] = importlib.metadata.version(package)
+        except importlib.metadata.PackageNotFoundError:
+            pass
+    return versions
+
+

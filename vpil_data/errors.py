@@ -1,0 +1,10 @@
+"""Error types shared by every layer.
+
+``InputError`` is the one the command line turns into a one-line message and exit
+status 2: the user gave something wrong (a flag, a ref, a file). Anything else is a bug or
+an environment failure and exits with status 1.
+"""
+
+
+class InputError(ValueError):
+    """Bad user input: an option out of range, an unknown ref, an unreadable file."""

@@ -1,0 +1,173 @@
+"""Gaussian actor-critic policies and the observation normaliser that travels with them."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+CHECKPOINT_FORMAT = "vpil-policy/1"
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Network shape of a Gaussian actor-critic.
+
+    Attributes:
+        pi_layers: hidden sizes of the actor.
+        vf_layers: hidden sizes of the critic (ignored when ``shared_trunk``).
+        activation: ``"tanh"`` or ``"relu"``.
+        shared_trunk: actor and critic share the hidden layers (OpenAI baselines' PPO2, as
+            the reference COMPILER uses) instead of two separate networks (SB3, CleanRL).
+        log_std_init: initial log standard deviation of the state-independent Gaussian.
+        ortho_init: orthogonal initialisation (gains sqrt(2), 0.01 actor, 1 critic).
+    """
+
+    pi_layers: tuple[int, ...] = (64, 64)
+    vf_layers: tuple[int, ...] = (64, 64)
+    activation: str = "tanh"
+    shared_trunk: bool = False
+    log_std_init: float = 0.0
+    ortho_init: bool = True
+
+
+def _mlp(sizes: list[int], activation: type[nn.Module]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for a, b in zip(sizes[:-1], sizes[1:]):
+        layers += [nn.Linear(a, b), activation()]
+    return nn.Sequential(*layers)
+
+
+class RunningMeanStd:
+    """Running mean and variance (Chan et al.'s parallel update), as VecNormalize keeps them."""
+
+    def __init__(self, dim: int) -> None:
+        self.mean = np.zeros(dim)
+        self.var = np.ones(dim)
+        self.count = 1e-4
+
+    def update(self, batch: np.ndarray) -> None:
+        batch = batch.reshape(-1, self.mean.shape[0]) if self.mean.ndim else batch.reshape(-1)
+        b_mean, b_var, b_count = batch.mean(0), batch.var(0), batch.shape[0]
+        delta = b_mean - self.mean
+        total = self.count + b_count
+        self.mean = self.mean + delta * b_count / total
+        m2 = self.var * self.count + b_var * b_count + delta**2 * self.count * b_count / total
+        self.var = m2 / total
+        self.count = total
+
+    def state(self) -> dict[str, Any]:
+        return {"mean": self.mean.tolist(), "var": self.var.tolist(), "count": float(self.count)}
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> "RunningMeanStd":
+        rms = cls(len(state["mean"]))
+        rms.mean, rms.var, rms.count = np.asarray(state["mean"]), np.asarray(state["var"]), state["count"]
+        return rms
+
+
+class ActorCritic(nn.Module):
+    """Gaussian policy with a state-independent log std, plus a value head.
+
+    Observations are normalised inside :meth:`normalise` with a frozen copy of the
+    running statistics, so a saved policy acts on raw env observations.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, config: PolicyConfig, clip_obs: float = 10.0) -> None:
+        super().__init__()
+        self.obs_dim, self.act_dim, self.config, self.clip_obs = obs_dim, act_dim, config, clip_obs
+        activation = {"tanh": nn.Tanh, "relu": nn.ReLU}[config.activation]
+        self.pi_body = _mlp([obs_dim, *config.pi_layers], activation)
+        self.vf_body = None if config.shared_trunk else _mlp([obs_dim, *config.vf_layers], activation)
+        vf_width = config.pi_layers[-1] if config.shared_trunk else config.vf_layers[-1]
+        self.mean_head = nn.Linear(config.pi_layers[-1], act_dim)
+        self.value_head = nn.Linear(vf_width, 1)
+        self.log_std = nn.Parameter(torch.full((act_dim,), float(config.log_std_init)))
+        self.register_buffer("obs_mean", torch.zeros(obs_dim, dtype=torch.float64))
+        self.register_buffer("obs_std", torch.ones(obs_dim, dtype=torch.float64))
+        self.normalise_obs = False
+        if config.ortho_init:
+            for module in [*self.pi_body, *(self.vf_body or [])]:
+                if isinstance(module, nn.Linear):
+                    nn.init.orthogonal_(module.weight, np.sqrt(2))
+                    nn.init.zeros_(module.bias)
+            for head, gain in ((self.mean_head, 0.01), (self.value_head, 1.0)):
+                nn.init.orthogonal_(head.weight, gain)
+                nn.init.zeros_(head.bias)
+
+    def set_normaliser(self, rms: RunningMeanStd | None) -> None:
+        self.normalise_obs = rms is not None
+        if rms is not None:
+            self.obs_mean.copy_(torch.as_tensor(rms.mean))
+            self.obs_std.copy_(torch.as_tensor(np.sqrt(rms.var + 1e-8)))
+
+    def normalise(self, obs: torch.Tensor) -> torch.Tensor:
+        """Raw float64 observations -> float32 network inputs."""
+        if self.normalise_obs:
+            obs = ((obs - self.obs_mean) / self.obs_std).clamp(-self.clip_obs, self.clip_obs)
+        return obs.float()
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Normalised inputs -> (action mean, value)."""
+        hidden = self.pi_body(x)
+        value_hidden = hidden if self.vf_body is None else self.vf_body(x)
+        return self.mean_head(hidden), self.value_head(value_hidden).squeeze(-1)
+
+    def log_prob(self, mean: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Log density of ``actions`` under N(mean, exp(log_std)^2), summed over action dims.
+
+        Written out rather than through ``torch.distributions``: the argument checks of
+        ``Normal`` cost more than the network on small batches.
+        """
+        z = (actions - mean) * torch.exp(-self.log_std)
+        return (-0.5 * z.pow(2) - self.log_std - _HALF_LOG_2PI).sum(-1)
+
+    def entropy(self) -> torch.Tensor:
+        return (0.5 + _HALF_LOG_2PI + self.log_std).sum()
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, deterministic: bool = False, generator: torch.Generator | None = None) -> np.ndarray:
+        """Actions for a batch of raw observations (unclipped; the env slice clips)."""
+        mean, _ = self(self.normalise(torch.as_tensor(obs)))
+        if deterministic:
+            return mean.numpy().astype(np.float64)
+        noise = torch.randn(mean.shape, generator=generator)
+        return (mean + noise * self.log_std.exp()).numpy().astype(np.float64)
+
+    # -- checkpoints ---------------------------------------------------------------------
+
+    def checkpoint(self) -> dict[str, Any]:
+        """Everything needed to rebuild the policy; plain types and tensors only."""
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "obs_dim": self.obs_dim,
+            "act_dim": self.act_dim,
+            "clip_obs": self.clip_obs,
+            "normalise_obs": self.normalise_obs,
+            "policy_config": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.config).items()},
+            "state_dict": {k: v.detach().clone() for k, v in self.state_dict().items()},
+        }
+
+    @classmethod
+    def from_checkpoint(cls, data: dict[str, Any]) -> "ActorCritic":
+        if data.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"not a {CHECKPOINT_FORMAT} checkpoint")
+        raw = data["policy_config"]
+        config = PolicyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()})
+        policy = cls(data["obs_dim"], data["act_dim"], config, data["clip_obs"])
+        policy.load_state_dict(data["state_dict"])
+        policy.normalise_obs = data["normalise_obs"]
+        return policy
+
+    def save(self, path: Path) -> None:
+        torch.save(self.checkpoint(), path)
+
+    @classmethod
+    def load(cls, path: Path) -> "ActorCritic":
+        return cls.from_checkpoint(torch.load(path, weights_only=True))

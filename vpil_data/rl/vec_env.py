@@ -1,0 +1,171 @@
+"""Vectorised env stepping over worker processes, one slice of envs per core.
+
+SB3's SubprocVecEnv starts one process per env; on a 2-core machine 32 processes mostly
+fight over the cores. Here each worker owns a contiguous slice of the envs and steps them
+in a loop, so ``n_workers`` (default: the number of cores) processes do all the physics
+and the learner only exchanges one message per worker per step.
+
+Episodes reset automatically. ``step`` returns the observation that starts the next
+episode for envs that finished, and the true last observation of the finished episode in
+``final_obs`` (needed to bootstrap the value of truncated episodes). Each env can be told
+the seed of its next episode, which is how pools record a seed per episode.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from vpil_data.envs.spec import EnvSpec
+
+NO_SEED = -1
+
+
+@dataclass
+class StepResult:
+    obs: np.ndarray  # (n_envs, obs_dim) float64: next observation (a reset one where done)
+    rewards: np.ndarray  # (n_envs,) float64
+    terminated: np.ndarray  # (n_envs,) bool
+    truncated: np.ndarray  # (n_envs,) bool
+    final_obs: np.ndarray  # (n_envs, obs_dim): last observation of a finished episode, else NaN
+
+    @property
+    def done(self) -> np.ndarray:
+        return self.terminated | self.truncated
+
+
+class _EnvSlice:
+    """A few envs stepped in a loop; the body of a worker process (or of the learner when n_workers == 1)."""
+
+    def __init__(self, spec: EnvSpec, count: int) -> None:
+        self.envs = [spec.make() for _ in range(count)]
+        self.low = self.envs[0].action_space.low
+        self.high = self.envs[0].action_space.high
+
+    def reset(self, seeds: Sequence[int]) -> np.ndarray:
+        return np.stack([env.reset(seed=_seed(s))[0] for env, s in zip(self.envs, seeds)])
+
+    def step(self, actions: np.ndarray, next_seeds: Sequence[int]):
+        obs_dim = self.envs[0].observation_space.shape[0]
+        n = len(self.envs)
+        obs = np.empty((n, obs_dim))
+        final_obs = np.full((n, obs_dim), np.nan)
+        rewards = np.empty(n)
+        terminated = np.zeros(n, dtype=bool)
+        truncated = np.zeros(n, dtype=bool)
+        actions = np.clip(actions, self.low, self.high)
+        for i, env in enumerate(self.envs):
+            o, r, term, trunc, _ = env.step(actions[i])
+            rewards[i], terminated[i], truncated[i] = r, term, trunc
+            if term or trunc:
+                final_obs[i] = o
+                o, _ = env.reset(seed=_seed(next_seeds[i]))
+            obs[i] = o
+        return obs, rewards, terminated, truncated, final_obs
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def _seed(value: int) -> int | None:
+    return None if value == NO_SEED else int(value)
+
+
+def _worker(remote, spec: EnvSpec, count: int) -> None:
+    envs = _EnvSlice(spec, count)
+    try:
+        while True:
+            command, *args = remote.recv()
+            if command == "step":
+                remote.send(envs.step(*args))
+            elif command == "reset":
+                remote.send(envs.reset(*args))
+            elif command == "close":
+                break
+    except (EOFError, KeyboardInterrupt):
+        pass
+    finally:
+        envs.close()
+        remote.close()
+
+
+class VecEnv:
+    """``n_envs`` copies of an env, stepped by ``n_workers`` processes.
+
+    Args:
+        spec: the env to make.
+        n_envs: number of env copies.
+        n_workers: processes to step them; ``None`` uses every core (at most ``n_envs``),
+            ``1`` steps in the calling process.
+    """
+
+    def __init__(self, spec: EnvSpec, n_envs: int, n_workers: int | None = None) -> None:
+        if n_envs < 1:
+            raise ValueError("n_envs must be positive")
+        self.spec = spec
+        self.n_envs = n_envs
+        n_workers = min(n_envs, n_workers or os.cpu_count() or 1)
+        bounds = np.linspace(0, n_envs, n_workers + 1).astype(int)
+        self._slices = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
+        self._local: _EnvSlice | None = None
+        self._remotes = []
+        self._processes = []
+        if n_workers == 1:
+            self._local = _EnvSlice(spec, n_envs)
+        else:
+            spec.make().close()  # surface a bad spec here, as a clean error, not in a worker
+            # fork: workers start in milliseconds and user scripts need no __main__ guard;
+            # they never touch torch, so the parent's thread pools are no hazard.
+            context = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+            for part in self._slices:
+                here, there = context.Pipe()
+                process = context.Process(target=_worker, args=(there, spec, part.stop - part.start), daemon=True)
+                process.start()
+                there.close()
+                self._remotes.append(here)
+                self._processes.append(process)
+
+    def reset(self, seeds: Sequence[int]) -> np.ndarray:
+        """Reset every env with its seed (``NO_SEED`` for none); return the first observations."""
+        seeds = np.asarray(seeds, dtype=np.int64)
+        if self._local:
+            return self._local.reset(seeds)
+        for remote, part in zip(self._remotes, self._slices):
+            remote.send(("reset", seeds[part]))
+        return np.concatenate([remote.recv() for remote in self._remotes])
+
+    def step(self, actions: np.ndarray, next_seeds: Sequence[int] | None = None) -> StepResult:
+        """Step every env; an env that finishes resets with ``next_seeds[i]``."""
+        next_seeds = np.full(self.n_envs, NO_SEED) if next_seeds is None else np.asarray(next_seeds)
+        if self._local:
+            parts = [self._local.step(actions, next_seeds)]
+        else:
+            for remote, part in zip(self._remotes, self._slices):
+                remote.send(("step", actions[part], next_seeds[part]))
+            parts = [remote.recv() for remote in self._remotes]
+        return StepResult(*(np.concatenate(column) for column in zip(*parts)))
+
+    def close(self) -> None:
+        if self._local:
+            self._local.close()
+        for remote in self._remotes:
+            try:
+                remote.send(("close",))
+            except (BrokenPipeError, OSError):
+                pass
+        for process in self._processes:
+            process.join(timeout=5)
+            if process.is_alive():
+                process.terminate()
+        self._remotes, self._processes, self._local = [], [], None
+
+    def __enter__(self) -> "VecEnv":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
