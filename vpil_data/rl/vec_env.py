@@ -3,7 +3,7 @@
 SB3's SubprocVecEnv starts one process per env; on a 2-core machine 32 processes mostly
 fight over the cores. Here each worker owns a contiguous slice of the envs and steps them
 in a loop, so ``n_workers`` (default: the number of cores) processes do all the physics
-and the learner only exchanges one message per worker per step.
+(the calling process is one of them) and exchange one message per worker per step.
 
 Episodes reset automatically. ``step`` returns the observation that starts the next
 episode for envs that finished, and the true last observation of the finished episode in
@@ -100,8 +100,8 @@ class VecEnv:
     Args:
         spec: the env to make.
         n_envs: number of env copies.
-        n_workers: processes to step them; ``None`` uses every core (at most ``n_envs``),
-            ``1`` steps in the calling process.
+        n_workers: processes that step them, the calling process included; ``None`` uses
+            every core (at most ``n_envs``); ``1`` steps everything in the calling process.
     """
 
     def __init__(self, spec: EnvSpec, n_envs: int, n_workers: int | None = None) -> None:
@@ -112,46 +112,41 @@ class VecEnv:
         n_workers = min(n_envs, n_workers or os.cpu_count() or 1)
         bounds = np.linspace(0, n_envs, n_workers + 1).astype(int)
         self._slices = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
-        self._local: _EnvSlice | None = None
+        # The calling process steps the first slice itself while the workers step the
+        # others: it would sit idle waiting for them otherwise.
+        self._local: _EnvSlice | None = _EnvSlice(spec, self._slices[0].stop)
         self._remotes = []
         self._processes = []
-        if n_workers == 1:
-            self._local = _EnvSlice(spec, n_envs)
-        else:
-            spec.make().close()  # surface a bad spec here, as a clean error, not in a worker
-            # fork: workers start in milliseconds and user scripts need no __main__ guard;
-            # they never touch torch, so the parent's thread pools are no hazard.
-            context = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-            for part in self._slices:
-                here, there = context.Pipe()
-                process = context.Process(target=_worker, args=(there, spec, part.stop - part.start), daemon=True)
-                process.start()
-                there.close()
-                self._remotes.append(here)
-                self._processes.append(process)
+        # fork: workers start in milliseconds and user scripts need no __main__ guard;
+        # they never touch torch, so the parent's thread pools are no hazard.
+        context = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+        for part in self._slices[1:]:
+            here, there = context.Pipe()
+            process = context.Process(target=_worker, args=(there, spec, part.stop - part.start), daemon=True)
+            process.start()
+            there.close()
+            self._remotes.append(here)
+            self._processes.append(process)
 
     def reset(self, seeds: Sequence[int]) -> np.ndarray:
         """Reset every env with its seed (``NO_SEED`` for none); return the first observations."""
         seeds = np.asarray(seeds, dtype=np.int64)
-        if self._local:
-            return self._local.reset(seeds)
-        for remote, part in zip(self._remotes, self._slices):
+        for remote, part in zip(self._remotes, self._slices[1:]):
             remote.send(("reset", seeds[part]))
-        return np.concatenate([remote.recv() for remote in self._remotes])
+        first = self._local.reset(seeds[self._slices[0]])
+        return np.concatenate([first] + [remote.recv() for remote in self._remotes])
 
     def step(self, actions: np.ndarray, next_seeds: Sequence[int] | None = None) -> StepResult:
         """Step every env; an env that finishes resets with ``next_seeds[i]``."""
         next_seeds = np.full(self.n_envs, NO_SEED) if next_seeds is None else np.asarray(next_seeds)
-        if self._local:
-            parts = [self._local.step(actions, next_seeds)]
-        else:
-            for remote, part in zip(self._remotes, self._slices):
-                remote.send(("step", actions[part], next_seeds[part]))
-            parts = [remote.recv() for remote in self._remotes]
+        for remote, part in zip(self._remotes, self._slices[1:]):
+            remote.send(("step", actions[part], next_seeds[part]))
+        first = self._slices[0]
+        parts = [self._local.step(actions[first], next_seeds[first])] + [remote.recv() for remote in self._remotes]
         return StepResult(*(np.concatenate(column) for column in zip(*parts)))
 
     def close(self) -> None:
-        if self._local:
+        if self._local is not None:
             self._local.close()
         for remote in self._remotes:
             try:
