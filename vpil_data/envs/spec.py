@@ -56,6 +56,7 @@ class EnvSpec:
                 action_low=np.asarray(env.action_space.low, dtype=np.float64),
                 action_high=np.asarray(env.action_space.high, dtype=np.float64),
                 max_episode_steps=env.spec.max_episode_steps if env.spec else None,
+                dt=float(getattr(env.unwrapped, "dt", 1.0)),
             )
         finally:
             env.close()
@@ -75,6 +76,7 @@ class EnvInfo:
     action_low: np.ndarray
     action_high: np.ndarray
     max_episode_steps: int | None
+    dt: float  # seconds of simulated time per env step (1.0 when the env has no clock)
 
 
 def environment_versions() -> dict[str, str]:

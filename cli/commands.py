@@ -1,0 +1,212 @@
+"""The commands of ``vpil``; each parses options, calls into vpil_data, prints the result."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+from rich.table import Table
+
+from vpil_cli.main import cli, err, handle_errors, out, pass_store, print_ref, run_stage
+from vpil_data.artifacts.store import KINDS, Store
+from vpil_data.report import inspect as inspect_report
+from vpil_data.report.tables import RowTable, artifacts_table, demonstrators_table, tier_detail_table
+from vpil_data.rl import ppo
+from vpil_data.stages import collect, demo, demonstrators, export
+
+
+def render(table: RowTable, to_stdout: bool = False) -> None:
+    rich_table = Table(title=table.title, title_justify="left")
+    for column in table.columns:
+        rich_table.add_column(column)
+    for row in table.rows:
+        rich_table.add_row(*(str(cell) for cell in row))
+    (out if to_stdout else err).print(rich_table)
+
+
+# -- demonstrators -------------------------------------------------------------------------
+
+
+@cli.group("demonstrators")
+def demonstrators_group() -> None:
+    """Train and look at demonstrator tiers (expert and non-experts)."""
+
+
+@demonstrators_group.command("train")
+@click.option("--env", "env_id", required=True, help="gymnasium env id with a Box action space, e.g. Hopper-v5")
+@click.option("--algo", default="ppo", show_default=True, help="RL algorithm (ppo)")
+@click.option("--steps", type=int, default=1_000_000, show_default=True, help="env steps of training")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--name", default=None, help="artifact name (default <env>-<algo>)")
+@click.option("--preset", "preset_name", type=click.Choice(sorted(ppo.PRESETS)), default="default", show_default=True,
+              help="PPO settings: default (CleanRL's), reference (the COMPILER code's PPO2), rl-zoo-hopper")
+@click.option("--checkpoints", type=int, default=20, show_default=True, help="checkpoints to choose tiers from")
+@click.option("--tier-fractions", default="0.3,0.5", show_default=True,
+              help="non-expert targets as fractions of the expert's return")
+@click.option("--eval-episodes", type=int, default=20, show_default=True, help="episodes per tier for mean ± std")
+@click.option("--deterministic", is_flag=True, help="measure tiers with the mean action")
+@click.option("--force", is_flag=True, help="make a new version even if this config was run before")
+@pass_store
+@handle_errors
+def demonstrators_train(store: Store, env_id, algo, steps, seed, name, preset_name, checkpoints, tier_fractions,
+                        eval_episodes, deterministic, force) -> None:
+    """Train an agent and keep an expert and non-expert tiers from its checkpoints."""
+    config = demonstrators.DemonstratorsConfig(
+        env_id=env_id, steps=steps, seed=seed, algo=algo, ppo=ppo.preset(preset_name), n_checkpoints=checkpoints,
+        tier_fractions=demonstrators.parse_fractions(tier_fractions), eval_episodes=eval_episodes,
+        deterministic=deterministic, name=name)
+    result = run_stage(demonstrators.run, config, store, force)
+    render(demonstrators_table(result.artifact, demonstrators.load_tiers(result.artifact)))
+    print_ref(result.artifact)
+
+
+@demonstrators_group.command("show")
+@click.argument("ref")
+@pass_store
+@handle_errors
+def demonstrators_show(store: Store, ref: str) -> None:
+    """Print the Table-1-like row of a demonstrators artifact."""
+    artifact = store.resolve(ref, demonstrators.KIND)
+    tiers = demonstrators.load_tiers(artifact)
+    render(demonstrators_table(artifact, tiers), to_stdout=True)
+    render(tier_detail_table(tiers), to_stdout=True)
+
+
+@demonstrators_group.command("list")
+@pass_store
+@handle_errors
+def demonstrators_list(store: Store) -> None:
+    """List demonstrators artifacts."""
+    render(artifacts_table(store.list(demonstrators.KIND)), to_stdout=True)
+
+
+# -- collect and export --------------------------------------------------------------------
+
+
+@cli.command("collect")
+@click.option("--demonstrators", "demonstrators_ref", required=True, help="demonstrators ref, e.g. hopper-v5-ppo@1")
+@click.option("--episodes", type=int, default=100, show_default=True, help="episodes per tier")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--deterministic", is_flag=True, help="act with the mean action instead of sampling")
+@click.option("--mcap", is_flag=True, help="also write trajectories.mcap (Foxglove)")
+@click.option("--name", default=None, help="artifact name (default: the demonstrators' name)")
+@click.option("--force", is_flag=True, help="make a new version even if this config was run before")
+@pass_store
+@handle_errors
+def collect_command(store: Store, demonstrators_ref, episodes, seed, deterministic, mcap, name, force) -> None:
+    """Roll out a pool of trajectories from every tier."""
+    config = collect.CollectConfig(demonstrators_ref, episodes, seed, deterministic, mcap, name=name)
+    result = run_stage(collect.run, config, store, force)
+    render(inspect_report.pool_returns_table(result.artifact))
+    print_ref(result.artifact)
+
+
+@cli.command("export")
+@click.argument("format_name", type=click.Choice(["minari", "mcap"]))
+@click.argument("ref")
+@click.argument("directory", type=click.Path(file_okay=False))
+@pass_store
+@handle_errors
+def export_command(store: Store, format_name: str, ref: str, directory: str) -> None:
+    """Export a pool: a Minari dataset (load with minari.load_dataset) or an MCAP log."""
+    pool = store.resolve(ref, collect.KIND)
+    path = export.export(pool, format_name, Path(directory))
+    err.print(f"exported {pool.ref} as {format_name} to {path}")
+    out.print(str(path))
+
+
+# -- looking at things ---------------------------------------------------------------------
+
+
+@cli.command("inspect")
+@click.argument("target")
+@click.option("--episode", type=int, default=None, help="print this episode's steps as a table")
+@click.option("--max-steps", type=int, default=50, show_default=True, help="steps printed with --episode")
+@pass_store
+@handle_errors
+def inspect_command(store: Store, target: str, episode: int | None, max_steps: int) -> None:
+    """Summarise an MCAP log, an HDF5 pool, or any artifact (a path or a ref)."""
+    for block in inspect_report.inspect(target, store, episode, max_steps):
+        if isinstance(block, RowTable):
+            render(block, to_stdout=True)
+        else:
+            out.print(block)
+
+
+@cli.command("ls")
+@click.argument("kind", required=False, type=click.Choice(KINDS))
+@pass_store
+@handle_errors
+def ls_command(store: Store, kind: str | None) -> None:
+    """List artifacts, optionally of one kind."""
+    artifacts = store.list(kind)
+    if not artifacts:
+        err.print(f"no artifacts in {store.root}")
+        return
+    render(artifacts_table(artifacts), to_stdout=True)
+
+
+@cli.command("show")
+@click.argument("ref")
+@click.option("--json", "as_json", is_flag=True, help="print the manifest as JSON")
+@pass_store
+@handle_errors
+def show_command(store: Store, ref: str, as_json: bool) -> None:
+    """Show an artifact's manifest."""
+    artifact = store.resolve(ref)
+    if as_json:
+        click.echo(json.dumps(artifact.manifest, indent=2, sort_keys=True))
+        return
+    for block in inspect_report.manifest_blocks(artifact):
+        render(block, to_stdout=True) if isinstance(block, RowTable) else out.print(block)
+
+
+@cli.command("verify")
+@click.argument("ref")
+@pass_store
+@handle_errors
+def verify_command(store: Store, ref: str) -> None:
+    """Re-hash every file of an artifact and check its inputs."""
+    artifact = store.resolve(ref)
+    problems = store.verify(artifact)
+    if problems:
+        for problem in problems:
+            err.print(f"[red]✗[/] {problem}")
+        from vpil_data.errors import InputError
+
+        raise InputError(f"{artifact.kind} {artifact.ref} failed verification: {len(problems)} problem(s)")
+    out.print(f"{artifact.kind} {artifact.ref}: {len(artifact.manifest['files'])} files intact, inputs unchanged")
+
+
+@cli.command("lineage")
+@click.argument("ref")
+@pass_store
+@handle_errors
+def lineage_command(store: Store, ref: str) -> None:
+    """Show what an artifact was made from, down to the demonstrators."""
+    for depth, artifact in store.lineage(store.resolve(ref)):
+        out.print(f"{'  ' * depth}{'└─ ' if depth else ''}{artifact.kind} {artifact.ref}  ({artifact.manifest['created']})")
+
+
+# -- the main job ----------------------------------------------------------------------------
+
+
+@cli.command("demo")
+@click.option("--env", "env_id", default=demo.DEFAULT_ENV, show_default=True, help="gymnasium env id")
+@click.option("--steps", type=int, default=None, help="demonstrator training steps (default: per env)")
+@click.option("--episodes", type=int, default=None, help="pool episodes per tier (default: per env)")
+@click.option("--seed", type=int, default=0, show_default=True)
+@pass_store
+@handle_errors
+def demo_command(store: Store, env_id: str, steps: int | None, episodes: int | None, seed: int) -> None:
+    """Run every stage end to end on built-in defaults and summarise."""
+    from vpil_cli.main import RichProgress
+
+    with RichProgress() as progress:
+        summary = demo.run(demo.DemoConfig(env_id, steps, episodes, seed), store, progress)
+    for block in summary.tables:
+        render(block, to_stdout=True)
+    for line in summary.lines:
+        out.print(line)
+    print_ref(summary.last)

@@ -1,0 +1,115 @@
+"""The ``vpil`` command: parses options, calls a stage, prints with rich. No logic lives here.
+
+Every stage prints the new artifact's ref as the last line of standard output; progress
+and tables go to standard error. Exit status: 0 success, 2 bad input, 1 anything else.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+import click
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from vpil_data.artifacts.store import KINDS, Store
+from vpil_data.errors import InputError
+
+out = Console(highlight=False, soft_wrap=True)
+err = Console(stderr=True, highlight=False)
+
+
+def fail(message: str, status: int) -> None:
+    err.print(f"[bold red]error:[/] {message}", markup=True, highlight=False)
+    sys.exit(status)
+
+
+def handle_errors(command: Callable) -> Callable:
+    """Bad input -> one line and status 2; anything else -> one line and status 1."""
+
+    @functools.wraps(command)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return command(*args, **kwargs)
+        except InputError as error:
+            fail(str(error), 2)
+        except KeyboardInterrupt:
+            fail("interrupted; nothing was committed to the store", 130)
+        except Exception as error:  # noqa: BLE001 - the CLI's last line of defence
+            if os.environ.get("VPIL_DEBUG"):
+                raise
+            fail(f"{type(error).__name__}: {error} (set VPIL_DEBUG=1 for a traceback)", 1)
+
+    return wrapper
+
+
+class RichProgress:
+    """Turns a stage's progress callbacks into rich progress bars on standard error."""
+
+    def __init__(self) -> None:
+        self.bars = Progress(TextColumn("{task.description:<9}"), BarColumn(), TaskProgressColumn(),
+                             TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+                             console=err, transient=False)
+        self.tasks: dict[str, Any] = {}
+
+    def __enter__(self) -> "RichProgress":
+        self.bars.__enter__()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.bars.__exit__(*exc)
+
+    def __call__(self, task: str, completed: float, total: float | None, **fields: Any) -> None:
+        if task not in self.tasks:
+            self.tasks[task] = self.bars.add_task(task, total=total, info="")
+        info = "  ".join(f"{k}={_short(v)}" for k, v in fields.items() if k in _SHOWN)
+        self.bars.update(self.tasks[task], completed=completed, total=total, info=info)
+
+
+_SHOWN = {"return", "steps_per_s", "ret", "tier", "step", "steps"}
+
+
+def _short(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:,.1f}" if abs(value) >= 10 else f"{value:.3g}"
+    return str(value)
+
+
+def run_stage(stage_run: Callable, config: Any, store: Store, force: bool = False):
+    with RichProgress() as progress:
+        result = stage_run(config, store, progress=progress, force=force)
+    if result.reused:
+        err.print(f"found existing {result.artifact.kind} {result.artifact.ref} made from the same config and inputs "
+                  "(use --force for a new version)")
+    else:
+        err.print(f"wrote {result.artifact.kind} {result.artifact.ref} to {result.artifact.path}")
+    return result
+
+
+def print_ref(artifact) -> None:
+    out.print(artifact.ref)
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.option("--store", "store_dir", type=click.Path(file_okay=False), default=None,
+              help="artifact store folder (default: $VPIL_STORE, else ./vpil-store)")
+@click.version_option(package_name="vpil")
+@click.pass_context
+def cli(ctx: click.Context, store_dir: str | None) -> None:
+    """vpil: imitation learning from vague pairwise feedback."""
+    ctx.obj = Store(store_dir)
+
+
+pass_store = click.make_pass_decorator(Store)
+
+
+def main() -> None:
+    from vpil_cli import commands  # noqa: F401  (registers the commands)
+
+    cli()

@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Create .venv and install vpil into it; idempotent. Usage: scripts/setup.sh [test|bench]
+#
+# torch is installed first and pinned to 2.13.0: where a CPU build of that version is
+# at hand (as on our CI machines) pip takes it instead of downloading a multi-GB CUDA
+# build; elsewhere pip fetches 2.13.0 from PyPI as usual. The project itself accepts any
+# torch >= 2.2, so an existing torch in the environment is kept.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+extra="${1:-}"
+python3 -m venv .venv
+. .venv/bin/activate
+python -m pip install --quiet --upgrade pip
+python -c "import torch" 2>/dev/null || python -m pip install --quiet "torch==2.13.0"
+if [ -n "$extra" ]; then
+  python -m pip install --quiet -e ".[$extra]"
+else
+  python -m pip install --quiet -e .
+fi

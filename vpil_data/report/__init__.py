@@ -1,0 +1,1 @@
+"""Tables and summaries for people: plain rows the CLI renders with rich."""

@@ -1,0 +1,54 @@
+"""Row tables (a title, column names, rows of cells) built from artifacts."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from vpil_data.artifacts.store import Artifact
+
+
+@dataclass
+class RowTable:
+    title: str
+    columns: list[str]
+    rows: list[list[Any]] = field(default_factory=list)
+
+
+def mean_std(mean: float, std: float) -> str:
+    return f"{mean:,.2f} ± {std:,.2f}"
+
+
+def demonstrators_table(artifact: Artifact, tiers: list[dict]) -> RowTable:
+    """The paper's Table 1 row for one env: S and A dimensions, each tier's return."""
+    metrics = artifact.metrics
+    names = [t["tier"] for t in tiers]
+    table = RowTable(f"demonstrators {artifact.ref} ({artifact.config['env_id']})",
+                     ["env", "dim S", "dim A", *names])
+    table.rows.append([artifact.config["env_id"], metrics["obs_dim"], metrics["act_dim"],
+                       *(mean_std(t["return_mean"], t["return_std"]) for t in tiers)])
+    return table
+
+
+def tier_detail_table(tiers: list[dict]) -> RowTable:
+    table = RowTable("tiers", ["tier", "checkpoint step", "target", "return", "min", "max", "episodes", "mean length"])
+    for t in tiers:
+        table.rows.append([t["tier"], t["checkpoint_step"], f"{t['target_fraction']:.0%} of expert",
+                           mean_std(t["return_mean"], t["return_std"]), f"{t['return_min']:,.1f}",
+                           f"{t['return_max']:,.1f}", t["episodes"], f"{t['length_mean']:.1f}"])
+    return table
+
+
+def artifacts_table(artifacts: list[Artifact]) -> RowTable:
+    table = RowTable("artifacts", ["kind", "ref", "created", "inputs", "summary"])
+    for a in artifacts:
+        table.rows.append([a.kind, a.ref, a.manifest["created"], ", ".join(i["ref"] for i in a.manifest["inputs"]),
+                           summary_line(a)])
+    return table
+
+
+def summary_line(artifact: Artifact) -> str:
+    metrics = artifact.metrics
+    if artifact.kind in ("demonstrators", "pool") and "tiers" in metrics:
+        return "  ".join(f"{tier} {v['return_mean']:,.0f}" for tier, v in metrics["tiers"].items())
+    return ""

@@ -1,0 +1,134 @@
+"""Run whole episodes of a fixed policy on a vector of envs: evaluation and pool collection.
+
+Episode ``i`` is started with ``seeds[i]``. Envs take the next pending episode as they
+finish one, so every episode runs on its own seed whatever the order they end in; with
+the same seeds and action seed the same episodes come out, in the same order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Iterator, Sequence
+
+import numpy as np
+import torch
+
+from vpil_data.envs.spec import EnvSpec
+from vpil_data.rl.policy import ActorCritic
+from vpil_data.rl.vec_env import NO_SEED, VecEnv
+
+
+@dataclass
+class EpisodeRecord:
+    """One finished episode; the step arrays are present only when recording."""
+
+    index: int  # position in ``seeds``
+    seed: int
+    total_return: float
+    length: int
+    terminated: bool
+    observations: np.ndarray | None = None  # (T + 1, obs_dim)
+    actions: np.ndarray | None = None  # (T, act_dim), clipped as the env executed them
+    rewards: np.ndarray | None = None
+    terminations: np.ndarray | None = None
+    truncations: np.ndarray | None = None
+
+
+def run_episodes(
+    policy: ActorCritic,
+    spec: EnvSpec,
+    seeds: Sequence[int],
+    *,
+    deterministic: bool = False,
+    action_seed: int = 0,
+    record: bool = False,
+    n_envs: int = 8,
+    n_workers: int | None = None,
+    on_step: Callable[[int], None] | None = None,
+) -> Iterator[EpisodeRecord]:
+    """Yield one :class:`EpisodeRecord` per seed, in the order the episodes finish.
+
+    Args:
+        policy: acts on raw observations (its normaliser is inside it).
+        seeds: one env reset seed per episode.
+        deterministic: use the mean action instead of sampling.
+        action_seed: seed of the action noise.
+        record: keep observations, actions, rewards and flags of every step.
+        n_envs, n_workers: vectorisation (see :class:`VecEnv`).
+        on_step: called with the number of env steps taken in each vector step.
+    """
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        return
+    n_envs = min(n_envs, len(seeds))
+    info = spec.describe()
+    generator = torch.Generator().manual_seed(action_seed)
+    running = list(range(n_envs))  # the episode index each env runs; -1 once it is idle
+    pending = list(range(n_envs, len(seeds)))
+    with VecEnv(spec, n_envs, n_workers) as envs:
+        obs = envs.reset(seeds[:n_envs])
+        buffers = [_Buffer(o) for o in obs] if record else []
+        returns, lengths = np.zeros(n_envs), np.zeros(n_envs, dtype=int)
+        while any(index >= 0 for index in running):
+            actions = policy.act(obs, deterministic=deterministic, generator=generator)
+            # Each env is offered a pending episode before the step; the envs that finish
+            # take theirs, the others' offers stay pending.
+            offers = pending[:n_envs] + [-1] * max(0, n_envs - len(pending))
+            result = envs.step(actions, [seeds[o] if o >= 0 else NO_SEED for o in offers])
+            returns += result.rewards
+            lengths += 1
+            if on_step:
+                on_step(sum(index >= 0 for index in running))
+            taken = []
+            for i in range(n_envs):
+                if running[i] >= 0 and record:
+                    buffers[i].add(np.clip(actions[i], info.action_low, info.action_high), result, i)
+                if not result.done[i]:
+                    continue
+                if running[i] >= 0:
+                    index = running[i]
+                    episode = EpisodeRecord(index, seeds[index], float(returns[i]), int(lengths[i]), bool(result.terminated[i]))
+                    if record:
+                        buffers[i].finish(episode)
+                    yield episode
+                running[i] = offers[i]
+                if offers[i] >= 0:
+                    taken.append(offers[i])
+                returns[i], lengths[i] = 0.0, 0
+                if record:
+                    buffers[i] = _Buffer(result.obs[i])
+            pending = [p for p in pending if p not in taken]
+            obs = result.obs
+
+
+class _Buffer:
+    """The steps of one running episode."""
+
+    def __init__(self, first_obs: np.ndarray) -> None:
+        self.observations = [first_obs]
+        self.actions: list[np.ndarray] = []
+        self.rewards: list[float] = []
+        self.terminations: list[bool] = []
+        self.truncations: list[bool] = []
+
+    def add(self, action: np.ndarray, result, i: int) -> None:
+        self.actions.append(action)
+        self.rewards.append(result.rewards[i])
+        self.terminations.append(bool(result.terminated[i]))
+        self.truncations.append(bool(result.truncated[i]))
+        self.observations.append(result.final_obs[i] if result.done[i] else result.obs[i])
+
+    def finish(self, episode: EpisodeRecord) -> None:
+        episode.observations = np.asarray(self.observations, dtype=np.float64)
+        episode.actions = np.asarray(self.actions, dtype=np.float32)
+        episode.rewards = np.asarray(self.rewards, dtype=np.float64)
+        episode.terminations = np.asarray(self.terminations, dtype=bool)
+        episode.truncations = np.asarray(self.truncations, dtype=bool)
+
+
+def evaluate(policy: ActorCritic, spec: EnvSpec, seeds: Sequence[int], **kwargs) -> tuple[np.ndarray, np.ndarray]:
+    """Returns and lengths of one episode per seed, in seed order; keyword arguments as :func:`run_episodes`."""
+    returns, lengths = np.zeros(len(seeds)), np.zeros(len(seeds), dtype=int)
+    for episode in run_episodes(policy, spec, seeds, **kwargs):
+        returns[episode.index], lengths[episode.index] = episode.total_return, episode.length
+    return returns, lengths

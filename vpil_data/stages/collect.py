@@ -1,0 +1,122 @@
+"""Stage 2: roll out a pool of trajectories from every tier of a demonstrators artifact.
+
+The pool is what the annotator later draws from: ``episodes`` episodes per tier, each
+on its own recorded seed, with raw observations and the actions the env executed, so
+``(observations[t], actions[t])`` are the aligned pairs of the occupancy measure.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from vpil_data.artifacts.store import Artifact, Draft, Store
+from vpil_data.envs.spec import EnvSpec
+from vpil_data.errors import InputError
+from vpil_data.formats import mcap_log
+from vpil_data.formats.episode import Episode
+from vpil_data.formats.pool_hdf5 import PoolWriter
+from vpil_data.formats.tables import write_table
+from vpil_data.rl.rollout import run_episodes
+from vpil_data.stages import demonstrators
+from vpil_data.stages.base import Progress, StageResult, config_dict, find_or_create, no_progress
+
+KIND = "pool"
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """Settings of ``vpil collect``.
+
+    Attributes:
+        demonstrators: ref of the demonstrators artifact.
+        episodes: episodes per tier.
+        seed: seeds the env resets (one seed per episode, recorded) and the action noise.
+        deterministic: act with the mean action instead of sampling (the paper samples).
+        mcap: also write ``trajectories.mcap`` for Foxglove.
+        n_envs: envs stepped in parallel per tier.
+        name: the artifact's name (default: the demonstrators' name).
+    """
+
+    demonstrators: str
+    episodes: int = 100
+    seed: int = 0
+    deterministic: bool = False
+    mcap: bool = False
+    n_envs: int = 8
+    name: str | None = None
+
+    def validate(self) -> None:
+        if self.episodes < 1:
+            raise InputError(f"--episodes must be positive, got {self.episodes}")
+        if self.n_envs < 1:
+            raise InputError(f"n_envs must be positive, got {self.n_envs}")
+
+
+def episode_seed(seed: int, episode_id: int) -> int:
+    """The env reset seed of one pool episode: a function of the pool seed and the id only."""
+    return int(np.random.SeedSequence([seed, episode_id]).generate_state(1)[0])
+
+
+def run(config: CollectConfig, store: Store, progress: Progress = no_progress, force: bool = False) -> StageResult:
+    """Collect the pool; write a ``pool`` artifact (trajectories.h5, episodes.parquet)."""
+    config.validate()
+    source = store.resolve(config.demonstrators, demonstrators.KIND)
+    env = EnvSpec.from_dict({"env_id": source.config["env_id"], "kwargs": dict(source.config["env_kwargs"])})
+    tiers = demonstrators.load_tiers(source)
+    name = config.name or source.name
+    plain = config_dict(config) | {"demonstrators": source.ref, "name": name, "env_id": env.env_id,
+                                   "env_kwargs": dict(env.kwargs)}
+    total = config.episodes * len(tiers)
+
+    def write(draft: Draft) -> None:
+        table = {column: [] for column in ("id", "tier", "demonstrator", "return", "length", "seed", "terminated")}
+        steps_done = 0
+        start = time.perf_counter()
+        with PoolWriter(draft.path / "trajectories.h5") as writer:
+            for k, tier in enumerate(tiers):
+                policy = demonstrators.load_policy(source, tier["tier"])
+                ids = range(k * config.episodes, (k + 1) * config.episodes)
+                seeds = [episode_seed(config.seed, i) for i in ids]
+                records = sorted(
+                    run_episodes(policy, env, seeds, deterministic=config.deterministic,
+                                 action_seed=episode_seed(config.seed, -1 - k), record=True, n_envs=config.n_envs),
+                    key=lambda r: r.index,
+                )
+                for record in records:
+                    episode = Episode(ids[record.index], record.seed, tier["tier"], f"step-{tier['checkpoint_step']}",
+                                      record.observations, record.actions, record.rewards, record.terminations,
+                                      record.truncations)
+                    writer.add(episode)
+                    for column, value in zip(table, (episode.episode_id, episode.tier, episode.demonstrator,
+                                                     episode.total_return, episode.length, episode.seed,
+                                                     bool(episode.terminations[-1]))):
+                        table[column].append(value)
+                    steps_done += episode.length
+                    progress("collect", len(table["id"]), total, tier=tier["tier"], steps=steps_done)
+        wall = time.perf_counter() - start
+        write_table(draft.path / "episodes.parquet", "episodes", table)
+        if config.mcap:
+            from vpil_data.formats.pool_hdf5 import iter_episodes
+
+            mcap_log.write_episodes(draft.path / "trajectories.mcap", iter_episodes(draft.path / "trajectories.h5"),
+                                    env_id=env.env_id, dt=env.describe().dt, metadata={"pool": name})
+        returns = np.asarray(table["return"])
+        tier_column = np.asarray(table["tier"])
+        draft.metrics.update({
+            "episodes": len(table["id"]),
+            "total_steps": steps_done,
+            "collect_wall_time_s": round(wall, 2),
+            "collect_steps_per_s": round(steps_done / wall, 1),
+            "tiers": {t["tier"]: {"episodes": int((tier_column == t["tier"]).sum()),
+                                  "return_mean": float(returns[tier_column == t["tier"]].mean()),
+                                  "return_std": float(returns[tier_column == t["tier"]].std())} for t in tiers},
+        })
+
+    return find_or_create(store, KIND, name, plain, [source], write, force)
+
+
+def pool_env(artifact: Artifact) -> EnvSpec:
+    return EnvSpec.from_dict({"env_id": artifact.config["env_id"], "kwargs": artifact.config["env_kwargs"]})

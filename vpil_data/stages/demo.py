@@ -1,0 +1,60 @@
+"""``vpil demo``: every stage end to end on built-in defaults, then a summary.
+
+The default env, InvertedPendulum-v5, learns in tens of thousands of steps, so the whole
+chain runs in a few minutes on two cores and still gives three distinct tiers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from vpil_data.artifacts.store import Artifact, Store, slug
+from vpil_data.report.tables import RowTable, demonstrators_table
+from vpil_data.stages import collect, demonstrators
+from vpil_data.stages.base import Progress, no_progress
+
+DEFAULT_ENV = "InvertedPendulum-v5"
+# (demonstrator training steps, pool episodes per tier) for a small but real run
+BUDGETS = {"InvertedPendulum-v5": (60_000, 30), "Hopper-v5": (300_000, 30)}
+FALLBACK_BUDGET = (200_000, 30)
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    env_id: str = DEFAULT_ENV
+    steps: int | None = None
+    episodes: int | None = None
+    seed: int = 0
+
+
+@dataclass
+class DemoSummary:
+    artifacts: list[Artifact]
+    tables: list[RowTable] = field(default_factory=list)
+    lines: list[str] = field(default_factory=list)
+
+    @property
+    def last(self) -> Artifact:
+        return self.artifacts[-1]
+
+
+def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> DemoSummary:
+    default_steps, default_episodes = BUDGETS.get(config.env_id, FALLBACK_BUDGET)
+    trained = demonstrators.run(
+        demonstrators.DemonstratorsConfig(env_id=config.env_id, steps=config.steps or default_steps,
+                                          seed=config.seed, n_checkpoints=15, eval_episodes=10,
+                                          name=f"demo-{slug(config.env_id)}"),
+        store, progress)
+    pool = collect.run(collect.CollectConfig(trained.artifact.ref, config.episodes or default_episodes,
+                                             seed=config.seed, mcap=True), store, progress)
+    summary = DemoSummary([trained.artifact, pool.artifact])
+    summary.tables.append(demonstrators_table(trained.artifact, demonstrators.load_tiers(trained.artifact)))
+    pool_table = RowTable(f"pool {pool.artifact.ref}", ["tier", "episodes", "return"])
+    for tier, values in pool.artifact.metrics["tiers"].items():
+        pool_table.rows.append([tier, values["episodes"], f"{values['return_mean']:,.1f} ± {values['return_std']:,.1f}"])
+    summary.tables.append(pool_table)
+    for result in (trained, pool):
+        verb = "reused" if result.reused else "wrote"
+        summary.lines.append(f"{verb} {result.artifact.kind:<14} {result.artifact.ref:<28} {result.artifact.path}")
+    summary.lines.append(f"inspect the log:  vpil --store {store.root} inspect {pool.artifact.path / 'trajectories.mcap'}")
+    return summary

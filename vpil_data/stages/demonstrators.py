@@ -1,0 +1,191 @@
+"""Stage 1: train an RL agent on the true reward and keep tiers of demonstrators.
+
+Like the paper's Table 1, a demonstrators artifact holds an expert and non-experts of
+graded quality. One training run provides all of them: checkpoints are taken along the
+way, each is screened over a few episodes, the best is the expert and, for each target
+fraction (by default 30 % and 50 %), the checkpoint whose return is nearest to that
+fraction of the expert's becomes a non-expert. Each tier's return is then measured on
+fresh seeds over ``eval_episodes`` episodes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from vpil_data.artifacts.store import Artifact, Draft, Store, slug
+from vpil_data.envs.spec import EnvSpec
+from vpil_data.errors import InputError
+from vpil_data.formats.tables import read_table, rows, write_table
+from vpil_data.rl import ppo
+from vpil_data.rl.policy import ActorCritic
+from vpil_data.rl.rollout import evaluate
+from vpil_data.stages.base import Progress, StageResult, config_dict, find_or_create, no_progress
+
+KIND = "demonstrators"
+EXPERT = "expert"
+
+
+@dataclass(frozen=True)
+class DemonstratorsConfig:
+    """Settings of ``vpil demonstrators train``.
+
+    Attributes:
+        env_id, env_kwargs: the env (kwargs as sorted key/value pairs).
+        steps: env steps of training.
+        seed: seeds training, screening and evaluation (each from its own stream).
+        algo: the RL algorithm; PPO is the one implemented.
+        ppo: PPO settings (see :data:`vpil_data.rl.ppo.PRESETS`).
+        n_checkpoints: checkpoints taken, evenly spaced over training, plus the initial policy.
+        tier_fractions: non-expert targets as fractions of the expert's return, lowest first:
+            ``non-expert-1`` is nearest to the first.
+        screen_episodes: episodes per checkpoint to rank them.
+        eval_episodes: episodes per tier for the reported mean ± std.
+        deterministic: measure returns with the mean action (default: sampled actions, as
+            the pool is collected).
+        name: the artifact's name (default ``<env>-<algo>``).
+    """
+
+    env_id: str
+    env_kwargs: tuple[tuple[str, object], ...] = ()
+    steps: int = 1_000_000
+    seed: int = 0
+    algo: str = "ppo"
+    ppo: ppo.PPOConfig = field(default_factory=ppo.PPOConfig)
+    n_checkpoints: int = 20
+    tier_fractions: tuple[float, ...] = (0.3, 0.5)
+    screen_episodes: int = 5
+    eval_episodes: int = 20
+    deterministic: bool = False
+    name: str | None = None
+
+    @property
+    def env(self) -> EnvSpec:
+        return EnvSpec(self.env_id, tuple(self.env_kwargs))
+
+    @property
+    def artifact_name(self) -> str:
+        return self.name or slug(f"{self.env_id}-{self.algo}")
+
+    def validate(self) -> None:
+        if self.algo != "ppo":
+            raise InputError(f"unknown algo {self.algo!r}: vpil trains demonstrators with ppo")
+        if self.steps < 1:
+            raise InputError(f"--steps must be positive, got {self.steps}")
+        if self.n_checkpoints < len(self.tier_fractions) + 1:
+            raise InputError(f"n_checkpoints must be at least {len(self.tier_fractions) + 1} to fill every tier")
+        fractions = list(self.tier_fractions)
+        if not fractions or any(not 0 < f < 1 for f in fractions) or fractions != sorted(set(fractions)):
+            raise InputError("tier fractions must be distinct, increasing and inside (0, 1)")
+        if self.screen_episodes < 1 or self.eval_episodes < 2:
+            raise InputError("screen_episodes must be >= 1 and eval_episodes >= 2 (for a std)")
+        self.ppo.validate()
+
+
+def tier_names(n_non_experts: int) -> list[str]:
+    return [f"non-expert-{k + 1}" for k in range(n_non_experts)] + [EXPERT]
+
+
+def select_tiers(steps: list[int], screen_means: list[float], fractions: tuple[float, ...]) -> dict[str, tuple[int, float]]:
+    """Pick checkpoint indices: the best one, then for each fraction the one nearest to it.
+
+    Returns ``{tier: (checkpoint index, target fraction)}``. A checkpoint serves one tier only.
+    """
+    means = np.asarray(screen_means)
+    best = max(range(len(means)), key=lambda i: (means[i], steps[i]))
+    chosen = {EXPERT: (best, 1.0)}
+    used = {best}
+    for k, fraction in enumerate(fractions):
+        target = fraction * means[best]
+        candidates = [i for i in range(len(means)) if i not in used]
+        pick = min(candidates, key=lambda i: (abs(means[i] - target), steps[i]))
+        chosen[f"non-expert-{k + 1}"] = (pick, fraction)
+        used.add(pick)
+    return chosen
+
+
+def run(config: DemonstratorsConfig, store: Store, progress: Progress = no_progress, force: bool = False) -> StageResult:
+    """Train, screen checkpoints, measure tiers; write a ``demonstrators`` artifact."""
+    config.validate()
+    env = config.env
+    info = env.describe()  # unknown ids and non-Box action spaces fail here, before any work
+    plain = config_dict(config)
+    plain["name"] = config.artifact_name
+    train_seed, screen_seed, eval_seed = (int(s.generate_state(1)[0]) for s in np.random.SeedSequence(config.seed).spawn(3))
+
+    def write(draft: Draft) -> None:
+        checkpoints: list[tuple[int, dict]] = []
+        every = max(config.ppo.n_envs * config.ppo.n_steps, config.steps // config.n_checkpoints)
+        result = ppo.train(
+            env, config.ppo, config.steps, train_seed,
+            progress=lambda step, stats: progress("train", step, config.steps, **stats),
+            checkpoint_every=every,
+            on_checkpoint=lambda step, policy: checkpoints.append((step, policy.checkpoint())),
+        )
+        steps = [s for s, _ in checkpoints]
+        policies = [ActorCritic.from_checkpoint(c) for _, c in checkpoints]
+        screen_seeds = np.random.default_rng(screen_seed).integers(0, 2**31 - 1, config.screen_episodes)
+        screened = []
+        for k, policy in enumerate(policies):
+            returns, _ = evaluate(policy, env, screen_seeds, deterministic=config.deterministic, action_seed=screen_seed + k,
+                               n_envs=min(8, config.screen_episodes), n_workers=config.ppo.n_workers)
+            screened.append(returns)
+            progress("screen", k + 1, len(policies), step=steps[k], ret=float(returns.mean()))
+        write_table(draft.path / "checkpoints.parquet", "checkpoints", {
+            "step": steps, "return_mean": [r.mean() for r in screened],
+            "return_std": [r.std() for r in screened], "episodes": [len(r) for r in screened],
+        })
+
+        chosen = select_tiers(steps, [r.mean() for r in screened], config.tier_fractions)
+        (draft.path / "policies").mkdir()
+        eval_seeds = np.random.default_rng(eval_seed).integers(0, 2**31 - 1, config.eval_episodes)
+        table = {name: [] for name in ("tier", "checkpoint_step", "target_fraction", "return_mean", "return_std",
+                                       "return_min", "return_max", "episodes", "length_mean", "policy_file")}
+        for k, tier in enumerate(tier_names(len(config.tier_fractions))):
+            index, fraction = chosen[tier]
+            policy_file = f"policies/{tier}.pt"
+            torch.save(checkpoints[index][1], draft.path / policy_file)
+            returns, lengths = evaluate(policies[index], env, eval_seeds, deterministic=config.deterministic,
+                               action_seed=eval_seed + k, n_envs=min(8, config.eval_episodes), n_workers=config.ppo.n_workers)
+            progress("evaluate", k + 1, len(chosen), tier=tier, ret=float(returns.mean()))
+            for column, value in zip(table, (tier, steps[index], fraction, returns.mean(), returns.std(), returns.min(),
+                                             returns.max(), len(returns), lengths.mean(), policy_file)):
+                table[column].append(value)
+        write_table(draft.path / "tiers.parquet", "tiers", table)
+        write_table(draft.path / "training_episodes.parquet", "training-episodes", {
+            "step": [e[0] for e in result.episodes], "return": [e[1] for e in result.episodes],
+            "length": [e[2] for e in result.episodes],
+        })
+        draft.metrics.update({
+            "env_steps": result.env_steps,
+            "train_wall_time_s": round(result.wall_time_s, 2),
+            "train_steps_per_s": round(result.steps_per_second, 1),
+            "obs_dim": info.obs_dim,
+            "act_dim": info.act_dim,
+            "tiers": {t: {"checkpoint_step": s, "return_mean": m, "return_std": d}
+                      for t, s, m, d in zip(table["tier"], table["checkpoint_step"], table["return_mean"], table["return_std"])},
+        })
+
+    return find_or_create(store, KIND, config.artifact_name, plain, [], write, force)
+
+
+def load_tiers(artifact: Artifact) -> list[dict]:
+    """The tier table of a demonstrators artifact, one dict per tier (non-experts first)."""
+    return rows(read_table(artifact.file("tiers.parquet"), "tiers"))
+
+
+def load_policy(artifact: Artifact, tier: str) -> ActorCritic:
+    for row in load_tiers(artifact):
+        if row["tier"] == tier:
+            return ActorCritic.load(artifact.file(row["policy_file"]))
+    raise InputError(f"demonstrators {artifact.ref} has no tier {tier!r}")
+
+
+def parse_fractions(text: str) -> tuple[float, ...]:
+    """``"0.3,0.5"`` -> ``(0.3, 0.5)``; the config validates the values."""
+    try:
+        return tuple(float(part) for part in text.split(","))
+    except ValueError:
+        raise InputError(f"tier fractions must be comma-separated numbers, got {text!r}") from None
