@@ -289,35 +289,38 @@ def train(
 
 def _update(policy: ActorCritic, optimiser, config: PPOConfig, b_obs, b_act, b_logp, b_adv, b_ret, b_val, rng) -> dict[str, float]:
     size = b_obs.shape[0]
-    clip_fractions, approx_kl = [], 0.0
+    params = list(policy.parameters())
+    stats: dict[str, float] = {}
     for _ in range(config.n_epochs):
+        # One gather per epoch, then contiguous slices: per-minibatch fancy indexing of six
+        # tensors costs more than the network on 64-sample minibatches.
         order = torch.as_tensor(rng.permutation(size), device=b_obs.device)
+        obs, act, old_logp, adv_all, ret, old_val = (x[order] for x in (b_obs, b_act, b_logp, b_adv, b_ret, b_val))
         for begin in range(0, size, config.batch_size):
-            idx = order[begin : begin + config.batch_size]
-            mean, value = policy(b_obs[idx])
-            logp = policy.log_prob(mean, b_act[idx])
-            log_ratio = logp - b_logp[idx]
+            batch = slice(begin, begin + config.batch_size)
+            mean, value = policy(obs[batch])
+            log_ratio = policy.log_prob(mean, act[batch]) - old_logp[batch]
             ratio = log_ratio.exp()
-            adv = b_adv[idx]
-            if config.normalize_advantage and len(idx) > 1:
+            adv = adv_all[batch]
+            if config.normalize_advantage and adv.shape[0] > 1:
                 adv = (adv - adv.mean()) / (adv.std() + 1e-8)
             # L^CLIP (Schulman et al. 2017, eq. 7), as a loss to minimise
             policy_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - config.clip_range, 1 + config.clip_range)).mean()
             if config.clip_range_vf is None:
-                value_loss = 0.5 * (value - b_ret[idx]).pow(2).mean()
+                value_loss = 0.5 * (value - ret[batch]).pow(2).mean()
             else:
-                clipped = b_val[idx] + (value - b_val[idx]).clamp(-config.clip_range_vf, config.clip_range_vf)
-                value_loss = 0.5 * torch.max((value - b_ret[idx]).pow(2), (clipped - b_ret[idx]).pow(2)).mean()
+                clipped = old_val[batch] + (value - old_val[batch]).clamp(-config.clip_range_vf, config.clip_range_vf)
+                value_loss = 0.5 * torch.max((value - ret[batch]).pow(2), (clipped - ret[batch]).pow(2)).mean()
             entropy = policy.entropy()
             loss = policy_loss + config.vf_coef * value_loss - config.ent_coef * entropy
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
-            nn.utils.clip_grad_norm_(policy.parameters(), config.max_grad_norm, foreach=True)
+            nn.utils.clip_grad_norm_(params, config.max_grad_norm, foreach=True)
             optimiser.step()
-            with torch.no_grad():
-                approx_kl = float(((ratio - 1) - log_ratio).mean())
-                clip_fractions.append(float(((ratio - 1).abs() > config.clip_range).float().mean()))
-        if config.target_kl is not None and approx_kl > config.target_kl:
+        with torch.no_grad():  # diagnostics of the epoch's last minibatch (as SB3 logs them)
+            stats = {"approx_kl": float(((ratio - 1) - log_ratio).mean()),
+                     "clip_fraction": float(((ratio - 1).abs() > config.clip_range).float().mean()),
+                     "value_loss": float(value_loss), "entropy": float(entropy)}
+        if config.target_kl is not None and stats["approx_kl"] > config.target_kl:
             break
-    return {"approx_kl": approx_kl, "clip_fraction": float(np.mean(clip_fractions)),
-            "value_loss": float(value_loss), "entropy": float(entropy)}
+    return stats

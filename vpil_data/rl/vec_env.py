@@ -20,6 +20,7 @@ from typing import Sequence
 
 import numpy as np
 
+from vpil_data.envs.fast import fast_stepper
 from vpil_data.envs.spec import EnvSpec
 
 NO_SEED = -1
@@ -38,16 +39,31 @@ class StepResult:
         return self.terminated | self.truncated
 
 
-class _EnvSlice:
-    """A few envs stepped in a loop; the body of a worker process (or of the learner when n_workers == 1)."""
+class _PlainStepper:
+    """The :class:`FastStepper` interface over ``env.step``, for envs it does not cover."""
 
-    def __init__(self, spec: EnvSpec, count: int) -> None:
+    def __init__(self, env) -> None:
+        self.env = env
+
+    def reset(self, seed: int | None) -> np.ndarray:
+        return self.env.reset(seed=seed)[0]
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool]:
+        obs, reward, terminated, truncated, _ = self.env.step(action)
+        return obs, reward, terminated, truncated
+
+
+class _EnvSlice:
+    """A few envs stepped in a loop; the body of a worker process (and of the calling one)."""
+
+    def __init__(self, spec: EnvSpec, count: int, fast: bool = True) -> None:
         self.envs = [spec.make() for _ in range(count)]
+        self.steppers = [(fast and fast_stepper(env)) or _PlainStepper(env) for env in self.envs]
         self.low = self.envs[0].action_space.low
         self.high = self.envs[0].action_space.high
 
     def reset(self, seeds: Sequence[int]) -> np.ndarray:
-        return np.stack([env.reset(seed=_seed(s))[0] for env, s in zip(self.envs, seeds)])
+        return np.stack([stepper.reset(_seed(s)) for stepper, s in zip(self.steppers, seeds)])
 
     def step(self, actions: np.ndarray, next_seeds: Sequence[int]):
         obs_dim = self.envs[0].observation_space.shape[0]
@@ -58,12 +74,12 @@ class _EnvSlice:
         terminated = np.zeros(n, dtype=bool)
         truncated = np.zeros(n, dtype=bool)
         actions = np.clip(actions, self.low, self.high)
-        for i, env in enumerate(self.envs):
-            o, r, term, trunc, _ = env.step(actions[i])
+        for i, stepper in enumerate(self.steppers):
+            o, r, term, trunc = stepper.step(actions[i])
             rewards[i], terminated[i], truncated[i] = r, term, trunc
             if term or trunc:
                 final_obs[i] = o
-                o, _ = env.reset(seed=_seed(next_seeds[i]))
+                o = stepper.reset(_seed(next_seeds[i]))
             obs[i] = o
         return obs, rewards, terminated, truncated, final_obs
 
@@ -76,8 +92,8 @@ def _seed(value: int) -> int | None:
     return None if value == NO_SEED else int(value)
 
 
-def _worker(remote, spec: EnvSpec, count: int) -> None:
-    envs = _EnvSlice(spec, count)
+def _worker(remote, spec: EnvSpec, count: int, fast: bool) -> None:
+    envs = _EnvSlice(spec, count, fast)
     try:
         while True:
             command, *args = remote.recv()
@@ -102,9 +118,11 @@ class VecEnv:
         n_envs: number of env copies.
         n_workers: processes that step them, the calling process included; ``None`` uses
             every core (at most ``n_envs``); ``1`` steps everything in the calling process.
+        fast: step supported MuJoCo envs with :mod:`vpil_data.envs.fast` (bit-identical
+            results, a fraction of gymnasium's Python overhead).
     """
 
-    def __init__(self, spec: EnvSpec, n_envs: int, n_workers: int | None = None) -> None:
+    def __init__(self, spec: EnvSpec, n_envs: int, n_workers: int | None = None, fast: bool = True) -> None:
         if n_envs < 1:
             raise ValueError("n_envs must be positive")
         self.spec = spec
@@ -114,7 +132,7 @@ class VecEnv:
         self._slices = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
         # The calling process steps the first slice itself while the workers step the
         # others: it would sit idle waiting for them otherwise.
-        self._local: _EnvSlice | None = _EnvSlice(spec, self._slices[0].stop)
+        self._local: _EnvSlice | None = _EnvSlice(spec, self._slices[0].stop, fast)
         self._remotes = []
         self._processes = []
         # fork: workers start in milliseconds and user scripts need no __main__ guard;
@@ -122,7 +140,7 @@ class VecEnv:
         context = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
         for part in self._slices[1:]:
             here, there = context.Pipe()
-            process = context.Process(target=_worker, args=(there, spec, part.stop - part.start), daemon=True)
+            process = context.Process(target=_worker, args=(there, spec, part.stop - part.start, fast), daemon=True)
             process.start()
             there.close()
             self._remotes.append(here)

@@ -15,9 +15,8 @@ import numpy as np
 from vpil_data.artifacts.store import Artifact, Draft, Store
 from vpil_data.envs.spec import EnvSpec
 from vpil_data.errors import InputError
-from vpil_data.formats import mcap_log
+from vpil_data.formats import mcap_log, pool_hdf5
 from vpil_data.formats.episode import Episode
-from vpil_data.formats.pool_hdf5 import PoolWriter
 from vpil_data.formats.tables import write_table
 from vpil_data.rl.rollout import run_episodes
 from vpil_data.stages import demonstrators
@@ -75,7 +74,7 @@ def run(config: CollectConfig, store: Store, progress: Progress = no_progress, f
         table = {column: [] for column in ("id", "tier", "demonstrator", "return", "length", "seed", "terminated")}
         steps_done = 0
         start = time.perf_counter()
-        with PoolWriter(draft.path / "trajectories.h5") as writer:
+        with pool_hdf5.PoolWriter(draft.path / "trajectories.h5") as writer:
             for k, tier in enumerate(tiers):
                 policy = demonstrators.load_policy(source, tier["tier"])
                 ids = range(k * config.episodes, (k + 1) * config.episodes)
@@ -99,9 +98,7 @@ def run(config: CollectConfig, store: Store, progress: Progress = no_progress, f
         wall = time.perf_counter() - start
         write_table(draft.path / "episodes.parquet", "episodes", table)
         if config.mcap:
-            from vpil_data.formats.pool_hdf5 import iter_episodes
-
-            mcap_log.write_episodes(draft.path / "trajectories.mcap", iter_episodes(draft.path / "trajectories.h5"),
+            mcap_log.write_episodes(draft.path / "trajectories.mcap", pool_hdf5.iter_episodes(draft.path / "trajectories.h5"),
                                     env_id=env.env_id, dt=env.describe().dt, metadata={"pool": name})
         returns = np.asarray(table["return"])
         tier_column = np.asarray(table["tier"])

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from vpil_data.artifacts.store import Artifact, Store, slug
+from vpil_data.report.inspect import pool_returns_table
 from vpil_data.report.tables import RowTable, demonstrators_table
 from vpil_data.stages import collect, demonstrators
 from vpil_data.stages.base import Progress, no_progress
@@ -49,10 +50,7 @@ def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> D
                                              seed=config.seed, mcap=True), store, progress)
     summary = DemoSummary([trained.artifact, pool.artifact])
     summary.tables.append(demonstrators_table(trained.artifact, demonstrators.load_tiers(trained.artifact)))
-    pool_table = RowTable(f"pool {pool.artifact.ref}", ["tier", "episodes", "return"])
-    for tier, values in pool.artifact.metrics["tiers"].items():
-        pool_table.rows.append([tier, values["episodes"], f"{values['return_mean']:,.1f} ± {values['return_std']:,.1f}"])
-    summary.tables.append(pool_table)
+    summary.tables.append(pool_returns_table(pool.artifact))
     for result in (trained, pool):
         verb = "reused" if result.reused else "wrote"
         summary.lines.append(f"{verb} {result.artifact.kind:<14} {result.artifact.ref:<28} {result.artifact.path}")

@@ -1,0 +1,114 @@
+"""``vpil inspect``: what is inside an MCAP log, an HDF5 pool, or an artifact.
+
+Returns blocks for the CLI to print: strings (preformatted lines) and :class:`RowTable`s.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Union
+
+import numpy as np
+
+from vpil_data.artifacts.store import Artifact, Store
+from vpil_data.errors import InputError
+from vpil_data.formats import mcap_log, pool_hdf5
+from vpil_data.formats.episode import Episode
+from vpil_data.report.tables import RowTable, mean_std
+
+Block = Union[str, RowTable]
+
+
+def inspect(target: str, store: Store, episode: int | None = None, max_steps: int = 50) -> list[Block]:
+    """Blocks describing ``target``: a path to a .mcap, .h5 or artifact folder, or a ref."""
+    path = Path(target)
+    if path.is_dir():
+        if not (path / "manifest.json").is_file():
+            raise InputError(f"{path} is a folder but not an artifact (it has no manifest.json)")
+        return _artifact_blocks(_artifact_at(path), episode, max_steps)
+    if path.is_file():
+        suffix = path.suffix.lower()
+        if suffix == ".mcap":
+            blocks: list[Block] = [mcap_log.format_summary(mcap_log.summarise(path))]
+            if episode is not None:
+                blocks.append(episode_table(mcap_log.read_episode(path, episode), max_steps))
+            return blocks
+        if suffix in (".h5", ".hdf5"):
+            return pool_blocks(path, episode, max_steps)
+        raise InputError(f"cannot inspect {path}: expected a .mcap or .h5 file, an artifact folder, or a ref")
+    if path.suffix.lower() in (".mcap", ".h5", ".hdf5"):
+        raise InputError(f"no such file {path}")
+    return _artifact_blocks(store.resolve(target), episode, max_steps)
+
+
+def _artifact_at(folder: Path) -> Artifact:
+    """The artifact in ``<store>/<kind>/<name>/<version>/``."""
+    folder = folder.resolve()
+    version, name, kind = folder.name, folder.parent.name, folder.parent.parent.name
+    return Store(folder.parent.parent.parent).resolve(f"{kind}/{name}@{version}")
+
+
+def _artifact_blocks(artifact: Artifact, episode: int | None, max_steps: int) -> list[Block]:
+    blocks = manifest_blocks(artifact)
+    if artifact.kind == "pool":
+        blocks += pool_blocks(artifact.file("trajectories.h5"), episode, max_steps)
+    elif episode is not None:
+        raise InputError(f"--episode needs a pool or a trajectory file, not a {artifact.kind}")
+    return blocks
+
+
+def manifest_blocks(artifact: Artifact) -> list[Block]:
+    m = artifact.manifest
+    lines = [f"{'kind:':<14}{m['kind']}", f"{'ref:':<14}{m['ref']}", f"{'path:':<14}{artifact.path}",
+             f"{'created:':<14}{m['created']}", f"{'vpil:':<14}{m['vpil_version']}",
+             f"{'fingerprint:':<14}{m['fingerprint'][:16]}…"]
+    lines += [f"{'input:':<14}{i['kind']} {i['ref']}" for i in m["inputs"]]
+    config = RowTable("config", ["key", "value"], [[k, json.dumps(v)] for k, v in sorted(m["config"].items())])
+    files = RowTable("files", ["file", "size", "sha256"],
+                     [[name, f"{f['size']:,}", f["sha256"][:16] + "…"] for name, f in sorted(m["files"].items())])
+    metrics = RowTable("metrics", ["key", "value"], [[k, json.dumps(v)] for k, v in sorted(m["metrics"].items())])
+    return ["\n".join(lines), config, files, metrics]
+
+
+def pool_blocks(path: Path, episode: int | None, max_steps: int) -> list[Block]:
+    summary = pool_hdf5.summarise(path)
+    lines = [f"{'file:':<13}{summary['file']}", f"{'size:':<13}{summary['size_bytes']:,} bytes",
+             f"{'episodes:':<13}{summary['episodes']}", f"{'steps:':<13}{summary['total_steps']:,}"]
+    datasets = RowTable("datasets (per episode)", ["dataset", "dtype", "shape"],
+                        [[name, d["dtype"], "(" + ", ".join(map(str, d["shape"])) + ")"]
+                         for name, d in summary["datasets"].items()])
+    tiers = RowTable("returns per tier", ["tier", "episodes", "return", "min", "max", "mean length"])
+    for tier, r in summary["returns"].items():
+        tiers.rows.append([tier, r["count"], mean_std(r["mean"], r["std"]), f"{r['min']:,.1f}", f"{r['max']:,.1f}",
+                           f"{summary['lengths'][tier]['mean']:.1f}"])
+    blocks: list[Block] = ["\n".join(lines), datasets, tiers]
+    if episode is not None:
+        blocks.append(episode_table(pool_hdf5.read_episode(path, episode), max_steps))
+    return blocks
+
+
+def episode_table(episode: Episode, max_steps: int) -> RowTable:
+    """One row per step: t, observation, action, reward, flags (first ``max_steps`` steps)."""
+    title = (f"episode {episode.episode_id}: tier {episode.tier}, {episode.demonstrator}, seed {episode.seed}, "
+             f"{episode.length} steps, return {episode.total_return:,.2f}")
+    table = RowTable(title, ["t", "observation", "action", "reward", "terminated", "truncated"])
+    shown = min(max_steps, episode.length)
+    for t in range(shown):
+        table.rows.append([t, _vector(episode.observations[t]), _vector(episode.actions[t]), f"{episode.rewards[t]:.3f}",
+                           bool(episode.terminations[t]), bool(episode.truncations[t])])
+    if shown < episode.length:
+        table.rows.append(["…", f"{episode.length - shown} more steps (--max-steps)", "", "", "", ""])
+    table.rows.append([episode.length, _vector(episode.observations[-1]), "(last observation)", "", "", ""])
+    return table
+
+
+def _vector(values: np.ndarray) -> str:
+    return " ".join(f"{v:+.3f}" for v in values)
+
+
+def pool_returns_table(pool: Artifact) -> RowTable:
+    table = RowTable(f"pool {pool.ref}", ["tier", "episodes", "return"])
+    for tier, v in pool.metrics["tiers"].items():
+        table.rows.append([tier, v["episodes"], mean_std(v["return_mean"], v["return_std"])])
+    return table
