@@ -21,8 +21,8 @@ from rich.table import Table
 from vpil_data.artifacts.store import KINDS, Store
 from vpil_data.errors import InputError
 
-out = Console(highlight=False, soft_wrap=True)
-err = Console(stderr=True, highlight=False)
+out = Console(highlight=False, soft_wrap=True, width=None if sys.stdout.isatty() else 140)
+err = Console(stderr=True, highlight=False, width=None if sys.stderr.isatty() else 140)
 
 
 def fail(message: str, status: int) -> None:

@@ -50,13 +50,20 @@ class CollectConfig:
     def validate(self) -> None:
         if self.episodes < 1:
             raise InputError(f"--episodes must be positive, got {self.episodes}")
+        if self.seed < 0:
+            raise InputError(f"--seed must be non-negative, got {self.seed}")
         if self.n_envs < 1:
             raise InputError(f"n_envs must be positive, got {self.n_envs}")
 
 
 def episode_seed(seed: int, episode_id: int) -> int:
     """The env reset seed of one pool episode: a function of the pool seed and the id only."""
-    return int(np.random.SeedSequence([seed, episode_id]).generate_state(1)[0])
+    return int(np.random.SeedSequence([seed, 0, episode_id]).generate_state(1)[0])
+
+
+def action_seed(seed: int, tier_index: int) -> int:
+    """The action-noise seed of one tier's rollouts."""
+    return int(np.random.SeedSequence([seed, 1, tier_index]).generate_state(1)[0])
 
 
 def run(config: CollectConfig, store: Store, progress: Progress = no_progress, force: bool = False) -> StageResult:
@@ -81,7 +88,7 @@ def run(config: CollectConfig, store: Store, progress: Progress = no_progress, f
                 seeds = [episode_seed(config.seed, i) for i in ids]
                 records = sorted(
                     run_episodes(policy, env, seeds, deterministic=config.deterministic,
-                                 action_seed=episode_seed(config.seed, -1 - k), record=True, n_envs=config.n_envs),
+                                 action_seed=action_seed(config.seed, k), record=True, n_envs=config.n_envs),
                     key=lambda r: r.index,
                 )
                 for record in records:

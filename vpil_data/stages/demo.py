@@ -43,7 +43,7 @@ def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> D
     default_steps, default_episodes = BUDGETS.get(config.env_id, FALLBACK_BUDGET)
     trained = demonstrators.run(
         demonstrators.DemonstratorsConfig(env_id=config.env_id, steps=config.steps or default_steps,
-                                          seed=config.seed, n_checkpoints=15, eval_episodes=10,
+                                          seed=config.seed, n_checkpoints=30, screen_episodes=8, eval_episodes=10,
                                           name=f"demo-{slug(config.env_id)}"),
         store, progress)
     pool = collect.run(collect.CollectConfig(trained.artifact.ref, config.episodes or default_episodes,

@@ -74,6 +74,8 @@ class DemonstratorsConfig:
             raise InputError(f"unknown algo {self.algo!r}: vpil trains demonstrators with ppo")
         if self.steps < 1:
             raise InputError(f"--steps must be positive, got {self.steps}")
+        if self.seed < 0:
+            raise InputError(f"--seed must be non-negative, got {self.seed}")
         if self.n_checkpoints < len(self.tier_fractions) + 1:
             raise InputError(f"n_checkpoints must be at least {len(self.tier_fractions) + 1} to fill every tier")
         fractions = list(self.tier_fractions)
