@@ -46,7 +46,9 @@ class PPOConfig:
         clip_obs, clip_reward: clip after normalisation.
         policy: network shape.
         n_workers: env-stepping processes (``None`` = all cores).
-        torch_threads: intra-op threads for the update (``None`` = all cores).
+        torch_threads: intra-op threads of torch in the training process. 1 by default:
+            the networks are small, and idle OpenMP threads spin on the cores the env
+            workers need (measured: 2 threads cut reference-preset throughput by a third).
         device: ``"auto"`` (CUDA when present), ``"cpu"`` or ``"cuda"``.
     """
 
@@ -71,7 +73,7 @@ class PPOConfig:
     clip_reward: float = 10.0
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     n_workers: int | None = None
-    torch_threads: int | None = None
+    torch_threads: int = 1
     device: str = "auto"
 
     def validate(self) -> None:
@@ -80,6 +82,8 @@ class PPOConfig:
             raise InputError("PPO needs n_envs, n_steps, batch_size and n_epochs >= 1")
         if rollout % self.batch_size:
             raise InputError(f"PPO batch_size {self.batch_size} must divide n_envs * n_steps = {rollout}")
+        if self.torch_threads < 1:
+            raise InputError("torch_threads must be >= 1")
         if self.lr_schedule not in ("constant", "linear"):
             raise InputError(f"unknown lr_schedule {self.lr_schedule!r}: use constant or linear")
         if self.device not in ("auto", "cpu", "cuda"):
@@ -173,8 +177,7 @@ def train(
         raise InputError(f"PPO needs a positive step budget, got {total_steps}")
     device = resolve_device(config.device)
     torch.manual_seed(seed)
-    if config.torch_threads:
-        torch.set_num_threads(config.torch_threads)
+    torch.set_num_threads(config.torch_threads)
     rng = np.random.default_rng(seed)
     action_generator = torch.Generator().manual_seed(seed)
 
