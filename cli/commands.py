@@ -10,6 +10,7 @@ from rich.table import Table
 
 from vpil_cli.main import cli, err, handle_errors, out, pass_store, print_ref, run_stage
 from vpil_data.artifacts.store import KINDS, Store
+from vpil_data.errors import InputError
 from vpil_data.report import inspect as inspect_report
 from vpil_data.report.tables import RowTable, artifacts_table, demonstrators_table, tier_detail_table
 from vpil_data.rl import ppo
@@ -171,11 +172,7 @@ def verify_command(store: Store, ref: str) -> None:
     artifact = store.resolve(ref)
     problems = store.verify(artifact)
     if problems:
-        for problem in problems:
-            err.print(f"[red]✗[/] {problem}")
-        from vpil_data.errors import InputError
-
-        raise InputError(f"{artifact.kind} {artifact.ref} failed verification: {len(problems)} problem(s)")
+        raise InputError(f"{artifact.kind} {artifact.ref} failed verification: " + "; ".join(problems))
     out.print(f"{artifact.kind} {artifact.ref}: {len(artifact.manifest['files'])} files intact, inputs unchanged")
 
 

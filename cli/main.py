@@ -15,6 +15,7 @@ from typing import Any, Callable
 
 import click
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -26,7 +27,8 @@ err = Console(stderr=True, highlight=False, width=None if sys.stderr.isatty() el
 
 
 def fail(message: str, status: int) -> None:
-    err.print(f"[bold red]error:[/] {message}", markup=True, highlight=False)
+    """One line on standard error (library messages may carry newlines), then exit."""
+    err.print("[bold red]error:[/] " + escape(" ".join(message.split())), soft_wrap=True)
     sys.exit(status)
 
 

@@ -10,3 +10,28 @@ def store(tmp_path):
     from vpil_data.artifacts import Store
 
     return Store(tmp_path / "store")
+
+
+TINY_PPO = dict(n_envs=4, n_steps=128, batch_size=128, n_epochs=2)
+
+
+def tiny_demonstrators_config(**overrides):
+    from vpil_data.rl import ppo
+    from vpil_data.stages.demonstrators import DemonstratorsConfig
+
+    settings = dict(env_id="InvertedPendulum-v5", steps=2048, seed=1, ppo=ppo.preset("default", **TINY_PPO),
+                    n_checkpoints=3, screen_episodes=2, eval_episodes=3, name="tiny")
+    settings.update(overrides)
+    return DemonstratorsConfig(**settings)
+
+
+@pytest.fixture(scope="session")
+def pipeline(tmp_path_factory):
+    """A store with small real demonstrators and a pool (3 episodes per tier, with MCAP)."""
+    from vpil_data.artifacts import Store
+    from vpil_data.stages import collect, demonstrators
+
+    store = Store(tmp_path_factory.mktemp("pipeline") / "store")
+    trained = demonstrators.run(tiny_demonstrators_config(), store).artifact
+    pool = collect.run(collect.CollectConfig(trained.ref, episodes=3, seed=4, mcap=True, n_envs=3), store).artifact
+    return store, trained, pool

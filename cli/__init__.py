@@ -1,0 +1,1 @@
+"""The ``vpil`` command line (installed as the package ``vpil_cli``)."""

@@ -1,0 +1,3 @@
+from vpil_cli.main import main
+
+main()

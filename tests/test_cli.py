@@ -1,0 +1,101 @@
+"""The command line as a user meets it: last line is the ref, bad input exits 2 in one line."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+
+def vpil(store, *args):
+    command = [sys.executable, "-m", "vpil_cli", "--store", str(store), *args]
+    return subprocess.run(command, capture_output=True, text=True, timeout=300)
+
+
+def assert_bad_input(result, *words):
+    assert result.returncode == 2, result.stderr
+    lines = [line for line in result.stderr.strip().splitlines() if line.strip()]
+    assert len(lines) == 1, result.stderr
+    for word in words:
+        assert word in lines[0], lines[0]
+
+
+def test_commands_on_a_real_store(pipeline):
+    store, trained, pool = pipeline
+    listing = vpil(store.root, "ls")
+    assert listing.returncode == 0 and trained.ref in listing.stdout
+    shown = vpil(store.root, "show", f"pool/{pool.ref}", "--json")
+    assert json.loads(shown.stdout)["ref"] == pool.ref
+    verified = vpil(store.root, "verify", f"pool/{pool.ref}")
+    assert verified.returncode == 0 and "intact" in verified.stdout
+    lineage = vpil(store.root, "lineage", f"pool/{pool.ref}")
+    assert "demonstrators" in lineage.stdout and trained.ref in lineage.stdout
+    table = vpil(store.root, "demonstrators", "show", trained.ref)
+    assert table.returncode == 0 and "non-expert-1" in table.stdout and "±" in table.stdout
+
+
+def test_inspect_mcap_pool_and_episode(pipeline):
+    store, _, pool = pipeline
+    log = vpil(store.root, "inspect", str(pool.path / "trajectories.mcap"))
+    assert log.returncode == 0
+    for key in ("library:", "messages:", "duration:", "/observation", "/action", "/episode"):
+        assert key in log.stdout
+    h5 = vpil(store.root, "inspect", str(pool.path / "trajectories.h5"), "--episode", "2")
+    assert h5.returncode == 0 and "observations" in h5.stdout and "episode 2" in h5.stdout
+    by_ref = vpil(store.root, "inspect", f"pool/{pool.ref}")
+    assert by_ref.returncode == 0 and "returns per tier" in by_ref.stdout and "fingerprint" in by_ref.stdout
+
+
+def test_collect_prints_ref_last(pipeline):
+    store, trained, _ = pipeline
+    result = vpil(store.root, "collect", "--demonstrators", f"demonstrators/{trained.ref}", "--episodes", "1",
+                  "--name", "one-each")
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip().splitlines()[-1] == "one-each@1"
+
+
+@pytest.mark.parametrize("args, words", [
+    (["demonstrators", "train", "--env", "NoSuchEnv-v9"], ["unknown env id"]),
+    (["demonstrators", "train", "--env", "CartPole-v1"], ["Discrete action space", "Box"]),
+    (["demonstrators", "train", "--env", "Hopper-v5", "--steps", "-10"], ["--steps must be positive"]),
+    (["collect", "--demonstrators", "nothing@3"], ["unknown demonstrators"]),
+    (["show", "Not A Ref"], ["malformed ref"]),
+    (["inspect", "missing.mcap"], ["no such file"]),
+])
+def test_bad_input_exits_2_and_writes_nothing(tmp_path, args, words):
+    store = tmp_path / "store"
+    assert_bad_input(vpil(store, *args), *words)
+    assert not any(p.name == "manifest.json" for p in store.rglob("*")) if store.exists() else True
+
+
+def test_negative_episodes(pipeline):
+    store, trained, _ = pipeline
+    assert_bad_input(vpil(store.root, "collect", "--demonstrators", trained.ref, "--episodes", "-1"), "--episodes")
+
+
+def test_truncated_files_are_bad_input(pipeline, tmp_path):
+    _, _, pool = pipeline
+    for name in ("trajectories.h5", "trajectories.mcap"):
+        cut = tmp_path / name
+        data = (pool.path / name).read_bytes()
+        cut.write_bytes(data[: len(data) // 2])
+        assert_bad_input(vpil(tmp_path / "s", "inspect", str(cut)), str(cut))
+
+
+def test_corrupt_and_tampered_artifacts(pipeline, tmp_path):
+    store, trained, _ = pipeline
+    copy = tmp_path / "store"
+    shutil.copytree(store.root, copy)
+    target = copy / "demonstrators" / trained.name / str(trained.version)
+    (target / "tiers.parquet").write_bytes(b"garbage")
+    assert_bad_input(vpil(copy, "verify", f"demonstrators/{trained.ref}"), "failed verification")
+    (target / "manifest.json").write_text("{")
+    assert_bad_input(vpil(copy, "show", f"demonstrators/{trained.ref}"), "corrupt manifest")
+
+
+def test_unwritable_store(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    result = vpil(blocker / "store", "demonstrators", "train", "--env", "InvertedPendulum-v5", "--steps", "100")
+    assert_bad_input(result, "cannot write to store")

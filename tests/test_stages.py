@@ -1,0 +1,151 @@
+"""Stages 1 and 2 for real, on small budgets: demonstrators, collect, export."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from conftest import tiny_demonstrators_config
+from vpil_data.errors import InputError
+from vpil_data.formats import mcap_log, pool_hdf5
+from vpil_data.formats.tables import read_table, rows
+from vpil_data.stages import collect, demonstrators, export
+
+
+def test_select_tiers_picks_best_then_nearest_fractions():
+    steps = [0, 10, 20, 30, 40, 50]
+    means = [10.0, 290.0, 340.0, 480.0, 1000.0, 990.0]
+    chosen = demonstrators.select_tiers(steps, means, (0.3, 0.5))
+    assert chosen["expert"] == (4, 1.0)
+    assert chosen["non-expert-1"] == (1, 0.3)  # 290 is nearest to 300
+    assert chosen["non-expert-2"] == (3, 0.5)  # 480 is nearest to 500
+
+
+def test_select_tiers_never_reuses_a_checkpoint():
+    chosen = demonstrators.select_tiers([0, 1, 2], [5.0, 5.0, 100.0], (0.3, 0.5))
+    assert len({index for index, _ in chosen.values()}) == 3
+
+
+def test_demonstrators_artifact(pipeline):
+    store, trained, _ = pipeline
+    tiers = demonstrators.load_tiers(trained)
+    assert [t["tier"] for t in tiers] == ["non-expert-1", "non-expert-2", "expert"]
+    assert all(t["episodes"] == 3 for t in tiers)
+    screened = rows(read_table(trained.file("checkpoints.parquet"), "checkpoints"))
+    assert screened[0]["step"] == 0 and len(screened) >= 3
+    expert_step = next(t["checkpoint_step"] for t in tiers if t["tier"] == "expert")
+    best = max(screened, key=lambda r: (r["return_mean"], r["step"]))
+    assert best["step"] == expert_step
+    for tier in tiers:
+        policy = demonstrators.load_policy(trained, tier["tier"])
+        assert policy.obs_dim == 4 and policy.act_dim == 1
+    assert store.verify(trained) == []
+    assert trained.config["ppo"]["n_envs"] == 4  # the full config is in the manifest
+
+
+def test_pool_contents_match_table_and_seeds(pipeline):
+    _, trained, pool = pipeline
+    table = rows(read_table(pool.file("episodes.parquet"), "episodes"))
+    h5 = pool.file("trajectories.h5")
+    assert [r["id"] for r in table] == pool_hdf5.episode_ids(h5) == list(range(9))
+    assert {r["tier"] for r in table} == {"expert", "non-expert-1", "non-expert-2"}
+    env = gym.make("InvertedPendulum-v5")
+    for row in table:
+        episode = pool_hdf5.read_episode(h5, row["id"])
+        assert row["return"] == pytest.approx(episode.total_return)
+        assert row["length"] == episode.length and row["seed"] == episode.seed == collect.episode_seed(4, row["id"])
+        first, _ = env.reset(seed=row["seed"])
+        assert np.array_equal(first, episode.observations[0])  # the recorded seed replays the episode start
+        assert episode.tier == row["tier"]
+
+
+def test_pool_replays_exactly_from_seed_and_actions(pipeline):
+    """(s_t, a_t) are aligned: stepping the env with the stored actions reproduces the stored states."""
+    _, _, pool = pipeline
+    episode = pool_hdf5.read_episode(pool.file("trajectories.h5"), 7)
+    env = gym.make("InvertedPendulum-v5")
+    obs, _ = env.reset(seed=episode.seed)
+    for t in range(episode.length):
+        assert np.array_equal(obs, episode.observations[t])
+        obs, reward, terminated, truncated, _ = env.step(episode.actions[t])
+        assert reward == episode.rewards[t] and terminated == episode.terminations[t]
+    assert np.array_equal(obs, episode.observations[-1])
+
+
+def test_same_seed_gives_byte_identical_pool(pipeline):
+    store, trained, pool = pipeline
+    again = collect.run(collect.CollectConfig(trained.ref, episodes=3, seed=4, mcap=True, n_envs=3), store, force=True)
+    assert again.artifact.version == pool.version + 1
+    for name in ("trajectories.h5", "episodes.parquet", "trajectories.mcap"):
+        assert again.artifact.manifest["files"][name]["sha256"] == pool.manifest["files"][name]["sha256"], name
+    other = collect.run(collect.CollectConfig(trained.ref, episodes=3, seed=5, n_envs=3), store).artifact
+    assert other.manifest["files"]["trajectories.h5"]["sha256"] != pool.manifest["files"]["trajectories.h5"]["sha256"]
+
+
+def test_same_seed_gives_identical_demonstrators(tmp_path, pipeline):
+    from vpil_data.artifacts import Store
+
+    _, trained, _ = pipeline
+    rebuilt = demonstrators.run(tiny_demonstrators_config(), Store(tmp_path / "other")).artifact
+    for name in ("policies/expert.pt", "tiers.parquet", "checkpoints.parquet", "training_episodes.parquet"):
+        assert rebuilt.manifest["files"][name]["sha256"] == trained.manifest["files"][name]["sha256"], name
+
+
+def test_rerun_finds_existing_artifact(pipeline):
+    store, trained, pool = pipeline
+    result = collect.run(collect.CollectConfig(trained.ref, episodes=3, seed=4, mcap=True, n_envs=3), store)
+    assert result.reused
+    assert result.artifact.manifest["fingerprint"] == pool.manifest["fingerprint"]
+
+
+def test_mcap_log_matches_pool(pipeline):
+    _, _, pool = pipeline
+    summary = mcap_log.summarise(pool.file("trajectories.mcap"))
+    steps = pool.metrics["total_steps"]
+    counts = {c["topic"]: c["messages"] for c in summary["channels"]}
+    assert counts == {"/observation": steps + 9, "/action": steps, "/reward": steps, "/episode": 9}
+    for episode_id in (0, 8):
+        from_log = mcap_log.read_episode(pool.file("trajectories.mcap"), episode_id)
+        from_h5 = pool_hdf5.read_episode(pool.file("trajectories.h5"), episode_id)
+        assert np.array_equal(from_log.observations, from_h5.observations)
+        assert np.array_equal(from_log.actions, from_h5.actions)
+
+
+def test_export_minari_and_mcap(pipeline, tmp_path, monkeypatch):
+    minari = pytest.importorskip("minari")
+    _, _, pool = pipeline
+    folder = export.export(pool, "minari", tmp_path / "datasets")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
+    dataset = minari.load_dataset(str(folder.relative_to(tmp_path / "datasets")))
+    assert dataset.total_episodes == 9 and dataset.total_steps == pool.metrics["total_steps"]
+    for exported in dataset.iterate_episodes():
+        source = pool_hdf5.read_episode(pool.file("trajectories.h5"), exported.id)
+        assert np.array_equal(exported.observations, source.observations)
+        assert np.array_equal(exported.actions, source.actions)
+    log = export.export(pool, "mcap", tmp_path / "logs")
+    assert mcap_log.summarise(log)["messages"] == mcap_log.summarise(pool.file("trajectories.mcap"))["messages"]
+    with pytest.raises(InputError):
+        export.export(pool, "mcap", tmp_path / "logs")  # never overwrites
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"env_id": "NoSuchEnv-v0"}, "unknown env id"),
+    ({"env_id": "CartPole-v1"}, "Discrete action space"),
+    ({"steps": -1}, "--steps must be positive"),
+    ({"tier_fractions": (0.5, 0.3)}, "tier fractions"),
+    ({"seed": -2}, "non-negative"),
+])
+def test_demonstrators_bad_input(tmp_path, overrides, message):
+    from vpil_data.artifacts import Store
+
+    store = Store(tmp_path / "store")
+    with pytest.raises(InputError, match=message):
+        demonstrators.run(tiny_demonstrators_config(**overrides), store)
+    assert store.list() == []
+
+
+def test_collect_bad_input(pipeline):
+    store, trained, _ = pipeline
+    with pytest.raises(InputError, match="--episodes must be positive"):
+        collect.run(collect.CollectConfig(trained.ref, episodes=0), store)
+    with pytest.raises(InputError, match="unknown demonstrators"):
+        collect.run(collect.CollectConfig("missing@1"), store)
