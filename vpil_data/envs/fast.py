@@ -303,11 +303,13 @@ class _ForwardStepper(FastStepper):
 class _HopperStepper(_ForwardStepper):
     """``HopperEnv.step`` (hopper_v5)."""
 
+    _uses_state_range = True  # Walker2d has no healthy_state_range
+
     def __init__(self, env: gymnasium.Env, unwrapped: Any, max_episode_steps: float) -> None:
         super().__init__(env, unwrapped, max_episode_steps)
         self._healthy_reward: float = _real(unwrapped._healthy_reward)  # type: ignore[assignment]
         self._terminate = bool(unwrapped._terminate_when_unhealthy)
-        self._state_range = _real_range(unwrapped._healthy_state_range)
+        self._state_range = _real_range(unwrapped._healthy_state_range) if self._uses_state_range else None
         self._z_range = _real_range(unwrapped._healthy_z_range)
         self._angle_range = _real_range(unwrapped._healthy_angle_range)
 
@@ -317,7 +319,7 @@ class _HopperStepper(_ForwardStepper):
             cls._params_ok(unwrapped)
             and unwrapped.model.nq >= 3
             and _real(unwrapped._healthy_reward) is not None
-            and _real_range(unwrapped._healthy_state_range) is not None
+            and (not cls._uses_state_range or _real_range(unwrapped._healthy_state_range) is not None)
             and _real_range(unwrapped._healthy_z_range) is not None
             and _real_range(unwrapped._healthy_angle_range) is not None
         )
@@ -356,49 +358,16 @@ class _HopperStepper(_ForwardStepper):
         return obs, reward, terminated, self._tick()
 
 
-class _Walker2dStepper(_ForwardStepper):
-    """``Walker2dEnv.step`` (walker2d_v5)."""
+class _Walker2dStepper(_HopperStepper):
+    """``Walker2dEnv.step`` (walker2d_v5): Hopper's step, health from height and angle only."""
 
-    def __init__(self, env: gymnasium.Env, unwrapped: Any, max_episode_steps: float) -> None:
-        super().__init__(env, unwrapped, max_episode_steps)
-        self._healthy_reward: float = _real(unwrapped._healthy_reward)  # type: ignore[assignment]
-        self._terminate = bool(unwrapped._terminate_when_unhealthy)
-        self._z_range = _real_range(unwrapped._healthy_z_range)
-        self._angle_range = _real_range(unwrapped._healthy_angle_range)
+    _uses_state_range = False
 
-    @classmethod
-    def _build(cls, env: gymnasium.Env, unwrapped: Any, max_episode_steps: float) -> FastStepper | None:
-        ok = (
-            cls._params_ok(unwrapped)
-            and unwrapped.model.nq >= 3
-            and _real(unwrapped._healthy_reward) is not None
-            and _real_range(unwrapped._healthy_z_range) is not None
-            and _real_range(unwrapped._healthy_angle_range) is not None
-        )
-        return cls(env, unwrapped, max_episode_steps) if ok else None
-
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool]:
-        """See :meth:`FastStepper.step`."""
-        qpos = self._qpos
-        x_before = qpos.item(0)
-        action = self._simulate(action)
-        q = qpos.tolist()
-        v = self._qvel.tolist()
-        x_velocity = (q[0] - x_before) / self._dt
-        # _get_obs: qpos[1:] ++ clip(qvel, -10, 10)
-        parts = q[self._obs_start :]
-        parts += [10.0 if x > 10.0 else (-10.0 if x < -10.0 else x) for x in v]
-        obs = np.array(parts)
-        # is_healthy
+    def _healthy(self, q: list[float], v: list[float]) -> bool:
+        """``Walker2dEnv.is_healthy``."""
         low_z, high_z = self._z_range  # type: ignore[misc]
         low_a, high_a = self._angle_range  # type: ignore[misc]
-        healthy = low_z < q[1] < high_z and low_a < q[2] < high_a
-        # _get_rew
-        forward_reward = self._forward_weight * x_velocity
-        rewards = forward_reward + healthy * self._healthy_reward
-        reward = rewards - _control_cost(self._ctrl_weight, self._ctrl_weight_f, action)
-        terminated = (not healthy) and self._terminate
-        return obs, reward, terminated, self._tick()
+        return low_z < q[1] < high_z and low_a < q[2] < high_a
 
 
 class _HalfCheetahStepper(_ForwardStepper):
