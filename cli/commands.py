@@ -14,7 +14,7 @@ from vpil_data.errors import InputError
 from vpil_data.report import inspect as inspect_report
 from vpil_data.report.tables import RowTable, artifacts_table, demonstrators_table, tier_detail_table
 from vpil_data.rl import ppo
-from vpil_data.stages import collect, demo, demonstrators, export
+from vpil_data.stages import annotate, collect, demo, demonstrators, export
 
 
 def render(table: RowTable, to_stdout: bool = False) -> None:
@@ -115,6 +115,51 @@ def export_command(store: Store, format_name: str, ref: str, directory: str) -> 
     path = export.export(pool, format_name, Path(directory))
     err.print(f"exported {pool.ref} as {format_name} to {path}")
     out.print(str(path))
+
+
+# -- annotate -------------------------------------------------------------------------------
+
+
+@cli.group("annotate", invoke_without_command=True)
+@click.option("--pool", "pool_ref", help="pool ref")
+@click.option("--alpha", type=float, default=None, help="expert ratio α of the drawn pool, in (0, 1)")
+@click.option("--n-trajectories", type=int, default=100, show_default=True, help="size N of the drawn pool")
+@click.option("--mode", type=click.Choice(annotate.MODES), default="pairwise", show_default=True,
+              help="pairwise: random pairs (the paper's process); expected: exact expected counts")
+@click.option("--flip-rate", type=float, default=0.0, show_default=True,
+              help="probability the annotator gets a distinguishable pair wrong")
+@click.option("--non-expert-mix", default=None, help="weights of the non-expert tiers, e.g. 1,1 (default equal)")
+@click.option("--labels", type=click.Path(), default=None, help="human label file (JSONL or CSV) instead of --alpha")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--name", default=None, help="artifact name (default: the pool's name)")
+@click.option("--force", is_flag=True, help="make a new version even if this config was run before")
+@click.pass_context
+@handle_errors
+def annotate_group(ctx, pool_ref, alpha, n_trajectories, mode, flip_rate, non_expert_mix, labels, seed, name, force):
+    """Split a pool into Γ+ and Γ− by vague pairwise comparisons (simulated or human)."""
+    if ctx.invoked_subcommand is not None:
+        return
+    if pool_ref is None:
+        raise InputError("annotate needs --pool REF")
+    store = ctx.find_object(Store)
+    mix = demonstrators.parse_fractions(non_expert_mix) if non_expert_mix else None
+    config = annotate.AnnotateConfig(pool_ref, alpha, n_trajectories, mode, flip_rate, mix, labels, seed=seed, name=name)
+    result = run_stage(annotate.run, config, store, force)
+    render(inspect_report.annotation_table(result.artifact))
+    print_ref(result.artifact)
+
+
+@annotate_group.command("export-pairs")
+@click.option("--pool", "pool_ref", required=True, help="pool ref")
+@click.option("--n", "n_pairs", type=int, default=50, show_default=True, help="number of pairs")
+@click.option("--alpha", type=float, default=None, help="draw the episodes with this expert ratio (default: uniformly)")
+@click.option("--seed", type=int, default=0, show_default=True)
+@pass_store
+@handle_errors
+def export_pairs_command(store: Store, pool_ref: str, n_pairs: int, alpha: float | None, seed: int) -> None:
+    """Write pairs for a human to label, as JSONL on standard output (add a "verdict" to each)."""
+    for pair in annotate.export_pairs(store.resolve(pool_ref, "pool"), n_pairs, seed, alpha):
+        click.echo(json.dumps(pair))
 
 
 # -- looking at things ---------------------------------------------------------------------

@@ -68,7 +68,26 @@ def manifest_blocks(artifact: Artifact) -> list[Block]:
     files = RowTable("files", ["file", "size", "sha256"],
                      [[name, f"{f['size']:,}", f["sha256"][:16] + "…"] for name, f in sorted(m["files"].items())])
     metrics = RowTable("metrics", ["key", "value"], [[k, json.dumps(v)] for k, v in sorted(m["metrics"].items())])
-    return ["\n".join(lines), config, files, metrics]
+    blocks: list[Block] = ["\n".join(lines), config, files, metrics]
+    if artifact.kind == "annotation":
+        blocks.append(annotation_table(artifact))
+    return blocks
+
+
+def annotation_table(annotation: Artifact) -> RowTable:
+    """Γ± sizes and their realised expert fractions next to the expected ones (reads the truth)."""
+    from vpil_data.stages.annotate import load_truth
+
+    truth = load_truth(annotation)
+    expected = truth.get("expected_expert_fraction", {})
+    m = annotation.metrics
+    table = RowTable(f"annotation {annotation.ref}: {m['source']}, {m['pairs']} pairs "
+                     f"({m['decided_pairs']} decided, {m['tied_pairs']} ties), realised α {truth['realised_alpha']:.3f}",
+                     ["set", "episodes", "expert fraction", "expected (i.i.d. pairs)"])
+    for side, label in (("gamma_plus", "Γ+"), ("gamma_minus", "Γ−")):
+        table.rows.append([label, m[side], f"{truth['realised_expert_fraction'][side]:.3f}",
+                           f"{expected[side]:.3f}" if side in expected else "-"])
+    return table
 
 
 def pool_blocks(path: Path, episode: int | None, max_steps: int) -> list[Block]:

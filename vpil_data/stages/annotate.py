@@ -1,0 +1,320 @@
+"""Stage 3: vague pairwise annotation of a pool into Γ+ and Γ− (paper, sections 3.2 and 6.1).
+
+Simulated annotator (``mode="pairwise"``, the paper's process): draw a demonstration pool
+of N trajectories, a fraction α from the expert tier and the rest from the non-expert
+tiers; pair them at random; a pair with one expert and one non-expert sends the expert to
+Γ+ (the non-expert with probability ``flip_rate``: annotator error), a pair from the same
+source is split at random. In the i.i.d. model this puts a fraction 2α − α² of experts in
+Γ+ and α² in Γ− (Theorem 2). ``mode="expected"`` builds Γ± with exactly the expected
+counts instead (the paper's dataset-generation formula in 6.1, at N/2 trajectories per
+side so that it draws from the same N-trajectory pool). Human labels (``labels``) replace
+the simulated verdicts: a decided pair sends the better episode to Γ+, a tie is split at
+random.
+
+The artifact keeps Γ± and the pair records in ``gamma.parquet`` and ``pairs.parquet``, and
+the ground truth apart in ``truth.json``; :func:`load_gamma` never opens it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+import vpil_schemas
+from vpil_data.artifacts.store import Artifact, Draft, Store
+from vpil_data.errors import InputError
+from vpil_data.formats import pool_hdf5
+from vpil_data.formats.labels import read_labels
+from vpil_data.formats.tables import read_table, rows, write_table
+from vpil_data.stages.base import Progress, StageResult, config_dict, find_or_create, no_progress
+from vpil_data.stages.demonstrators import EXPERT
+
+KIND = "annotation"
+TRUTH = "truth.json"
+MODES = ("pairwise", "expected")
+
+
+@dataclass(frozen=True)
+class AnnotateConfig:
+    """Settings of ``vpil annotate``.
+
+    Attributes:
+        pool: ref of the pool artifact.
+        alpha: expert ratio α of the drawn demonstration pool, in (0, 1) (simulated only).
+        n_trajectories: N, the size of the drawn pool (even; N/2 pairs).
+        mode: ``pairwise`` (random pairs, the paper's process) or ``expected`` (exact
+            expected counts, no sampling noise in the composition of Γ±).
+        flip_rate: probability ε that the annotator gets a distinguishable pair wrong.
+        non_expert_mix: weights of the non-expert tiers in the drawn pool (default equal).
+        labels: a human label file (JSONL or CSV); replaces the simulated annotator.
+        labels_sha256: content hash of ``labels`` (set by :func:`run`, so a changed file
+            is a new artifact).
+        seed: seeds the draw, the pairing, the flips and the random split of ties.
+        name: the artifact's name (default: the pool's name).
+    """
+
+    pool: str
+    alpha: float | None = None
+    n_trajectories: int = 100
+    mode: str = "pairwise"
+    flip_rate: float = 0.0
+    non_expert_mix: tuple[float, ...] | None = None
+    labels: str | None = None
+    labels_sha256: str | None = None
+    seed: int = 0
+    name: str | None = None
+
+    def validate(self) -> None:
+        if self.seed < 0:
+            raise InputError(f"--seed must be non-negative, got {self.seed}")
+        if self.labels is not None:
+            if self.alpha is not None:
+                raise InputError("give either --alpha (simulated annotator) or --labels (human labels), not both")
+            return
+        if self.alpha is None:
+            raise InputError("annotate needs --alpha (simulated annotator) or --labels FILE (human labels)")
+        if not 0 < self.alpha < 1:
+            detail = " (α = 1 leaves no non-expert to compare with)" if self.alpha == 1 else ""
+            raise InputError(f"--alpha must be inside (0, 1), got {self.alpha}{detail}")
+        if self.mode not in MODES:
+            raise InputError(f"unknown --mode {self.mode!r}: use pairwise or expected")
+        if self.n_trajectories < 2 or self.n_trajectories % 2:
+            raise InputError(f"--n-trajectories must be an even number >= 2, got {self.n_trajectories}")
+        if not 0 <= self.flip_rate <= 1:
+            raise InputError(f"--flip-rate must be in [0, 1], got {self.flip_rate}")
+        if self.non_expert_mix is not None and (any(w < 0 for w in self.non_expert_mix) or sum(self.non_expert_mix) <= 0):
+            raise InputError("--non-expert-mix weights must be non-negative and not all zero")
+
+
+def expected_fractions(alpha: float, flip_rate: float = 0.0) -> tuple[float, float]:
+    """Expected expert fractions of (Γ+, Γ−) in the i.i.d.-pairs model (Theorem 2).
+
+    A pair is expert-expert with probability α² (one expert to each side) and mixed with
+    probability 2α(1 − α) (the expert to Γ+ unless flipped).
+    """
+    both, mixed = alpha**2, 2 * alpha * (1 - alpha)
+    return both + mixed * (1 - flip_rate), both + mixed * flip_rate
+
+
+def _largest_remainder(total: int, weights: list[float]) -> list[int]:
+    """Split ``total`` into integer parts proportional to ``weights``."""
+    shares = np.asarray(weights, dtype=float) / sum(weights) * total
+    counts = np.floor(shares).astype(int)
+    for i in np.argsort(-(shares - counts), kind="stable")[: total - counts.sum()]:
+        counts[i] += 1
+    return counts.tolist()
+
+
+def draw_pool(episodes: list[dict], alpha: float, n: int, mix: tuple[float, ...] | None,
+              rng: np.random.Generator) -> tuple[list[int], list[int]]:
+    """Draw ``round(α n)`` expert and the rest non-expert episode ids (without replacement)."""
+    by_tier: dict[str, list[int]] = {}
+    for row in episodes:
+        by_tier.setdefault(row["tier"], []).append(row["id"])
+    non_expert_tiers = sorted(t for t in by_tier if t != EXPERT)
+    if EXPERT not in by_tier or not non_expert_tiers:
+        raise InputError("the pool needs an expert tier and at least one non-expert tier")
+    n_expert = int(round(alpha * n))
+    if n_expert < 1 or n_expert >= n:
+        raise InputError(f"α = {alpha} with N = {n} gives {n_expert} expert trajectories; need between 1 and N − 1")
+    weights = list(mix) if mix is not None else [1.0] * len(non_expert_tiers)
+    if len(weights) != len(non_expert_tiers):
+        raise InputError(f"--non-expert-mix has {len(weights)} weights but the pool has {len(non_expert_tiers)} "
+                         f"non-expert tiers ({', '.join(non_expert_tiers)})")
+    wanted = {EXPERT: n_expert, **dict(zip(non_expert_tiers, _largest_remainder(n - n_expert, weights)))}
+    short = [f"{tier} needs {k} but has {len(by_tier[tier])}" for tier, k in wanted.items() if k > len(by_tier[tier])]
+    if short:
+        raise InputError(f"pool too small for N = {n}, α = {alpha}: " + "; ".join(short) + " (collect more episodes)")
+    experts = rng.choice(by_tier[EXPERT], n_expert, replace=False).tolist()
+    others = [i for tier in non_expert_tiers for i in rng.choice(by_tier[tier], wanted[tier], replace=False).tolist()]
+    return experts, others
+
+
+@dataclass
+class Pair:
+    left: int
+    right: int
+    verdict: str  # what the annotator said: left, right or tie
+    plus: int
+    annotator: str
+    flipped: bool = False  # simulated only; part of the truth
+
+    @property
+    def minus(self) -> int:
+        return self.right if self.plus == self.left else self.left
+
+
+def simulate_pairs(experts: list[int], others: list[int], flip_rate: float, rng: np.random.Generator) -> list[Pair]:
+    """The paper's vague annotator over random pairs of the drawn pool."""
+    expert_set = set(experts)
+    order = rng.permutation(np.asarray(experts + others))
+    pairs = []
+    for left, right in zip(order[0::2].tolist(), order[1::2].tolist()):
+        if (left in expert_set) != (right in expert_set):
+            better = left if left in expert_set else right
+            flipped = bool(rng.random() < flip_rate)
+            plus = (right if better == left else left) if flipped else better
+            pairs.append(Pair(left, right, "left" if plus == left else "right", plus, "simulated", flipped))
+        else:
+            plus = left if rng.random() < 0.5 else right
+            pairs.append(Pair(left, right, "tie", plus, "simulated"))
+    return pairs
+
+
+def expected_split(experts: list[int], others: list[int], alpha: float, flip_rate: float,
+                   rng: np.random.Generator) -> tuple[list[int], list[int]]:
+    """Γ+ and Γ− (N/2 each) with the expected expert counts, rounded."""
+    half = (len(experts) + len(others)) // 2
+    plus_fraction, _ = expected_fractions(alpha, flip_rate)
+    plus_experts = min(len(experts), half, max(0, len(experts) - half, int(round(plus_fraction * half))))
+    experts, others = rng.permutation(experts).tolist(), rng.permutation(others).tolist()
+    plus = experts[:plus_experts] + others[: half - plus_experts]
+    minus = experts[plus_experts:] + others[half - plus_experts:]
+    return plus, minus
+
+
+def label_pairs(labels, rng: np.random.Generator) -> list[Pair]:
+    pairs = []
+    for label in labels:
+        if label.verdict == "tie":
+            plus = label.left if rng.random() < 0.5 else label.right
+        else:
+            plus = label.left if label.verdict == "left" else label.right
+        pairs.append(Pair(label.left, label.right, label.verdict, plus, label.annotator or "human"))
+    return pairs
+
+
+def _file_sha256(path: Path) -> str:
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError as error:
+        raise InputError(f"cannot read label file {path}: {error.strerror}") from None
+
+
+def run(config: AnnotateConfig, store: Store, progress: Progress = no_progress, force: bool = False) -> StageResult:
+    """Annotate the pool; write an ``annotation`` artifact (Γ±, pairs, truth apart)."""
+    if config.labels is not None:
+        config = AnnotateConfig(**{**config.__dict__, "labels": str(Path(config.labels).resolve()),
+                                   "labels_sha256": _file_sha256(Path(config.labels))})
+    config.validate()
+    pool = store.resolve(config.pool, "pool")
+    episodes = rows(read_table(pool.file("episodes.parquet"), "episodes"))
+    tier_of = {row["id"]: row["tier"] for row in episodes}
+    rng = np.random.default_rng(config.seed)
+    if config.labels is not None:
+        pairs = label_pairs(read_labels(Path(config.labels), tier_of), rng)
+        plus, minus = [p.plus for p in pairs], [p.minus for p in pairs]
+    else:
+        experts, others = draw_pool(episodes, config.alpha, config.n_trajectories, config.non_expert_mix, rng)
+        if config.mode == "pairwise":
+            pairs = simulate_pairs(experts, others, config.flip_rate, rng)
+            plus, minus = [p.plus for p in pairs], [p.minus for p in pairs]
+        else:
+            pairs = []
+            plus, minus = expected_split(experts, others, config.alpha, config.flip_rate, rng)
+    plain = config_dict(config) | {"pool": pool.ref, "name": config.name or pool.name}
+
+    def write(draft: Draft) -> None:
+        write_table(draft.path / "gamma.parquet", "gamma", {
+            "episode_id": plus + minus, "side": ["plus"] * len(plus) + ["minus"] * len(minus),
+        })
+        write_table(draft.path / "pairs.parquet", "pairs", {
+            "pair_id": list(range(len(pairs))), "left": [p.left for p in pairs], "right": [p.right for p in pairs],
+            "verdict": [p.verdict for p in pairs], "plus_id": [p.plus for p in pairs],
+            "minus_id": [p.minus for p in pairs], "annotator": [p.annotator for p in pairs],
+        })
+        truth = _truth(plus, minus, pairs, tier_of, config)
+        vpil_schemas.validate("annotation-truth", truth)
+        (draft.path / TRUTH).write_text(json.dumps(truth, indent=1, sort_keys=True) + "\n")
+        decided = sum(p.verdict != "tie" for p in pairs)
+        draft.metrics.update({"gamma_plus": len(plus), "gamma_minus": len(minus), "pairs": len(pairs),
+                              "decided_pairs": decided, "tied_pairs": len(pairs) - decided,
+                              "source": "human" if config.labels else f"simulated ({config.mode})"})
+        progress("annotate", 1, 1)
+
+    return find_or_create(store, KIND, config.name or pool.name, plain, [pool], write, force)
+
+
+def _truth(plus, minus, pairs, tier_of, config: AnnotateConfig) -> dict:
+    is_expert = {i: tier_of[i] == EXPERT for i in plus + minus}
+    realised = {"gamma_plus": float(np.mean([is_expert[i] for i in plus])),
+                "gamma_minus": float(np.mean([is_expert[i] for i in minus]))}
+    truth = {
+        "episodes": [{"episode_id": i, "tier": tier_of[i], "expert": is_expert[i]} for i in sorted(is_expert)],
+        "realised_expert_fraction": realised,
+        "realised_alpha": float(np.mean(list(is_expert.values()))),
+        "flipped_pairs": [k for k, p in enumerate(pairs) if p.flipped],
+    }
+    if config.alpha is not None:
+        plus_fraction, minus_fraction = expected_fractions(config.alpha, config.flip_rate)
+        truth["expected_expert_fraction"] = {"gamma_plus": plus_fraction, "gamma_minus": minus_fraction}
+    distinguishable = [p for p in pairs if (tier_of[p.left] == EXPERT) != (tier_of[p.right] == EXPERT)]
+    truth["distinguishable_pairs"] = len(distinguishable)
+    return truth
+
+
+# -- loaders for later stages ------------------------------------------------------------------
+
+
+@dataclass
+class Transitions:
+    """Aligned state-action pairs of a set of episodes."""
+
+    observations: np.ndarray  # (n, obs_dim) float64
+    actions: np.ndarray  # (n, act_dim) float32
+    episode_ids: np.ndarray  # (n,) int64
+    steps: np.ndarray  # (n,) int64: t within the episode
+
+
+@dataclass
+class Gamma:
+    """What an estimator or learner may see: Γ+ and Γ− transitions, nothing else."""
+
+    plus: Transitions
+    minus: Transitions
+    plus_episodes: list[int]
+    minus_episodes: list[int]
+
+
+def gamma_episodes(annotation: Artifact) -> tuple[list[int], list[int]]:
+    table = rows(read_table(annotation.file("gamma.parquet"), "gamma"))
+    return ([r["episode_id"] for r in table if r["side"] == "plus"],
+            [r["episode_id"] for r in table if r["side"] == "minus"])
+
+
+def load_gamma(annotation: Artifact, store: Store) -> Gamma:
+    """Γ+ and Γ− transitions from the pool; never reads the ground truth."""
+    pool = store.resolve(annotation.manifest["inputs"][0]["ref"], "pool")
+    plus_ids, minus_ids = gamma_episodes(annotation)
+    trajectories = pool.file("trajectories.h5")
+    load = lambda ids: Transitions(**pool_hdf5.read_transitions(trajectories, ids))  # noqa: E731
+    return Gamma(load(plus_ids), load(minus_ids), plus_ids, minus_ids)
+
+
+def load_truth(annotation: Artifact) -> dict:
+    """The ground truth: for evaluation and the expert skyline only."""
+    path = annotation.file(TRUTH)
+    if not path.is_file():
+        raise InputError(f"annotation {annotation.ref} has lost its ground truth file {TRUTH}")
+    return json.loads(path.read_text())
+
+
+def export_pairs(pool: Artifact, n_pairs: int, seed: int, alpha: float | None = None) -> list[dict]:
+    """Pairs of pool episode ids for a human to label (``{"left", "right"}``, no verdict)."""
+    if n_pairs < 1:
+        raise InputError(f"--n must be positive, got {n_pairs}")
+    episodes = rows(read_table(pool.file("episodes.parquet"), "episodes"))
+    rng = np.random.default_rng(seed)
+    if alpha is not None:
+        AnnotateConfig(pool.ref, alpha, 2 * n_pairs).validate()
+        experts, others = draw_pool(episodes, alpha, 2 * n_pairs, None, rng)
+        drawn = rng.permutation(np.asarray(experts + others)).tolist()
+    else:
+        if 2 * n_pairs > len(episodes):
+            raise InputError(f"{n_pairs} pairs need {2 * n_pairs} episodes; the pool has {len(episodes)}")
+        drawn = rng.choice([r["id"] for r in episodes], 2 * n_pairs, replace=False).tolist()
+    return [{"left": a, "right": b} for a, b in zip(drawn[0::2], drawn[1::2])]
