@@ -99,3 +99,33 @@ def test_unwritable_store(tmp_path):
     blocker.write_text("x")
     result = vpil(blocker / "store", "demonstrators", "train", "--env", "InvertedPendulum-v5", "--steps", "100")
     assert_bad_input(result, "cannot write to store")
+
+
+def test_annotate_cli_and_label_round_trip(pipeline, tmp_path):
+    store, _, pool = pipeline
+    made = vpil(store.root, "annotate", "--pool", pool.ref, "--alpha", "0.3333", "--n-trajectories", "6",
+                "--name", "cli-ann")
+    assert made.returncode == 0, made.stderr
+    assert made.stdout.strip().splitlines()[-1] == "cli-ann@1"
+    shown = vpil(store.root, "show", "cli-ann")
+    assert "expert fraction" in shown.stdout and "expected" in shown.stdout
+    exported = vpil(store.root, "annotate", "export-pairs", "--pool", pool.ref, "--n", "3")
+    pairs = [json.loads(line) for line in exported.stdout.splitlines()]
+    assert len(pairs) == 3 and all(set(p) == {"left", "right"} for p in pairs)
+    labels = tmp_path / "labels.jsonl"
+    labels.write_text("".join(json.dumps({**p, "verdict": "left"}) + "\n" for p in pairs))
+    human = vpil(store.root, "annotate", "--pool", pool.ref, "--labels", str(labels), "--name", "cli-human")
+    assert human.returncode == 0 and human.stdout.strip().splitlines()[-1] == "cli-human@1"
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--alpha", "1"], ["α = 1"]),
+    (["--alpha", "0.3", "--n-trajectories", "10"], ["pool too small"]),
+    (["--alpha", "0.3", "--flip-rate", "-0.1"], ["--flip-rate"]),
+    (["--labels", "missing.jsonl"], ["cannot read label file"]),
+])
+def test_annotate_bad_input(pipeline, args, words):
+    store, _, pool = pipeline
+    before = store.versions("annotation", "bad")
+    assert_bad_input(vpil(store.root, "annotate", "--pool", pool.ref, "--name", "bad", *args), *words)
+    assert store.versions("annotation", "bad") == before == []

@@ -9,15 +9,16 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from vpil_data.artifacts.store import Artifact, Store, slug
-from vpil_data.report.inspect import pool_returns_table
+from vpil_data.report.inspect import annotation_table, pool_returns_table
 from vpil_data.report.tables import RowTable, demonstrators_table
-from vpil_data.stages import collect, demonstrators
+from vpil_data.stages import annotate, collect, demonstrators
 from vpil_data.stages.base import Progress, no_progress
 
 DEFAULT_ENV = "InvertedPendulum-v5"
 # (demonstrator training steps, pool episodes per tier) for a small but real run
-BUDGETS = {"InvertedPendulum-v5": (60_000, 30), "Hopper-v5": (300_000, 30)}
-FALLBACK_BUDGET = (200_000, 30)
+BUDGETS = {"InvertedPendulum-v5": (60_000, 50), "Hopper-v5": (300_000, 50)}
+FALLBACK_BUDGET = (200_000, 50)
+DEMO_ALPHA = 0.2  # the expert ratio the demo annotates with (N = 100, as in the paper)
 
 
 @dataclass(frozen=True)
@@ -48,10 +49,13 @@ def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> D
         store, progress)
     pool = collect.run(collect.CollectConfig(trained.artifact.ref, config.episodes or default_episodes,
                                              seed=config.seed, mcap=True), store, progress)
-    summary = DemoSummary([trained.artifact, pool.artifact])
+    annotated = annotate.run(annotate.AnnotateConfig(pool.artifact.ref, DEMO_ALPHA, 100, seed=config.seed),
+                             store, progress)
+    summary = DemoSummary([trained.artifact, pool.artifact, annotated.artifact])
     summary.tables.append(demonstrators_table(trained.artifact, demonstrators.load_tiers(trained.artifact)))
     summary.tables.append(pool_returns_table(pool.artifact))
-    for result in (trained, pool):
+    summary.tables.append(annotation_table(annotated.artifact))
+    for result in (trained, pool, annotated):
         verb = "reused" if result.reused else "wrote"
         summary.lines.append(f"{verb} {result.artifact.kind:<14} {result.artifact.ref:<28} {result.artifact.path}")
     summary.lines.append(f"inspect the log:  vpil --store {store.root} inspect {pool.artifact.path / 'trajectories.mcap'}")
