@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
+
+from vpil_data.artifacts.hashing import plain
 
 CHECKPOINT_FORMAT = "vpil-policy/1"
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
@@ -150,7 +152,7 @@ class ActorCritic(nn.Module):
             "act_dim": self.act_dim,
             "clip_obs": self.clip_obs,
             "normalise_obs": self.normalise_obs,
-            "policy_config": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self.config).items()},
+            "policy_config": plain(self.config),
             "state_dict": {k: v.detach().clone() for k, v in self.state_dict().items()},
         }
 

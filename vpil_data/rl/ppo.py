@@ -13,13 +13,14 @@ reference COMPILER's big-batch PPO2 ones; see :func:`preset`.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable
 
 import numpy as np
 import torch
 from torch import nn
 
+from vpil_data.artifacts.hashing import plain
 from vpil_data.envs.spec import EnvSpec
 from vpil_data.errors import InputError
 from vpil_data.rl.policy import ActorCritic, PolicyConfig, RunningMeanStd
@@ -90,21 +91,13 @@ class PPOConfig:
             raise InputError(f"unknown device {self.device!r}: use auto, cpu or cuda")
 
     def to_dict(self) -> dict[str, Any]:
-        return json_ready(asdict(self))
+        return plain(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "PPOConfig":
         data = dict(data)
         policy = {k: tuple(v) if isinstance(v, list) else v for k, v in data.pop("policy", {}).items()}
         return cls(**data, policy=PolicyConfig(**policy))
-
-
-def json_ready(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: json_ready(v) for k, v in value.items()}
-    if isinstance(value, (tuple, list)):
-        return [json_ready(v) for v in value]
-    return value
 
 
 PRESETS: dict[str, PPOConfig] = {

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, is_dataclass
+from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
+from vpil_data.artifacts.hashing import plain
 from vpil_data.artifacts.store import Artifact, Draft, Store
 from vpil_data.envs.spec import environment_versions
 
@@ -26,17 +27,7 @@ class StageResult:
 
 
 def config_dict(config: Any) -> dict[str, Any]:
-    """A frozen config dataclass as plain JSON types (tuples become lists)."""
-
-    def plain(value: Any) -> Any:
-        if is_dataclass(value):
-            return {k: plain(v) for k, v in asdict(value).items()}
-        if isinstance(value, dict):
-            return {k: plain(v) for k, v in value.items()}
-        if isinstance(value, (list, tuple)):
-            return [plain(v) for v in value]
-        return value
-
+    """A frozen config dataclass as plain JSON types (tuples become lists), for the manifest."""
     return plain(config)
 
 
