@@ -6,8 +6,8 @@ Settings are the reference COMPILER's PPO2 (32 envs x 2048 steps, 4 minibatches 
 16,384, 4 epochs, lr 3e-4, 64-64 tanh, raw observations), except that both learners use
 separate actor and critic networks (SB3 cannot share the trunk). Runs alternate between
 the learners so drift in machine speed hits both alike; the ratio is of medians.
-SB3 is measured with its default DummyVecEnv (all envs in one process) and with
-SubprocVecEnv (one process per env). Writes benchmarks/results/ppo_throughput.json.
+SB3 is measured with its default DummyVecEnv (all envs in one process), the same with
+torch limited to one thread (vpil's default), and with SubprocVecEnv (one process per env). Writes benchmarks/results/ppo_throughput.json.
 """
 
 from __future__ import annotations
@@ -35,8 +35,11 @@ def vpil_run(env_id: str, steps: int, seed: int) -> float:
     return result.steps_per_second
 
 
-def sb3_run(env_id: str, steps: int, seed: int, subprocess: bool) -> float:
+def sb3_run(env_id: str, steps: int, seed: int, subprocess: bool, threads: int | None = None) -> float:
     import torch
+
+    if threads:
+        torch.set_num_threads(threads)
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
@@ -60,12 +63,16 @@ def main() -> None:
     parser.add_argument("--no-subproc", action="store_true", help="skip SB3 with SubprocVecEnv")
     args = parser.parse_args()
     steps = args.rollouts * N_ENVS * N_STEPS
-    rates: dict[str, list[float]] = {"vpil": [], "sb3_dummy": [], "sb3_subproc": []}
+    rates: dict[str, list[float]] = {"vpil": [], "sb3_dummy": [], "sb3_dummy_1_thread": [], "sb3_subproc": []}
+    import torch
+
+    default_threads = torch.get_num_threads()
     for repeat in range(args.repeats):
         rates["vpil"].append(vpil_run(args.env, steps, repeat))
-        rates["sb3_dummy"].append(sb3_run(args.env, steps, repeat, subprocess=False))
+        rates["sb3_dummy"].append(sb3_run(args.env, steps, repeat, subprocess=False, threads=default_threads))
+        rates["sb3_dummy_1_thread"].append(sb3_run(args.env, steps, repeat, subprocess=False, threads=1))
         if not args.no_subproc:
-            rates["sb3_subproc"].append(sb3_run(args.env, steps, repeat, subprocess=True))
+            rates["sb3_subproc"].append(sb3_run(args.env, steps, repeat, subprocess=True, threads=default_threads))
         print({k: [round(x) for x in v] for k, v in rates.items()}, flush=True)
     medians = {k: statistics.median(v) for k, v in rates.items() if v}
     result = {
@@ -74,7 +81,9 @@ def main() -> None:
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
         "env_steps_per_s": rates, "median": medians,
         "ratio_vs_sb3_dummy": medians["vpil"] / medians["sb3_dummy"],
+        "ratio_vs_sb3_dummy_1_thread": medians["vpil"] / medians["sb3_dummy_1_thread"],
         "ratio_vs_sb3_subproc": medians["vpil"] / medians["sb3_subproc"] if "sb3_subproc" in medians else None,
+        "ratio_vs_best_sb3": medians["vpil"] / max(v for k, v in medians.items() if k.startswith("sb3")),
     }
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "ppo_throughput.json").write_text(json.dumps(result, indent=1))

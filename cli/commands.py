@@ -11,10 +11,11 @@ from rich.table import Table
 from vpil_cli.main import cli, err, handle_errors, out, pass_store, print_ref, run_stage
 from vpil_data.artifacts.store import KINDS, Store
 from vpil_data.errors import InputError
+from vpil_data.mpe.classifier import ClassifierConfig
 from vpil_data.report import inspect as inspect_report
 from vpil_data.report.tables import RowTable, artifacts_table, demonstrators_table, tier_detail_table
 from vpil_data.rl import ppo
-from vpil_data.stages import annotate, collect, demo, demonstrators, export
+from vpil_data.stages import annotate, collect, demo, demonstrators, estimate_alpha, export
 
 
 def render(table: RowTable, to_stdout: bool = False) -> None:
@@ -160,6 +161,34 @@ def export_pairs_command(store: Store, pool_ref: str, n_pairs: int, alpha: float
     """Write pairs for a human to label, as JSONL on standard output (add a "verdict" to each)."""
     for pair in annotate.export_pairs(store.resolve(pool_ref, "pool"), n_pairs, seed, alpha):
         click.echo(json.dumps(pair))
+
+
+# -- expert-ratio estimation ------------------------------------------------------------------
+
+
+@cli.command("estimate-alpha")
+@click.option("--annotation", "annotation_ref", required=True, help="annotation ref")
+@click.option("--estimator", default="bbe", show_default=True, help="mixture-proportion estimator: bbe, km1, km2, en")
+@click.option("--direction", default="under", show_default=True,
+              help="under (Γ− inside Γ+, the paper's choice), over (Γ+ inside Γ−), or both")
+@click.option("--iterations", type=int, default=3, show_default=True, help="rounds of Algorithm 1")
+@click.option("--optimizer", type=click.Choice(["adam", "sgd-reference"]), default="adam", show_default=True,
+              help="classifier training: Adam with early stopping, or the reference code's plain SGD")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--name", default=None, help="artifact name (default: the annotation's name)")
+@click.option("--force", is_flag=True, help="make a new version even if this config was run before")
+@pass_store
+@handle_errors
+def estimate_alpha_command(store: Store, annotation_ref, estimator, direction, iterations, optimizer, seed, name,
+                           force) -> None:
+    """Estimate the expert ratio α from Γ+ and Γ− alone (Algorithm 1)."""
+    directions = estimate_alpha.DIRECTIONS if direction == "both" else (direction,)
+    config = estimate_alpha.EstimateAlphaConfig(
+        annotation_ref, estimator, directions, iterations,
+        classifier=ClassifierConfig(optimizer=optimizer), seed=seed, name=name)
+    result = run_stage(estimate_alpha.run, config, store, force)
+    render(inspect_report.alpha_table(result.artifact))
+    print_ref(result.artifact)
 
 
 # -- looking at things ---------------------------------------------------------------------

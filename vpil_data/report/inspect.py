@@ -71,6 +71,8 @@ def manifest_blocks(artifact: Artifact) -> list[Block]:
     blocks: list[Block] = ["\n".join(lines), config, files, metrics]
     if artifact.kind == "annotation":
         blocks.append(annotation_table(artifact))
+    if artifact.kind == "alpha-estimate":
+        blocks.append(alpha_table(artifact))
     return blocks
 
 
@@ -130,4 +132,17 @@ def pool_returns_table(pool: Artifact) -> RowTable:
     table = RowTable(f"pool {pool.ref}", ["tier", "episodes", "return"])
     for tier, v in pool.metrics["tiers"].items():
         table.rows.append([tier, v["episodes"], mean_std(v["return_mean"], v["return_std"])])
+    return table
+
+
+def alpha_table(estimate: Artifact) -> RowTable:
+    """α̂ per direction and iteration (the estimate never saw the truth; this table does not either)."""
+    results = json.loads(estimate.file("estimate.json").read_text())
+    table = RowTable(f"alpha-estimate {estimate.ref} ({estimate.config['estimator']})",
+                     ["direction", "iteration", "β̂", "α̂", "|D+|", "|D−|", "held-out AUC", "seconds"])
+    for r in results:
+        for t in r["trace"]:
+            table.rows.append([r["direction"], t["iteration"], f"{t['beta']:.4f}", f"{t['alpha']:.4f}"
+                               + (" (clipped)" if t["clipped"] else ""), t["train_plus"], t["train_minus"],
+                               f"{t['held_out_auc']:.3f}", t["seconds"]])
     return table

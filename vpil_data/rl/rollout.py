@@ -7,6 +7,7 @@ the same seeds and action seed the same episodes come out, in the same order.
 
 from __future__ import annotations
 
+from contextlib import nullcontext
 from dataclasses import dataclass
 from typing import Callable, Iterator, Sequence
 
@@ -44,6 +45,7 @@ def run_episodes(
     record: bool = False,
     n_envs: int = 8,
     n_workers: int | None = None,
+    envs: VecEnv | None = None,
     on_step: Callable[[int], None] | None = None,
 ) -> Iterator[EpisodeRecord]:
     """Yield one :class:`EpisodeRecord` per seed, in the order the episodes finish.
@@ -55,18 +57,20 @@ def run_episodes(
         action_seed: seed of the action noise.
         record: keep observations, actions, rewards and flags of every step.
         n_envs, n_workers: vectorisation (see :class:`VecEnv`).
+        envs: an open :class:`VecEnv` of ``spec`` to reuse (then ``n_envs`` and
+            ``n_workers`` are its own); without it one is opened and closed here.
         on_step: called with the number of env steps taken in each vector step.
     """
     seeds = [int(s) for s in seeds]
     if not seeds:
         return
-    n_envs = min(n_envs, len(seeds))
+    n_envs = envs.n_envs if envs is not None else min(n_envs, len(seeds))
     info = spec.describe()
     generator = torch.Generator().manual_seed(action_seed)
-    running = list(range(n_envs))  # the episode index each env runs; -1 once it is idle
+    running = [i if i < len(seeds) else -1 for i in range(n_envs)]  # each env's episode index; -1: idle
     pending = list(range(n_envs, len(seeds)))
-    with VecEnv(spec, n_envs, n_workers) as envs:
-        obs = envs.reset(seeds[:n_envs])
+    with nullcontext(envs) if envs is not None else VecEnv(spec, n_envs, n_workers) as envs:
+        obs = envs.reset([seeds[i] if i >= 0 else NO_SEED for i in running])
         buffers = [_Buffer(o) for o in obs] if record else []
         returns, lengths = np.zeros(n_envs), np.zeros(n_envs, dtype=int)
         while any(index >= 0 for index in running):
@@ -74,16 +78,17 @@ def run_episodes(
             # Each env is offered a pending episode before the step; the envs that finish
             # take theirs, the others' offers stay pending.
             offers = pending[:n_envs] + [-1] * max(0, n_envs - len(pending))
-            result = envs.step(actions, [seeds[o] if o >= 0 else NO_SEED for o in offers])
+            active = np.asarray(running) >= 0
+            result = envs.step(actions, [seeds[o] if o >= 0 else NO_SEED for o in offers], active)
             returns += result.rewards
             lengths += 1
             if on_step:
-                on_step(sum(index >= 0 for index in running))
+                on_step(int(active.sum()))
             taken = []
             for i in range(n_envs):
                 if running[i] >= 0 and record:
                     buffers[i].add(np.clip(actions[i], info.action_low, info.action_high), result, i)
-                if not result.done[i]:
+                if not active[i] or not result.done[i]:
                     continue
                 if running[i] >= 0:
                     index = running[i]

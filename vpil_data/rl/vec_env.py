@@ -65,7 +65,7 @@ class _EnvSlice:
     def reset(self, seeds: Sequence[int]) -> np.ndarray:
         return np.stack([stepper.reset(_seed(s)) for stepper, s in zip(self.steppers, seeds)])
 
-    def step(self, actions: np.ndarray, next_seeds: Sequence[int]):
+    def step(self, actions: np.ndarray, next_seeds: Sequence[int], active: np.ndarray):
         obs_dim = self.envs[0].observation_space.shape[0]
         n = len(self.envs)
         obs = np.empty((n, obs_dim))
@@ -75,6 +75,9 @@ class _EnvSlice:
         truncated = np.zeros(n, dtype=bool)
         actions = np.clip(actions, self.low, self.high)
         for i, stepper in enumerate(self.steppers):
+            if not active[i]:  # idle: no physics, zeros out
+                obs[i], rewards[i] = 0.0, 0.0
+                continue
             o, r, term, trunc = stepper.step(actions[i])
             rewards[i], terminated[i], truncated[i] = r, term, trunc
             if term or trunc:
@@ -154,13 +157,20 @@ class VecEnv:
         first = self._local.reset(seeds[self._slices[0]])
         return np.concatenate([first] + [remote.recv() for remote in self._remotes])
 
-    def step(self, actions: np.ndarray, next_seeds: Sequence[int] | None = None) -> StepResult:
-        """Step every env; an env that finishes resets with ``next_seeds[i]``."""
+    def step(self, actions: np.ndarray, next_seeds: Sequence[int] | None = None,
+             active: np.ndarray | None = None) -> StepResult:
+        """Step every env; an env that finishes resets with ``next_seeds[i]``.
+
+        Envs where ``active`` is False are not stepped (rollouts that ran out of episodes
+        to start leave envs idle); their entries in the result are zeros.
+        """
         next_seeds = np.full(self.n_envs, NO_SEED) if next_seeds is None else np.asarray(next_seeds)
+        active = np.ones(self.n_envs, dtype=bool) if active is None else np.asarray(active, dtype=bool)
         for remote, part in zip(self._remotes, self._slices[1:]):
-            remote.send(("step", actions[part], next_seeds[part]))
+            remote.send(("step", actions[part], next_seeds[part], active[part]))
         first = self._slices[0]
-        parts = [self._local.step(actions[first], next_seeds[first])] + [remote.recv() for remote in self._remotes]
+        parts = [self._local.step(actions[first], next_seeds[first], active[first])]
+        parts += [remote.recv() for remote in self._remotes]
         return StepResult(*(np.concatenate(column) for column in zip(*parts)))
 
     def close(self) -> None:

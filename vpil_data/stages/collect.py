@@ -19,6 +19,7 @@ from vpil_data.formats import mcap_log, pool_hdf5
 from vpil_data.formats.episode import Episode
 from vpil_data.formats.tables import write_table
 from vpil_data.rl.rollout import run_episodes
+from vpil_data.rl.vec_env import VecEnv
 from vpil_data.stages import demonstrators
 from vpil_data.stages.base import Progress, StageResult, config_dict, find_or_create, no_progress
 
@@ -81,14 +82,14 @@ def run(config: CollectConfig, store: Store, progress: Progress = no_progress, f
         table = {column: [] for column in ("id", "tier", "demonstrator", "return", "length", "seed", "terminated")}
         steps_done = 0
         start = time.perf_counter()
-        with pool_hdf5.PoolWriter(draft.path / "trajectories.h5") as writer:
+        with pool_hdf5.PoolWriter(draft.path / "trajectories.h5") as writer, VecEnv(env, config.n_envs) as envs:
             for k, tier in enumerate(tiers):
                 policy = demonstrators.load_policy(source, tier["tier"])
                 ids = range(k * config.episodes, (k + 1) * config.episodes)
                 seeds = [episode_seed(config.seed, i) for i in ids]
                 records = sorted(
                     run_episodes(policy, env, seeds, deterministic=config.deterministic,
-                                 action_seed=action_seed(config.seed, k), record=True, n_envs=config.n_envs),
+                                 action_seed=action_seed(config.seed, k), record=True, envs=envs),
                     key=lambda r: r.index,
                 )
                 for record in records:

@@ -1,0 +1,132 @@
+"""The Γ+ vs Γ− classifier of Algorithm 1 (paper, section 4.2): f_ψ(s, a) -> [0, 1].
+
+The paper's network, 1000-1000-100-50 ReLU with a sigmoid output, on concat(s, a)
+standardised with statistics of the training data. Trained with Adam and early stopping
+on a validation split by default; ``optimizer="sgd-reference"`` is the reference code's
+plain SGD (lr 5e-4, batch 1024 per side), far slower to converge.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from vpil_data.errors import InputError
+
+
+@dataclass(frozen=True)
+class ClassifierConfig:
+    """Settings of the Γ+ vs Γ− classifier.
+
+    Attributes:
+        hidden: hidden layer sizes (the paper's 1000-1000-100-50).
+        optimizer: ``adam`` or ``sgd-reference``.
+        learning_rate: Adam's step size (SGD uses the reference's 5e-4).
+        batch_size: minibatch size.
+        max_epochs: upper bound on passes over the training data.
+        patience: stop after this many epochs without a better validation loss.
+        max_train_per_side: transitions per side used for training in one iteration (a
+            random subset): the 1000-wide layers cost about 6 MFLOP per sample, so this
+            bounds an iteration's time on a CPU.
+        threads: torch intra-op threads while training.
+    """
+
+    hidden: tuple[int, ...] = (1000, 1000, 100, 50)
+    optimizer: str = "adam"
+    learning_rate: float = 1e-3
+    batch_size: int = 512
+    max_epochs: int = 30
+    patience: int = 3
+    max_train_per_side: int = 10_000
+    threads: int = 2
+
+    def validate(self) -> None:
+        if self.optimizer not in ("adam", "sgd-reference"):
+            raise InputError(f"unknown classifier optimizer {self.optimizer!r}: use adam or sgd-reference")
+        if not self.hidden or min(self.hidden) < 1 or self.batch_size < 1 or self.max_epochs < 1:
+            raise InputError("classifier needs positive layer sizes, batch size and epochs")
+
+
+class Classifier(nn.Module):
+    def __init__(self, in_dim: int, hidden: tuple[int, ...], mean: np.ndarray, std: np.ndarray) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        for a, b in zip((in_dim, *hidden[:-1]), hidden):
+            layers += [nn.Linear(a, b), nn.ReLU()]
+        self.body = nn.Sequential(*layers, nn.Linear(hidden[-1], 1))
+        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32))
+        self.register_buffer("std", torch.as_tensor(std, dtype=torch.float32))
+
+    def logits(self, x: torch.Tensor) -> torch.Tensor:
+        return self.body((x - self.mean) / self.std).squeeze(-1)
+
+    @torch.no_grad()
+    def score(self, x: np.ndarray, batch: int = 8192) -> np.ndarray:
+        """P(Γ+ | s, a) for every row of ``x``."""
+        out = [torch.sigmoid(self.logits(torch.as_tensor(x[i:i + batch], dtype=torch.float32))).numpy()
+               for i in range(0, len(x), batch)]
+        return np.concatenate(out).astype(np.float64) if out else np.zeros(0)
+
+
+@dataclass
+class TrainReport:
+    epochs: int
+    train_loss: float
+    validation_loss: float
+    validation_accuracy: float
+
+
+def train_classifier(positive: np.ndarray, negative: np.ndarray, config: ClassifierConfig,
+                     rng: np.random.Generator) -> tuple[Classifier, TrainReport]:
+    """Fit f(x) = P(positive | x) on two samples; a tenth of each is kept for early stopping."""
+    config.validate()
+    torch.set_num_threads(config.threads)
+    torch.manual_seed(int(rng.integers(2**31)))
+    take = lambda x: x[rng.permutation(len(x))[: config.max_train_per_side]]  # noqa: E731
+    positive, negative = take(positive), take(negative)
+    x = np.concatenate([positive, negative]).astype(np.float32)
+    y = np.concatenate([np.ones(len(positive)), np.zeros(len(negative))]).astype(np.float32)
+    order = rng.permutation(len(x))
+    n_val = max(1, len(x) // 10)
+    val, train = order[:n_val], order[n_val:]
+    mean, std = x[train].mean(0), x[train].std(0) + 1e-6
+    model = Classifier(x.shape[1], config.hidden, mean, std)
+    # Balanced loss: Γ+ and Γ− may differ in size after selection; weight each side equally.
+    pos_weight = torch.tensor(max(1.0, (y[train] == 0).sum()) / max(1.0, (y[train] == 1).sum()))
+    loss_fn = nn.BCEWithLogitsLoss(pos_weight=pos_weight)
+    if config.optimizer == "adam":
+        optimiser = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
+    else:
+        optimiser = torch.optim.SGD(model.parameters(), lr=5e-4)
+    x_train, y_train = torch.as_tensor(x[train]), torch.as_tensor(y[train])
+    x_val, y_val = torch.as_tensor(x[val]), torch.as_tensor(y[val])
+    best, best_state, stale, epoch, train_loss = float("inf"), None, 0, 0, float("nan")
+    for epoch in range(1, config.max_epochs + 1):
+        model.train()
+        permutation = torch.as_tensor(rng.permutation(len(train)))
+        losses = []
+        for begin in range(0, len(train), config.batch_size):
+            idx = permutation[begin:begin + config.batch_size]
+            loss = loss_fn(model.logits(x_train[idx]), y_train[idx])
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            losses.append(float(loss))
+        train_loss = float(np.mean(losses))
+        with torch.no_grad():
+            val_loss = float(loss_fn(model.logits(x_val), y_val))
+        if val_loss < best - 1e-4:
+            best, stale = val_loss, 0
+            best_state = {k: v.clone() for k, v in model.state_dict().items()}
+        else:
+            stale += 1
+            if stale >= config.patience:
+                break
+    if best_state is not None:
+        model.load_state_dict(best_state)
+    with torch.no_grad():
+        accuracy = float(((model.logits(x_val) > 0).float() == y_val).float().mean())
+    return model, TrainReport(epoch, train_loss, best, accuracy)

@@ -1,0 +1,166 @@
+"""Stage: empirical occupancy measures of Γ+ and Γ−, and Theorem 2's recovery made visible.
+
+Per-transition weights of the discounted empirical occupancy (paper, section 3.1):
+transition t of a trajectory gets (1 − γ)γ^t, normalised so every trajectory sums to one
+(truncated trajectories are not under-weighted), and each side's trajectories share its
+mass equally. γ = 1 means uniform over transitions, which is what the paper's practice
+(and the reference code) uses.
+
+Theorem 2 gives p_E = (1 + α)/(2α) p+ − (1 − α)/(2α) p−. On a 2-D PCA projection of
+(s, a) the stage histograms p+, p−, the recovered p_E and, for diagnostics only, the true
+expert part (read from the annotation's ground truth), saves them as ``recovery.png`` and
+reports the total-variation distance between recovered and true.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+
+import vpil_schemas
+from vpil_data.artifacts.store import Draft, Store
+from vpil_data.errors import InputError
+from vpil_data.formats.tables import write_table
+from vpil_data.stages import annotate
+from vpil_data.stages.base import Progress, StageResult, config_dict, find_or_create, no_progress
+
+KIND = "occupancy"
+
+
+@dataclass(frozen=True)
+class OccupancyConfig:
+    """Settings of ``vpil occupancy``.
+
+    Attributes:
+        annotation: ref of the annotation artifact.
+        gamma: discount of the occupancy measure; 1 = uniform over transitions.
+        alpha: α for the recovery plot (default: the annotation's configured α).
+        bins: histogram bins per axis of the 2-D projection.
+        name: the artifact's name (default: the annotation's name).
+    """
+
+    annotation: str
+    gamma: float = 0.99
+    alpha: float | None = None
+    bins: int = 40
+    name: str | None = None
+
+    def validate(self) -> None:
+        if not 0 < self.gamma <= 1:
+            raise InputError(f"--gamma must be in (0, 1], got {self.gamma}")
+        if self.alpha is not None and not 0 < self.alpha <= 1:
+            raise InputError(f"--alpha must be in (0, 1], got {self.alpha}")
+        if self.bins < 2:
+            raise InputError(f"bins must be at least 2, got {self.bins}")
+
+
+def transition_weights(episode_ids: np.ndarray, steps: np.ndarray, gamma: float) -> np.ndarray:
+    """Occupancy weight of every transition; they sum to one over the set."""
+    if gamma == 1.0:
+        return np.full(len(steps), 1.0 / len(steps))
+    raw = (1 - gamma) * gamma ** steps.astype(np.float64)
+    _, inverse = np.unique(episode_ids, return_inverse=True)
+    per_episode = np.bincount(inverse, weights=raw)
+    return raw / per_episode[inverse] / len(per_episode)
+
+
+def recover_expert(p_plus: np.ndarray, p_minus: np.ndarray, alpha: float) -> np.ndarray:
+    """Theorem 2: p_E = (1 + α)/(2α) p+ − (1 − α)/(2α) p− (may be negative where data is thin)."""
+    return (1 + alpha) / (2 * alpha) * p_plus - (1 - alpha) / (2 * alpha) * p_minus
+
+
+def total_variation(p: np.ndarray, q: np.ndarray) -> float:
+    return float(0.5 * np.abs(p - q).sum())
+
+
+def run(config: OccupancyConfig, store: Store, progress: Progress = no_progress, force: bool = False) -> StageResult:
+    """Compute occupancy weights and statistics; write an ``occupancy`` artifact with the recovery plot."""
+    config.validate()
+    annotation = store.resolve(config.annotation, annotate.KIND)
+    alpha = config.alpha if config.alpha is not None else annotation.config.get("alpha")
+    if alpha is None:
+        raise InputError(f"annotation {annotation.ref} has no configured α (human labels): pass --alpha")
+    plain = config_dict(config) | {"annotation": annotation.ref, "alpha": alpha,
+                                   "name": config.name or annotation.name}
+
+    def write(draft: Draft) -> None:
+        gamma = annotate.load_gamma(annotation, store)
+        sides = {"plus": gamma.plus, "minus": gamma.minus}
+        weights = {side: transition_weights(t.episode_ids, t.steps, config.gamma) for side, t in sides.items()}
+        write_table(draft.path / "weights.parquet", "occupancy-weights", {
+            "side": [side for side, t in sides.items() for _ in range(len(t.steps))],
+            "episode_id": np.concatenate([t.episode_ids for t in sides.values()]).tolist(),
+            "step": np.concatenate([t.steps for t in sides.values()]).tolist(),
+            "weight": np.concatenate(list(weights.values())).tolist(),
+        })
+        observations = np.concatenate([gamma.plus.observations, gamma.minus.observations])
+        actions = np.concatenate([gamma.plus.actions, gamma.minus.actions]).astype(np.float64)
+        statistics = {"observation_mean": observations.mean(0).tolist(), "observation_std": observations.std(0).tolist(),
+                      "action_mean": actions.mean(0).tolist(), "action_std": actions.std(0).tolist(),
+                      "transitions": int(len(observations))}
+        vpil_schemas.validate("occupancy-normalisation", statistics)
+        (draft.path / "normalisation.json").write_text(json.dumps(statistics, indent=1) + "\n")
+        progress("occupancy", 1, 2)
+
+        # Diagnostics: project (s, a) to 2-D and compare the recovered expert with the true one.
+        features = np.concatenate([observations, actions], axis=1)
+        centred = (features - features.mean(0)) / (features.std(0) + 1e-8)
+        _, _, components = np.linalg.svd(centred[:: max(1, len(centred) // 20_000)], full_matrices=False)
+        projected = centred @ components[:2].T
+        edges = [np.linspace(np.percentile(projected[:, k], 0.5), np.percentile(projected[:, k], 99.5), config.bins + 1)
+                 for k in range(2)]
+        n_plus = len(gamma.plus.steps)
+        histogram = lambda rows, w: np.histogram2d(projected[rows, 0], projected[rows, 1], edges, weights=w)[0]  # noqa: E731
+        p_plus = histogram(slice(0, n_plus), weights["plus"])
+        p_minus = histogram(slice(n_plus, None), weights["minus"])
+        recovered = recover_expert(p_plus, p_minus, alpha)
+
+        truth = annotate.load_truth(annotation)  # diagnostics only: never fed to a learner
+        experts = {e["episode_id"] for e in truth["episodes"] if e["expert"]}
+        ids = np.concatenate([gamma.plus.episode_ids, gamma.minus.episode_ids])
+        steps = np.concatenate([gamma.plus.steps, gamma.minus.steps])
+        is_expert = np.isin(ids, list(experts))
+        p_true = histogram(is_expert, transition_weights(ids[is_expert], steps[is_expert], config.gamma))
+        p_non_expert = histogram(~is_expert, transition_weights(ids[~is_expert], steps[~is_expert], config.gamma))
+        # The histograms miss the mass outside the plotted range; compare shapes on it.
+        normalise = lambda h: h / h.sum() if h.sum() > 0 else h  # noqa: E731
+        recovered_shape = normalise(np.clip(recovered, 0, None))
+        metrics = {
+            "alpha": alpha, "gamma": config.gamma,
+            "tv_recovered_vs_true_expert": total_variation(recovered_shape, normalise(p_true)),
+            "tv_gamma_plus_vs_true_expert": total_variation(normalise(p_plus), normalise(p_true)),
+            "tv_gamma_minus_vs_true_expert": total_variation(normalise(p_minus), normalise(p_true)),
+            "recovered_negative_mass": float(-recovered[recovered < 0].sum()),
+            "gamma_plus_transitions": int(n_plus), "gamma_minus_transitions": int(len(steps) - n_plus),
+            "pca_explained_variance": float((components[:2] @ centred.T).var(axis=1).sum() / centred.var(axis=0).sum()),
+        }
+        draft.metrics.update(metrics)
+        _plot(draft.path / "recovery.png", edges, [p_plus, p_minus, recovered, p_true, p_non_expert], metrics)
+        progress("occupancy", 2, 2)
+
+    return find_or_create(store, KIND, config.name or annotation.name, plain, [annotation], write, force)
+
+
+def _plot(path, edges, maps, metrics) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    titles = ["p+ (Γ+)", "p− (Γ−)", f"recovered p_E (α = {metrics['alpha']:g})", "true expert", "true non-expert"]
+    fig, axes = plt.subplots(1, 5, figsize=(17, 3.6))
+    top = max(float(np.abs(m).max()) for m in maps) or 1.0
+    for ax, title, data in zip(axes, titles, maps):
+        image = ax.imshow(data.T, origin="lower", aspect="auto", cmap="RdBu_r", vmin=-top, vmax=top,
+                          extent=(edges[0][0], edges[0][-1], edges[1][0], edges[1][-1]))
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("PC 1")
+    axes[0].set_ylabel("PC 2")
+    fig.colorbar(image, ax=axes, shrink=0.85)
+    fig.suptitle(f"Theorem 2 on a PCA projection of (s, a): TV(recovered, true expert) = "
+                 f"{metrics['tv_recovered_vs_true_expert']:.3f}, TV(p+, true expert) = "
+                 f"{metrics['tv_gamma_plus_vs_true_expert']:.3f}", fontsize=10)
+    fig.savefig(path, dpi=90, metadata={"Software": None})
+    plt.close(fig)
