@@ -15,7 +15,7 @@ from vpil_data.mpe.classifier import ClassifierConfig
 from vpil_data.report import inspect as inspect_report
 from vpil_data.report.tables import RowTable, artifacts_table, demonstrators_table, tier_detail_table
 from vpil_data.rl import ppo
-from vpil_data.stages import annotate, collect, demo, demonstrators, estimate_alpha, export
+from vpil_data.stages import annotate, collect, demo, demonstrators, estimate_alpha, export, occupancy
 
 
 def render(table: RowTable, to_stdout: bool = False) -> None:
@@ -161,6 +161,27 @@ def export_pairs_command(store: Store, pool_ref: str, n_pairs: int, alpha: float
     """Write pairs for a human to label, as JSONL on standard output (add a "verdict" to each)."""
     for pair in annotate.export_pairs(store.resolve(pool_ref, "pool"), n_pairs, seed, alpha):
         click.echo(json.dumps(pair))
+
+
+# -- occupancy ----------------------------------------------------------------------------------
+
+
+@cli.command("occupancy")
+@click.option("--annotation", "annotation_ref", required=True, help="annotation ref")
+@click.option("--gamma", type=float, default=0.99, show_default=True, help="discount; 1 = uniform over transitions")
+@click.option("--alpha", type=float, default=None, help="α for the recovery plot (default: the annotation's)")
+@click.option("--name", default=None, help="artifact name (default: the annotation's name)")
+@click.option("--force", is_flag=True, help="make a new version even if this config was run before")
+@pass_store
+@handle_errors
+def occupancy_command(store: Store, annotation_ref, gamma, alpha, name, force) -> None:
+    """Occupancy measures of Γ+ and Γ−, normalisation statistics, and Theorem 2's recovery plot."""
+    config = occupancy.OccupancyConfig(annotation_ref, gamma, alpha, name=name)
+    result = run_stage(occupancy.run, config, store, force)
+    m = result.artifact.metrics
+    err.print(f"TV distance to the true expert occupancy (2-D PCA histogram): recovered {m['tv_recovered_vs_true_expert']:.3f}, "
+              f"Γ+ alone {m['tv_gamma_plus_vs_true_expert']:.3f}; plot: {result.artifact.path / 'recovery.png'}")
+    print_ref(result.artifact)
 
 
 # -- expert-ratio estimation ------------------------------------------------------------------

@@ -161,12 +161,15 @@ def empirical_occupancy(trajectories: Sequence[Trajectory], gamma: float, n_stat
             t = np.arange(length)
             # (1 − γ) γ^t / (1 − γ^T); -expm1 keeps 1 − γ^T exact for short T.
             weights_by_length[length] = (1.0 - gamma) * gamma**t / -math.expm1(length * math.log(gamma))
-        cells.append(np.asarray(trajectory.states, dtype=np.int64) * n_actions
-                     + np.asarray(trajectory.actions, dtype=np.int64))
+        states = np.asarray(trajectory.states, dtype=np.int64)
+        actions = np.asarray(trajectory.actions, dtype=np.int64)
+        if states.shape != actions.shape or states.ndim != 1:
+            raise InputError("a trajectory needs 1-d states and actions of the same length")
+        if states.min() < 0 or states.max() >= n_states or actions.min() < 0 or actions.max() >= n_actions:
+            raise InputError("trajectory has a state or action index out of range")
+        cells.append(states * n_actions + actions)
         weights.append(weights_by_length[length])
     flat = np.concatenate(cells)
-    if flat.min() < 0 or flat.max() >= n_states * n_actions:
-        raise InputError("trajectory has a state or action index out of range")
     total = np.bincount(flat, weights=np.concatenate(weights), minlength=n_states * n_actions)
     return total.reshape(n_states, n_actions) / len(trajectories)
 
@@ -465,8 +468,9 @@ class GridWorld:
         Theorem 2), otherwise from non-expert policy ``k`` with probability
         ``nonexpert_weights[k]`` (default uniform), so ``p_NE = Σ_k w_k p_k``. With
         ``exact_ratio=True`` the pool has exactly ``round(alpha * n)`` experts at random
-        positions instead; random disjoint pairs then put a fraction
-        ``α (2 − α − 1/n) / (1 − 1/n)`` of experts in Γ+, off Theorem 2 by O(1/n).
+        positions instead (the project's annotator draws its pool so); random disjoint pairs of
+        an even ``n`` then put an expected fraction ``α (2 − α − 1/n) / (1 − 1/n)`` of experts in
+        Γ+, off Theorem 2 by O(1/n).
         """
         rng = _rng(rng)
         alpha = _check_alpha(alpha, low_open=False, high_open=False)

@@ -38,9 +38,9 @@ class ClassifierConfig:
     optimizer: str = "adam"
     learning_rate: float = 1e-3
     batch_size: int = 512
-    max_epochs: int = 30
-    patience: int = 3
-    max_train_per_side: int = 10_000
+    max_epochs: int = 15
+    patience: int = 2
+    max_train_per_side: int = 5_000
     threads: int = 2
 
     def validate(self) -> None:
@@ -114,7 +114,7 @@ def train_classifier(positive: np.ndarray, negative: np.ndarray, config: Classif
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
         train_loss = float(np.mean(losses))
         with torch.no_grad():
             val_loss = float(loss_fn(model.logits(x_val), y_val))

@@ -139,10 +139,10 @@ def alpha_table(estimate: Artifact) -> RowTable:
     """α̂ per direction and iteration (the estimate never saw the truth; this table does not either)."""
     results = json.loads(estimate.file("estimate.json").read_text())
     table = RowTable(f"alpha-estimate {estimate.ref} ({estimate.config['estimator']})",
-                     ["direction", "iteration", "β̂", "α̂", "|D+|", "|D−|", "held-out AUC", "seconds"])
+                     ["direction", "iteration", "β̂", "α̂", "|D+|", "|D−|", "held-out AUC", "classifier epochs"])
     for r in results:
         for t in r["trace"]:
             table.rows.append([r["direction"], t["iteration"], f"{t['beta']:.4f}", f"{t['alpha']:.4f}"
                                + (" (clipped)" if t["clipped"] else ""), t["train_plus"], t["train_minus"],
-                               f"{t['held_out_auc']:.3f}", t["seconds"]])
+                               f"{t['held_out_auc']:.3f}", t["classifier_epochs"]])
     return table

@@ -1,5 +1,7 @@
 """``vpil demo``: every stage end to end on built-in defaults, then a summary.
 
+demonstrators -> pool -> annotation (α = 0.2, N = 100) -> occupancy and α estimate.
+
 The default env, InvertedPendulum-v5, learns in tens of thousands of steps, so the whole
 chain runs in a few minutes on two cores and still gives three distinct tiers.
 """
@@ -11,7 +13,7 @@ from dataclasses import dataclass, field
 from vpil_data.artifacts.store import Artifact, Store, slug
 from vpil_data.report.inspect import annotation_table, pool_returns_table
 from vpil_data.report.tables import RowTable, demonstrators_table
-from vpil_data.stages import annotate, collect, demonstrators
+from vpil_data.stages import annotate, collect, demonstrators, estimate_alpha, occupancy
 from vpil_data.stages.base import Progress, no_progress
 
 DEFAULT_ENV = "InvertedPendulum-v5"
@@ -51,11 +53,24 @@ def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> D
                                              seed=config.seed, mcap=True), store, progress)
     annotated = annotate.run(annotate.AnnotateConfig(pool.artifact.ref, DEMO_ALPHA, 100, seed=config.seed),
                              store, progress)
-    summary = DemoSummary([trained.artifact, pool.artifact, annotated.artifact])
+    occupied = occupancy.run(occupancy.OccupancyConfig(annotated.artifact.ref), store, progress)
+    estimated = estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(
+        annotated.artifact.ref, directions=estimate_alpha.DIRECTIONS, seed=config.seed), store, progress)
+    results = (trained, pool, annotated, occupied, estimated)
+    summary = DemoSummary([r.artifact for r in results])
     summary.tables.append(demonstrators_table(trained.artifact, demonstrators.load_tiers(trained.artifact)))
     summary.tables.append(pool_returns_table(pool.artifact))
     summary.tables.append(annotation_table(annotated.artifact))
-    for result in (trained, pool, annotated):
+    truth = annotate.load_truth(annotated.artifact)  # evaluation: the estimate never saw this
+    m = estimated.artifact.metrics
+    summary.tables.append(RowTable("expert ratio", ["true α", "realised α", "α̂ under (BBE)", "α̂ over (BBE)"],
+                                   [[f"{DEMO_ALPHA:.3f}", f"{truth['realised_alpha']:.3f}", f"{m['alpha_under']:.3f}",
+                                     f"{m['alpha_over']:.3f}"]]))
+    o = occupied.artifact.metrics
+    summary.lines.append(f"Theorem 2 on a 2-D projection: TV(recovered p_E, true expert) = "
+                         f"{o['tv_recovered_vs_true_expert']:.3f} vs TV(p+, true expert) = {o['tv_gamma_plus_vs_true_expert']:.3f}"
+                         f"  ({occupied.artifact.path / 'recovery.png'})")
+    for result in results:
         verb = "reused" if result.reused else "wrote"
         summary.lines.append(f"{verb} {result.artifact.kind:<14} {result.artifact.ref:<28} {result.artifact.path}")
     summary.lines.append(f"inspect the log:  vpil --store {store.root} inspect {pool.artifact.path / 'trajectories.mcap'}")

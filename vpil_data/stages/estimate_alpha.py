@@ -103,7 +103,6 @@ def estimate(gamma: annotate.Gamma, config: EstimateAlphaConfig, direction: str,
     selected_plus, selected_minus = ~plus_held, ~minus_held  # D+ and D− (training parts)
     trace = []
     for iteration in range(config.iterations):
-        start = time.perf_counter()
         model, report = train_classifier(plus_x[selected_plus], minus_x[selected_minus], config.classifier, rng)
         plus_scores, minus_scores = model.score(plus_x), model.score(minus_x)
         held_plus, held_minus = plus_scores[plus_held], minus_scores[minus_held]
@@ -126,8 +125,7 @@ def estimate(gamma: annotate.Gamma, config: EstimateAlphaConfig, direction: str,
             "held_plus": int(plus_held.sum()), "held_minus": int(minus_held.sum()),
             "classifier_epochs": report.epochs, "validation_loss": report.validation_loss,
             "validation_accuracy": report.validation_accuracy,
-            "held_out_auc": _auc(held_plus, held_minus), "seconds": round(time.perf_counter() - start, 2),
-            "estimator_details": result.details,
+            "held_out_auc": _auc(held_plus, held_minus), "estimator_details": result.details,
         })
         selected_plus, selected_minus = keep_plus, keep_minus
         progress(f"α̂ {direction}", iteration + 1, config.iterations, alpha=alpha)
@@ -159,8 +157,10 @@ def run(config: EstimateAlphaConfig, store: Store, progress: Progress = no_progr
     plain = config_dict(config) | {"annotation": annotation.ref, "name": config.name or annotation.name}
 
     def write(draft: Draft) -> None:
+        start = time.perf_counter()
         gamma = annotate.load_gamma(annotation, store)
         results = [estimate(gamma, config, direction, progress) for direction in config.directions]
+        seconds = time.perf_counter() - start  # in the manifest only: data files stay byte-reproducible
         (draft.path / "estimate.json").write_text(json.dumps(results, indent=1, sort_keys=True, default=float) + "\n")
         write_table(draft.path / "trace.parquet", "alpha-trace", {
             column: [step[key] for r in results for step in r["trace"]] if key else
@@ -176,6 +176,7 @@ def run(config: EstimateAlphaConfig, store: Store, progress: Progress = no_progr
             **{f"alpha_{r['direction']}": r["alpha"] for r in results},
             "flags": [f"{r['direction']}: estimate outside (0, 1] was clipped" for r in results if r["clipped"]],
             "gamma_plus_transitions": len(gamma.plus.steps), "gamma_minus_transitions": len(gamma.minus.steps),
+            "wall_time_s": round(seconds, 2),
         })
 
     return find_or_create(store, KIND, config.name or annotation.name, plain, [annotation], write, force)

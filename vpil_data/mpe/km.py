@@ -1,0 +1,349 @@
+"""The kernel mean embedding estimator of Ramaswamy, Scott and Tewari (ICML 2016), "KM".
+
+Mixture F (n points), component H (m points), F = κ·H + (1−κ)·G; κ is what the rest of
+:mod:`vpil_data.mpe` calls β. With μ̂_F, μ̂_H the empirical kernel mean embeddings,
+
+    d̂(λ) = min over the convex hull of the points' features of ‖λ·μ̂_F + (1−λ)·μ̂_H − w‖,
+
+which is 0 (in the population) up to λ* = 1/(1−κ) and grows after it; κ̂ = (λ̂−1)/λ̂ where
+λ̂ is where the slope of d̂ first exceeds a threshold, found by bisection. Each d̂(λ) is
+the quadratic programme ``min (u−v)ᵀK(u−v) over the simplex``, solved here by
+:func:`simplex_qp` (numpy only).
+
+Speed: the cost is an (N×N) kernel and ~34 QPs per estimate (2 for the initial slope and
+2 per bisection step, 16 steps for both rules), so N is kept small the way the literature
+does it. One-dimensional scores are binned into ``n_bins`` (100) equal-width bins, each
+bin one point (the mean of the scores in it) carrying the two samples' bin frequencies as
+weights — what the reference COMPILER code does; it changes the estimate by a fraction of
+a bin width, and every QP has at most 100 variables. Points of several dimensions cannot
+be binned that way, so each sample is randomly subsampled to ``subsample`` (2000) points,
+the published practice (``seed`` picks them; smaller inputs are used whole).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable
+
+import numpy as np
+
+from vpil_data.errors import InputError
+from vpil_data.mpe.estimators import MPEResult, check_scores, make_result
+
+RULES = ("gradient", "sample_size")
+"""Threshold rules: ``"gradient"`` is rule (b), the authors' demo's KM1; ``"sample_size"``
+is rule (a), their KM2."""
+
+
+# ----------------------------------------------------------------------------- the QP
+
+def project_simplex(y: np.ndarray) -> np.ndarray:
+    """The Euclidean projection of ``y`` onto the probability simplex {v ≥ 0, Σv = 1}.
+
+    The sort-based algorithm of Held, Wolfe and Crowder (1974) / Duchi et al. (2008),
+    O(n log n).
+    """
+    s = np.sort(y)[::-1]
+    cumulative = np.cumsum(s) - 1.0
+    index = np.arange(1, y.size + 1)
+    rho = np.nonzero(s - cumulative / index > 0)[0][-1]
+    return np.maximum(y - cumulative[rho] / (rho + 1), 0.0)
+
+
+def _face_minimiser(K: np.ndarray, c: np.ndarray, support: np.ndarray, ridge: float) -> np.ndarray:
+    """argmin of vᵀKv − 2cᵀv over {v supported on ``support``, Σv = 1}, signs free (KKT system)."""
+    size = support.size
+    kkt = np.empty((size + 1, size + 1))
+    kkt[:size, :size] = K[np.ix_(support, support)]
+    kkt[np.arange(size), np.arange(size)] += ridge
+    kkt[:size, size] = kkt[size, :size] = 1.0
+    kkt[size, size] = 0.0
+    rhs = np.append(c[support], 1.0)
+    try:
+        return np.linalg.solve(kkt, rhs)[:size]
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(kkt, rhs, rcond=None)[0][:size]
+
+
+def simplex_qp(K: np.ndarray, u: np.ndarray, *, v0: np.ndarray | None = None, tol: float = 1e-12,
+               rtol: float = 0.0, max_iter: int = 5000) -> tuple[np.ndarray, float, dict[str, Any]]:
+    """Minimise f(v) = (u − v)ᵀ K (u − v) over the probability simplex {v ≥ 0, Σv = 1}.
+
+    A primal active-set method: Lawson and Hanson's NNLS (1974) with the constraint Σv = 1,
+    which is also Wolfe's nearest-point algorithm (1976) written with the kernel. It keeps
+    a support S on which v is the minimiser of f over {Σv = 1} (the KKT system of S, with a
+    ridge of 1e-12·max Kᵢᵢ against the near-singular blocks of Gaussian kernels); when that
+    minimiser leaves the simplex it moves towards it up to the first bound and drops that
+    index. While S is not optimal it adds the index with the most negative gradient. In the
+    rare case where rounding makes a just-added index leave at once, a pairwise
+    Frank–Wolfe step with exact line search (that index against the support's worst) is
+    taken instead, so f never increases and the loop cannot cycle on it.
+
+    It stops on a *certified* accuracy: for feasible v the Frank–Wolfe gap
+    ∇f(v)ᵀv − min_i ∇f(v)_i is an upper bound on f(v) − f*; the loop ends once it is
+    ≤ ``tol`` or ≤ ``rtol``·f(v). Kernel-mean QPs have few support points past the kink and
+    at most about rank(K) before it, so an iteration costs O(N·|S| + |S|³) and a solve
+    takes tens of iterations (fewer with a warm start).
+
+    Args:
+        K: symmetric positive semi-definite matrix, shape ``(N, N)``.
+        u: the target weights, shape ``(N,)`` (any signs).
+        v0: a starting point (warm start), projected onto the simplex; default the best vertex.
+        tol: absolute bound on f(v) − f* at which to stop.
+        rtol: relative bound (to f(v)) at which to stop.
+        max_iter: cap on iterations; ``info["converged"]`` says whether a bound was reached.
+
+    Returns:
+        ``(v, f(v), info)``; ``info`` holds iterations, the final gap, converged and the
+        number of pairwise steps.
+    """
+    u = np.asarray(u, dtype=np.float64)
+    c = K @ u
+    uKu = float(u @ c)
+    diag = np.diag(K)
+    ridge = 1e-12 * max(float(diag.max()), 1e-300)
+    if v0 is None:
+        v = np.zeros(u.size)
+        v[int(np.argmin(diag - 2.0 * c))] = 1.0
+    else:
+        v = project_simplex(np.asarray(v0, dtype=np.float64))
+    support = np.flatnonzero(v > 0.0)
+    added = -1
+    gap, pairwise, iteration = math.inf, 0, 0
+    for iteration in range(1, max_iter + 1):
+        z = _face_minimiser(K, c, support, ridge)
+        if z.min() > 0.0:
+            v[support] = z
+        else:
+            current = v[support]
+            negative = z <= 0.0
+            ratios = current[negative] / (current[negative] - z[negative])
+            blocking = support[np.flatnonzero(negative)[int(np.argmin(ratios))]]
+            if blocking == added and ratios.min() == 0.0:
+                # the index just added would leave at once: pairwise step instead
+                grad = 2.0 * (K[:, support] @ current - c)
+                worst = support[int(np.argmax(grad[support]))]
+                direction = np.zeros(u.size)
+                direction[added], direction[worst] = 1.0, -1.0
+                curvature = float(K[added, added] + K[worst, worst] - 2.0 * K[added, worst])
+                slope = float(grad[added] - grad[worst])
+                step = v[worst] if curvature <= 0.0 else min(v[worst], -slope / (2.0 * curvature))
+                v += step * direction
+                pairwise += 1
+            else:
+                v[support] = current + ratios.min() * (z - current)
+                v[blocking] = 0.0
+            v[v < 0.0] = 0.0
+            v /= v.sum()
+            support = np.flatnonzero(v > 0.0)
+            added = -1
+            continue
+        added = -1
+        grad = 2.0 * (K[:, support] @ v[support] - c)
+        j = int(np.argmin(grad))
+        gap = float(grad[support] @ v[support] - grad[j])
+        value = float(v[support] @ (K[np.ix_(support, support)] @ v[support]) - 2.0 * (c[support] @ v[support])
+                      + uKu)
+        if gap <= tol or gap <= rtol * value:
+            break
+        if v[j] > 0.0:
+            break  # the support is optimal to rounding: nothing left to add
+        support = np.append(support, j)
+        added = j
+    r = u - v
+    value = max(float(r @ K @ r), 0.0)
+    converged = gap <= tol or gap <= rtol * value
+    return v, value, {"iterations": iteration, "gap": gap, "converged": converged, "pairwise_steps": pairwise}
+
+
+# ----------------------------------------------------------------------------- the estimator
+
+def _bin_scores(mixture: np.ndarray, component: np.ndarray, n_bins: int):
+    """1-D scores to (points, mixture weights, component weights, pooled counts) over non-empty bins."""
+    pooled = np.concatenate([mixture, component])
+    low, high = float(pooled.min()), float(pooled.max())
+    edges = np.linspace(low, high, n_bins + 1) if high > low else np.array([low, low + 1.0])
+    index_f = np.clip(np.searchsorted(edges, mixture, side="right") - 1, 0, edges.size - 2)
+    index_h = np.clip(np.searchsorted(edges, component, side="right") - 1, 0, edges.size - 2)
+    bins = edges.size - 1
+    count_f = np.bincount(index_f, minlength=bins).astype(float)
+    count_h = np.bincount(index_h, minlength=bins).astype(float)
+    total = np.bincount(index_f, weights=mixture, minlength=bins) + np.bincount(index_h, weights=component,
+                                                                                 minlength=bins)
+    pooled_count = count_f + count_h
+    occupied = pooled_count > 0
+    points = (total[occupied] / pooled_count[occupied])[:, None]
+    return points, count_f[occupied] / mixture.size, count_h[occupied] / component.size, pooled_count[occupied]
+
+
+def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
+    order = np.argsort(values)
+    cumulative = np.cumsum(weights[order])
+    return float(values[order][np.searchsorted(cumulative, 0.5 * cumulative[-1])])
+
+
+def _median_distance(sq_dist: np.ndarray, counts: np.ndarray | None) -> float:
+    """Median distance between pairs of the pooled points (of the raw points a bin stands for)."""
+    upper = np.triu_indices(sq_dist.shape[0], k=1)
+    distances = np.sqrt(sq_dist[upper])
+    if counts is None:
+        return float(np.median(distances))
+    same_bin = counts * (counts - 1) / 2.0  # pairs inside one bin: distance ~0
+    values = np.concatenate([distances, np.zeros(counts.size)])
+    return _weighted_median(values, np.concatenate([counts[upper[0]] * counts[upper[1]], same_bin]))
+
+
+def km(component_scores: Any, mixture_scores: Any, *, rule: str = "gradient", n_bins: int | None = 100,
+       subsample: int | None = 2000, lambda_max: float = 8.0, epsilon: float = 0.04, seed: int = 0,
+       qp_tol: float = 1e-10) -> MPEResult:
+    """Ramaswamy et al.'s kernel mean embedding estimator of κ = β, the weight of the component.
+
+    Gaussian kernel exp(−‖x−y‖²/(2σ²)) on the pooled points, σ taken from
+    ``logspace(−1, 1, 5)`` × the median pairwise distance as the one maximising the MMD
+    ‖μ̂_F − μ̂_H‖. λ̂ is found by bisection on ``[1, lambda_max]`` down to width ``epsilon``:
+    at the midpoint λ the slope (d̂(λ+ε/2) − d̂(λ))/(ε/2) is compared with a threshold,
+    ``hi`` moving left when it is above, and λ̂ = the final ``hi`` (the smallest λ tested
+    past the kink). κ̂ = (λ̂−1)/λ̂, so κ̂ ≤ 1 − 1/lambda_max (0.875 by default).
+
+    Threshold rules (``rule``):
+
+    * ``"gradient"`` — rule (b): threshold 0.8·∇d̂(1) + 0.2·MMD, with ∇d̂(1) the slope from
+      λ = 1 to 1.05. The authors' demo calls this estimate **KM1** (:func:`km1`); it is the
+      rule the reference COMPILER code uses.
+    * ``"sample_size"`` — rule (a): threshold 1/√min(n, m), falling back to rule (b) when
+      that is above 0.9·MMD (``details["fallback"]``). The authors' demo calls this
+      **KM2** (:func:`km2`). (Other code swaps the two names; go by ``rule``.)
+
+    On the authors' demo (κ = 0.4, 2-D Gaussians, 400 points a side) rule (b) lands near
+    0.40 and rule (a) a little lower, near 0.37.
+
+    Speed (see the module docstring): 1-D scores are binned into ``n_bins`` weighted
+    points (``n_bins=None`` turns that off); points of shape ``(n, d)``, and unbinned 1-D
+    scores, are subsampled to at most ``subsample`` per side (``None``: all).
+
+    Args:
+        component_scores: the component H, shape ``(m,)`` or ``(m, d)``.
+        mixture_scores: the mixture F, shape ``(n,)`` or ``(n, d)``, same d.
+        rule: ``"gradient"`` or ``"sample_size"``, as above.
+        n_bins: bins for 1-D scores (≥ 2) or None.
+        subsample: points kept per side (≥ 2) or None.
+        lambda_max: upper end of the λ search (> 1 + epsilon); raise it to reach κ̂ near 1.
+        epsilon: bisection width and twice the slope step.
+        seed: seeds the subsample.
+        qp_tol: accuracy of each QP, as a fraction of MMD² (certified by the duality gap).
+
+    Returns:
+        The estimate; ``details`` holds λ̂, the kernel width, the MMD, the threshold, the
+        slopes tried, whether λ̂ hit ``lambda_max``, and the sizes used.
+
+    Raises:
+        InputError: bad points or settings.
+    """
+    component = check_scores(component_scores, "component_scores", allow_2d=True)
+    mixture = check_scores(mixture_scores, "mixture_scores", allow_2d=True)
+    if component.ndim != mixture.ndim or (component.ndim == 2 and component.shape[1] != mixture.shape[1]):
+        raise InputError(f"component and mixture points differ in dimension: {component.shape} vs {mixture.shape}")
+    if rule not in RULES:
+        raise InputError(f"unknown KM rule {rule!r} (choose one of {', '.join(RULES)})")
+    if n_bins is not None and (int(n_bins) != n_bins or n_bins < 2):
+        raise InputError(f"n_bins must be an integer >= 2 or None, got {n_bins}")
+    if subsample is not None and (int(subsample) != subsample or subsample < 2):
+        raise InputError(f"subsample must be an integer >= 2 or None, got {subsample}")
+    if not epsilon > 0.0:
+        raise InputError(f"epsilon must be > 0, got {epsilon}")
+    if not lambda_max > 1.0 + epsilon:
+        raise InputError(f"lambda_max must exceed 1 + epsilon, got {lambda_max}")
+
+    one_d = component.ndim == 1
+    binned = one_d and n_bins is not None
+    if not binned and subsample is not None:
+        rng = np.random.default_rng(seed)
+        if mixture.shape[0] > subsample:
+            mixture = mixture[rng.choice(mixture.shape[0], subsample, replace=False)]
+        if component.shape[0] > subsample:
+            component = component[rng.choice(component.shape[0], subsample, replace=False)]
+    n, m = mixture.shape[0], component.shape[0]
+    if binned:
+        points, w_f, w_h, counts = _bin_scores(mixture, component, int(n_bins))
+    else:
+        points = np.concatenate([mixture, component]).reshape(n + m, -1)
+        w_f = np.concatenate([np.full(n, 1.0 / n), np.zeros(m)])
+        w_h = np.concatenate([np.zeros(n), np.full(m, 1.0 / m)])
+        counts = None
+
+    square = np.sum(points * points, axis=1)
+    sq_dist = np.maximum(square[:, None] + square[None, :] - 2.0 * points @ points.T, 0.0)
+    median = _median_distance(sq_dist, counts)
+    if median == 0.0:
+        median = max(math.sqrt(float(sq_dist.max())), 1.0)
+    diff = w_f - w_h
+    best = None
+    for width in np.logspace(-1, 1, 5) * median:
+        kernel = np.exp(-sq_dist / (2.0 * width * width))
+        mmd2 = float(diff @ kernel @ diff)
+        if best is None or mmd2 > best[2]:
+            best = (float(width), kernel, mmd2)
+    width, K, mmd2 = best
+    mmd = math.sqrt(max(mmd2, 0.0))
+    details: dict[str, Any] = {
+        "estimator": "km", "rule": rule, "name": "km1" if rule == "gradient" else "km2",
+        "n_mixture": int(n), "n_component": int(m), "n_points": int(points.shape[0]), "binned": binned,
+        "kernel_width": width, "median_distance": median, "mmd": mmd, "lambda_max": float(lambda_max),
+        "epsilon": float(epsilon),
+    }
+    if mmd <= 1e-12:  # the samples look identical: the component can be all of the mixture
+        details.update(lambda_hat=math.inf, threshold=None, fallback=False, hit_lambda_max=False, search=[])
+        return make_result(1.0, details)
+
+    solved: dict[float, tuple[float, np.ndarray]] = {1.0: (0.0, w_f.copy())}  # u(1) = w_f is feasible
+    qp_stats = {"qps": 0, "iterations": 0, "unconverged": 0}
+
+    def distance(lam: float) -> float:
+        if lam not in solved:
+            nearest = min(solved, key=lambda known: abs(known - lam))
+            v, value, info = simplex_qp(K, lam * w_f + (1.0 - lam) * w_h, v0=solved[nearest][1],
+                                        tol=qp_tol * mmd2)
+            value = math.sqrt(value)
+            solved[lam] = (value, v)
+            qp_stats["qps"] += 1
+            qp_stats["iterations"] += info["iterations"]
+            qp_stats["unconverged"] += not info["converged"]
+        return solved[lam][0]
+
+    start_slope = (distance(1.05) - distance(1.0)) / 0.05
+    gradient_threshold = 0.8 * start_slope + 0.2 * mmd
+    fallback = False
+    if rule == "gradient":
+        threshold = gradient_threshold
+    else:
+        threshold = 1.0 / math.sqrt(min(n, m))
+        if threshold / mmd > 0.9:
+            threshold, fallback = gradient_threshold, True
+
+    lo, hi = 1.0, float(lambda_max)
+    search = []
+    while hi - lo > epsilon:
+        mid = 0.5 * (lo + hi)
+        slope = (distance(mid + epsilon / 2.0) - distance(mid)) / (epsilon / 2.0)
+        search.append([mid, slope])
+        if slope > threshold:
+            hi = mid
+        else:
+            lo = mid
+    lambda_hat = hi
+    details.update(lambda_hat=lambda_hat, threshold=threshold, nu=threshold / mmd, start_slope=start_slope,
+                   fallback=fallback, hit_lambda_max=lambda_hat == float(lambda_max), search=search, **qp_stats)
+    return make_result((lambda_hat - 1.0) / lambda_hat, details)
+
+
+def km1(component_scores: Any, mixture_scores: Any, **kwargs: Any) -> MPEResult:
+    """KM1 of the authors' demo: :func:`km` with ``rule="gradient"`` (rule b)."""
+    return km(component_scores, mixture_scores, rule="gradient", **kwargs)
+
+
+def km2(component_scores: Any, mixture_scores: Any, **kwargs: Any) -> MPEResult:
+    """KM2 of the authors' demo: :func:`km` with ``rule="sample_size"`` (rule a, falling back to b)."""
+    return km(component_scores, mixture_scores, rule="sample_size", **kwargs)
+
+
+KM_ESTIMATORS: dict[str, Callable[..., MPEResult]] = {"km1": km1, "km2": km2}
