@@ -195,7 +195,7 @@ def _median_distance(sq_dist: np.ndarray, counts: np.ndarray | None) -> float:
 
 def km(component_scores: Any, mixture_scores: Any, *, rule: str = "gradient", n_bins: int | None = 100,
        subsample: int | None = 2000, lambda_max: float = 8.0, epsilon: float = 0.04, seed: int = 0,
-       qp_tol: float = 1e-10) -> MPEResult:
+       qp_tol: float = 1e-6) -> MPEResult:
     """Ramaswamy et al.'s kernel mean embedding estimator of κ = β, the weight of the component.
 
     Gaussian kernel exp(−‖x−y‖²/(2σ²)) on the pooled points, σ taken from
@@ -230,7 +230,9 @@ def km(component_scores: Any, mixture_scores: Any, *, rule: str = "gradient", n_
         lambda_max: upper end of the λ search (> 1 + epsilon); raise it to reach κ̂ near 1.
         epsilon: bisection width and twice the slope step.
         seed: seeds the subsample.
-        qp_tol: accuracy of each QP, as a fraction of MMD² (certified by the duality gap).
+        qp_tol: accuracy of each QP: the duality gap is brought below
+            max(qp_tol·d̂², (qp_tol·MMD)²), which bounds the error of d̂ by
+            qp_tol·max(d̂, MMD) (d̂ − d* ≤ gap/d̂ and ≤ √gap).
 
     Returns:
         The estimate; ``details`` holds λ̂, the kernel width, the MMD, the threshold, the
@@ -301,10 +303,10 @@ def km(component_scores: Any, mixture_scores: Any, *, rule: str = "gradient", n_
     def distance(lam: float) -> float:
         if lam not in solved:
             nearest = min(solved, key=lambda known: abs(known - lam))
-            v, value, info = simplex_qp(K, lam * w_f + (1.0 - lam) * w_h, v0=solved[nearest][1],
-                                        tol=qp_tol * mmd2)
-            value = math.sqrt(value)
-            solved[lam] = (value, v)
+            warm = solved[nearest][1] if abs(nearest - lam) <= epsilon else None
+            v, value, info = simplex_qp(K, lam * w_f + (1.0 - lam) * w_h, v0=warm, tol=(qp_tol * mmd) ** 2,
+                                        rtol=qp_tol)
+            solved[lam] = (math.sqrt(value), v)
             qp_stats["qps"] += 1
             qp_stats["iterations"] += info["iterations"]
             qp_stats["unconverged"] += not info["converged"]

@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from vpil_data.artifacts.store import Artifact, Store, slug
+from vpil_data.mpe.classifier import ClassifierConfig
 from vpil_data.report.inspect import annotation_table, pool_returns_table
 from vpil_data.report.tables import RowTable, demonstrators_table
 from vpil_data.stages import annotate, collect, demonstrators, estimate_alpha, occupancy
@@ -55,7 +56,8 @@ def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> D
                              store, progress)
     occupied = occupancy.run(occupancy.OccupancyConfig(annotated.artifact.ref), store, progress)
     estimated = estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(
-        annotated.artifact.ref, directions=estimate_alpha.DIRECTIONS, seed=config.seed), store, progress)
+        annotated.artifact.ref, directions=estimate_alpha.DIRECTIONS, seed=config.seed,
+        classifier=ClassifierConfig(max_train_per_side=2_000)), store, progress)  # the paper's network, less data
     results = (trained, pool, annotated, occupied, estimated)
     summary = DemoSummary([r.artifact for r in results])
     summary.tables.append(demonstrators_table(trained.artifact, demonstrators.load_tiers(trained.artifact)))
