@@ -105,7 +105,7 @@ def bbe(component_scores: Any, mixture_scores: Any, *, delta: float = 0.1, gamma
         variant: ``"garg"`` — the estimator as the paper states it (above). ``"reference"``
             — what the reference COMPILER code does: log(1/δ) in place of log(4/δ), and it
             returns the *upper confidence bound* at ĉ (the minimised objective itself) as β̂,
-            so it sits above the ``"garg"`` estimate (by about the confidence width); it
+            above the ``"garg"`` estimate by about the confidence width over q̂_p(ĉ); it
             also keeps the counting quirks of the published BBE code it copies — at a
             threshold it counts one U score fewer than lie ``>= c``, requires more than one
             U and more than one P score above it, and never uses the lowest U score.

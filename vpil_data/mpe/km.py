@@ -10,20 +10,25 @@ which is 0 (in the population) up to λ* = 1/(1−κ) and grows after it; κ̂ =
 the quadratic programme ``min (u−v)ᵀK(u−v) over the simplex``, solved here by
 :func:`simplex_qp` (numpy only).
 
-Speed: the cost is an (N×N) kernel and ~34 QPs per estimate (2 for the initial slope and
-2 per bisection step, 16 steps for both rules), so N is kept small the way the literature
-does it. One-dimensional scores are binned into ``n_bins`` (100) equal-width bins, each
-bin one point (the mean of the scores in it) carrying the two samples' bin frequencies as
-weights — what the reference COMPILER code does; it changes the estimate by a fraction of
-a bin width, and every QP has at most 100 variables. Points of several dimensions cannot
-be binned that way, so each sample is randomly subsampled to ``subsample`` (2000) points,
-the published practice (``seed`` picks them; smaller inputs are used whole).
+Speed: an estimate costs an (N×N) kernel (five, to pick the width) and 17 QPs — d̂(1) is
+free (u = w_F is feasible), one for the initial slope, two per bisection step and eight
+steps on [1, 8] at ε = 0.04 (34 for both rules). So N is kept small the way the
+literature does it. One-dimensional scores are binned, as the reference COMPILER code
+does, into ``n_bins`` (100) equal-width bins, each bin one point (here the mean of the
+scores in it) weighted by the two samples' bin frequencies: every QP then has at
+most 100 variables whatever n is (about 0.02–0.04 s an estimate), and on 1-D Gaussians
+the binned and unbinned estimates agree. Points of several dimensions cannot be binned
+that way, so each sample is randomly subsampled to ``subsample`` (2000) points, the
+published practice (``seed`` picks them; smaller samples are used whole; 2000 a side in
+2-D takes a few seconds). The QP solver is an active-set method (:func:`simplex_qp`):
+past the kink the solutions have a handful of support points, where projected-gradient
+methods (FISTA) need thousands of iterations to get d̂ accurate enough for its slope.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -65,6 +70,21 @@ def _face_minimiser(K: np.ndarray, c: np.ndarray, support: np.ndarray, ridge: fl
         return np.linalg.lstsq(kkt, rhs, rcond=None)[0][:size]
 
 
+def _pairwise_step(K: np.ndarray, c: np.ndarray, v: np.ndarray, support: np.ndarray, to: int) -> int:
+    """Move mass from the support's highest-gradient index to ``to``, exact line search, in place."""
+    grad = 2.0 * (K[:, support] @ v[support] - c)
+    held = support[v[support] > 0.0]
+    worst = int(held[np.argmax(grad[held])])
+    slope = float(grad[to] - grad[worst])
+    if worst == to or slope >= 0.0:
+        return 0
+    curvature = float(K[to, to] + K[worst, worst] - 2.0 * K[to, worst])
+    step = float(v[worst]) if curvature <= 0.0 else min(float(v[worst]), -slope / (2.0 * curvature))
+    v[to] += step
+    v[worst] -= step
+    return 1
+
+
 def simplex_qp(K: np.ndarray, u: np.ndarray, *, v0: np.ndarray | None = None, tol: float = 1e-12,
                rtol: float = 0.0, max_iter: int = 5000) -> tuple[np.ndarray, float, dict[str, Any]]:
     """Minimise f(v) = (u − v)ᵀ K (u − v) over the probability simplex {v ≥ 0, Σv = 1}.
@@ -74,21 +94,25 @@ def simplex_qp(K: np.ndarray, u: np.ndarray, *, v0: np.ndarray | None = None, to
     a support S on which v is the minimiser of f over {Σv = 1} (the KKT system of S, with a
     ridge of 1e-12·max Kᵢᵢ against the near-singular blocks of Gaussian kernels); when that
     minimiser leaves the simplex it moves towards it up to the first bound and drops that
-    index. While S is not optimal it adds the index with the most negative gradient. In the
-    rare case where rounding makes a just-added index leave at once, a pairwise
-    Frank–Wolfe step with exact line search (that index against the support's worst) is
-    taken instead, so f never increases and the loop cannot cycle on it.
+    index. While S is not optimal it adds the index with the most negative gradient. Where
+    rounding defeats that (a just-added index would leave at once, or the gradient is
+    uneven inside S), a pairwise Frank–Wolfe step with exact line search is taken instead
+    (mass from the support's highest-gradient index to the lowest), so f never increases
+    and the loop cannot cycle.
 
     It stops on a *certified* accuracy: for feasible v the Frank–Wolfe gap
     ∇f(v)ᵀv − min_i ∇f(v)_i is an upper bound on f(v) − f*; the loop ends once it is
-    ≤ ``tol`` or ≤ ``rtol``·f(v). Kernel-mean QPs have few support points past the kink and
-    at most about rank(K) before it, so an iteration costs O(N·|S| + |S|³) and a solve
+    ≤ ``tol``, ≤ ``rtol``·f(v) or ≤ 1e-11·max Kᵢᵢ (what the ridge lets one reach), or
+    when rounding stops f from decreasing (then ``converged`` tells whether the gap made
+    it). Kernel-mean QPs have few support points past the kink and at most about rank(K)
+    before it, so an iteration costs O(N·|S| + |S|³) and a solve
     takes tens of iterations (fewer with a warm start).
 
     Args:
         K: symmetric positive semi-definite matrix, shape ``(N, N)``.
         u: the target weights, shape ``(N,)`` (any signs).
-        v0: a starting point (warm start), projected onto the simplex; default the best vertex.
+        v0: a starting point (warm start), clipped at 0 and rescaled to sum 1; default the
+            best vertex.
         tol: absolute bound on f(v) − f* at which to stop.
         rtol: relative bound (to f(v)) at which to stop.
         max_iter: cap on iterations; ``info["converged"]`` says whether a bound was reached.
@@ -105,54 +129,48 @@ def simplex_qp(K: np.ndarray, u: np.ndarray, *, v0: np.ndarray | None = None, to
     if v0 is None:
         v = np.zeros(u.size)
         v[int(np.argmin(diag - 2.0 * c))] = 1.0
-    else:
-        v = project_simplex(np.asarray(v0, dtype=np.float64))
+    else:  # clip and rescale: a projection would spread rounding error over every zero
+        v = np.maximum(np.asarray(v0, dtype=np.float64), 0.0)
+        v = v / v.sum() if v.sum() > 0.0 else np.full(u.size, 1.0 / u.size)
     support = np.flatnonzero(v > 0.0)
-    added = -1
+    floor = 10.0 * ridge  # the gap the ridge lets one reach
+    added, previous = -1, math.inf
     gap, pairwise, iteration = math.inf, 0, 0
     for iteration in range(1, max_iter + 1):
         z = _face_minimiser(K, c, support, ridge)
-        if z.min() > 0.0:
-            v[support] = z
-        else:
+        if z.min() <= 0.0:  # the face's minimiser leaves the simplex: go towards it up to a bound
             current = v[support]
-            negative = z <= 0.0
+            negative = np.flatnonzero(z <= 0.0)
             ratios = current[negative] / (current[negative] - z[negative])
-            blocking = support[np.flatnonzero(negative)[int(np.argmin(ratios))]]
-            if blocking == added and ratios.min() == 0.0:
-                # the index just added would leave at once: pairwise step instead
-                grad = 2.0 * (K[:, support] @ current - c)
-                worst = support[int(np.argmax(grad[support]))]
-                direction = np.zeros(u.size)
-                direction[added], direction[worst] = 1.0, -1.0
-                curvature = float(K[added, added] + K[worst, worst] - 2.0 * K[added, worst])
-                slope = float(grad[added] - grad[worst])
-                step = v[worst] if curvature <= 0.0 else min(v[worst], -slope / (2.0 * curvature))
-                v += step * direction
-                pairwise += 1
+            first = int(np.argmin(ratios))
+            if support[negative[first]] == added and ratios[first] == 0.0:
+                pairwise += _pairwise_step(K, c, v, support, added)  # would leave at once
             else:
-                v[support] = current + ratios.min() * (z - current)
-                v[blocking] = 0.0
-            v[v < 0.0] = 0.0
+                v[support] = current + ratios[first] * (z - current)
+                v[support[negative[first]]] = 0.0
+            np.maximum(v, 0.0, out=v)
             v /= v.sum()
-            support = np.flatnonzero(v > 0.0)
-            added = -1
+            support, added = np.flatnonzero(v > 0.0), -1
             continue
+        v[support] = z
         added = -1
         grad = 2.0 * (K[:, support] @ v[support] - c)
         j = int(np.argmin(grad))
         gap = float(grad[support] @ v[support] - grad[j])
         value = float(v[support] @ (K[np.ix_(support, support)] @ v[support]) - 2.0 * (c[support] @ v[support])
                       + uKu)
-        if gap <= tol or gap <= rtol * value:
-            break
-        if v[j] > 0.0:
-            break  # the support is optimal to rounding: nothing left to add
-        support = np.append(support, j)
-        added = j
+        if gap <= max(tol, rtol * value, floor) or value >= previous:
+            break  # accurate enough, or rounding stops f from decreasing
+        previous = value
+        if v[j] > 0.0:  # rounding left the face's gradient uneven: pairwise step inside it
+            pairwise += _pairwise_step(K, c, v, support, j)
+            v /= v.sum()
+            support = np.flatnonzero(v > 0.0)
+        else:
+            support, added = np.append(support, j), j
     r = u - v
     value = max(float(r @ K @ r), 0.0)
-    converged = gap <= tol or gap <= rtol * value
+    converged = gap <= max(tol, rtol * value, floor)
     return v, value, {"iterations": iteration, "gap": gap, "converged": converged, "pairwise_steps": pairwise}
 
 
@@ -184,18 +202,19 @@ def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
 
 def _median_distance(sq_dist: np.ndarray, counts: np.ndarray | None) -> float:
     """Median distance between pairs of the pooled points (of the raw points a bin stands for)."""
-    upper = np.triu_indices(sq_dist.shape[0], k=1)
-    distances = np.sqrt(sq_dist[upper])
-    if counts is None:
-        return float(np.median(distances))
-    same_bin = counts * (counts - 1) / 2.0  # pairs inside one bin: distance ~0
-    values = np.concatenate([distances, np.zeros(counts.size)])
-    return _weighted_median(values, np.concatenate([counts[upper[0]] * counts[upper[1]], same_bin]))
+    size = sq_dist.shape[0]
+    if counts is None:  # row by row: no (N²/2)-long index arrays
+        pairs = np.concatenate([sq_dist[i, i + 1:] for i in range(size - 1)])
+        return float(np.sqrt(np.median(pairs)))
+    upper = np.triu_indices(size, k=1)
+    values = np.concatenate([np.sqrt(sq_dist[upper]), np.zeros(size)])
+    weights = np.concatenate([counts[upper[0]] * counts[upper[1]], counts * (counts - 1) / 2.0])  # same bin: ~0
+    return _weighted_median(values, weights)
 
 
 def km(component_scores: Any, mixture_scores: Any, *, rule: str = "gradient", n_bins: int | None = 100,
        subsample: int | None = 2000, lambda_max: float = 8.0, epsilon: float = 0.04, seed: int = 0,
-       qp_tol: float = 1e-6) -> MPEResult:
+       qp_tol: float = 1e-5) -> MPEResult:
     """Ramaswamy et al.'s kernel mean embedding estimator of κ = β, the weight of the component.
 
     Gaussian kernel exp(−‖x−y‖²/(2σ²)) on the pooled points, σ taken from
@@ -236,7 +255,8 @@ def km(component_scores: Any, mixture_scores: Any, *, rule: str = "gradient", n_
 
     Returns:
         The estimate; ``details`` holds λ̂, the kernel width, the MMD, the threshold, the
-        slopes tried, whether λ̂ hit ``lambda_max``, and the sizes used.
+        slopes tried, whether λ̂ hit ``lambda_max``, QP counts, and the sizes used. When the
+        two samples have the same embedding (MMD = 0) it returns κ̂ = 1 (``identical``).
 
     Raises:
         InputError: bad points or settings.
@@ -294,7 +314,8 @@ def km(component_scores: Any, mixture_scores: Any, *, rule: str = "gradient", n_
         "epsilon": float(epsilon),
     }
     if mmd <= 1e-12:  # the samples look identical: the component can be all of the mixture
-        details.update(lambda_hat=math.inf, threshold=None, fallback=False, hit_lambda_max=False, search=[])
+        details.update(lambda_hat=None, threshold=None, fallback=False, hit_lambda_max=False, search=[],
+                       identical=True)
         return make_result(1.0, details)
 
     solved: dict[float, tuple[float, np.ndarray]] = {1.0: (0.0, w_f.copy())}  # u(1) = w_f is feasible
@@ -347,5 +368,3 @@ def km2(component_scores: Any, mixture_scores: Any, **kwargs: Any) -> MPEResult:
     """KM2 of the authors' demo: :func:`km` with ``rule="sample_size"`` (rule a, falling back to b)."""
     return km(component_scores, mixture_scores, rule="sample_size", **kwargs)
 
-
-KM_ESTIMATORS: dict[str, Callable[..., MPEResult]] = {"km1": km1, "km2": km2}
