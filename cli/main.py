@@ -7,19 +7,16 @@ and tables go to standard error. Exit status: 0 success, 2 bad input, 1 anything
 from __future__ import annotations
 
 import functools
-import json
 import os
 import sys
-from pathlib import Path
 from typing import Any, Callable
 
 import click
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-from rich.table import Table
 
-from vpil_data.artifacts.store import KINDS, Store
+from vpil_data.artifacts.store import Store
 from vpil_data.errors import InputError
 
 out = Console(highlight=False, soft_wrap=True, width=None if sys.stdout.isatty() else 140)

@@ -1,7 +1,6 @@
 """The artifact store: versions, manifests, atomic commits, reuse, verify, lineage."""
 
 import json
-import os
 import signal
 import subprocess
 import sys

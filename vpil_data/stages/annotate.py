@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -198,8 +198,8 @@ def _file_sha256(path: Path) -> str:
 def run(config: AnnotateConfig, store: Store, progress: Progress = no_progress, force: bool = False) -> StageResult:
     """Annotate the pool; write an ``annotation`` artifact (Γ±, pairs, truth apart)."""
     if config.labels is not None:
-        config = AnnotateConfig(**{**config.__dict__, "labels": str(Path(config.labels).resolve()),
-                                   "labels_sha256": _file_sha256(Path(config.labels))})
+        config = replace(config, labels=str(Path(config.labels).resolve()),
+                         labels_sha256=_file_sha256(Path(config.labels)))
     config.validate()
     pool = store.resolve(config.pool, "pool")
     episodes = rows(read_table(pool.file("episodes.parquet"), "episodes"))
