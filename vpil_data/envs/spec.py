@@ -65,8 +65,9 @@ class EnvSpec:
         return {"env_id": self.env_id, "kwargs": dict(self.kwargs)}
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "EnvSpec":
-        return cls(data["env_id"], tuple(sorted(data.get("kwargs", {}).items())))
+    def from_config(cls, config: dict[str, Any]) -> "EnvSpec":
+        """The env of a stage config in a manifest (``env_id`` and ``env_kwargs``, as a dict or pairs)."""
+        return cls(config["env_id"], tuple(sorted(dict(config.get("env_kwargs", {})).items())))
 
 
 @dataclass(frozen=True)

@@ -65,7 +65,6 @@ def run_episodes(
     if not seeds:
         return
     n_envs = envs.n_envs if envs is not None else min(n_envs, len(seeds))
-    info = spec.describe()
     generator = torch.Generator().manual_seed(action_seed)
     running = [i if i < len(seeds) else -1 for i in range(n_envs)]  # each env's episode index; -1: idle
     pending = list(range(n_envs, len(seeds)))
@@ -87,7 +86,7 @@ def run_episodes(
             taken = []
             for i in range(n_envs):
                 if running[i] >= 0 and record:
-                    buffers[i].add(np.clip(actions[i], info.action_low, info.action_high), result, i)
+                    buffers[i].add(np.clip(actions[i], envs.action_low, envs.action_high), result, i)
                 if not active[i] or not result.done[i]:
                     continue
                 if running[i] >= 0:

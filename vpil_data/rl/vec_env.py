@@ -136,6 +136,7 @@ class VecEnv:
         # The calling process steps the first slice itself while the workers step the
         # others: it would sit idle waiting for them otherwise.
         self._local: _EnvSlice | None = _EnvSlice(spec, self._slices[0].stop, fast)
+        self.action_low, self.action_high = self._local.low, self._local.high  # every step clips to these
         self._remotes = []
         self._processes = []
         # fork: workers start in milliseconds and user scripts need no __main__ guard;

@@ -71,7 +71,7 @@ def run(config: CollectConfig, store: Store, progress: Progress = no_progress, f
     """Collect the pool; write a ``pool`` artifact (trajectories.h5, episodes.parquet)."""
     config.validate()
     source = store.resolve(config.demonstrators, demonstrators.KIND)
-    env = EnvSpec.from_dict({"env_id": source.config["env_id"], "kwargs": dict(source.config["env_kwargs"])})
+    env = EnvSpec.from_config(source.config)
     tiers = demonstrators.load_tiers(source)
     name = config.name or source.name
     plain = config_dict(config) | {"demonstrators": source.ref, "name": name, "env_id": env.env_id,
@@ -124,4 +124,4 @@ def run(config: CollectConfig, store: Store, progress: Progress = no_progress, f
 
 
 def pool_env(artifact: Artifact) -> EnvSpec:
-    return EnvSpec.from_dict({"env_id": artifact.config["env_id"], "kwargs": artifact.config["env_kwargs"]})
+    return EnvSpec.from_config(artifact.config)

@@ -22,6 +22,7 @@ from vpil_data.formats.tables import read_table, rows, write_table
 from vpil_data.rl import ppo
 from vpil_data.rl.policy import ActorCritic
 from vpil_data.rl.rollout import evaluate
+from vpil_data.rl.vec_env import VecEnv
 from vpil_data.stages.base import Progress, StageResult, config_dict, find_or_create, no_progress
 
 KIND = "demonstrators"
@@ -128,33 +129,35 @@ def run(config: DemonstratorsConfig, store: Store, progress: Progress = no_progr
         )
         steps = [s for s, _ in checkpoints]
         policies = [ActorCritic.from_checkpoint(c) for _, c in checkpoints]
-        screen_seeds = np.random.default_rng(screen_seed).integers(0, 2**31 - 1, config.screen_episodes)
-        screened = []
-        for k, policy in enumerate(policies):
-            returns, _ = evaluate(policy, env, screen_seeds, deterministic=config.deterministic, action_seed=screen_seed + k,
-                               n_envs=min(8, config.screen_episodes), n_workers=config.ppo.n_workers)
-            screened.append(returns)
-            progress("screen", k + 1, len(policies), step=steps[k], ret=float(returns.mean()))
-        write_table(draft.path / "checkpoints.parquet", "checkpoints", {
-            "step": steps, "return_mean": [r.mean() for r in screened],
-            "return_std": [r.std() for r in screened], "episodes": [len(r) for r in screened],
-        })
+        # One set of env workers for all screening and evaluation episodes, not one per checkpoint.
+        with VecEnv(env, min(8, max(config.screen_episodes, config.eval_episodes)), config.ppo.n_workers) as envs:
+            screen_seeds = np.random.default_rng(screen_seed).integers(0, 2**31 - 1, config.screen_episodes)
+            screened = []
+            for k, policy in enumerate(policies):
+                returns, _ = evaluate(policy, env, screen_seeds, deterministic=config.deterministic,
+                                      action_seed=screen_seed + k, envs=envs)
+                screened.append(returns)
+                progress("screen", k + 1, len(policies), step=steps[k], ret=float(returns.mean()))
+            write_table(draft.path / "checkpoints.parquet", "checkpoints", {
+                "step": steps, "return_mean": [r.mean() for r in screened],
+                "return_std": [r.std() for r in screened], "episodes": [len(r) for r in screened],
+            })
 
-        chosen = select_tiers(steps, [r.mean() for r in screened], config.tier_fractions)
-        (draft.path / "policies").mkdir()
-        eval_seeds = np.random.default_rng(eval_seed).integers(0, 2**31 - 1, config.eval_episodes)
-        table = {name: [] for name in ("tier", "checkpoint_step", "target_fraction", "return_mean", "return_std",
-                                       "return_min", "return_max", "episodes", "length_mean", "policy_file")}
-        for k, tier in enumerate(tier_names(len(config.tier_fractions))):
-            index, fraction = chosen[tier]
-            policy_file = f"policies/{tier}.pt"
-            torch.save(checkpoints[index][1], draft.path / policy_file)
-            returns, lengths = evaluate(policies[index], env, eval_seeds, deterministic=config.deterministic,
-                               action_seed=eval_seed + k, n_envs=min(8, config.eval_episodes), n_workers=config.ppo.n_workers)
-            progress("evaluate", k + 1, len(chosen), tier=tier, ret=float(returns.mean()))
-            for column, value in zip(table, (tier, steps[index], fraction, returns.mean(), returns.std(), returns.min(),
-                                             returns.max(), len(returns), lengths.mean(), policy_file)):
-                table[column].append(value)
+            chosen = select_tiers(steps, [r.mean() for r in screened], config.tier_fractions)
+            (draft.path / "policies").mkdir()
+            eval_seeds = np.random.default_rng(eval_seed).integers(0, 2**31 - 1, config.eval_episodes)
+            table = {name: [] for name in ("tier", "checkpoint_step", "target_fraction", "return_mean", "return_std",
+                                           "return_min", "return_max", "episodes", "length_mean", "policy_file")}
+            for k, tier in enumerate(tier_names(len(config.tier_fractions))):
+                index, fraction = chosen[tier]
+                policy_file = f"policies/{tier}.pt"
+                torch.save(checkpoints[index][1], draft.path / policy_file)
+                returns, lengths = evaluate(policies[index], env, eval_seeds, deterministic=config.deterministic,
+                                            action_seed=eval_seed + k, envs=envs)
+                progress("evaluate", k + 1, len(chosen), tier=tier, ret=float(returns.mean()))
+                for column, value in zip(table, (tier, steps[index], fraction, returns.mean(), returns.std(), returns.min(),
+                                                 returns.max(), len(returns), lengths.mean(), policy_file)):
+                    table[column].append(value)
         write_table(draft.path / "tiers.parquet", "tiers", table)
         write_table(draft.path / "training_episodes.parquet", "training-episodes", {
             "step": [e[0] for e in result.episodes], "return": [e[1] for e in result.episodes],
