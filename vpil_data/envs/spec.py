@@ -61,9 +61,6 @@ class EnvSpec:
         finally:
             env.close()
 
-    def to_dict(self) -> dict[str, Any]:
-        return {"env_id": self.env_id, "kwargs": dict(self.kwargs)}
-
     @classmethod
     def from_config(cls, config: dict[str, Any]) -> "EnvSpec":
         """The env of a stage config in a manifest (``env_id`` and ``env_kwargs``, as a dict or pairs)."""
