@@ -193,6 +193,10 @@ def occupancy_command(store: Store, annotation_ref, gamma, alpha, name, force) -
 @click.option("--direction", default="under", show_default=True,
               help="under (Γ− inside Γ+, the paper's choice), over (Γ+ inside Γ−), or both")
 @click.option("--iterations", type=int, default=3, show_default=True, help="rounds of Algorithm 1")
+@click.option("--selection", type=click.Choice(estimate_alpha.SELECTIONS), default="paper", show_default=True,
+              help="data selection between iterations: Algorithm 1's, or the reference code's swap schedule")
+@click.option("--per-episode", type=int, default=200, show_default=True,
+              help="transitions drawn from each episode so every trajectory weighs the same (0: all, unweighted)")
 @click.option("--optimizer", type=click.Choice(["adam", "sgd-reference"]), default="adam", show_default=True,
               help="classifier training: Adam with early stopping, or the reference code's plain SGD")
 @click.option("--seed", type=int, default=0, show_default=True)
@@ -200,12 +204,12 @@ def occupancy_command(store: Store, annotation_ref, gamma, alpha, name, force) -
 @click.option("--force", is_flag=True, help="make a new version even if this config was run before")
 @pass_store
 @handle_errors
-def estimate_alpha_command(store: Store, annotation_ref, estimator, direction, iterations, optimizer, seed, name,
-                           force) -> None:
+def estimate_alpha_command(store: Store, annotation_ref, estimator, direction, iterations, selection, per_episode,
+                           optimizer, seed, name, force) -> None:
     """Estimate the expert ratio α from Γ+ and Γ− alone (Algorithm 1)."""
     directions = estimate_alpha.DIRECTIONS if direction == "both" else (direction,)
     config = estimate_alpha.EstimateAlphaConfig(
-        annotation_ref, estimator, directions, iterations,
+        annotation_ref, estimator, directions, iterations, selection=selection, per_episode=per_episode,
         classifier=ClassifierConfig(optimizer=optimizer), seed=seed, name=name)
     result = run_stage(estimate_alpha.run, config, store, force)
     render(inspect_report.alpha_table(result.artifact))

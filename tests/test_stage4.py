@@ -1,5 +1,6 @@
 """Stage 4: occupancy measures and expert-ratio estimation on real (small) annotations."""
 
+import dataclasses
 import shutil
 
 import numpy as np
@@ -88,3 +89,65 @@ def test_too_small_to_split(pipeline):
     tiny = annotate.run(annotate.AnnotateConfig(pool.ref, 0.5, 2, seed=0, name="tiny-ann"), store).artifact
     with pytest.raises(InputError, match="at least 2 episodes"):
         estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(tiny.ref, classifier=SMALL_CLASSIFIER), store)
+
+
+def synthetic_gamma(experts_plus=20, experts_minus=4, per_side=40, expert_length=100, other_length=20, seed=0):
+    """Γ± of separable 2-D episodes: experts near +2 and long, non-experts near −2 and short."""
+    rng = np.random.default_rng(seed)
+    next_id = iter(range(10_000))
+
+    def side(n_experts):
+        obs, ids, steps = [], [], []
+        for k in range(per_side):
+            expert = k < n_experts
+            length = expert_length if expert else other_length
+            obs.append(rng.normal(2.0 if expert else -2.0, 1.0, (length, 2)))
+            ids.append(np.full(length, next(next_id))), steps.append(np.arange(length))
+        obs = np.concatenate(obs)
+        return annotate.Transitions(obs, np.zeros((len(obs), 1), np.float32), np.concatenate(ids), np.concatenate(steps))
+
+    plus, minus = side(experts_plus), side(experts_minus)
+    return annotate.Gamma(plus, minus, sorted(set(plus.episode_ids.tolist())), sorted(set(minus.episode_ids.tolist())))
+
+
+def test_equal_weight_per_episode_recovers_the_trajectory_level_ratio():
+    # Trajectory fractions c = 20/40 in Γ+, d = 4/40 in Γ−: β = (1−c)/(1−d), α = (1−β)/(1+β) ≈ 0.286.
+    # Counted per transition (experts 5× longer), the same pools imply α ≈ 0.59.
+    beta = (1 - 0.5) / (1 - 0.1)
+    alpha = (1 - beta) / (1 + beta)
+    gamma = synthetic_gamma()
+    config = estimate_alpha.EstimateAlphaConfig("unused", iterations=1, per_episode=50, classifier=SMALL_CLASSIFIER)
+    balanced = estimate_alpha.estimate(gamma, config, "under")
+    assert balanced["alpha"] == pytest.approx(alpha, abs=0.05)
+    per_transition = estimate_alpha.estimate(gamma, dataclasses.replace(config, per_episode=0), "under")
+    assert per_transition["alpha"] > alpha + 0.2
+
+
+def test_balanced_rows_draws_the_same_count_from_every_episode():
+    ids = np.repeat([3, 7, 9], [5, 300, 40])
+    rows = estimate_alpha.balanced_rows(ids, 50, np.random.default_rng(0))
+    assert np.bincount(ids[rows], minlength=10)[[3, 7, 9]].tolist() == [50, 50, 50]
+    assert len(np.unique(rows[ids[rows] == 7])) == 50  # long episodes: without replacement
+
+
+def test_episode_folds_keep_episodes_whole_and_balanced():
+    ids = np.repeat(np.arange(11), 4)
+    folds = estimate_alpha.episode_folds(ids, 3, np.random.default_rng(0))
+    for episode in range(11):
+        assert len(set(folds[ids == episode].tolist())) == 1
+    assert sorted(np.bincount(folds[::4]).tolist()) == [3, 4, 4]
+
+
+def test_reference_selection_swaps_the_scheduled_fractions():
+    gamma = synthetic_gamma(expert_length=20)
+    config = estimate_alpha.EstimateAlphaConfig("unused", iterations=3, selection="reference", per_episode=20,
+                                                classifier=SMALL_CLASSIFIER)
+    trace = estimate_alpha.estimate(gamma, config, "under")["trace"]
+    n = 40 * 20
+    assert (trace[0]["train_plus"], trace[0]["train_minus"]) == (n, n)
+    for step, thrown in zip(trace[1:], (0.1, 0.3)):  # chosen after iterations 1 and 2
+        previous = trace[trace.index(step) - 1]["alpha"]
+        moved_out = round((1 - previous) ** 2 * thrown * n)
+        moved_in = round(previous**2 * thrown * n)
+        assert step["train_plus"] == n - moved_out + moved_in
+        assert step["train_minus"] == n - moved_in + moved_out

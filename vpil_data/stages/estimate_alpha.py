@@ -7,10 +7,23 @@ transitions, and estimates by mixture-proportion estimation (paper, eq. 4-7):
   β1 = (1 − α)/(1 + α), so α̂ = (1 − β̂)/(1 + β̂);
 - ``over``: Γ+ is the component inside Γ−, β2 = α/(2 − α), so α̂ = 2β̂/(1 + β̂).
 
-Then data selection (Algorithm 1, lines 7-8): D+ becomes the (2α̂ − α̂²) fraction of Γ+
-with the highest scores, D− the (1 − α̂²) fraction of Γ− with the lowest, and the next
-iteration trains on them. Held-out episodes (a split by episode, so no trajectory is on
-both sides of it) give the scores the estimator sees.
+Then data selection, one of two schedules:
+
+- ``paper`` (Algorithm 1, lines 7-8): D+ becomes the (2α̂ − α̂²) fraction of Γ+ with the
+  highest scores, D− the (1 − α̂²) fraction of Γ− with the lowest;
+- ``reference`` (the COMPILER code): with thrown_i = linspace(0.1, 0.5, I)[i], the
+  (1 − α̂)²·thrown_i lowest-scored of Γ+ and the α̂²·thrown_i highest-scored of Γ− swap
+  sides, always starting from the full training parts.
+
+The scores the estimator sees are held out: episodes are split into folds, and each fold
+is scored by a classifier trained on the other folds (cross-fitting), so no trajectory
+is scored by a classifier that saw it and every trajectory is scored.
+
+α is a ratio of *trajectories*, but a classifier sees transitions, and expert episodes
+are usually longer (a non-expert hopper falls): counted per transition, Γ+ holds far
+more than 2α − α² expert data. So every episode contributes the same number of
+transitions (``per_episode``, drawn uniformly from its steps), which makes the
+transition-level mixture proportions the trajectory-level ones the estimator inverts.
 
 Only :func:`vpil_data.stages.annotate.load_gamma` feeds this stage: it never reads the
 ground truth.
@@ -34,6 +47,7 @@ from vpil_data.stages.base import Progress, StageResult, config_dict, find_or_cr
 
 KIND = "alpha-estimate"
 DIRECTIONS = ("under", "over")
+SELECTIONS = ("paper", "reference")
 
 
 @dataclass(frozen=True)
@@ -45,7 +59,13 @@ class EstimateAlphaConfig:
         estimator: mixture-proportion estimator: ``bbe``, ``km1``, ``km2`` or ``en``.
         directions: ``("under",)``, ``("over",)`` or both; the first is the reported α̂.
         iterations: I, rounds of classifier training and data selection.
-        holdout: fraction of each side's episodes held out for scoring.
+        folds: cross-fitting folds: episodes are split into this many folds and each fold
+            is scored by a classifier trained on the others, so every episode gets a
+            held-out score (one fixed held-out split would leave the estimate at the
+            mercy of how many experts happen to land in it).
+        selection: data-selection schedule, ``paper`` or ``reference`` (module docstring).
+        per_episode: transitions drawn from each episode, so each trajectory weighs the
+            same; 0 uses every transition as it is (per-transition proportions).
         classifier: the Γ+ vs Γ− classifier.
         seed: seeds the split, the subsets and the classifier.
         name: the artifact's name (default: the annotation's name).
@@ -55,7 +75,9 @@ class EstimateAlphaConfig:
     estimator: str = "bbe"
     directions: tuple[str, ...] = ("under",)
     iterations: int = 3
-    holdout: float = 0.3
+    folds: int = 2
+    selection: str = "paper"
+    per_episode: int = 200
     classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
     seed: int = 0
     name: str | None = None
@@ -67,8 +89,12 @@ class EstimateAlphaConfig:
             raise InputError(f"--direction must be under, over or both, got {','.join(self.directions)}")
         if self.iterations < 1:
             raise InputError(f"--iterations must be positive, got {self.iterations}")
-        if not 0 < self.holdout < 1:
-            raise InputError(f"holdout must be inside (0, 1), got {self.holdout}")
+        if self.selection not in SELECTIONS:
+            raise InputError(f"unknown selection {self.selection!r}: choose from {', '.join(SELECTIONS)}")
+        if self.per_episode < 0:
+            raise InputError(f"--per-episode must be non-negative, got {self.per_episode}")
+        if self.folds < 2:
+            raise InputError(f"--folds must be at least 2, got {self.folds}")
         if self.seed < 0:
             raise InputError(f"--seed must be non-negative, got {self.seed}")
         self.classifier.validate()
@@ -79,14 +105,28 @@ def alpha_from_beta(beta: float, direction: str) -> float:
     return (1 - beta) / (1 + beta) if direction == "under" else 2 * beta / (1 + beta)
 
 
-def split_episodes(ids: np.ndarray, holdout: float, rng: np.random.Generator) -> np.ndarray:
-    """Boolean mask over transitions: True where the transition's episode is held out."""
+def episode_folds(ids: np.ndarray, folds: int, rng: np.random.Generator) -> np.ndarray:
+    """Fold index of every transition; an episode's transitions share one fold."""
     episodes = np.unique(ids)
-    if len(episodes) < 2:
-        raise InputError(f"Γ± needs at least 2 episodes per side to hold some out, got {len(episodes)}")
-    n_held = min(len(episodes) - 1, max(1, int(round(holdout * len(episodes)))))
-    held = rng.choice(episodes, n_held, replace=False)
-    return np.isin(ids, held)
+    if len(episodes) < folds:
+        raise InputError(f"Γ± needs at least {folds} episodes per side to cross-fit, got {len(episodes)}")
+    fold_of = dict(zip(rng.permutation(episodes).tolist(), np.arange(len(episodes)) % folds))
+    return np.array([fold_of[i] for i in ids.tolist()], dtype=np.int64)
+
+
+def balanced_rows(episode_ids: np.ndarray, per_episode: int, rng: np.random.Generator) -> np.ndarray:
+    """Row indices drawing ``per_episode`` transitions from every episode (all rows if 0).
+
+    Without replacement where an episode is long enough, with replacement where it is
+    shorter, so every episode carries the same weight.
+    """
+    if per_episode == 0:
+        return np.arange(len(episode_ids))
+    rows = []
+    for episode in np.unique(episode_ids):
+        own = np.flatnonzero(episode_ids == episode)
+        rows.append(np.sort(rng.choice(own, per_episode, replace=len(own) < per_episode)))
+    return np.concatenate(rows)
 
 
 def estimate(gamma: annotate.Gamma, config: EstimateAlphaConfig, direction: str,
@@ -98,46 +138,72 @@ def estimate(gamma: annotate.Gamma, config: EstimateAlphaConfig, direction: str,
     for name, x in (("Γ+", plus_x), ("Γ−", minus_x)):
         if not np.isfinite(x).all():
             raise InputError(f"{name} holds non-finite observations or actions")
-    plus_held = split_episodes(gamma.plus.episode_ids, config.holdout, rng)
-    minus_held = split_episodes(gamma.minus.episode_ids, config.holdout, rng)
-    selected_plus, selected_minus = ~plus_held, ~minus_held  # D+ and D− (training parts)
+    plus_rows = balanced_rows(gamma.plus.episode_ids, config.per_episode, rng)
+    minus_rows = balanced_rows(gamma.minus.episode_ids, config.per_episode, rng)
+    plus_x, minus_x = plus_x[plus_rows], minus_x[minus_rows]
+    plus_fold = episode_folds(gamma.plus.episode_ids[plus_rows], config.folds, rng)
+    minus_fold = episode_folds(gamma.minus.episode_ids[minus_rows], config.folds, rng)
+    # Which rows of Γ+ and of Γ− are in D+ and in D−; the reference schedule swaps some.
+    plus_in_dplus, minus_in_dminus = np.ones(len(plus_x), bool), np.ones(len(minus_x), bool)
+    minus_in_dplus, plus_in_dminus = np.zeros(len(minus_x), bool), np.zeros(len(plus_x), bool)
+    thrown = np.linspace(0.1, 0.5, config.iterations)
     trace = []
     for iteration in range(config.iterations):
-        model, report = train_classifier(plus_x[selected_plus], minus_x[selected_minus], config.classifier, rng)
-        plus_scores, minus_scores = model.score(plus_x), model.score(minus_x)
-        held_plus, held_minus = plus_scores[plus_held], minus_scores[minus_held]
-        if not (np.isfinite(held_plus).all() and np.isfinite(held_minus).all()):
+        # Cross-fitting: every episode is scored by a classifier that never saw it.
+        plus_scores, minus_scores = np.empty(len(plus_x)), np.empty(len(minus_x))
+        reports = []
+        for fold in range(config.folds):
+            outside_plus, outside_minus = plus_fold != fold, minus_fold != fold
+            model, report = train_classifier(
+                np.concatenate([plus_x[plus_in_dplus & outside_plus], minus_x[minus_in_dplus & outside_minus]]),
+                np.concatenate([minus_x[minus_in_dminus & outside_minus], plus_x[plus_in_dminus & outside_plus]]),
+                config.classifier, rng)
+            plus_scores[~outside_plus], minus_scores[~outside_minus] = (
+                model.score(plus_x[~outside_plus]), model.score(minus_x[~outside_minus]))
+            reports.append(report)
+        if not (np.isfinite(plus_scores).all() and np.isfinite(minus_scores).all()):
             raise InputError("the classifier produced non-finite scores")
         if direction == "under":  # component Γ−: "looks like Γ−" is 1 − f
-            result = ESTIMATORS[config.estimator](1 - held_minus, 1 - held_plus)
+            result = ESTIMATORS[config.estimator](1 - minus_scores, 1 - plus_scores)
         else:  # component Γ+
-            result = ESTIMATORS[config.estimator](held_plus, held_minus)
+            result = ESTIMATORS[config.estimator](plus_scores, minus_scores)
         raw_alpha = alpha_from_beta(result.beta, direction)
         alpha = float(np.clip(raw_alpha, 1e-6, 1.0))
-        # Algorithm 1, lines 7-8: keep the top (2α̂ − α̂²) of Γ+ and the bottom (1 − α̂²) of Γ−,
-        # among the training episodes (held-out ones only ever score).
-        keep_plus = _top_fraction(plus_scores, ~plus_held, 2 * alpha - alpha**2, highest=True)
-        keep_minus = _top_fraction(minus_scores, ~minus_held, 1 - alpha**2, highest=False)
+        sizes = (int(plus_in_dplus.sum() + minus_in_dplus.sum()), int(minus_in_dminus.sum() + plus_in_dminus.sum()))
+        everything_plus, everything_minus = np.ones(len(plus_x), bool), np.ones(len(minus_x), bool)
+        if config.selection == "paper":
+            # Algorithm 1, lines 7-8: D+ is the top (2α̂ − α̂²) of Γ+, D− the bottom (1 − α̂²) of Γ−.
+            plus_in_dplus = _top_fraction(plus_scores, everything_plus, 2 * alpha - alpha**2, highest=True)
+            minus_in_dminus = _top_fraction(minus_scores, everything_minus, 1 - alpha**2, highest=False)
+        else:
+            # The reference code: from the full sets, swap the (1 − α̂)²·thrown least Γ+-like of
+            # Γ+ and the α̂²·thrown most Γ+-like of Γ− (its expected non-experts of Γ+, experts of Γ−).
+            plus_in_dminus = _top_fraction(plus_scores, everything_plus, (1 - alpha) ** 2 * thrown[iteration],
+                                           highest=False, at_least=0)
+            minus_in_dplus = _top_fraction(minus_scores, everything_minus, alpha**2 * thrown[iteration],
+                                           highest=True, at_least=0)
+            plus_in_dplus, minus_in_dminus = ~plus_in_dminus, ~minus_in_dplus
         trace.append({
             "iteration": iteration + 1, "beta": result.beta, "raw_beta": result.raw_beta, "alpha": alpha,
             "clipped": bool(result.clipped or raw_alpha != alpha),
-            "train_plus": int(selected_plus.sum()), "train_minus": int(selected_minus.sum()),
-            "held_plus": int(plus_held.sum()), "held_minus": int(minus_held.sum()),
-            "classifier_epochs": report.epochs, "validation_loss": report.validation_loss,
-            "validation_accuracy": report.validation_accuracy,
-            "held_out_auc": _auc(held_plus, held_minus), "estimator_details": result.details,
+            "train_plus": sizes[0], "train_minus": sizes[1],
+            "scored_plus": len(plus_x), "scored_minus": len(minus_x),
+            "classifier_epochs": [r.epochs for r in reports],
+            "validation_loss": float(np.mean([r.validation_loss for r in reports])),
+            "validation_accuracy": float(np.mean([r.validation_accuracy for r in reports])),
+            "held_out_auc": _auc(plus_scores, minus_scores), "estimator_details": result.details,
         })
-        selected_plus, selected_minus = keep_plus, keep_minus
         progress(f"α̂ {direction}", iteration + 1, config.iterations, alpha=alpha)
     last = trace[-1]
     return {"direction": direction, "alpha": last["alpha"], "beta": last["beta"], "clipped": last["clipped"],
             "trace": trace}
 
 
-def _top_fraction(scores: np.ndarray, eligible: np.ndarray, fraction: float, highest: bool) -> np.ndarray:
+def _top_fraction(scores: np.ndarray, eligible: np.ndarray, fraction: float, highest: bool,
+                  at_least: int = 1) -> np.ndarray:
     """Mask of the ``fraction`` of eligible rows with the highest (or lowest) scores."""
     index = np.flatnonzero(eligible)
-    keep = max(1, int(round(np.clip(fraction, 0, 1) * len(index))))
+    keep = max(at_least, int(round(np.clip(fraction, 0, 1) * len(index))))
     order = np.argsort(-scores[index] if highest else scores[index], kind="stable")
     mask = np.zeros(len(scores), dtype=bool)
     mask[index[order[:keep]]] = True

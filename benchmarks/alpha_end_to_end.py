@@ -1,0 +1,118 @@
+"""Expert-ratio estimation end to end: Hopper pools -> vague annotation -> α̂.
+
+    python benchmarks/alpha_end_to_end.py --demonstrators hopper@1 --store /work/bench/store
+    python benchmarks/alpha_end_to_end.py --demonstrators hopper@1 --alphas 0.2 --seeds 0   # a quick look
+
+For each α and seed: annotate a pool of N = 100 trajectories drawn from one `vpil collect`
+pool (the seed draws the trajectories and the pairs), then run `estimate-alpha` with each
+estimator in both directions, with the stage's defaults. Reports |α̂ − α| per run and its
+mean per (estimator, direction, α), the time of each estimate, and, for comparison, the
+α that the annotation's realised Γ± composition implies (what a perfect estimator of the
+under direction would return; it differs from α because the pairs are random). The
+targets (issue 4): mean |α̂ − α| ≤ 0.03 with under + BBE, and under below over at small α.
+
+Writes benchmarks/results/alpha_end_to_end.json and .png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from vpil_data.artifacts.store import Store
+from vpil_data.stages import annotate, collect, estimate_alpha
+from vpil_data.stages.base import config_dict
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def implied_alpha(truth: dict) -> float:
+    """α from the realised expert fractions c of Γ+ and d of Γ− (under: β = (1−c)/(1−d))."""
+    c, d = truth["realised_expert_fraction"]["gamma_plus"], truth["realised_expert_fraction"]["gamma_minus"]
+    beta = (1 - c) / (1 - d)
+    return (1 - beta) / (1 + beta)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--demonstrators", required=True, help="demonstrators ref (Hopper-v5)")
+    parser.add_argument("--store", default="vpil-store")
+    parser.add_argument("--episodes", type=int, default=100, help="pool episodes per tier")
+    parser.add_argument("--alphas", type=float, nargs="+", default=[0.1, 0.2, 0.3, 0.4, 0.5])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--estimators", nargs="+", default=["bbe", "km1"])
+    parser.add_argument("--out", default=str(RESULTS / "alpha_end_to_end.json"))
+    args = parser.parse_args()
+
+    store = Store(args.store)
+    pool = collect.run(collect.CollectConfig(args.demonstrators, args.episodes), store).artifact
+    runs = []
+    for alpha in args.alphas:
+        for seed in args.seeds:
+            annotation = annotate.run(annotate.AnnotateConfig(pool.ref, alpha, 100, seed=seed,
+                                                              name=f"bench-a{alpha}-s{seed}"), store).artifact
+            truth = annotate.load_truth(annotation)  # evaluation only: the estimator never reads it
+            for estimator in args.estimators:
+                config = estimate_alpha.EstimateAlphaConfig(annotation.ref, estimator, estimate_alpha.DIRECTIONS,
+                                                            seed=seed, name=f"bench-a{alpha}-s{seed}-{estimator}")
+                start = time.perf_counter()
+                result = estimate_alpha.run(config, store)
+                seconds = time.perf_counter() - start
+                m = result.artifact.metrics
+                run = {"alpha": alpha, "seed": seed, "estimator": estimator, "annotation": annotation.ref,
+                       "implied_alpha": implied_alpha(truth), "alpha_under": m["alpha_under"],
+                       "alpha_over": m["alpha_over"], "seconds_both_directions": m["wall_time_s"],
+                       "reused": result.reused, "wall_s": round(seconds, 1)}
+                runs.append(run)
+                print(json.dumps(run), flush=True)
+
+    summary = []
+    for estimator in args.estimators:
+        for direction in estimate_alpha.DIRECTIONS:
+            for alpha in args.alphas:
+                errors = [abs(r[f"alpha_{direction}"] - alpha) for r in runs if r["estimator"] == estimator and r["alpha"] == alpha]
+                estimates = [r[f"alpha_{direction}"] for r in runs if r["estimator"] == estimator and r["alpha"] == alpha]
+                summary.append({"estimator": estimator, "direction": direction, "alpha": alpha,
+                                "mean_estimate": float(np.mean(estimates)), "mean_abs_error": float(np.mean(errors))})
+            overall = [abs(r[f"alpha_{direction}"] - r["alpha"]) for r in runs if r["estimator"] == estimator]
+            summary.append({"estimator": estimator, "direction": direction, "alpha": "all",
+                            "mean_abs_error": float(np.mean(overall))})
+    implied = [abs(r["implied_alpha"] - r["alpha"]) for r in runs if r["estimator"] == args.estimators[0]]
+    out = {"benchmark": "alpha_end_to_end", "demonstrators": args.demonstrators, "pool": pool.ref,
+           "machine": {"platform": platform.platform(), "python": platform.python_version()},
+           "estimate_alpha_defaults": config_dict(estimate_alpha.EstimateAlphaConfig("-")),
+           "mean_abs_error_of_implied_alpha": float(np.mean(implied)), "summary": summary, "runs": runs}
+    Path(args.out).write_text(json.dumps(out, indent=1, default=str) + "\n")
+    for row in summary:
+        print(row)
+    plot(runs, args, Path(args.out).with_suffix(".png"))
+
+
+def plot(runs: list[dict], args, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(args.estimators), figsize=(4.5 * len(args.estimators), 3.6), squeeze=False)
+    for ax, estimator in zip(axes[0], args.estimators):
+        for direction, marker in (("under", "o"), ("over", "s")):
+            mine = [r for r in runs if r["estimator"] == estimator]
+            ax.scatter([r["alpha"] for r in mine], [r[f"alpha_{direction}"] for r in mine], marker=marker,
+                       alpha=0.7, label=f"α̂ {direction}")
+        ax.plot([0, 0.6], [0, 0.6], "k--", lw=0.8, label="α̂ = α")
+        ax.set_xlabel("true α"), ax.set_ylabel("α̂"), ax.set_title(f"Hopper-v5, {estimator}")
+        ax.set_xlim(0, 0.6), ax.set_ylim(0, 1)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
