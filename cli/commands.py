@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
@@ -15,7 +16,10 @@ from vpil_data.mpe.classifier import ClassifierConfig
 from vpil_data.report import inspect as inspect_report
 from vpil_data.report.tables import RowTable, artifacts_table, demonstrators_table, tier_detail_table
 from vpil_data.rl import ppo
-from vpil_data.stages import annotate, collect, demo, demonstrators, estimate_alpha, export, occupancy
+from vpil_data.imitation.adversarial import AdversarialConfig
+from vpil_data.imitation.discriminator import DiscriminatorConfig
+from vpil_data.imitation.objectives import REWARDS
+from vpil_data.stages import annotate, collect, demo, demonstrators, estimate_alpha, evaluate, export, occupancy, train
 
 
 def render(table: RowTable, to_stdout: bool = False) -> None:
@@ -214,6 +218,80 @@ def estimate_alpha_command(store: Store, annotation_ref, estimator, direction, i
     result = run_stage(estimate_alpha.run, config, store, force)
     render(inspect_report.alpha_table(result.artifact))
     print_ref(result.artifact)
+
+
+@cli.command("train")
+@click.option("--annotation", "annotation_ref", required=True, help="annotation ref")
+@click.option("--method", type=click.Choice(train.METHODS), default="compiler-e", show_default=True,
+              help="compiler (α known), compiler-e (α estimated), gail (Γ+ as demonstrations), "
+                   "gail-expert (the skyline: the pool's expert episodes), bc (behaviour cloning on Γ+)")
+@click.option("--env", "env_id", default=None, help="expected env id; an annotation of another env is refused")
+@click.option("--alpha", type=float, default=None, help="compiler: α (default: the annotation's configured α)")
+@click.option("--alpha-estimate", "alpha_estimate", default=None,
+              help="compiler-e: alpha-estimate ref of this annotation (default: estimate it now)")
+@click.option("--objective", type=click.Choice(train.OBJECTIVES), default="paper", show_default=True,
+              help="paper: eq. 8's weights; reference: the authors' coded loss (weights 1, 1+α, 1; reward σ)")
+@click.option("--reward", type=click.Choice(sorted(REWARDS)), default=None,
+              help="policy reward from the discriminator (default: the objective's: neg-log-d, or sigmoid for reference)")
+@click.option("--steps", type=int, default=1_000_000, show_default=True, help="env-step budget")
+@click.option("--preset", "preset_name", type=click.Choice(sorted(ppo.PRESETS)), default="default", show_default=True,
+              help="PPO settings of the learner")
+@click.option("--eval-every", type=int, default=50_000, show_default=True, help="env steps between evaluations")
+@click.option("--eval-episodes", type=int, default=10, show_default=True, help="deterministic episodes per evaluation")
+@click.option("--d-lr", type=float, default=3e-4, show_default=True, help="discriminator learning rate")
+@click.option("--d-batch", type=int, default=256, show_default=True, help="discriminator samples per source per update")
+@click.option("--d-updates", type=int, default=8, show_default=True, help="discriminator minibatch updates per round")
+@click.option("--gradient-penalty", type=float, default=0.0, show_default=True, help="discriminator gradient penalty weight")
+@click.option("--d-entropy", type=float, default=1e-3, show_default=True, help="discriminator entropy bonus")
+@click.option("--no-d-normalize", is_flag=True, help="feed the discriminator raw inputs (as the reference does)")
+@click.option("--policy-updates-per-round", type=int, default=1, show_default=True,
+              help="PPO updates per discriminator round (the reference runs 3)")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--name", default=None, help="artifact name (default: <annotation>-<method>)")
+@click.option("--force", is_flag=True, help="make a new version even if this config was run before")
+@click.option("--resume", is_flag=True, help="continue this config's killed run from its last checkpoint")
+@click.option("--resume-from", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="continue from this checkpoint file (it must be of the same config)")
+@pass_store
+@handle_errors
+def train_command(store: Store, annotation_ref, method, env_id, alpha, alpha_estimate, objective, reward, steps,
+                  preset_name, eval_every, eval_episodes, d_lr, d_batch, d_updates, gradient_penalty, d_entropy,
+                  no_d_normalize, policy_updates_per_round, seed, name, force, resume, resume_from) -> None:
+    """Learn a policy from an annotation: COMPILER, COMPILER-E or a baseline, with evaluation."""
+    discriminator = DiscriminatorConfig(learning_rate=d_lr, batch_size=d_batch, updates=d_updates,
+                                        normalize=not no_d_normalize, gradient_penalty=gradient_penalty,
+                                        entropy_coef=d_entropy)
+    config = train.TrainConfig(
+        annotation_ref, method, env_id=env_id, alpha=alpha, alpha_estimate=alpha_estimate, objective=objective,
+        steps=steps, eval_every=eval_every, eval_episodes=eval_episodes,
+        adversarial=AdversarialConfig(ppo.preset(preset_name), discriminator, reward, policy_updates_per_round),
+        seed=seed, name=name)
+    stage = functools.partial(train.run, resume=resume, resume_from=resume_from)
+    result = run_stage(stage, config, store, force)
+    render(inspect_report.policy_table([result.artifact]))
+    print_ref(result.artifact)
+
+
+@cli.command("evaluate")
+@click.argument("policy_ref")
+@click.option("--episodes", type=int, default=10, show_default=True)
+@click.option("--seed", type=int, default=None, help="evaluation seed stream (default: the training run's)")
+@click.option("--stochastic", is_flag=True, help="sample actions instead of taking the mean")
+@click.option("--mcap", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="log the evaluation episodes to this new MCAP file")
+@pass_store
+@handle_errors
+def evaluate_command(store: Store, policy_ref, episodes, seed, stochastic, mcap) -> None:
+    """Re-run the evaluation of a trained policy."""
+    result = evaluate.run(policy_ref, store, episodes, seed, not stochastic, mcap)
+    table = RowTable(f"evaluation of {result.policy} on {result.env_id}",
+                     ["episodes", "return", "normalised", "length", "mode"],
+                     [[len(result.returns), f"{result.mean:.1f} ± {result.returns.std():.1f}",
+                       f"{result.normalised_mean:.2f}", f"{result.lengths.mean():.0f}",
+                       "stochastic" if stochastic else "deterministic"]])
+    render(table, to_stdout=True)
+    if result.mcap:
+        out.print(f"wrote {result.mcap}")
 
 
 # -- looking at things ---------------------------------------------------------------------

@@ -71,7 +71,7 @@ class RichProgress:
         self.bars.update(self.tasks[task], completed=completed, total=total, info=info)
 
 
-_SHOWN = {"return", "steps_per_s", "ret", "tier", "step", "steps"}
+_SHOWN = {"return", "steps_per_s", "ret", "tier", "step", "steps", "d_acc", "eval", "alpha"}
 
 
 def _short(value: Any) -> str:

@@ -20,6 +20,13 @@ def test_select_tiers_picks_best_then_nearest_fractions():
     assert chosen["non-expert-2"] == (3, 0.5)  # 480 is nearest to 500
 
 
+def test_select_tiers_takes_non_experts_from_before_the_expert():
+    # 480 at step 50 is nearest to 50 % of 1000 but comes after the expert: 340 at step 20 is taken.
+    chosen = demonstrators.select_tiers([0, 10, 20, 30, 40, 50], [10.0, 290.0, 340.0, 1000.0, 600.0, 480.0], (0.3, 0.5))
+    assert chosen["expert"] == (3, 1.0)
+    assert chosen["non-expert-1"] == (1, 0.3) and chosen["non-expert-2"] == (2, 0.5)
+
+
 def test_select_tiers_never_reuses_a_checkpoint():
     chosen = demonstrators.select_tiers([0, 1, 2], [5.0, 5.0, 100.0], (0.3, 0.5))
     assert len({index for index, _ in chosen.values()}) == 3

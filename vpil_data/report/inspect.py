@@ -146,3 +146,17 @@ def alpha_table(estimate: Artifact) -> RowTable:
                                + (" (clipped)" if t["clipped"] else ""), t["train_plus"], t["train_minus"],
                                f"{t['held_out_auc']:.3f}", t["classifier_epochs"]])
     return table
+
+
+def policy_table(policies: list[Artifact]) -> RowTable:
+    """One row per trained policy: method, α used, returns raw and normalised."""
+    table = RowTable("trained policies", ["policy", "method", "α", "final return", "normalised",
+                                          "last 100 training", "env steps", "wall s"])
+    for p in policies:
+        m = p.metrics
+        alpha = "—" if m.get("alpha") is None else f"{m['alpha']:.3f}"
+        last = "—" if m.get("train_return_last100") is None else f"{m['train_return_last100']:.1f}"
+        table.rows.append([p.ref, m["method"] + (" (reference)" if m.get("objective") == "compiler-reference" else ""),
+                           alpha, f"{m['final_return_mean']:.1f} ± {m['final_return_std']:.1f}",
+                           f"{m['final_normalised_return']:.2f}", last, f"{m['env_steps']:,}", m["wall_time_s"]])
+    return table

@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from vpil_data.artifacts.hashing import plain
-from vpil_data.envs.spec import EnvSpec
+from vpil_data.envs.spec import EnvInfo, EnvSpec
 from vpil_data.errors import InputError
 from vpil_data.rl.policy import ActorCritic, PolicyConfig, RunningMeanStd
 from vpil_data.rl.vec_env import VecEnv
@@ -150,6 +150,188 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+@dataclass
+class Rollout:
+    """One rollout of ``n_steps`` x ``n_envs`` transitions, before any reward shaping.
+
+    ``raw_obs`` and ``actions`` are what a discriminator scores; ``env_rewards`` are the
+    env's own (the imitation learners replace them, evaluation keeps them).
+    """
+
+    inputs: np.ndarray  # (n_steps, n_envs, obs_dim) float32: normalised policy inputs
+    raw_obs: np.ndarray  # (n_steps, n_envs, obs_dim) float64: env observations
+    actions: np.ndarray  # (n_steps, n_envs, act_dim) float32: sampled, unclipped
+    log_probs: np.ndarray  # (n_steps, n_envs)
+    values: np.ndarray  # (n_steps, n_envs)
+    env_rewards: np.ndarray  # (n_steps, n_envs)
+    dones: np.ndarray  # (n_steps, n_envs): 1 where the episode ended after this step
+    bootstrap: np.ndarray  # (n_steps, n_envs): γ·V(final obs) where a time limit cut the episode
+    last_value: np.ndarray  # (n_envs,)
+
+    def transitions(self) -> tuple[np.ndarray, np.ndarray]:
+        """(observations, actions) as flat (n, dim) arrays, in time-major order."""
+        return self.raw_obs.reshape(-1, self.raw_obs.shape[-1]), self.actions.reshape(-1, self.actions.shape[-1])
+
+
+class PPO:
+    """The PPO learner: a policy, its optimiser and normalisers, stepped one rollout at a time.
+
+    :func:`train` runs it on the env's reward; the adversarial imitation loop calls
+    :meth:`collect` and :meth:`learn` itself, with rewards of its own in between.
+    """
+
+    def __init__(self, info: EnvInfo, config: PPOConfig, total_steps: int, seed: int) -> None:
+        config.validate()
+        if total_steps < 1:
+            raise InputError(f"PPO needs a positive step budget, got {total_steps}")
+        self.config, self.info = config, info
+        self.device = resolve_device(config.device)
+        torch.manual_seed(seed)
+        torch.set_num_threads(config.torch_threads)
+        self.rng = np.random.default_rng(seed)
+        self.action_generator = torch.Generator().manual_seed(seed)
+        self.n_rollouts = -(-total_steps // (config.n_envs * config.n_steps))
+        self.policy = ActorCritic(info.obs_dim, info.act_dim, config.policy, config.clip_obs)
+        self.policy.to(self.device)
+        # fused Adam: one kernel for all parameters, a third faster on small CPU networks
+        self.optimiser = torch.optim.Adam(self.policy.parameters(), lr=config.learning_rate, eps=1e-5, fused=True)
+        self.policy.to("cpu")
+        self.obs_rms = RunningMeanStd(info.obs_dim) if config.normalize_obs else None
+        self.return_rms = RunningMeanStd(()) if config.normalize_reward else None
+        self.discounted_return = np.zeros(config.n_envs)
+        self.episodes: list[tuple[int, float, int]] = []  # (env step at its end, env return, length)
+        self.episode_return = np.zeros(config.n_envs)
+        self.episode_length = np.zeros(config.n_envs, dtype=int)
+        self.steps = 0
+        self.rollouts_done = 0
+        self.obs: np.ndarray | None = None
+
+    def start(self, envs: VecEnv) -> None:
+        """Reset every env (at the start, and when a run resumes) from the learner's rng."""
+        self.obs = envs.reset(self.rng.integers(0, 2**31 - 1, self.config.n_envs))
+        self.episode_return[:], self.episode_length[:] = 0.0, 0
+        self.discounted_return[:] = 0.0
+
+    def _value_of(self, raw_obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return self.policy(self.policy.normalise(torch.as_tensor(raw_obs)))[1].numpy()
+
+    def collect(self, envs: VecEnv) -> Rollout:
+        """Step the envs ``n_steps`` times with the current (stochastic) policy."""
+        config, policy = self.config, self.policy
+        n_steps, n_envs = config.n_steps, config.n_envs
+        if config.lr_schedule == "linear":
+            for group in self.optimiser.param_groups:
+                group["lr"] = config.learning_rate * (1.0 - self.rollouts_done / self.n_rollouts)
+        policy.set_normaliser(self.obs_rms)  # frozen for the rollout, so stored inputs stay valid
+        shape = (n_steps, n_envs)
+        r = Rollout(np.zeros((*shape, self.info.obs_dim), np.float32), np.zeros((*shape, self.info.obs_dim)),
+                    np.zeros((*shape, self.info.act_dim), np.float32), np.zeros(shape, np.float32), np.zeros(shape),
+                    np.zeros(shape), np.zeros(shape), np.zeros(shape), np.zeros(n_envs))
+        obs = self.obs
+        for t in range(n_steps):
+            with torch.no_grad():
+                x = policy.normalise(torch.as_tensor(obs))
+                mean, value = policy(x)
+                action = mean + torch.randn(mean.shape, generator=self.action_generator) * policy.log_std.exp()
+                logp = policy.log_prob(mean, action)
+            r.inputs[t], r.actions[t], r.log_probs[t], r.values[t] = x.numpy(), action.numpy(), logp.numpy(), value.numpy()
+            r.raw_obs[t] = obs
+            result = envs.step(action.numpy().astype(np.float64))
+            self.episode_return += result.rewards
+            self.episode_length += 1
+            self.steps += n_envs
+            if result.truncated.any():  # bootstrap: a time limit is not a terminal state
+                ends = np.flatnonzero(result.truncated & ~result.terminated)
+                if len(ends):
+                    r.bootstrap[t, ends] = config.gamma * self._value_of(result.final_obs[ends])
+            r.env_rewards[t], r.dones[t] = result.rewards, result.done
+            for i in np.flatnonzero(result.done):
+                self.episodes.append((self.steps, float(self.episode_return[i]), int(self.episode_length[i])))
+            self.episode_return[result.done], self.episode_length[result.done] = 0.0, 0
+            obs = result.obs
+        self.obs = obs
+        r.last_value = self._value_of(obs)
+        if self.obs_rms is not None:
+            self.obs_rms.update(r.raw_obs.reshape(-1, self.info.obs_dim))
+        return r
+
+    def learn(self, rollout: Rollout, rewards: np.ndarray | None = None) -> dict[str, float]:
+        """One PPO update on ``rollout``, with ``rewards`` (n_steps, n_envs) or the env's own."""
+        config, n_steps = self.config, self.config.n_steps
+        rewards = np.array(rollout.env_rewards if rewards is None else rewards, dtype=np.float64)
+        if self.return_rms is not None:  # scale by the std of the discounted return (VecNormalize)
+            for t in range(n_steps):
+                self.discounted_return = self.discounted_return * config.gamma + rewards[t]
+                self.return_rms.update(self.discounted_return)
+                rewards[t] = np.clip(rewards[t] / np.sqrt(self.return_rms.var + 1e-8), -config.clip_reward, config.clip_reward)
+                self.discounted_return[rollout.dones[t] > 0] = 0.0
+        rewards += rollout.bootstrap
+
+        # -- GAE(λ) -----------------------------------------------------------------------
+        advantages = np.zeros_like(rewards)
+        last_gae = np.zeros(config.n_envs)
+        next_value = rollout.last_value
+        for t in reversed(range(n_steps)):
+            nonterminal = 1.0 - rollout.dones[t]
+            delta = rewards[t] + config.gamma * next_value * nonterminal - rollout.values[t]
+            last_gae = delta + config.gamma * config.gae_lambda * nonterminal * last_gae
+            advantages[t] = last_gae
+            next_value = rollout.values[t]
+        returns = advantages + rollout.values
+
+        # -- clipped-surrogate update -------------------------------------------------------
+        size, device = n_steps * config.n_envs, self.device
+        rows = lambda x: torch.as_tensor(x.reshape(size, -1), device=device)  # noqa: E731
+        flat = lambda x: torch.as_tensor(x.reshape(size), dtype=torch.float32, device=device)  # noqa: E731
+        self.policy.to(device)
+        stats = _update(self.policy, self.optimiser, config, rows(rollout.inputs), rows(rollout.actions),
+                        flat(rollout.log_probs), flat(advantages), flat(returns), flat(rollout.values), self.rng)
+        self.policy.to("cpu")
+        self.rollouts_done += 1
+        self.policy.set_normaliser(self.obs_rms)
+        return stats
+
+    @property
+    def finished(self) -> bool:
+        return self.rollouts_done >= self.n_rollouts
+
+    def recent_return(self, window: int = 20) -> float:
+        recent = [r for _, r, _ in self.episodes[-window:]]
+        return float(np.mean(recent)) if recent else float("nan")
+
+    # -- resuming ----------------------------------------------------------------------------
+
+    def state(self) -> dict[str, Any]:
+        """Everything :meth:`load_state` needs to continue, as torch-saveable plain types."""
+        self.policy.set_normaliser(self.obs_rms)
+        return {
+            "policy": self.policy.checkpoint(), "optimiser": self.optimiser.state_dict(),
+            "obs_rms": self.obs_rms.state() if self.obs_rms else None,
+            "return_rms": {"mean": float(self.return_rms.mean), "var": float(self.return_rms.var),
+                           "count": float(self.return_rms.count)} if self.return_rms else None,
+            "rng": self.rng.bit_generator.state, "action_generator": self.action_generator.get_state(),
+            "torch_rng": torch.get_rng_state(), "episodes": self.episodes, "steps": self.steps,
+            "rollouts_done": self.rollouts_done,
+        }
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        self.policy.load_state_dict(state["policy"]["state_dict"])
+        self.policy.normalise_obs = state["policy"]["normalise_obs"]
+        self.optimiser.load_state_dict(state["optimiser"])
+        if self.obs_rms is not None:
+            self.obs_rms = RunningMeanStd.from_state(state["obs_rms"])
+        if self.return_rms is not None:
+            self.return_rms.mean = np.asarray(state["return_rms"]["mean"])
+            self.return_rms.var = np.asarray(state["return_rms"]["var"])
+            self.return_rms.count = state["return_rms"]["count"]
+        self.rng.bit_generator.state = state["rng"]
+        self.action_generator.set_state(state["action_generator"])
+        torch.set_rng_state(state["torch_rng"])
+        self.episodes = [tuple(e) for e in state["episodes"]]
+        self.steps, self.rollouts_done = state["steps"], state["rollouts_done"]
+
+
 def train(
     spec: EnvSpec,
     config: PPOConfig,
@@ -165,122 +347,22 @@ def train(
     ``checkpoint_every`` steps (at the first rollout boundary past each multiple) and at the end,
     with the live policy: copy what you need.
     """
-    config.validate()
-    if total_steps < 1:
-        raise InputError(f"PPO needs a positive step budget, got {total_steps}")
-    device = resolve_device(config.device)
-    torch.manual_seed(seed)
-    torch.set_num_threads(config.torch_threads)
-    rng = np.random.default_rng(seed)
-    action_generator = torch.Generator().manual_seed(seed)
-
-    info = spec.describe()
-    n_envs, n_steps = config.n_envs, config.n_steps
-    rollout_size = n_envs * n_steps
-    n_rollouts = -(-total_steps // rollout_size)
-    policy = ActorCritic(info.obs_dim, info.act_dim, config.policy, config.clip_obs)
-    policy.to(device)
-    # fused Adam: one kernel for all parameters, a third faster on small CPU networks
-    optimiser = torch.optim.Adam(policy.parameters(), lr=config.learning_rate, eps=1e-5, fused=True)
-    policy.to("cpu")
-    obs_rms = RunningMeanStd(info.obs_dim) if config.normalize_obs else None
-    return_rms = RunningMeanStd(()) if config.normalize_reward else None
-    discounted_return = np.zeros(n_envs)
-
-    obs_buf = np.zeros((n_steps, n_envs, info.obs_dim), dtype=np.float32)
-    act_buf = np.zeros((n_steps, n_envs, info.act_dim), dtype=np.float32)
-    logp_buf = np.zeros((n_steps, n_envs), dtype=np.float32)
-    rew_buf = np.zeros((n_steps, n_envs))
-    done_buf = np.zeros((n_steps, n_envs))  # 1 where the episode ended after this step
-    val_buf = np.zeros((n_steps, n_envs))
-
-    episodes: list[tuple[int, float, int]] = []
-    episode_return, episode_length = np.zeros(n_envs), np.zeros(n_envs, dtype=int)
-    steps, next_checkpoint = 0, 0
-    start = time.perf_counter()
-
-    def evaluate_inputs(x: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        return policy(policy.normalise(torch.as_tensor(x)))
-
-    with VecEnv(spec, n_envs, config.n_workers) as envs:
-        obs = envs.reset(rng.integers(0, 2**31 - 1, n_envs))
-        for rollout in range(n_rollouts):
-            if on_checkpoint and checkpoint_every and steps >= next_checkpoint:
-                policy.set_normaliser(obs_rms)
-                on_checkpoint(steps, policy)
-                next_checkpoint = steps + checkpoint_every
-            if config.lr_schedule == "linear":
-                for group in optimiser.param_groups:
-                    group["lr"] = config.learning_rate * (1.0 - rollout / n_rollouts)
-            policy.set_normaliser(obs_rms)  # frozen for the rollout, so stored inputs stay valid
-            raw_obs = []
-            # -- rollout ----------------------------------------------------------------
-            for t in range(n_steps):
-                with torch.no_grad():
-                    x = policy.normalise(torch.as_tensor(obs))
-                    mean, value = policy(x)
-                    action = mean + torch.randn(mean.shape, generator=action_generator) * policy.log_std.exp()
-                    logp = policy.log_prob(mean, action)
-                obs_buf[t], act_buf[t], logp_buf[t], val_buf[t] = x.numpy(), action.numpy(), logp.numpy(), value.numpy()
-                result = envs.step(action.numpy().astype(np.float64))
-                raw_obs.append(obs)
-                reward = result.rewards
-                episode_return += reward
-                episode_length += 1
-                steps += n_envs
-                if return_rms is not None:
-                    discounted_return = discounted_return * config.gamma + reward
-                    return_rms.update(discounted_return)
-                    reward = np.clip(reward / np.sqrt(return_rms.var + 1e-8), -config.clip_reward, config.clip_reward)
-                    discounted_return[result.done] = 0.0
-                if result.truncated.any():  # bootstrap: a time limit is not a terminal state
-                    ends = np.flatnonzero(result.truncated & ~result.terminated)
-                    if len(ends):
-                        with torch.no_grad():
-                            _, final_value = evaluate_inputs(result.final_obs[ends])
-                        reward = reward.copy()
-                        reward[ends] += config.gamma * final_value.numpy()
-                rew_buf[t], done_buf[t] = reward, result.done
-                for i in np.flatnonzero(result.done):
-                    episodes.append((steps, float(episode_return[i]), int(episode_length[i])))
-                episode_return[result.done], episode_length[result.done] = 0.0, 0
-                obs = result.obs
-            with torch.no_grad():
-                _, last_value = evaluate_inputs(obs)
-            if obs_rms is not None:
-                obs_rms.update(np.concatenate(raw_obs))
-
-            # -- GAE(λ) -------------------------------------------------------------------
-            advantages = np.zeros_like(rew_buf)
-            last_gae = np.zeros(n_envs)
-            next_value = last_value.numpy()
-            for t in reversed(range(n_steps)):
-                nonterminal = 1.0 - done_buf[t]
-                delta = rew_buf[t] + config.gamma * next_value * nonterminal - val_buf[t]
-                last_gae = delta + config.gamma * config.gae_lambda * nonterminal * last_gae
-                advantages[t] = last_gae
-                next_value = val_buf[t]
-            returns = advantages + val_buf
-
-            # -- clipped-surrogate update -----------------------------------------------------
-            b_obs = torch.as_tensor(obs_buf.reshape(rollout_size, -1), device=device)
-            b_act = torch.as_tensor(act_buf.reshape(rollout_size, -1), device=device)
-            b_logp = torch.as_tensor(logp_buf.reshape(-1), device=device)
-            b_adv = torch.as_tensor(advantages.reshape(-1), dtype=torch.float32, device=device)
-            b_ret = torch.as_tensor(returns.reshape(-1), dtype=torch.float32, device=device)
-            b_val = torch.as_tensor(val_buf.reshape(-1), dtype=torch.float32, device=device)
-            policy.to(device)
-            stats = _update(policy, optimiser, config, b_obs, b_act, b_logp, b_adv, b_ret, b_val, rng)
-            policy.to("cpu")
+    learner = PPO(spec.describe(), config, total_steps, seed)
+    next_checkpoint, start = 0, time.perf_counter()
+    with VecEnv(spec, config.n_envs, config.n_workers) as envs:
+        learner.start(envs)
+        while not learner.finished:
+            if on_checkpoint and checkpoint_every and learner.steps >= next_checkpoint:
+                learner.policy.set_normaliser(learner.obs_rms)
+                on_checkpoint(learner.steps, learner.policy)
+                next_checkpoint = learner.steps + checkpoint_every
+            stats = learner.learn(learner.collect(envs))
             if progress:
-                recent = [r for _, r, _ in episodes[-20:]]
-                elapsed = time.perf_counter() - start
-                progress(steps, {"return": float(np.mean(recent)) if recent else float("nan"),
-                                 "steps_per_s": steps / elapsed, **stats})
-    policy.set_normaliser(obs_rms)
+                progress(learner.steps, {"return": learner.recent_return(),
+                                         "steps_per_s": learner.steps / (time.perf_counter() - start), **stats})
     if on_checkpoint:
-        on_checkpoint(steps, policy)
-    return TrainResult(policy, episodes, steps, time.perf_counter() - start)
+        on_checkpoint(learner.steps, learner.policy)
+    return TrainResult(learner.policy, learner.episodes, learner.steps, time.perf_counter() - start)
 
 
 def _update(policy: ActorCritic, optimiser, config: PPOConfig, b_obs, b_act, b_logp, b_adv, b_ret, b_val, rng) -> dict[str, float]:

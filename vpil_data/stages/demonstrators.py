@@ -57,7 +57,7 @@ class DemonstratorsConfig:
     ppo: ppo.PPOConfig = field(default_factory=ppo.PPOConfig)
     n_checkpoints: int = 20
     tier_fractions: tuple[float, ...] = (0.3, 0.5)
-    screen_episodes: int = 5
+    screen_episodes: int = 10
     eval_episodes: int = 20
     deterministic: bool = False
     name: str | None = None
@@ -94,15 +94,22 @@ def tier_names(n_non_experts: int) -> list[str]:
 def select_tiers(steps: list[int], screen_means: list[float], fractions: tuple[float, ...]) -> dict[str, tuple[int, float]]:
     """Pick checkpoint indices: the best one, then for each fraction the one nearest to it.
 
-    Returns ``{tier: (checkpoint index, target fraction)}``. A checkpoint serves one tier only.
+    Non-experts come from checkpoints *before* the expert's while there are enough of them:
+    an earlier stage of the same learner is worse by construction, as in the paper's
+    evenly spaced checkpoints, while a later one is often as good as the best and only
+    screened lower on a few noisy episodes (seen on Hopper: a "50 %" tier at the expert's
+    return). Returns ``{tier: (checkpoint index, target fraction)}``. A checkpoint serves
+    one tier only.
     """
     means = np.asarray(screen_means)
     best = max(range(len(means)), key=lambda i: (means[i], steps[i]))
     chosen = {EXPERT: (best, 1.0)}
     used = {best}
+    earlier = [i for i in range(len(means)) if steps[i] < steps[best]]
+    pool = earlier if len(earlier) >= len(fractions) else [i for i in range(len(means)) if i != best]
     for k, fraction in enumerate(fractions):
         target = fraction * means[best]
-        candidates = [i for i in range(len(means)) if i not in used]
+        candidates = [i for i in pool if i not in used]
         pick = min(candidates, key=lambda i: (abs(means[i] - target), steps[i]))
         chosen[f"non-expert-{k + 1}"] = (pick, fraction)
         used.add(pick)

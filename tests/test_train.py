@@ -1,0 +1,215 @@
+"""Stage 5: the discriminator objectives, the adversarial loop, BC, evaluation, resume."""
+
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import TINY_PPO
+from test_cli import assert_bad_input, vpil
+from vpil_data.artifacts import Store
+from vpil_data.errors import InputError
+from vpil_data.formats.tables import read_table, rows
+from vpil_data.imitation import objectives
+from vpil_data.imitation.adversarial import AdversarialConfig
+from vpil_data.mpe.classifier import ClassifierConfig
+from vpil_data.rl import ppo
+from vpil_data.stages import annotate, estimate_alpha, evaluate, train
+
+TINY = AdversarialConfig(ppo=ppo.preset("default", **TINY_PPO))
+
+
+def tiny_train(annotation, method="compiler", **overrides):
+    settings = dict(steps=1024, eval_every=512, eval_episodes=2, checkpoint_every=512, adversarial=TINY)
+    settings.update(overrides)
+    return train.TrainConfig(annotation.ref, method, **settings)
+
+
+@pytest.fixture(scope="module")
+def annotation(pipeline):
+    store, _, pool = pipeline
+    return annotate.run(annotate.AnnotateConfig(pool.ref, 0.5, 4, seed=2, name="train-ann"), store).artifact
+
+
+# -- objectives ---------------------------------------------------------------------------------
+
+
+def optimal_demonstration_probability(objective, densities):
+    """σ(z) per point after maximising the objective over a free logit per point (exact expectations)."""
+    z = torch.zeros(len(densities[objectives.POLICY]), requires_grad=True)
+    optimiser = torch.optim.LBFGS([z], max_iter=500, tolerance_grad=1e-10, tolerance_change=1e-12)
+
+    def closure():
+        optimiser.zero_grad()
+        loss = sum(-t.weight * (densities[t.source] * (t.label * torch.nn.functional.logsigmoid(z)
+                                                        + (1 - t.label) * torch.nn.functional.logsigmoid(-z))).sum()
+                   for t in objective.terms)
+        loss.backward()
+        return loss
+
+    optimiser.step(closure)
+    return torch.sigmoid(z).detach()
+
+
+@pytest.mark.parametrize("alpha", [0.1, 0.3, 0.6])
+def test_eq8_cannot_tell_the_expert_from_gamma_plus_and_minus(alpha):
+    # Theorem 2's mixtures of an expert and a non-expert on five points.
+    expert = torch.tensor([0.5, 0.3, 0.1, 0.1, 0.0], dtype=torch.float64)
+    other = torch.tensor([0.0, 0.1, 0.2, 0.3, 0.4], dtype=torch.float64)
+    plus = (2 * alpha - alpha**2) * expert + (1 - alpha) ** 2 * other
+    minus = alpha**2 * expert + (1 - alpha**2) * other
+    densities = {objectives.POLICY: expert, objectives.GAMMA_PLUS: plus, objectives.GAMMA_MINUS: minus}
+    # With the paper's weights a policy that matches the expert is indistinguishable: σ(z*) = 1/2.
+    paper = optimal_demonstration_probability(objectives.compiler(alpha), densities)
+    assert torch.allclose(paper, torch.full_like(paper, 0.5), atol=1e-4)
+    # The reference code's weights leave a signal even there (its fixed point is 2p+ − p−).
+    coded = optimal_demonstration_probability(objectives.compiler_reference(alpha), densities)
+    assert (coded - 0.5).abs().max() > 0.02
+
+
+def test_objective_weights_and_rewards():
+    terms = {t.source: (t.label, t.weight) for t in objectives.compiler(0.2).terms}
+    assert terms == {"gamma_plus": (1.0, 1.2), "policy": (0.0, 0.4), "gamma_minus": (0.0, 0.8)}
+    z = torch.tensor([-3.0, 0.0, 3.0])
+    d = 1 - torch.sigmoid(z)  # the paper's D
+    assert torch.allclose(objectives.REWARDS["neg-log-d"](z), -torch.log(d))
+    assert torch.allclose(objectives.REWARDS["logit"](z), torch.log((1 - d) / d))
+    with pytest.raises(InputError, match=r"\(0, 1\]"):
+        objectives.compiler(0.0)
+
+
+# -- the stage ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("method", ["compiler", "gail", "gail-expert", "bc"])
+def test_every_method_writes_a_policy(pipeline, annotation, method):
+    store, _, _ = pipeline
+    art = train.run(tiny_train(annotation, method), store).artifact
+    m = art.metrics
+    assert {"policy.pt", "curve.parquet", "training_episodes.parquet", "learning_curve.png", "evaluation.json"} \
+        <= set(art.manifest["files"])
+    assert m["env_steps"] == (0 if method == "bc" else 1024)
+    assert np.isfinite(m["final_return_mean"]) and m["expert_return"] > m["random_return"]
+    assert m["final_normalised_return"] == pytest.approx(
+        (m["final_return_mean"] - m["random_return"]) / (m["expert_return"] - m["random_return"]))
+    if method != "bc":
+        assert len(train.load_policy(art).state_dict()) > 0
+        assert art.metrics["train_return_last100"] is not None
+    # the evaluation re-runs to the same numbers on the same seeds
+    again = evaluate.run(art.ref, store, episodes=2)
+    assert again.mean == pytest.approx(m["final_return_mean"])
+
+
+def test_training_is_reproducible(pipeline, annotation):
+    store, _, _ = pipeline
+    config = tiny_train(annotation, "gail", name="repro")
+    first = train.run(config, store).artifact
+    second = train.run(config, store, force=True).artifact
+    assert first.version != second.version
+    for name in ("policy.pt", "curve.parquet", "training_episodes.parquet"):
+        assert first.manifest["files"][name]["sha256"] == second.manifest["files"][name]["sha256"]
+
+
+def test_compiler_e_never_reads_the_truth(pipeline, annotation, tmp_path):
+    store, _, _ = pipeline
+    estimate = estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(
+        annotation.ref, iterations=1, classifier=ClassifierConfig(hidden=(16,), max_epochs=2)), store).artifact
+    config = tiny_train(annotation, "compiler-e", alpha_estimate=estimate.ref)
+    art = train.run(config, store).artifact
+    assert art.metrics["alpha"] == estimate.metrics["alpha"]
+    assert estimate.ref in [i["ref"] for i in art.manifest["inputs"]]
+    copy = Store(tmp_path / "copy")
+    shutil.copytree(store.root, copy.root)
+    (copy.resolve(f"annotation/{annotation.ref}").path / annotate.TRUTH).unlink()
+    blind = train.run(config, copy, force=True).artifact
+    assert blind.manifest["files"]["policy.pt"]["sha256"] == art.manifest["files"]["policy.pt"]["sha256"]
+    with pytest.raises(InputError, match="ground truth"):  # the skyline, and only it, needs the truth
+        train.run(tiny_train(annotation, "gail-expert"), copy, force=True)
+
+
+class Killed(Exception):
+    pass
+
+
+def test_resume_continues_a_killed_run(pipeline, annotation):
+    store, _, _ = pipeline
+    config = tiny_train(annotation, "compiler", steps=2048, name="resumed")
+
+    def kill_after_1536(task, completed, total, **fields):
+        if task == "train" and completed >= 1536:
+            raise Killed
+
+    with pytest.raises(Killed):
+        train.run(config, store, progress=kill_after_1536)
+    assert store.list("policy") == [a for a in store.list("policy") if a.name != "resumed"]  # nothing committed
+    seen = []
+    art = train.run(config, store, resume=True,
+                    progress=lambda task, completed, total, **f: seen.append(completed)).artifact
+    assert art.metrics["env_steps"] == 2048
+    # killed in the round that reached 1,536, before its checkpoint: it goes on from 1,024
+    assert [s for s in seen] == [1536, 2048]
+    curve_steps = [row["step"] for row in rows(read_table(art.file("curve.parquet"), "learning-curve"))]
+    assert curve_steps == sorted(set(curve_steps)) and curve_steps[-1] == 2048
+    with pytest.raises(InputError, match="no checkpoint"):  # the finished run cleaned up after itself
+        train.run(config, store, resume=True)
+
+
+def test_resume_from_a_checkpoint_of_another_config(pipeline, annotation):
+    store, _, _ = pipeline
+    config = tiny_train(annotation, "compiler", steps=2048, name="other-config")
+
+    def kill(task, completed, total, **fields):
+        if task == "train" and completed >= 1536:
+            raise Killed
+
+    with pytest.raises(Killed):
+        train.run(config, store, progress=kill)
+    plain = train.config_dict(config) | {"annotation": annotation.ref, "name": "other-config",
+                                         "alpha_used": 0.5, "alpha_estimate": None}
+    path = train.checkpoint_path(store, Store.fingerprint(train.KIND, plain, [annotation]))
+    assert path.is_file()
+    with pytest.raises(InputError, match="another config"):
+        train.run(tiny_train(annotation, "compiler", steps=4096, name="other-config"), store, resume_from=path)
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"alpha": 1.5}, r"\(0, 1\]"),
+    ({"alpha": 0.0}, r"\(0, 1\]"),
+    ({"env_id": "Hopper-v5"}, "not of --env Hopper-v5"),
+    ({"method": "magic"}, "unknown method"),
+    ({"method": "gail", "objective": "reference"}, "compiler"),
+])
+def test_bad_input(pipeline, annotation, overrides, message):
+    store, _, _ = pipeline
+    settings = {"method": "compiler", **overrides}
+    with pytest.raises(InputError, match=message):
+        train.run(tiny_train(annotation, **settings), store)
+
+
+def test_alpha_estimate_of_another_annotation(pipeline, annotation):
+    store, _, pool = pipeline
+    other = annotate.run(annotate.AnnotateConfig(pool.ref, 0.5, 4, seed=9, name="other-ann"), store).artifact
+    estimate = estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(
+        other.ref, iterations=1, classifier=ClassifierConfig(hidden=(16,), max_epochs=2)), store).artifact
+    with pytest.raises(InputError, match="made from annotation"):
+        train.run(tiny_train(annotation, "compiler-e", alpha_estimate=estimate.ref), store)
+
+
+def test_cli_train_evaluate_and_bad_input(pipeline, annotation, tmp_path):
+    store, _, _ = pipeline
+    result = vpil(store.root, "train", "--annotation", annotation.ref, "--method", "bc", "--eval-episodes", "2",
+                  "--name", "cli-bc")
+    assert result.returncode == 0, result.stderr
+    assert "cli-bc@1" in result.stdout.strip().splitlines()[-1] and "normalised" in result.stderr
+    log = tmp_path / "eval.mcap"
+    shown = vpil(store.root, "evaluate", "cli-bc", "--episodes", "2", "--mcap", str(log))
+    assert shown.returncode == 0, shown.stderr
+    assert log.is_file() and "deterministic" in shown.stdout
+    inspected = vpil(store.root, "inspect", str(log))
+    assert inspected.returncode == 0 and "learner" in inspected.stdout
+    assert_bad_input(vpil(store.root, "evaluate", "cli-bc", "--mcap", str(log)), "already exists")
+    assert_bad_input(vpil(store.root, "train", "--annotation", annotation.ref, "--method", "compiler",
+                          "--alpha", "2"), "(0, 1]")
+    assert_bad_input(vpil(store.root, "train", "--annotation", annotation.ref, "--method", "gail",
+                          "--env", "Walker2d-v5"), "Walker2d-v5")

@@ -1,0 +1,1 @@
+"""Learning a policy from Γ± (or demonstrations): adversarial imitation and behaviour cloning."""

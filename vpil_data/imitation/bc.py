@@ -1,0 +1,68 @@
+"""Behaviour cloning: maximum likelihood of the demonstrations' actions under the Gaussian policy."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from vpil_data.envs.spec import EnvInfo
+from vpil_data.errors import InputError
+from vpil_data.rl.policy import ActorCritic, PolicyConfig, RunningMeanStd
+
+
+@dataclass(frozen=True)
+class BCConfig:
+    """Settings of behaviour cloning.
+
+    Attributes:
+        policy: network shape (the PPO learner's by default, so the methods compare).
+        epochs: passes over the demonstrations.
+        batch_size, learning_rate: Adam minibatches.
+        validation: fraction held out; the epoch with the best held-out likelihood is kept.
+    """
+
+    policy: PolicyConfig = PolicyConfig()
+    epochs: int = 50
+    batch_size: int = 256
+    learning_rate: float = 1e-3
+    validation: float = 0.1
+
+    def validate(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1 or self.learning_rate <= 0 or not 0 < self.validation < 1:
+            raise InputError("BC needs positive epochs, batch size and learning rate, and validation in (0, 1)")
+
+
+def train_bc(info: EnvInfo, observations: np.ndarray, actions: np.ndarray, config: BCConfig,
+             seed: int) -> tuple[ActorCritic, dict[str, float]]:
+    """Fit the policy's mean and log std to (s, a) pairs; returns the policy and its metrics."""
+    config.validate()
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    policy = ActorCritic(info.obs_dim, info.act_dim, config.policy)
+    rms = RunningMeanStd(info.obs_dim)
+    rms.update(observations)
+    policy.set_normaliser(rms)  # the saved policy normalises raw observations itself
+    x = policy.normalise(torch.as_tensor(observations, dtype=torch.float64))
+    y = torch.as_tensor(actions, dtype=torch.float32)
+    order = rng.permutation(len(x))
+    n_val = max(1, int(len(x) * config.validation))
+    val, train = order[:n_val], order[n_val:]
+    parameters = [*policy.pi_body.parameters(), *policy.mean_head.parameters(), policy.log_std]
+    optimiser = torch.optim.Adam(parameters, lr=config.learning_rate)
+    nll = lambda idx: -policy.log_prob(policy.mean_head(policy.pi_body(x[idx])), y[idx]).mean()  # noqa: E731
+    best, best_state = float("inf"), None
+    for _ in range(config.epochs):
+        permutation = train[rng.permutation(len(train))]
+        for begin in range(0, len(permutation), config.batch_size):
+            loss = nll(permutation[begin:begin + config.batch_size])
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+        with torch.no_grad():
+            held_out = float(nll(val))
+        if held_out < best:
+            best, best_state = held_out, {k: v.clone() for k, v in policy.state_dict().items()}
+    policy.load_state_dict(best_state)
+    return policy, {"validation_nll": best, "transitions": len(x)}

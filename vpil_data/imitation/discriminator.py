@@ -1,0 +1,142 @@
+"""The discriminator network on (s, a) and its update step."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from vpil_data.errors import InputError
+from vpil_data.imitation import objectives
+from vpil_data.imitation.objectives import Objective
+
+
+@dataclass(frozen=True)
+class DiscriminatorConfig:
+    """Settings of the discriminator.
+
+    Attributes:
+        hidden: hidden layer sizes (the reference code uses 500-500 tanh).
+        activation: ``tanh`` or ``relu``.
+        learning_rate: its own Adam step size.
+        batch_size: samples drawn from *each* source per update.
+        updates: minibatch updates per discriminator round.
+        normalize: standardise inputs with the demonstration data's mean and std (the
+            reference feeds raw inputs).
+        gradient_penalty: weight of (‖∇z‖ − 1)² at points between demonstration and policy
+            samples (Gulrajani et al. 2017, as DAC uses it for GAIL); 0 turns it off.
+        entropy_coef: bonus on the entropy of σ(z), keeping it from saturating (the
+            reference code and OpenAI baselines' GAIL use 1e-3).
+    """
+
+    hidden: tuple[int, ...] = (100, 100)
+    activation: str = "tanh"
+    learning_rate: float = 3e-4
+    batch_size: int = 256
+    updates: int = 8
+    normalize: bool = True
+    gradient_penalty: float = 0.0
+    entropy_coef: float = 1e-3
+
+    def validate(self) -> None:
+        if self.activation not in ("tanh", "relu"):
+            raise InputError(f"unknown discriminator activation {self.activation!r}: use tanh or relu")
+        if not self.hidden or min(self.hidden) < 1 or self.batch_size < 1 or self.updates < 0:
+            raise InputError("the discriminator needs positive layer sizes and batch size, and updates >= 0")
+        if self.gradient_penalty < 0 or self.entropy_coef < 0 or self.learning_rate <= 0:
+            raise InputError("discriminator learning rate must be positive, penalty and entropy weights non-negative")
+
+
+class Discriminator(nn.Module):
+    """z(s, a): the logit that (s, a) comes from the demonstration side."""
+
+    def __init__(self, in_dim: int, config: DiscriminatorConfig, mean: np.ndarray, std: np.ndarray) -> None:
+        super().__init__()
+        activation = {"tanh": nn.Tanh, "relu": nn.ReLU}[config.activation]
+        layers: list[nn.Module] = []
+        for a, b in zip((in_dim, *config.hidden[:-1]), config.hidden):
+            layers += [nn.Linear(a, b), activation()]
+        self.body = nn.Sequential(*layers, nn.Linear(config.hidden[-1], 1))
+        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32))
+        self.register_buffer("std", torch.as_tensor(std, dtype=torch.float32))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.body((x - self.mean) / self.std).squeeze(-1)
+
+
+class DiscriminatorTrainer:
+    """A discriminator, its optimiser, and the samples of every fixed source.
+
+    Args:
+        sources: the fixed data, ``{source: (n, obs_dim + act_dim)}`` (Γ+, Γ−, expert);
+            the policy's samples arrive with each :meth:`update`.
+        objective: which sources, labels and weights.
+    """
+
+    def __init__(self, sources: dict[str, np.ndarray], objective: Objective, config: DiscriminatorConfig,
+                 seed: int) -> None:
+        config.validate()
+        missing = [s for s in objective.sources if s != objectives.POLICY and s not in sources]
+        if missing:
+            raise InputError(f"objective {objective.name} needs data for {', '.join(missing)}")
+        self.config, self.objective = config, objective
+        self.sources = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in sources.items()}
+        data = np.concatenate([v for v in sources.values()])
+        in_dim = data.shape[1]
+        mean, std = (data.mean(0), data.std(0) + 1e-6) if config.normalize else (np.zeros(in_dim), np.ones(in_dim))
+        self.generator = torch.Generator().manual_seed(seed)
+        torch.manual_seed(seed)
+        self.network = Discriminator(in_dim, config, mean, std)
+        self.optimiser = torch.optim.Adam(self.network.parameters(), lr=config.learning_rate)
+
+    def _batch(self, data: torch.Tensor) -> torch.Tensor:
+        return data[torch.randint(len(data), (self.config.batch_size,), generator=self.generator)]
+
+    def update(self, policy_samples: np.ndarray) -> dict[str, float]:
+        """``updates`` minibatch steps; returns the last loss and the accuracy on its batch."""
+        policy_data = torch.as_tensor(policy_samples, dtype=torch.float32)
+        stats: dict[str, float] = {}
+        for _ in range(self.config.updates):
+            batches = {s: self._batch(policy_data if s == objectives.POLICY else self.sources[s])
+                       for s in self.objective.sources}
+            logits = {s: self.network(x) for s, x in batches.items()}
+            loss = objectives.loss(self.objective, logits)
+            if self.config.entropy_coef:
+                z = torch.cat(list(logits.values()))
+                entropy = (F.softplus(z) - z * torch.sigmoid(z)).mean()  # mean Bernoulli entropy of σ(z)
+                loss = loss - self.config.entropy_coef * entropy
+            if self.config.gradient_penalty:
+                loss = loss + self.config.gradient_penalty * self._penalty(batches)
+            self.optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            self.optimiser.step()
+            with torch.no_grad():
+                correct = [((logits[t.source] > 0).float() == t.label).float().mean() for t in self.objective.terms]
+                stats = {"discriminator_loss": float(loss), "discriminator_accuracy": float(torch.stack(correct).mean())}
+        return stats
+
+    def _penalty(self, batches: dict[str, torch.Tensor]) -> torch.Tensor:
+        real = torch.cat([batches[t.source] for t in self.objective.terms if t.label == 1.0])
+        fake = batches[objectives.POLICY]
+        real = real[torch.randint(len(real), (len(fake),), generator=self.generator)]
+        mix = torch.rand(len(fake), 1, generator=self.generator)
+        points = (mix * real + (1 - mix) * fake).requires_grad_(True)
+        gradient, = torch.autograd.grad(self.network(points).sum(), points, create_graph=True)
+        return (gradient.norm(dim=1) - 1).pow(2).mean()
+
+    @torch.no_grad()
+    def reward(self, samples: np.ndarray, kind: str) -> np.ndarray:
+        """The policy's reward for each (s, a) row."""
+        return objectives.REWARDS[kind](self.network(torch.as_tensor(samples, dtype=torch.float32))).numpy()
+
+    def state(self) -> dict:
+        return {"network": self.network.state_dict(), "optimiser": self.optimiser.state_dict(),
+                "generator": self.generator.get_state()}
+
+    def load_state(self, state: dict) -> None:
+        self.network.load_state_dict(state["network"])
+        self.optimiser.load_state_dict(state["optimiser"])
+        self.generator.set_state(state["generator"])

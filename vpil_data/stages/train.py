@@ -1,0 +1,361 @@
+"""Stage 5: learn a policy from an annotation — COMPILER, COMPILER-E and the baselines.
+
+Methods:
+
+- ``compiler``: α given (default: the α the annotation was simulated with); eq. 8.
+- ``compiler-e``: α from an ``alpha-estimate`` artifact of the same annotation, or
+  estimated here with ``estimate-alpha``'s defaults (and written as its own artifact).
+- ``gail``: GAIL with Γ+ as the demonstrations (the paper's main baseline).
+- ``gail-expert``: GAIL on the expert episodes of Γ+ ∪ Γ− (the skyline: the one method
+  that reads the ground truth).
+- ``bc``: behaviour cloning on Γ+.
+
+``objective="reference"`` swaps eq. 8 for the reference code's coded loss (compiler
+methods only). Evaluation: the deterministic policy every ``eval_every`` env steps on
+``eval_episodes`` fixed seeds drawn apart from the training seeds, plus the paper's metric
+(the mean env return of the last 100 training episodes). The normalised return maps a
+uniform random policy to 0 and the pool's expert tier (its episodes' mean return) to 1.
+
+A run checkpoints to ``<store>/.runs/<fingerprint>/checkpoint.pt`` every
+``checkpoint_every`` steps; ``resume=True`` continues from there. Episodes that were
+running when the run stopped restart on resume (an env's physics state is not saved);
+the step count, optimiser, normalisers and random streams carry on.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from vpil_data.artifacts.store import Artifact, Draft, Store
+from vpil_data.envs.spec import EnvInfo, EnvSpec
+from vpil_data.errors import InputError
+from vpil_data.formats import pool_hdf5
+from vpil_data.formats.tables import read_table, rows, write_table
+from vpil_data.imitation import objectives
+from vpil_data.imitation.adversarial import AdversarialConfig, AdversarialTrainer
+from vpil_data.imitation.bc import BCConfig, train_bc
+from vpil_data.rl.policy import ActorCritic
+from vpil_data.rl.rollout import evaluate
+from vpil_data.rl.vec_env import VecEnv
+from vpil_data.stages import annotate, collect, estimate_alpha
+from vpil_data.stages.base import Progress, StageResult, config_dict, find_or_create, no_progress
+
+KIND = "policy"
+METHODS = ("compiler", "compiler-e", "gail", "gail-expert", "bc")
+OBJECTIVES = ("paper", "reference")
+CHECKPOINT_FORMAT = "vpil-train-checkpoint/1"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of ``vpil train``.
+
+    Attributes:
+        annotation: ref of the annotation to learn from.
+        method: one of :data:`METHODS`.
+        env_id: when given, must be the annotation's env (a guard against mix-ups).
+        alpha: α for ``compiler`` (default: the annotation's configured α).
+        alpha_estimate: ref of an ``alpha-estimate`` for ``compiler-e`` (default: estimate now).
+        objective: ``paper`` (eq. 8) or ``reference`` (the authors' coded loss).
+        steps: env-step budget (not used by ``bc``, which takes no env steps).
+        eval_every, eval_episodes: deterministic evaluation schedule.
+        checkpoint_every: env steps between resumable checkpoints.
+        adversarial: the PPO learner and discriminator of the adversarial methods.
+        bc: behaviour cloning settings.
+        seed: seeds the learner, the discriminator and the evaluation seeds.
+        name: the artifact's name (default: ``<annotation name>-<method>``).
+    """
+
+    annotation: str
+    method: str = "compiler-e"
+    env_id: str | None = None
+    alpha: float | None = None
+    alpha_estimate: str | None = None
+    objective: str = "paper"
+    steps: int = 1_000_000
+    eval_every: int = 50_000
+    eval_episodes: int = 10
+    checkpoint_every: int = 100_000
+    adversarial: AdversarialConfig = field(default_factory=AdversarialConfig)
+    bc: BCConfig = field(default_factory=BCConfig)
+    seed: int = 0
+    name: str | None = None
+
+    def validate(self) -> None:
+        if self.method not in METHODS:
+            raise InputError(f"unknown method {self.method!r}: choose from {', '.join(METHODS)}")
+        if self.objective not in OBJECTIVES:
+            raise InputError(f"unknown objective {self.objective!r}: choose from {', '.join(OBJECTIVES)}")
+        if self.objective == "reference" and not self.method.startswith("compiler"):
+            raise InputError("--objective reference applies to compiler and compiler-e only")
+        if self.alpha is not None and self.method != "compiler":
+            raise InputError("--alpha applies to --method compiler only (compiler-e estimates it)")
+        if self.alpha is not None and not 0 < self.alpha <= 1:
+            raise InputError(f"--alpha must be in (0, 1], got {self.alpha}")
+        if self.alpha_estimate is not None and self.method != "compiler-e":
+            raise InputError("--alpha-estimate applies to --method compiler-e only")
+        if min(self.steps, self.eval_every, self.eval_episodes, self.checkpoint_every) < 1:
+            raise InputError("steps, eval-every, eval-episodes and checkpoint-every must be positive")
+        if self.seed < 0:
+            raise InputError(f"--seed must be non-negative, got {self.seed}")
+        self.adversarial.validate()
+        self.bc.validate()
+
+
+# -- evaluation ------------------------------------------------------------------------------
+
+
+def evaluation_seeds(seed: int, count: int) -> list[int]:
+    """Env seeds of the deterministic evaluation: one stream apart from training's."""
+    return np.random.SeedSequence([seed, 0xE7A1]).generate_state(count).tolist()
+
+
+class RandomPolicy:
+    """Uniform random actions in the env's bounds: the 0 of the normalised return."""
+
+    def __init__(self, info: EnvInfo) -> None:
+        self.low, self.high = info.action_low, info.action_high
+
+    def act(self, obs: np.ndarray, deterministic: bool = False, generator: torch.Generator | None = None) -> np.ndarray:
+        u = torch.rand((len(obs), len(self.low)), generator=generator, dtype=torch.float64).numpy()
+        return self.low + u * (self.high - self.low)
+
+
+@dataclass(frozen=True)
+class Reference:
+    """The two ends of the normalised return."""
+
+    random_return: float
+    expert_return: float
+
+    def normalise(self, value: float) -> float:
+        return (value - self.random_return) / (self.expert_return - self.random_return)
+
+
+def reference_returns(pool: Artifact, spec: EnvSpec, info: EnvInfo, seeds: list[int], envs: VecEnv) -> Reference:
+    """The random policy's mean return on the evaluation seeds, the pool's expert-tier mean return."""
+    random_returns, _ = evaluate(RandomPolicy(info), spec, seeds, envs=envs)
+    episodes = rows(read_table(pool.file("episodes.parquet"), "episodes"))
+    expert = [e["return"] for e in episodes if e["tier"] == annotate.EXPERT]
+    return Reference(float(random_returns.mean()), float(np.mean(expert)))
+
+
+def evaluate_policy(policy, spec: EnvSpec, seeds: list[int], envs: VecEnv) -> tuple[float, float]:
+    returns, _ = evaluate(policy, spec, seeds, deterministic=True, envs=envs)
+    return float(returns.mean()), float(returns.std())
+
+
+# -- data --------------------------------------------------------------------------------------
+
+
+def _pairs(transitions: annotate.Transitions) -> np.ndarray:
+    return np.concatenate([transitions.observations, transitions.actions.astype(np.float64)], axis=1)
+
+
+def expert_transitions(annotation: Artifact, pool: Artifact) -> annotate.Transitions:
+    """The expert episodes of Γ+ ∪ Γ−: ground truth, for the ``gail-expert`` skyline only."""
+    truth = annotate.load_truth(annotation)
+    ids = [e["episode_id"] for e in truth["episodes"] if e["expert"]]
+    if not ids:
+        raise InputError(f"annotation {annotation.ref} holds no expert episode for gail-expert")
+    return annotate.Transitions(**pool_hdf5.read_transitions(pool.file("trajectories.h5"), ids))
+
+
+def resolve_alpha(config: TrainConfig, annotation: Artifact, store: Store,
+                  progress: Progress) -> tuple[float | None, Artifact | None]:
+    """α and the alpha-estimate artifact it came from (if any), per method."""
+    if config.method == "compiler":
+        alpha = config.alpha if config.alpha is not None else annotation.config.get("alpha")
+        if alpha is None:
+            raise InputError(f"annotation {annotation.ref} was not simulated with an α: give --alpha")
+        return float(alpha), None
+    if config.method != "compiler-e":
+        return None, None
+    if config.alpha_estimate is None:
+        estimated = estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(annotation.ref, seed=config.seed),
+                                       store, progress).artifact
+    else:
+        estimated = store.resolve(config.alpha_estimate, estimate_alpha.KIND)
+        made_from = estimated.manifest["inputs"][0]["ref"]
+        if made_from != annotation.ref:
+            raise InputError(f"alpha-estimate {estimated.ref} was made from annotation {made_from}, "
+                             f"not from {annotation.ref}")
+    return float(estimated.metrics["alpha"]), estimated
+
+
+def make_objective(method: str, objective: str, alpha: float | None) -> objectives.Objective:
+    if method in ("compiler", "compiler-e"):
+        return objectives.compiler(alpha) if objective == "paper" else objectives.compiler_reference(alpha)
+    return objectives.gail(objectives.EXPERT if method == "gail-expert" else objectives.GAMMA_PLUS)
+
+
+# -- checkpoints ---------------------------------------------------------------------------------
+
+
+def checkpoint_path(store: Store, fingerprint: str) -> Path:
+    return store.root / ".runs" / fingerprint[:24] / "checkpoint.pt"
+
+
+def _save_checkpoint(path: Path, payload: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_suffix(".partial")
+    torch.save(payload, partial)
+    os.replace(partial, path)  # a kill mid-write leaves the previous checkpoint whole
+
+
+def load_checkpoint(path: Path, fingerprint: str, config: dict) -> dict:
+    """A checkpoint of exactly this config, or a one-line error."""
+    if not path.is_file():
+        raise InputError(f"no checkpoint to resume at {path}")
+    try:
+        payload = torch.load(path, weights_only=False)
+    except Exception as error:  # noqa: BLE001 - any unreadable file is bad input here
+        raise InputError(f"{path}: not a readable training checkpoint ({error.__class__.__name__})") from None
+    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
+        raise InputError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint")
+    if payload["fingerprint"] != fingerprint:
+        differ = sorted(k for k in set(config) | set(payload["config"]) if config.get(k) != payload["config"].get(k))
+        raise InputError(f"{path} is a checkpoint of another config (differs in: {', '.join(differ) or 'inputs'})")
+    return payload
+
+
+# -- the stage -------------------------------------------------------------------------------------
+
+
+def run(config: TrainConfig, store: Store, progress: Progress = no_progress, force: bool = False,
+        resume: bool = False, resume_from: Path | None = None) -> StageResult:
+    """Train a policy; write a ``policy`` artifact with its learning curve and final evaluation."""
+    config.validate()
+    annotation = store.resolve(config.annotation, annotate.KIND)
+    pool = store.resolve(annotation.manifest["inputs"][0]["ref"], "pool")
+    spec = collect.pool_env(pool)
+    if config.env_id is not None and config.env_id != spec.env_id:
+        raise InputError(f"annotation {annotation.ref} is of {spec.env_id}, not of --env {config.env_id}")
+    alpha, estimate = resolve_alpha(config, annotation, store, progress)
+    objective = make_objective(config.method, config.objective, alpha)
+    inputs = [annotation] + ([estimate] if estimate else [])
+    name = config.name or f"{annotation.name}-{config.method}"
+    plain = config_dict(config) | {"annotation": annotation.ref, "name": name, "alpha_used": alpha,
+                                   "alpha_estimate": estimate.ref if estimate else None}
+    fingerprint = Store.fingerprint(KIND, plain, inputs)
+    checkpoint = checkpoint_path(store, fingerprint)
+    state = load_checkpoint(resume_from or checkpoint, fingerprint, plain) if (resume or resume_from) else None
+
+    def write(draft: Draft) -> None:
+        info = spec.describe()
+        gamma = annotate.load_gamma(annotation, store)
+        seeds = evaluation_seeds(config.seed, config.eval_episodes)
+        start = time.perf_counter()
+        with VecEnv(spec, min(8, config.eval_episodes), n_workers=1) as eval_envs:
+            reference = reference_returns(pool, spec, info, seeds, eval_envs)
+            if config.method == "bc":
+                policy, fit = train_bc(info, gamma.plus.observations, gamma.plus.actions, config.bc, config.seed)
+                mean, std = evaluate_policy(policy, spec, seeds, eval_envs)
+                curve = [{"step": 0, "eval_return_mean": mean, "eval_return_std": std,
+                          "eval_normalised_return": reference.normalise(mean), "train_return_last100": float("nan"),
+                          "discriminator_accuracy": float("nan")}]
+                episodes, env_steps, extra = [], 0, fit
+            else:
+                sources = {objectives.GAMMA_PLUS: _pairs(gamma.plus), objectives.GAMMA_MINUS: _pairs(gamma.minus)}
+                if config.method == "gail-expert":
+                    sources = {objectives.EXPERT: _pairs(expert_transitions(annotation, pool))}
+                policy, curve, episodes, env_steps, earlier_wall = _train_adversarial(
+                    config, info, spec, sources, objective, seeds, eval_envs, reference, state,
+                    checkpoint, fingerprint, plain, progress)
+                extra = {}
+                start -= earlier_wall  # the wall time of the run before a resume counts too
+        policy.save(draft.path / "policy.pt")
+        write_table(draft.path / "curve.parquet", "learning-curve", {k: [row[k] for row in curve] for k in curve[0]})
+        write_table(draft.path / "training_episodes.parquet", "training-episodes", {
+            "step": [e[0] for e in episodes], "return": [e[1] for e in episodes], "length": [e[2] for e in episodes]})
+        _plot(curve, draft.path / "learning_curve.png", f"{config.method} on {spec.env_id}")
+        last100 = [e[1] for e in episodes[-100:]]
+        final = curve[-1]
+        draft.metrics.update({
+            "method": config.method, "objective": objective.name if config.method != "bc" else None,
+            "alpha": alpha, "final_return_mean": final["eval_return_mean"], "final_return_std": final["eval_return_std"],
+            "final_normalised_return": final["eval_normalised_return"],
+            "train_return_last100": float(np.mean(last100)) if last100 else None,
+            "train_normalised_last100": reference.normalise(float(np.mean(last100))) if last100 else None,
+            "random_return": reference.random_return, "expert_return": reference.expert_return,
+            "env_steps": env_steps, "wall_time_s": round(time.perf_counter() - start, 1), **extra,
+        })
+        (draft.path / "evaluation.json").write_text(json.dumps(
+            {"seeds": seeds, "reference": reference.__dict__, "final": final}, indent=1, sort_keys=True) + "\n")
+
+    result = find_or_create(store, KIND, name, plain, inputs, write, force or state is not None)
+    if checkpoint.is_file() and not result.reused:
+        checkpoint.unlink()  # the artifact holds the result now
+    return result
+
+
+def _train_adversarial(config: TrainConfig, info: EnvInfo, spec: EnvSpec, sources: dict, objective,
+                       seeds: list[int], eval_envs: VecEnv, reference: Reference, state: dict | None,
+                       checkpoint: Path, fingerprint: str, plain: dict, progress: Progress):
+    trainer = AdversarialTrainer(info, sources, objective, config.adversarial, config.steps, config.seed)
+    curve: list[dict[str, Any]] = []
+    wall_before = 0.0
+    if state is not None:
+        trainer.load_state(state["trainer"])
+        curve, wall_before = state["curve"], state["wall_time_s"]
+    learner = trainer.learner
+    next_eval = (curve[-1]["step"] + config.eval_every) if curve else 0
+    next_checkpoint = learner.steps + config.checkpoint_every
+    start = time.perf_counter()
+    wall = lambda: wall_before + time.perf_counter() - start  # noqa: E731
+    stats: dict[str, float] = {}
+
+    def evaluation_row() -> dict[str, Any]:
+        mean, std = evaluate_policy(learner.policy, spec, seeds, eval_envs)
+        last100 = [e[1] for e in learner.episodes[-100:]]
+        return {"step": learner.steps, "eval_return_mean": mean, "eval_return_std": std,
+                "eval_normalised_return": reference.normalise(mean),
+                "train_return_last100": float(np.mean(last100)) if last100 else float("nan"),
+                "discriminator_accuracy": stats.get("discriminator_accuracy", float("nan"))}
+
+    with VecEnv(spec, config.adversarial.ppo.n_envs, config.adversarial.ppo.n_workers) as envs:
+        learner.start(envs)
+        while not learner.finished:
+            if learner.steps >= next_eval:
+                curve.append(evaluation_row())
+                next_eval = learner.steps + config.eval_every
+            stats = trainer.round(envs)
+            progress("train", learner.steps, learner.n_rollouts * config.adversarial.ppo.n_envs * config.adversarial.ppo.n_steps,
+                     **{"return": learner.recent_return(), "steps_per_s": learner.steps / max(wall(), 1e-9),
+                        "d_acc": stats.get("discriminator_accuracy", float("nan")),
+                        "eval": curve[-1]["eval_return_mean"] if curve else float("nan")})
+            if learner.steps >= next_checkpoint and not learner.finished:
+                _save_checkpoint(checkpoint, {"format": CHECKPOINT_FORMAT, "fingerprint": fingerprint, "config": plain,
+                                              "trainer": trainer.state(), "curve": curve, "wall_time_s": wall()})
+                next_checkpoint = learner.steps + config.checkpoint_every
+        curve.append(evaluation_row())
+    return learner.policy, curve, learner.episodes, learner.steps, wall_before
+
+
+def load_policy(artifact: Artifact) -> ActorCritic:
+    return ActorCritic.load(artifact.file("policy.pt"))
+
+
+def _plot(curve: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    steps = [row["step"] for row in curve]
+    ax.plot(steps, [row["eval_return_mean"] for row in curve], marker="o", label="deterministic evaluation")
+    ax.plot(steps, [row["train_return_last100"] for row in curve], label="last 100 training episodes")
+    ax.set_xlabel("env steps"), ax.set_ylabel("return"), ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100, metadata={"Software": None})
+    plt.close(fig)
