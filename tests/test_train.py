@@ -207,7 +207,8 @@ def test_cli_train_evaluate_and_bad_input(pipeline, annotation, tmp_path):
     assert shown.returncode == 0, shown.stderr
     assert log.is_file() and "deterministic" in shown.stdout
     inspected = vpil(store.root, "inspect", str(log))
-    assert inspected.returncode == 0 and "learner" in inspected.stdout
+    episode_channel = next(line for line in inspected.stdout.splitlines() if "/episode" in line)
+    assert inspected.returncode == 0 and "2 msgs" in episode_channel
     assert_bad_input(vpil(store.root, "evaluate", "cli-bc", "--mcap", str(log)), "already exists")
     assert_bad_input(vpil(store.root, "train", "--annotation", annotation.ref, "--method", "compiler",
                           "--alpha", "2"), "(0, 1]")

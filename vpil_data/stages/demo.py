@@ -1,6 +1,7 @@
 """``vpil demo``: every stage end to end on built-in defaults, then a summary.
 
-demonstrators -> pool -> annotation (α = 0.2, N = 100) -> occupancy and α estimate.
+demonstrators -> pool -> annotation (α = 0.2, N = 100) -> occupancy and α estimate ->
+COMPILER-E (with that estimate), GAIL and BC -> one table of α, α̂ and returns.
 
 The default env, InvertedPendulum-v5, learns in tens of thousands of steps, so the whole
 chain runs in a few minutes on two cores and still gives three distinct tiers.
@@ -12,15 +13,16 @@ from dataclasses import dataclass, field
 
 from vpil_data.artifacts.store import Artifact, Store, slug
 from vpil_data.mpe.classifier import ClassifierConfig
-from vpil_data.report.inspect import annotation_table, pool_returns_table
+from vpil_data.report.inspect import annotation_table, policy_table, pool_returns_table
 from vpil_data.report.tables import RowTable, demonstrators_table
-from vpil_data.stages import annotate, collect, demonstrators, estimate_alpha, occupancy
+from vpil_data.stages import annotate, collect, demonstrators, estimate_alpha, occupancy, train
 from vpil_data.stages.base import Progress, no_progress
 
 DEFAULT_ENV = "InvertedPendulum-v5"
-# (demonstrator training steps, pool episodes per tier) for a small but real run
-BUDGETS = {"InvertedPendulum-v5": (60_000, 50), "Hopper-v5": (300_000, 50)}
-FALLBACK_BUDGET = (200_000, 50)
+# (demonstrator training steps, pool episodes per tier, imitation steps) for a small but real run
+BUDGETS = {"InvertedPendulum-v5": (60_000, 50, 100_000), "Hopper-v5": (300_000, 50, 1_000_000)}
+FALLBACK_BUDGET = (200_000, 50, 500_000)
+DEMO_METHODS = ("compiler-e", "gail", "bc")
 DEMO_ALPHA = 0.2  # the expert ratio the demo annotates with (N = 100, as in the paper)
 
 
@@ -44,7 +46,7 @@ class DemoSummary:
 
 
 def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> DemoSummary:
-    default_steps, default_episodes = BUDGETS.get(config.env_id, FALLBACK_BUDGET)
+    default_steps, default_episodes, imitation_steps = BUDGETS.get(config.env_id, FALLBACK_BUDGET)
     trained = demonstrators.run(
         demonstrators.DemonstratorsConfig(env_id=config.env_id, steps=config.steps or default_steps,
                                           seed=config.seed, n_checkpoints=30, screen_episodes=8, eval_episodes=10,
@@ -58,7 +60,11 @@ def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> D
     estimated = estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(
         annotated.artifact.ref, directions=estimate_alpha.DIRECTIONS, seed=config.seed,
         classifier=ClassifierConfig(max_train_per_side=2_000)), store, progress)  # the paper's network, less data
-    results = (trained, pool, annotated, occupied, estimated)
+    policies = [train.run(train.TrainConfig(annotated.artifact.ref, method, steps=imitation_steps,
+                                            eval_every=max(1, imitation_steps // 10), seed=config.seed,
+                                            alpha_estimate=estimated.artifact.ref if method == "compiler-e" else None),
+                          store, progress) for method in DEMO_METHODS]
+    results = (trained, pool, annotated, occupied, estimated, *policies)
     summary = DemoSummary([r.artifact for r in results])
     summary.tables.append(demonstrators_table(trained.artifact, demonstrators.load_tiers(trained.artifact)))
     summary.tables.append(pool_returns_table(pool.artifact))
@@ -68,6 +74,9 @@ def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> D
     summary.tables.append(RowTable("expert ratio", ["true α", "realised α", "α̂ under (BBE)", "α̂ over (BBE)"],
                                    [[f"{DEMO_ALPHA:.3f}", f"{truth['realised_alpha']:.3f}", f"{m['alpha_under']:.3f}",
                                      f"{m['alpha_over']:.3f}"]]))
+    summary.tables.append(policy_table([p.artifact for p in policies]))
+    summary.tables.append(outcome_table(DEMO_ALPHA, m["alpha"], [p.artifact for p in policies],
+                                        demonstrators.load_tiers(trained.artifact)))
     o = occupied.artifact.metrics
     summary.lines.append(f"Theorem 2 on a 2-D projection: TV(recovered p_E, true expert) = "
                          f"{o['tv_recovered_vs_true_expert']:.3f} vs TV(p+, true expert) = {o['tv_gamma_plus_vs_true_expert']:.3f}"
@@ -77,3 +86,14 @@ def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> D
         summary.lines.append(f"{verb} {result.artifact.kind:<14} {result.artifact.ref:<28} {result.artifact.path}")
     summary.lines.append(f"inspect the log:  vpil --store {store.root} inspect {pool.artifact.path / 'trajectories.mcap'}")
     return summary
+
+
+def outcome_table(alpha: float, alpha_hat: float, policies: list[Artifact], tiers: list[dict]) -> RowTable:
+    """The demo's last word: α, α̂, each learner's return, and the demonstrator tiers' returns."""
+    learners = [p.metrics["method"] for p in policies]
+    tier_names = [t["tier"] for t in reversed(tiers)]  # expert first
+    row = [f"{alpha:.2f}", f"{alpha_hat:.3f}"]
+    row += [f"{p.metrics['final_return_mean']:.1f} ({p.metrics['final_normalised_return']:.2f})" for p in policies]
+    row += [f"{t['return_mean']:.1f}" for t in reversed(tiers)]
+    return RowTable("outcome: deterministic evaluation returns (normalised: random 0, expert tier 1)",
+                    ["true α", "α̂", *learners, *tier_names], [row])
