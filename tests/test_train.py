@@ -214,3 +214,17 @@ def test_cli_train_evaluate_and_bad_input(pipeline, annotation, tmp_path):
                           "--alpha", "2"), "(0, 1]")
     assert_bad_input(vpil(store.root, "train", "--annotation", annotation.ref, "--method", "gail",
                           "--env", "Walker2d-v5"), "Walker2d-v5")
+
+
+def test_demo_outcome_table(pipeline, annotation):
+    from vpil_data.stages import demo, demonstrators
+
+    store, trained, _ = pipeline
+    policies = [train.run(tiny_train(annotation, method), store).artifact for method in ("compiler", "gail", "bc")]
+    tiers = demonstrators.load_tiers(trained)
+    table = demo.outcome_table(0.5, 0.42, policies, tiers)
+    assert table.columns == ["true α", "α̂", "compiler", "gail", "bc", "expert", "non-expert-2", "non-expert-1"]
+    row = table.rows[0]
+    assert row[:2] == ["0.50", "0.420"]
+    assert row[2].startswith(f"{policies[0].metrics['final_return_mean']:.1f}")
+    assert row[5] == f"{next(t for t in tiers if t['tier'] == 'expert')['return_mean']:.1f}"

@@ -1,0 +1,119 @@
+"""Imitation quality: COMPILER, COMPILER-E and the baselines on one env-step budget.
+
+    python benchmarks/train_quality.py --pool hopper2@1 --store /work/bench/store \\
+        --alphas 0.1 0.3 --seeds 0 1 --steps 1000000
+    python benchmarks/train_quality.py --pool demo-invertedpendulum-v5@1 --alphas 0.2 --seeds 0 \\
+        --steps 100000 --out benchmarks/results/train_quality_ip.json   # the quick check
+
+For each α: one annotation of N = 100 trajectories (annotation seed 0), then every method
+and seed through `vpil train` with the stage's defaults and the same `--steps`. COMPILER-E
+estimates α itself (estimate-alpha's defaults; the estimate is an artifact of its own).
+Reports per run the final deterministic evaluation (10 episodes, fixed seeds), its
+normalised value (random policy 0, the pool's expert tier 1), the paper's metric (mean
+return of the last 100 training episodes) and wall time; and a learning-curve plot per α.
+
+Writes benchmarks/results/train_quality.json and .png (or --out).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+from pathlib import Path
+
+import numpy as np
+
+from vpil_data.artifacts.store import Store
+from vpil_data.formats.tables import read_table, rows
+from vpil_data.stages import annotate, train
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--pool", required=True)
+    parser.add_argument("--store", default="vpil-store")
+    parser.add_argument("--alphas", type=float, nargs="+", default=[0.1, 0.3])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    parser.add_argument("--methods", nargs="+", default=["compiler", "compiler-e", "gail", "gail-expert", "bc",
+                                                         "compiler-reference"])
+    parser.add_argument("--steps", type=int, default=1_000_000)
+    parser.add_argument("--out", default=str(RESULTS / "train_quality.json"))
+    args = parser.parse_args()
+
+    store = Store(args.store)
+    runs = []
+    for alpha in args.alphas:
+        annotation = annotate.run(annotate.AnnotateConfig(args.pool, alpha, 100, seed=0,
+                                                          name=f"quality-a{alpha}"), store).artifact
+        for seed in args.seeds:
+            for method in args.methods:
+                objective = "reference" if method == "compiler-reference" else "paper"
+                config = train.TrainConfig(annotation.ref, method.replace("-reference", ""), objective=objective,
+                                           steps=args.steps, eval_every=max(1, args.steps // 10), seed=seed,
+                                           name=f"quality-a{alpha}-{method}-s{seed}")
+                result = train.run(config, store)
+                m = result.artifact.metrics
+                curve = rows(read_table(result.artifact.file("curve.parquet"), "learning-curve"))
+                run = {"alpha": alpha, "seed": seed, "method": method, "policy": result.artifact.ref,
+                       "alpha_used": m["alpha"], "final_return": m["final_return_mean"],
+                       "final_normalised": m["final_normalised_return"], "last100": m["train_return_last100"],
+                       "last100_normalised": m["train_normalised_last100"], "env_steps": m["env_steps"],
+                       "wall_time_s": m["wall_time_s"], "expert_return": m["expert_return"],
+                       "random_return": m["random_return"],
+                       "curve": [(r["step"], r["eval_return_mean"], r["train_return_last100"]) for r in curve]}
+                runs.append(run)
+                print(json.dumps({k: v for k, v in run.items() if k != "curve"}), flush=True)
+
+    summary = []
+    for alpha in args.alphas:
+        for method in args.methods:
+            mine = [r for r in runs if r["alpha"] == alpha and r["method"] == method]
+            if mine:
+                summary.append({"alpha": alpha, "method": method, "seeds": len(mine),
+                                "final_normalised_mean": float(np.mean([r["final_normalised"] for r in mine])),
+                                "final_return_mean": float(np.mean([r["final_return"] for r in mine])),
+                                "last100_mean": float(np.mean([r["last100"] for r in mine if r["last100"] is not None]))
+                                if any(r["last100"] is not None for r in mine) else None})
+    out = {"benchmark": "train_quality", "pool": args.pool, "steps": args.steps,
+           "machine": {"platform": platform.platform(), "python": platform.python_version()},
+           "summary": summary, "runs": runs}
+    Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+    for row in summary:
+        print(row)
+    plot(runs, args, Path(args.out).with_suffix(".png"))
+
+
+def plot(runs: list[dict], args, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(args.alphas), figsize=(5 * len(args.alphas), 3.6), squeeze=False)
+    for ax, alpha in zip(axes[0], args.alphas):
+        for method in args.methods:
+            mine = [r for r in runs if r["alpha"] == alpha and r["method"] == method and len(r["curve"]) > 1]
+            if not mine:
+                continue
+            steps = [c[0] for c in mine[0]["curve"]]
+            values = np.mean([[c[1] for c in r["curve"]] for r in mine], axis=0)
+            ax.plot(steps, values, marker=".", label=method)
+        reference = [r for r in runs if r["alpha"] == alpha]
+        if reference:
+            ax.axhline(reference[0]["expert_return"], color="k", ls="--", lw=0.8, label="expert tier")
+        for method in args.methods:
+            flat = [r for r in runs if r["alpha"] == alpha and r["method"] == method and len(r["curve"]) == 1]
+            if flat:
+                ax.axhline(np.mean([r["final_return"] for r in flat]), ls=":", lw=1, label=method)
+        ax.set_xlabel("env steps"), ax.set_ylabel("deterministic return"), ax.set_title(f"α = {alpha}")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
