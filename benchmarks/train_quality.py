@@ -31,6 +31,19 @@ from vpil_data.stages import annotate, train
 RESULTS = Path(__file__).parent / "results"
 
 
+class Reporter:
+    """Prints a training run's progress about every 100,000 env steps (the log of a long run)."""
+
+    def __init__(self, label: str) -> None:
+        self.label, self.next = label, 0
+
+    def __call__(self, task, completed, total, **fields) -> None:
+        if task == "train" and completed >= self.next:
+            shown = {k: round(v, 3) for k, v in fields.items() if isinstance(v, float)}
+            print(f"{self.label} {task} {completed} {shown}", flush=True)
+            self.next = completed + 100_000
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--pool", required=True)
@@ -54,7 +67,7 @@ def main() -> None:
                 config = train.TrainConfig(annotation.ref, method.replace("-reference", ""), objective=objective,
                                            steps=args.steps, eval_every=max(1, args.steps // 10), seed=seed,
                                            name=f"quality-a{alpha}-{method}-s{seed}")
-                result = train.run(config, store)
+                result = train.run(config, store, progress=Reporter(f"a{alpha} {method} s{seed}"))
                 m = result.artifact.metrics
                 curve = rows(read_table(result.artifact.file("curve.parquet"), "learning-curve"))
                 run = {"alpha": alpha, "seed": seed, "method": method, "policy": result.artifact.ref,
