@@ -1,5 +1,6 @@
 """Stage 5: the discriminator objectives, the adversarial loop, BC, evaluation, resume."""
 
+import io
 import shutil
 
 import numpy as np
@@ -228,3 +229,40 @@ def test_demo_outcome_table(pipeline, annotation):
     assert row[:2] == ["0.50", "0.420"]
     assert row[2].startswith(f"{policies[0].metrics['final_return_mean']:.1f}")
     assert row[5] == f"{next(t for t in tiers if t['tier'] == 'expert')['return_mean']:.1f}"
+
+
+@pytest.mark.parametrize("penalty", [0.0, 10.0])
+def test_discriminator_learns_to_reward_demonstration_like_samples(penalty):
+    from vpil_data.imitation.discriminator import DiscriminatorConfig, DiscriminatorTrainer
+
+    rng = np.random.default_rng(0)
+    demonstrations = rng.normal(1.0, 0.5, (2000, 3))
+    policy_samples = rng.normal(-1.0, 0.5, (2000, 3))
+    trainer = DiscriminatorTrainer({objectives.GAMMA_PLUS: demonstrations}, objectives.gail(),
+                                   DiscriminatorConfig(hidden=(32,), updates=300, learning_rate=1e-3,
+                                                       gradient_penalty=penalty), seed=0)
+    stats = trainer.update(policy_samples)
+    expert_like, policy_like = trainer.reward(demonstrations[:100], "neg-log-d"), trainer.reward(policy_samples[:100], "neg-log-d")
+    assert expert_like.mean() > policy_like.mean() + (1.0 if not penalty else 0.2)
+    if not penalty:
+        assert stats["discriminator_accuracy"] > 0.95
+    if penalty:  # the penalised critic stays near 1-Lipschitz between the two samples
+        points = torch.as_tensor(np.linspace(-1, 1, 50)[:, None].repeat(3, 1), dtype=torch.float32).requires_grad_(True)
+        gradient, = torch.autograd.grad(trainer.network(points).sum(), points)
+        assert gradient.norm(dim=1).max() < 3.0
+
+
+def test_discriminator_state_round_trip():
+    from vpil_data.imitation.discriminator import DiscriminatorConfig, DiscriminatorTrainer
+
+    rng = np.random.default_rng(1)
+    data = {objectives.GAMMA_PLUS: rng.normal(size=(100, 2)), objectives.GAMMA_MINUS: rng.normal(size=(100, 2))}
+    make = lambda: DiscriminatorTrainer(data, objectives.compiler(0.3), DiscriminatorConfig(hidden=(8,)), seed=0)  # noqa: E731
+    a, policy = make(), rng.normal(size=(64, 2))
+    a.update(policy)
+    buffer = io.BytesIO()
+    torch.save(a.state(), buffer)  # as a checkpoint travels: through a file
+    buffer.seek(0)
+    b = make()
+    b.load_state(torch.load(buffer, weights_only=False))
+    assert a.update(policy) == b.update(policy)
