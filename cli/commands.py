@@ -9,7 +9,7 @@ from pathlib import Path
 import click
 from rich.table import Table
 
-from vpil_cli.main import cli, err, handle_errors, out, pass_store, print_ref, run_stage
+from vpil_cli.main import cli, err, fail, handle_errors, out, pass_store, print_ref, run_stage
 from vpil_data.artifacts.store import KINDS, Store
 from vpil_data.errors import InputError
 from vpil_data.mpe.classifier import ClassifierConfig
@@ -267,7 +267,10 @@ def train_command(store: Store, annotation_ref, method, env_id, alpha, alpha_est
         adversarial=AdversarialConfig(ppo.preset(preset_name), discriminator, reward, policy_updates_per_round),
         seed=seed, name=name)
     stage = functools.partial(train.run, resume=resume, resume_from=resume_from)
-    result = run_stage(stage, config, store, force)
+    try:
+        result = run_stage(stage, config, store, force)
+    except KeyboardInterrupt:
+        fail("interrupted; nothing was committed, the last checkpoint is kept: add --resume to continue", 130)
     render(inspect_report.policy_table([result.artifact]))
     print_ref(result.artifact)
 
