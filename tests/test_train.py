@@ -133,16 +133,21 @@ class Killed(Exception):
     pass
 
 
+def kill_at(steps):
+    """A progress callback that kills the run in the round that reaches ``steps``."""
+
+    def progress(task, completed, total, **fields):
+        if task == "train" and completed >= steps:
+            raise Killed
+
+    return progress
+
+
 def test_resume_continues_a_killed_run(pipeline, annotation):
     store, _, _ = pipeline
     config = tiny_train(annotation, "compiler", steps=2048, name="resumed")
-
-    def kill_after_1536(task, completed, total, **fields):
-        if task == "train" and completed >= 1536:
-            raise Killed
-
     with pytest.raises(Killed):
-        train.run(config, store, progress=kill_after_1536)
+        train.run(config, store, progress=kill_at(1536))
     assert store.list("policy") == [a for a in store.list("policy") if a.name != "resumed"]  # nothing committed
     seen = []
     art = train.run(config, store, resume=True,
@@ -159,13 +164,8 @@ def test_resume_continues_a_killed_run(pipeline, annotation):
 def test_resume_from_a_checkpoint_of_another_config(pipeline, annotation):
     store, _, _ = pipeline
     config = tiny_train(annotation, "compiler", steps=2048, name="other-config")
-
-    def kill(task, completed, total, **fields):
-        if task == "train" and completed >= 1536:
-            raise Killed
-
     with pytest.raises(Killed):
-        train.run(config, store, progress=kill)
+        train.run(config, store, progress=kill_at(1536))
     plain = train.config_dict(config) | {"annotation": annotation.ref, "name": "other-config",
                                          "alpha_used": 0.5, "alpha_estimate": None}
     path = train.checkpoint_path(store, Store.fingerprint(train.KIND, plain, [annotation]))

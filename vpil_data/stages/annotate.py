@@ -286,9 +286,14 @@ def gamma_episodes(annotation: Artifact) -> tuple[list[int], list[int]]:
             [r["episode_id"] for r in table if r["side"] == "minus"])
 
 
+def source_pool(annotation: Artifact, store: Store) -> Artifact:
+    """The pool an annotation was drawn from."""
+    return store.resolve(annotation.manifest["inputs"][0]["ref"], "pool")
+
+
 def load_gamma(annotation: Artifact, store: Store) -> Gamma:
     """Γ+ and Γ− transitions from the pool; never reads the ground truth."""
-    pool = store.resolve(annotation.manifest["inputs"][0]["ref"], "pool")
+    pool = source_pool(annotation, store)
     plus_ids, minus_ids = gamma_episodes(annotation)
     trajectories = pool.file("trajectories.h5")
     load = lambda ids: Transitions(**pool_hdf5.read_transitions(trajectories, ids))  # noqa: E731

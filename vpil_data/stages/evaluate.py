@@ -17,7 +17,7 @@ from vpil_data.errors import InputError
 from vpil_data.formats import mcap_log
 from vpil_data.formats.episode import Episode
 from vpil_data.rl.rollout import run_episodes
-from vpil_data.stages import collect, train
+from vpil_data.stages import annotate, collect, train
 
 
 @dataclass(frozen=True)
@@ -36,7 +36,7 @@ class Evaluation:
 
 def policy_env(policy: Artifact, store: Store) -> EnvSpec:
     annotation = store.resolve(policy.manifest["inputs"][0]["ref"], "annotation")
-    return collect.pool_env(store.resolve(annotation.manifest["inputs"][0]["ref"], "pool"))
+    return collect.pool_env(annotate.source_pool(annotation, store))
 
 
 def run(policy_ref: str, store: Store, episodes: int = 10, seed: int | None = None, deterministic: bool = True,

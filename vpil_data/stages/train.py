@@ -235,7 +235,7 @@ def run(config: TrainConfig, store: Store, progress: Progress = no_progress, for
     """Train a policy; write a ``policy`` artifact with its learning curve and final evaluation."""
     config.validate()
     annotation = store.resolve(config.annotation, annotate.KIND)
-    pool = store.resolve(annotation.manifest["inputs"][0]["ref"], "pool")
+    pool = annotate.source_pool(annotation, store)
     spec = collect.pool_env(pool)
     if config.env_id is not None and config.env_id != spec.env_id:
         raise InputError(f"annotation {annotation.ref} is of {spec.env_id}, not of --env {config.env_id}")
