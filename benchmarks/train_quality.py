@@ -12,7 +12,9 @@ Reports per run the final deterministic evaluation (10 episodes, fixed seeds), i
 normalised value (random policy 0, the pool's expert tier 1), the paper's metric (mean
 return of the last 100 training episodes) and wall time; and a learning-curve plot per α.
 
-Writes benchmarks/results/train_quality.json and .png (or --out).
+Writes benchmarks/results/train_quality.json and .png (or --out). Runs accumulate: the runs
+already in --out (same pool and budget) are kept, a run of the same (α, seed, method) is
+replaced, and the summary and plot cover them all, so seeds and methods can be added later.
 """
 
 from __future__ import annotations
@@ -57,7 +59,7 @@ def main() -> None:
     args = parser.parse_args()
 
     store = Store(args.store)
-    runs = []
+    runs = earlier_runs(Path(args.out), args)
     for alpha in args.alphas:
         annotation = annotate.run(annotate.AnnotateConfig(args.pool, alpha, 100, seed=0,
                                                           name=f"quality-a{alpha}"), store).artifact
@@ -77,17 +79,23 @@ def main() -> None:
                        "wall_time_s": m["wall_time_s"], "expert_return": m["expert_return"],
                        "random_return": m["random_return"],
                        "curve": [(r["step"], r["eval_return_mean"], r["train_return_last100"]) for r in curve]}
-                runs.append(run)
+                runs = [r for r in runs if (r["alpha"], r["seed"], r["method"]) != (alpha, seed, method)] + [run]
                 print(json.dumps({k: v for k, v in run.items() if k != "curve"}), flush=True)
 
+    alphas = sorted({r["alpha"] for r in runs})
+    methods = list(dict.fromkeys(r["method"] for r in runs))
     summary = []
-    for alpha in args.alphas:
-        for method in args.methods:
+    for alpha in alphas:
+        for method in methods:
             mine = [r for r in runs if r["alpha"] == alpha and r["method"] == method]
             if mine:
                 summary.append({"alpha": alpha, "method": method, "seeds": len(mine),
                                 "final_normalised_mean": float(np.mean([r["final_normalised"] for r in mine])),
+                                "last100_normalised_mean": float(np.mean([r["last100_normalised"] for r in mine]))
+                                if all(r["last100_normalised"] is not None for r in mine) else None,
                                 "final_return_mean": float(np.mean([r["final_return"] for r in mine])),
+                                "last3_eval_mean": float(np.mean([np.mean([c[1] for c in r["curve"][-3:]])
+                                                                  for r in mine])),
                                 "last100_mean": float(np.mean([r["last100"] for r in mine if r["last100"] is not None]))
                                 if any(r["last100"] is not None for r in mine) else None})
     out = {"benchmark": "train_quality", "pool": args.pool, "steps": args.steps,
@@ -96,28 +104,39 @@ def main() -> None:
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
     for row in summary:
         print(row)
-    plot(runs, args, Path(args.out).with_suffix(".png"))
+    plot(runs, alphas, methods, Path(args.out).with_suffix(".png"))
 
 
-def plot(runs: list[dict], args, path: Path) -> None:
+def earlier_runs(out: Path, args) -> list[dict]:
+    """The runs of an earlier invocation with the same pool and budget (none if --out is new)."""
+    if not out.exists():
+        return []
+    earlier = json.loads(out.read_text())
+    if (earlier["pool"], earlier["steps"]) != (args.pool, args.steps):
+        raise SystemExit(f"{out} holds runs of pool {earlier['pool']} at {earlier['steps']} steps; "
+                         f"choose another --out for {args.pool} at {args.steps}")
+    return earlier["runs"]
+
+
+def plot(runs: list[dict], alphas: list[float], methods: list[str], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(args.alphas), figsize=(5 * len(args.alphas), 3.6), squeeze=False)
-    for ax, alpha in zip(axes[0], args.alphas):
-        for method in args.methods:
+    fig, axes = plt.subplots(1, len(alphas), figsize=(5 * len(alphas), 3.6), squeeze=False)
+    for ax, alpha in zip(axes[0], alphas):
+        for method in methods:
             mine = [r for r in runs if r["alpha"] == alpha and r["method"] == method and len(r["curve"]) > 1]
             if not mine:
                 continue
             steps = [c[0] for c in mine[0]["curve"]]
             values = np.mean([[c[1] for c in r["curve"]] for r in mine], axis=0)
-            ax.plot(steps, values, marker=".", label=method)
+            ax.plot(steps, values, marker=".", label=f"{method} ({len(mine)} seeds)")
         reference = [r for r in runs if r["alpha"] == alpha]
         if reference:
             ax.axhline(reference[0]["expert_return"], color="k", ls="--", lw=0.8, label="expert tier")
-        for method in args.methods:
+        for method in methods:
             flat = [r for r in runs if r["alpha"] == alpha and r["method"] == method and len(r["curve"]) == 1]
             if flat:
                 ax.axhline(np.mean([r["final_return"] for r in flat]), ls=":", lw=1, label=method)
