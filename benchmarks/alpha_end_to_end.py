@@ -2,13 +2,16 @@
 
     python benchmarks/alpha_end_to_end.py --demonstrators hopper@1 --store /work/bench/store
     python benchmarks/alpha_end_to_end.py --demonstrators hopper@1 --alphas 0.2 --seeds 0   # a quick look
+    python benchmarks/alpha_end_to_end.py --demonstrators hopper@1 --mode expected --estimators bbe \
+        --directions under --out benchmarks/results/alpha_end_to_end_expected.json  # no pairing noise
 
 For each α and seed: annotate a pool of N = 100 trajectories drawn from one `vpil collect`
 pool (the seed draws the trajectories and the pairs), then run `estimate-alpha` with each
 estimator in both directions, with the stage's defaults. Reports |α̂ − α| per run and its
 mean per (estimator, direction, α), the time of each estimate, and, for comparison, the
 α that the annotation's realised Γ± composition implies (what a perfect estimator of the
-under direction would return; it differs from α because the pairs are random). The
+under direction would return; it differs from α because the pairs are random; with
+`--mode expected` the annotation holds the expected composition and it does not). The
 targets (issue 4): mean |α̂ − α| ≤ 0.03 with under + BBE, and under below over at small α.
 
 Writes benchmarks/results/alpha_end_to_end.json and .png.
@@ -46,6 +49,9 @@ def main() -> None:
     parser.add_argument("--alphas", type=float, nargs="+", default=[0.1, 0.2, 0.3, 0.4, 0.5])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--estimators", nargs="+", default=["bbe", "km1"])
+    parser.add_argument("--directions", nargs="+", choices=estimate_alpha.DIRECTIONS,
+                        default=list(estimate_alpha.DIRECTIONS))
+    parser.add_argument("--mode", choices=annotate.MODES, default="pairwise", help="annotation mode")
     parser.add_argument("--out", default=str(RESULTS / "alpha_end_to_end.json"))
     args = parser.parse_args()
 
@@ -54,26 +60,27 @@ def main() -> None:
     runs = []
     for alpha in args.alphas:
         for seed in args.seeds:
-            annotation = annotate.run(annotate.AnnotateConfig(pool.ref, alpha, 100, seed=seed,
-                                                              name=f"bench-a{alpha}-s{seed}"), store).artifact
+            prefix = "bench" if args.mode == "pairwise" else f"bench-{args.mode}"
+            annotation = annotate.run(annotate.AnnotateConfig(pool.ref, alpha, 100, mode=args.mode, seed=seed,
+                                                              name=f"{prefix}-a{alpha}-s{seed}"), store).artifact
             truth = annotate.load_truth(annotation)  # evaluation only: the estimator never reads it
             for estimator in args.estimators:
-                config = estimate_alpha.EstimateAlphaConfig(annotation.ref, estimator, estimate_alpha.DIRECTIONS,
-                                                            seed=seed, name=f"bench-a{alpha}-s{seed}-{estimator}")
+                config = estimate_alpha.EstimateAlphaConfig(annotation.ref, estimator, tuple(args.directions),
+                                                            seed=seed, name=f"{prefix}-a{alpha}-s{seed}-{estimator}")
                 start = time.perf_counter()
                 result = estimate_alpha.run(config, store)
                 seconds = time.perf_counter() - start
                 m = result.artifact.metrics
                 run = {"alpha": alpha, "seed": seed, "estimator": estimator, "annotation": annotation.ref,
-                       "implied_alpha": implied_alpha(truth), "alpha_under": m["alpha_under"],
-                       "alpha_over": m["alpha_over"], "seconds_both_directions": m["wall_time_s"],
+                       "implied_alpha": implied_alpha(truth),
+                       **{f"alpha_{d}": m[f"alpha_{d}"] for d in args.directions}, "seconds": m["wall_time_s"],
                        "reused": result.reused, "wall_s": round(seconds, 1)}
                 runs.append(run)
                 print(json.dumps(run), flush=True)
 
     summary = []
     for estimator in args.estimators:
-        for direction in estimate_alpha.DIRECTIONS:
+        for direction in args.directions:
             for alpha in args.alphas:
                 errors = [abs(r[f"alpha_{direction}"] - alpha) for r in runs if r["estimator"] == estimator and r["alpha"] == alpha]
                 estimates = [r[f"alpha_{direction}"] for r in runs if r["estimator"] == estimator and r["alpha"] == alpha]
@@ -83,7 +90,7 @@ def main() -> None:
             summary.append({"estimator": estimator, "direction": direction, "alpha": "all",
                             "mean_abs_error": float(np.mean(overall))})
     implied = [abs(r["implied_alpha"] - r["alpha"]) for r in runs if r["estimator"] == args.estimators[0]]
-    out = {"benchmark": "alpha_end_to_end", "demonstrators": args.demonstrators, "pool": pool.ref,
+    out = {"benchmark": "alpha_end_to_end", "demonstrators": args.demonstrators, "pool": pool.ref, "mode": args.mode,
            "machine": {"platform": platform.platform(), "python": platform.python_version()},
            "estimate_alpha_defaults": config_dict(estimate_alpha.EstimateAlphaConfig("-")),
            "mean_abs_error_of_implied_alpha": float(np.mean(implied)), "summary": summary, "runs": runs}
@@ -101,7 +108,7 @@ def plot(runs: list[dict], args, path: Path) -> None:
 
     fig, axes = plt.subplots(1, len(args.estimators), figsize=(4.5 * len(args.estimators), 3.6), squeeze=False)
     for ax, estimator in zip(axes[0], args.estimators):
-        for direction, marker in (("under", "o"), ("over", "s")):
+        for direction, marker in [(d, m) for d, m in (("under", "o"), ("over", "s")) if d in args.directions]:
             mine = [r for r in runs if r["estimator"] == estimator]
             ax.scatter([r["alpha"] for r in mine], [r[f"alpha_{direction}"] for r in mine], marker=marker,
                        alpha=0.7, label=f"α̂ {direction}")

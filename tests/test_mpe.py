@@ -9,7 +9,7 @@ import pytest
 from vpil_data.errors import InputError
 from vpil_data.mpe import ESTIMATORS, MPEResult, bbe, elkan_noto, km, km1, km2
 from vpil_data.mpe.estimators import make_result
-from vpil_data.mpe.km import project_simplex, simplex_qp
+from vpil_data.mpe.kernel_mean import project_simplex, simplex_qp
 
 
 def gaussian_scores(mu: float, beta: float, n: int, seed: int):

@@ -17,7 +17,7 @@ from functools import partial
 from typing import Callable
 
 from vpil_data.mpe.estimators import MPEResult, bbe, elkan_noto
-from vpil_data.mpe.km import km, km1, km2, simplex_qp
+from vpil_data.mpe.kernel_mean import km, km1, km2, simplex_qp
 
 ESTIMATORS: dict[str, Callable[..., MPEResult]] = {
     "bbe": bbe,

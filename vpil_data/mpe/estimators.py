@@ -7,7 +7,7 @@ COMPILER-E (eq. 5–7) U = Γ+ and P = Γ− with β = (1−α)/(1+α).
 
 Every estimator here is a pure function of two score arrays, where a higher score means
 "looks more like P", and returns an :class:`MPEResult`. The kernel-mean estimator lives in
-:mod:`vpil_data.mpe.km`.
+:mod:`vpil_data.mpe.kernel_mean`.
 """
 
 from __future__ import annotations

@@ -216,7 +216,7 @@ def load_checkpoint(path: Path, fingerprint: str, config: dict) -> dict:
     if not path.is_file():
         raise InputError(f"no checkpoint to resume at {path}")
     try:
-        payload = torch.load(path, weights_only=False)
+        payload = torch.load(path, weights_only=True)  # data only: loading a file must not run its code
     except Exception as error:  # noqa: BLE001 - any unreadable file is bad input here
         raise InputError(f"{path}: not a readable training checkpoint ({error.__class__.__name__})") from None
     if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
