@@ -12,6 +12,8 @@ Reports per run the final deterministic evaluation (10 episodes, fixed seeds), i
 normalised value (random policy 0, the pool's expert tier 1), the paper's metric (mean
 return of the last 100 training episodes) and wall time; and a learning-curve plot per α.
 
+`--report` prints the Markdown tables of docs/benchmarks.md from --out and trains nothing.
+
 Writes benchmarks/results/train_quality.json and .png (or --out). Runs accumulate: the runs
 already in --out (same pool and budget) are kept, a run of the same (α, seed, method) is
 replaced, and the summary and plot cover them all, so seeds and methods can be added later.
@@ -48,7 +50,7 @@ class Reporter:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--pool", required=True)
+    parser.add_argument("--pool")
     parser.add_argument("--store", default="vpil-store")
     parser.add_argument("--alphas", type=float, nargs="+", default=[0.1, 0.3])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
@@ -56,7 +58,13 @@ def main() -> None:
                                                          "compiler-reference"])
     parser.add_argument("--steps", type=int, default=1_000_000)
     parser.add_argument("--out", default=str(RESULTS / "train_quality.json"))
+    parser.add_argument("--report", action="store_true", help="print --out's results as Markdown tables")
     args = parser.parse_args()
+    if args.report:
+        print(markdown(json.loads(Path(args.out).read_text())["runs"]))
+        return
+    if args.pool is None:
+        parser.error("--pool is required to train")
 
     store = Store(args.store)
     runs = earlier_runs(Path(args.out), args)
@@ -105,6 +113,43 @@ def main() -> None:
     for row in summary:
         print(row)
     plot(runs, alphas, methods, Path(args.out).with_suffix(".png"))
+
+
+LABELS = {"compiler": "COMPILER", "compiler-e": "COMPILER-E", "gail": "GAIL (Γ+ as demonstrations)",
+          "gail-expert": "GAIL on the expert episodes (skyline)", "bc": "BC on Γ+",
+          "compiler-reference": "COMPILER, `--objective reference`"}
+
+
+def markdown(runs: list[dict]) -> str:
+    """One table per α: per method, each seed's normalised returns and their mean."""
+    def cell(values: list[float | None]) -> str:
+        values = [v for v in values if v is not None]
+        if not values:
+            return "—"
+        each = " / ".join(f"{v:.2f}" for v in values)
+        return f"{each} (**{np.mean(values):.2f}**)" if len(values) > 1 else each
+
+    def normalised(run: dict, value: float) -> float:
+        return (value - run["random_return"]) / (run["expert_return"] - run["random_return"])
+
+    lines = []
+    for alpha in sorted({r["alpha"] for r in runs}):
+        lines += [f"α = {alpha}:", "", "| method | seeds | α used | final deterministic eval (10 episodes) | "
+                  "mean of the last 3 evaluations | last 100 training episodes (the paper's metric) | wall time |",
+                  "|---|---|---|---|---|---|---|"]
+        for method in dict.fromkeys([*LABELS, *(r["method"] for r in runs)]):
+            mine = sorted((r for r in runs if r["alpha"] == alpha and r["method"] == method), key=lambda r: r["seed"])
+            if not mine:
+                continue
+            used = " / ".join(f"{r['alpha_used']:.3f}" for r in mine) if mine[0]["alpha_used"] is not None else "—"
+            last3 = [normalised(r, np.mean([c[1] for c in r["curve"][-3:]])) if len(r["curve"]) > 1 else None
+                     for r in mine]
+            wall = " / ".join(f"{r['wall_time_s']:.0f} s" for r in mine)
+            lines.append(f"| {LABELS.get(method, method)} | {', '.join(str(r['seed']) for r in mine)} | {used} | "
+                         f"{cell([r['final_normalised'] for r in mine])} | {cell(last3)} | "
+                         f"{cell([r['last100_normalised'] for r in mine])} | {wall} |")
+        lines.append("")
+    return "\n".join(lines)
 
 
 def earlier_runs(out: Path, args) -> list[dict]:

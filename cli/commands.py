@@ -201,6 +201,9 @@ def occupancy_command(store: Store, annotation_ref, gamma, alpha, name, force) -
               help="data selection between iterations: Algorithm 1's, or the reference code's swap schedule")
 @click.option("--per-episode", type=int, default=200, show_default=True,
               help="transitions drawn from each episode so every trajectory weighs the same (0: all, unweighted)")
+@click.option("--score-level", type=click.Choice(estimate_alpha.SCORE_LEVELS),
+              default=estimate_alpha.EstimateAlphaConfig.score_level, show_default=True,
+              help="what the estimator sees: every (s, a) score (Algorithm 1) or one mean score per trajectory")
 @click.option("--optimizer", type=click.Choice(["adam", "sgd-reference"]), default="adam", show_default=True,
               help="classifier training: Adam with early stopping, or the reference code's plain SGD")
 @click.option("--seed", type=int, default=0, show_default=True)
@@ -209,12 +212,12 @@ def occupancy_command(store: Store, annotation_ref, gamma, alpha, name, force) -
 @pass_store
 @handle_errors
 def estimate_alpha_command(store: Store, annotation_ref, estimator, direction, iterations, selection, per_episode,
-                           optimizer, seed, name, force) -> None:
+                           score_level, optimizer, seed, name, force) -> None:
     """Estimate the expert ratio α from Γ+ and Γ− alone (Algorithm 1)."""
     directions = estimate_alpha.DIRECTIONS if direction == "both" else (direction,)
     config = estimate_alpha.EstimateAlphaConfig(
         annotation_ref, estimator, directions, iterations, selection=selection, per_episode=per_episode,
-        classifier=ClassifierConfig(optimizer=optimizer), seed=seed, name=name)
+        score_level=score_level, classifier=ClassifierConfig(optimizer=optimizer), seed=seed, name=name)
     result = run_stage(estimate_alpha.run, config, store, force)
     render(inspect_report.alpha_table(result.artifact))
     print_ref(result.artifact)

@@ -91,8 +91,11 @@ def test_too_small_to_split(pipeline):
         estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(tiny.ref, classifier=SMALL_CLASSIFIER), store)
 
 
-def synthetic_gamma(experts_plus=20, experts_minus=4, per_side=40, expert_length=100, other_length=20, seed=0):
-    """Γ± of separable 2-D episodes: experts near +2 and long, non-experts near −2 and short."""
+def synthetic_gamma(experts_plus=20, experts_minus=4, per_side=40, expert_length=100, other_length=20, seed=0,
+                    separation=2.0, shared_steps=0):
+    """Γ± of 2-D episodes: experts near +separation and long, non-experts near −separation and
+    short; the first ``shared_steps`` of every episode come from one distribution (like the
+    start of every hopper episode)."""
     rng = np.random.default_rng(seed)
     next_id = iter(range(10_000))
 
@@ -101,7 +104,9 @@ def synthetic_gamma(experts_plus=20, experts_minus=4, per_side=40, expert_length
         for k in range(per_side):
             expert = k < n_experts
             length = expert_length if expert else other_length
-            obs.append(rng.normal(2.0 if expert else -2.0, 1.0, (length, 2)))
+            episode = rng.normal(separation if expert else -separation, 1.0, (length, 2))
+            episode[:shared_steps] = rng.normal(0.0, 1.0, (min(shared_steps, length), 2))
+            obs.append(episode)
             ids.append(np.full(length, next(next_id))), steps.append(np.arange(length))
         obs = np.concatenate(obs)
         return annotate.Transitions(obs, np.zeros((len(obs), 1), np.float32), np.concatenate(ids), np.concatenate(steps))
@@ -121,6 +126,34 @@ def test_equal_weight_per_episode_recovers_the_trajectory_level_ratio():
     assert balanced["alpha"] == pytest.approx(alpha, abs=0.05)
     per_transition = estimate_alpha.estimate(gamma, dataclasses.replace(config, per_episode=0), "under")
     assert per_transition["alpha"] > alpha + 0.2
+
+
+def test_episode_scores_recover_alpha_where_transitions_overlap():
+    # Half of every episode is shared and the rest overlaps: no (s, a) region is non-expert
+    # only, so per-transition MPE over-estimates β (α̂ too low); whole trajectories separate.
+    beta = (1 - 0.5) / (1 - 0.1)
+    alpha = (1 - beta) / (1 + beta)
+    classifier = dataclasses.replace(SMALL_CLASSIFIER, batch_size=64, max_epochs=20)
+    config = estimate_alpha.EstimateAlphaConfig("unused", iterations=1, per_episode=40, classifier=classifier)
+    errors = {"transition": [], "episode": []}
+    for seed in range(3):
+        gamma = synthetic_gamma(expert_length=40, other_length=40, separation=1.0, shared_steps=20, seed=seed)
+        for level in errors:
+            estimate = estimate_alpha.estimate(gamma, dataclasses.replace(config, score_level=level), "under")
+            errors[level].append(alpha - estimate["alpha"])
+    assert abs(np.mean(errors["episode"])) < 0.04
+    assert np.mean(errors["transition"]) > 0.08
+
+
+def test_episode_means_and_whole_episode_selection():
+    ids = np.array([4, 4, 9, 9, 9, 2])
+    means = estimate_alpha.episode_means(np.array([0.0, 1.0, 0.3, 0.3, 0.6, 0.8]), ids)
+    np.testing.assert_allclose(means, [0.5, 0.5, 0.4, 0.4, 0.4, 0.8])
+    gamma = synthetic_gamma(expert_length=20)
+    config = estimate_alpha.EstimateAlphaConfig("unused", iterations=2, per_episode=20, score_level="episode",
+                                                classifier=SMALL_CLASSIFIER)
+    trace = estimate_alpha.estimate(gamma, config, "under")["trace"]
+    assert trace[1]["train_plus"] % 20 == 0 and trace[1]["train_minus"] % 20 == 0  # whole episodes only
 
 
 def test_balanced_rows_draws_the_same_count_from_every_episode():

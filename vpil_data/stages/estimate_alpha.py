@@ -25,6 +25,13 @@ more than 2α − α² expert data. So every episode contributes the same number
 transitions (``per_episode``, drawn uniformly from its steps), which makes the
 transition-level mixture proportions the trajectory-level ones the estimator inverts.
 
+``score_level="episode"`` goes one step further: the estimator sees one score per
+trajectory, the mean of its transitions' held-out scores, and the selection keeps or drops
+whole trajectories. The mixture structure is the same (Γ+ and Γ− are mixtures of expert
+and non-expert *trajectories*), but the irreducibility MPE needs (a region that only the
+component reaches) holds far better for whole trajectories than for single (s, a): a
+hopper's first steps look alike whoever controls it.
+
 Only :func:`vpil_data.stages.annotate.load_gamma` feeds this stage: it never reads the
 ground truth.
 """
@@ -48,6 +55,7 @@ from vpil_data.stages.base import Progress, StageResult, config_dict, find_or_cr
 KIND = "alpha-estimate"
 DIRECTIONS = ("under", "over")
 SELECTIONS = ("paper", "reference")
+SCORE_LEVELS = ("transition", "episode")
 
 
 @dataclass(frozen=True)
@@ -66,6 +74,9 @@ class EstimateAlphaConfig:
         selection: data-selection schedule, ``paper`` or ``reference`` (module docstring).
         per_episode: transitions drawn from each episode, so each trajectory weighs the
             same; 0 uses every transition as it is (per-transition proportions).
+        score_level: ``transition`` (Algorithm 1: the estimator sees every (s, a) score) or
+            ``episode`` (one score per trajectory, the mean of its transitions'; module
+            docstring).
         classifier: the Γ+ vs Γ− classifier.
         seed: seeds the split, the subsets and the classifier.
         name: the artifact's name (default: the annotation's name).
@@ -78,6 +89,7 @@ class EstimateAlphaConfig:
     folds: int = 2
     selection: str = "paper"
     per_episode: int = 200
+    score_level: str = "transition"
     classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
     seed: int = 0
     name: str | None = None
@@ -91,6 +103,8 @@ class EstimateAlphaConfig:
             raise InputError(f"--iterations must be positive, got {self.iterations}")
         if self.selection not in SELECTIONS:
             raise InputError(f"unknown selection {self.selection!r}: choose from {', '.join(SELECTIONS)}")
+        if self.score_level not in SCORE_LEVELS:
+            raise InputError(f"unknown score level {self.score_level!r}: choose from {', '.join(SCORE_LEVELS)}")
         if self.per_episode < 0:
             raise InputError(f"--per-episode must be non-negative, got {self.per_episode}")
         if self.folds < 2:
@@ -141,8 +155,9 @@ def estimate(gamma: annotate.Gamma, config: EstimateAlphaConfig, direction: str,
     plus_rows = balanced_rows(gamma.plus.episode_ids, config.per_episode, rng)
     minus_rows = balanced_rows(gamma.minus.episode_ids, config.per_episode, rng)
     plus_x, minus_x = plus_x[plus_rows], minus_x[minus_rows]
-    plus_fold = episode_folds(gamma.plus.episode_ids[plus_rows], config.folds, rng)
-    minus_fold = episode_folds(gamma.minus.episode_ids[minus_rows], config.folds, rng)
+    plus_episodes, minus_episodes = gamma.plus.episode_ids[plus_rows], gamma.minus.episode_ids[minus_rows]
+    plus_fold = episode_folds(plus_episodes, config.folds, rng)
+    minus_fold = episode_folds(minus_episodes, config.folds, rng)
     # Which rows of Γ+ and of Γ− are in D+ and in D−; the reference schedule swaps some.
     plus_in_dplus, minus_in_dminus = np.ones(len(plus_x), bool), np.ones(len(minus_x), bool)
     minus_in_dplus, plus_in_dminus = np.zeros(len(minus_x), bool), np.zeros(len(plus_x), bool)
@@ -163,25 +178,33 @@ def estimate(gamma: annotate.Gamma, config: EstimateAlphaConfig, direction: str,
             reports.append(report)
         if not (np.isfinite(plus_scores).all() and np.isfinite(minus_scores).all()):
             raise InputError("the classifier produced non-finite scores")
+        if config.score_level == "episode":  # every row carries its trajectory's mean score
+            plus_scores, minus_scores = episode_means(plus_scores, plus_episodes), episode_means(minus_scores, minus_episodes)
+            seen_plus, seen_minus = _first_rows(plus_episodes), _first_rows(minus_episodes)
+            plus_units, minus_units = plus_episodes, minus_episodes
+        else:
+            seen_plus, seen_minus, plus_units, minus_units = slice(None), slice(None), None, None
         if direction == "under":  # component Γ−: "looks like Γ−" is 1 − f
-            result = ESTIMATORS[config.estimator](1 - minus_scores, 1 - plus_scores)
+            result = ESTIMATORS[config.estimator](1 - minus_scores[seen_minus], 1 - plus_scores[seen_plus])
         else:  # component Γ+
-            result = ESTIMATORS[config.estimator](plus_scores, minus_scores)
+            result = ESTIMATORS[config.estimator](plus_scores[seen_plus], minus_scores[seen_minus])
         raw_alpha = alpha_from_beta(result.beta, direction)
         alpha = float(np.clip(raw_alpha, 1e-6, 1.0))
         sizes = (int(plus_in_dplus.sum() + minus_in_dplus.sum()), int(minus_in_dminus.sum() + plus_in_dminus.sum()))
         everything_plus, everything_minus = np.ones(len(plus_x), bool), np.ones(len(minus_x), bool)
         if config.selection == "paper":
             # Algorithm 1, lines 7-8: D+ is the top (2α̂ − α̂²) of Γ+, D− the bottom (1 − α̂²) of Γ−.
-            plus_in_dplus = _top_fraction(plus_scores, everything_plus, 2 * alpha - alpha**2, highest=True)
-            minus_in_dminus = _top_fraction(minus_scores, everything_minus, 1 - alpha**2, highest=False)
+            plus_in_dplus = _top_fraction(plus_scores, everything_plus, 2 * alpha - alpha**2, highest=True,
+                                          units=plus_units)
+            minus_in_dminus = _top_fraction(minus_scores, everything_minus, 1 - alpha**2, highest=False,
+                                            units=minus_units)
         else:
             # The reference code: from the full sets, swap the (1 − α̂)²·thrown least Γ+-like of
             # Γ+ and the α̂²·thrown most Γ+-like of Γ− (its expected non-experts of Γ+, experts of Γ−).
             plus_in_dminus = _top_fraction(plus_scores, everything_plus, (1 - alpha) ** 2 * thrown[iteration],
-                                           highest=False, at_least=0)
+                                           highest=False, at_least=0, units=plus_units)
             minus_in_dplus = _top_fraction(minus_scores, everything_minus, alpha**2 * thrown[iteration],
-                                           highest=True, at_least=0)
+                                           highest=True, at_least=0, units=minus_units)
             plus_in_dplus, minus_in_dminus = ~plus_in_dminus, ~minus_in_dplus
         trace.append({
             "iteration": iteration + 1, "beta": result.beta, "raw_beta": result.raw_beta, "alpha": alpha,
@@ -199,14 +222,32 @@ def estimate(gamma: annotate.Gamma, config: EstimateAlphaConfig, direction: str,
             "trace": trace}
 
 
+def episode_means(scores: np.ndarray, episode_ids: np.ndarray) -> np.ndarray:
+    """Every row's score replaced by the mean score of its episode."""
+    _, inverse = np.unique(episode_ids, return_inverse=True)
+    return (np.bincount(inverse, weights=scores) / np.bincount(inverse))[inverse]
+
+
+def _first_rows(episode_ids: np.ndarray) -> np.ndarray:
+    """One row index per episode."""
+    return np.unique(episode_ids, return_index=True)[1]
+
+
 def _top_fraction(scores: np.ndarray, eligible: np.ndarray, fraction: float, highest: bool,
-                  at_least: int = 1) -> np.ndarray:
-    """Mask of the ``fraction`` of eligible rows with the highest (or lowest) scores."""
+                  at_least: int = 1, units: np.ndarray | None = None) -> np.ndarray:
+    """Mask of the ``fraction`` of eligible units with the highest (or lowest) scores.
+
+    A unit is a row, or with ``units`` (one id per row, rows of a unit sharing a score) a
+    whole episode: the fraction is then counted in episodes and none is split.
+    """
     index = np.flatnonzero(eligible)
-    keep = max(at_least, int(round(np.clip(fraction, 0, 1) * len(index))))
-    order = np.argsort(-scores[index] if highest else scores[index], kind="stable")
+    unit_of = np.arange(len(scores)) if units is None else units
+    unit_ids, first = np.unique(unit_of[index], return_index=True)
+    unit_scores = scores[index[first]]
+    keep = max(at_least, int(round(np.clip(fraction, 0, 1) * len(unit_ids))))
+    order = np.argsort(-unit_scores if highest else unit_scores, kind="stable")
     mask = np.zeros(len(scores), dtype=bool)
-    mask[index[order[:keep]]] = True
+    mask[index[np.isin(unit_of[index], unit_ids[order[:keep]])]] = True
     return mask
 
 
