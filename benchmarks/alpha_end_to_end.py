@@ -52,6 +52,9 @@ def main() -> None:
     parser.add_argument("--directions", nargs="+", choices=estimate_alpha.DIRECTIONS,
                         default=list(estimate_alpha.DIRECTIONS))
     parser.add_argument("--mode", choices=annotate.MODES, default="pairwise", help="annotation mode")
+    parser.add_argument("--score-level", choices=estimate_alpha.SCORE_LEVELS,
+                        default=estimate_alpha.EstimateAlphaConfig.score_level)
+    parser.add_argument("--iterations", type=int, default=estimate_alpha.EstimateAlphaConfig.iterations)
     parser.add_argument("--out", default=str(RESULTS / "alpha_end_to_end.json"))
     args = parser.parse_args()
 
@@ -65,8 +68,12 @@ def main() -> None:
                                                               name=f"{prefix}-a{alpha}-s{seed}"), store).artifact
             truth = annotate.load_truth(annotation)  # evaluation only: the estimator never reads it
             for estimator in args.estimators:
-                config = estimate_alpha.EstimateAlphaConfig(annotation.ref, estimator, tuple(args.directions),
-                                                            seed=seed, name=f"{prefix}-a{alpha}-s{seed}-{estimator}")
+                defaults = estimate_alpha.EstimateAlphaConfig
+                variant = "" if (args.score_level, args.iterations) == (defaults.score_level, defaults.iterations) \
+                    else f"-{args.score_level}-i{args.iterations}"
+                config = estimate_alpha.EstimateAlphaConfig(
+                    annotation.ref, estimator, tuple(args.directions), iterations=args.iterations,
+                    score_level=args.score_level, seed=seed, name=f"{prefix}-a{alpha}-s{seed}-{estimator}{variant}")
                 start = time.perf_counter()
                 result = estimate_alpha.run(config, store)
                 seconds = time.perf_counter() - start
@@ -92,7 +99,8 @@ def main() -> None:
     implied = [abs(r["implied_alpha"] - r["alpha"]) for r in runs if r["estimator"] == args.estimators[0]]
     out = {"benchmark": "alpha_end_to_end", "demonstrators": args.demonstrators, "pool": pool.ref, "mode": args.mode,
            "machine": {"platform": platform.platform(), "python": platform.python_version()},
-           "estimate_alpha_defaults": config_dict(estimate_alpha.EstimateAlphaConfig("-")),
+           "estimate_alpha_config": config_dict(estimate_alpha.EstimateAlphaConfig(
+               "-", iterations=args.iterations, score_level=args.score_level)),
            "mean_abs_error_of_implied_alpha": float(np.mean(implied)), "summary": summary, "runs": runs}
     Path(args.out).write_text(json.dumps(out, indent=1, default=str) + "\n")
     for row in summary:
