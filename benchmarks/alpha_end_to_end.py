@@ -61,16 +61,16 @@ def main() -> None:
     store = Store(args.store)
     pool = collect.run(collect.CollectConfig(args.demonstrators, args.episodes), store).artifact
     runs = []
+    prefix = "bench" if args.mode == "pairwise" else f"bench-{args.mode}"
+    defaults = estimate_alpha.EstimateAlphaConfig
+    variant = "" if (args.score_level, args.iterations) == (defaults.score_level, defaults.iterations) \
+        else f"-{args.score_level}-i{args.iterations}"
     for alpha in args.alphas:
         for seed in args.seeds:
-            prefix = "bench" if args.mode == "pairwise" else f"bench-{args.mode}"
             annotation = annotate.run(annotate.AnnotateConfig(pool.ref, alpha, 100, mode=args.mode, seed=seed,
                                                               name=f"{prefix}-a{alpha}-s{seed}"), store).artifact
             truth = annotate.load_truth(annotation)  # evaluation only: the estimator never reads it
             for estimator in args.estimators:
-                defaults = estimate_alpha.EstimateAlphaConfig
-                variant = "" if (args.score_level, args.iterations) == (defaults.score_level, defaults.iterations) \
-                    else f"-{args.score_level}-i{args.iterations}"
                 config = estimate_alpha.EstimateAlphaConfig(
                     annotation.ref, estimator, tuple(args.directions), iterations=args.iterations,
                     score_level=args.score_level, seed=seed, name=f"{prefix}-a{alpha}-s{seed}-{estimator}{variant}")

@@ -102,8 +102,7 @@ def main() -> None:
                                 "last100_normalised_mean": float(np.mean([r["last100_normalised"] for r in mine]))
                                 if all(r["last100_normalised"] is not None for r in mine) else None,
                                 "final_return_mean": float(np.mean([r["final_return"] for r in mine])),
-                                "last3_eval_mean": float(np.mean([np.mean([c[1] for c in r["curve"][-3:]])
-                                                                  for r in mine])),
+                                "last3_eval_mean": float(np.mean([last3_eval(r) for r in mine])),
                                 "last100_mean": float(np.mean([r["last100"] for r in mine if r["last100"] is not None]))
                                 if any(r["last100"] is not None for r in mine) else None})
     out = {"benchmark": "train_quality", "pool": args.pool, "steps": args.steps,
@@ -120,6 +119,11 @@ LABELS = {"compiler": "COMPILER", "compiler-e": "COMPILER-E", "gail": "GAIL (Γ+
           "compiler-reference": "COMPILER, `--objective reference`"}
 
 
+def last3_eval(run: dict) -> float:
+    """Mean deterministic return of a run's last 3 evaluations."""
+    return float(np.mean([c[1] for c in run["curve"][-3:]]))
+
+
 def markdown(runs: list[dict]) -> str:
     """One table per α: per method, each seed's normalised returns and their mean."""
     def cell(values: list[float | None]) -> str:
@@ -128,9 +132,6 @@ def markdown(runs: list[dict]) -> str:
             return "—"
         each = " / ".join(f"{v:.2f}" for v in values)
         return f"{each} (**{np.mean(values):.2f}**)" if len(values) > 1 else each
-
-    def normalised(run: dict, value: float) -> float:
-        return (value - run["random_return"]) / (run["expert_return"] - run["random_return"])
 
     lines = []
     for alpha in sorted({r["alpha"] for r in runs}):
@@ -142,8 +143,8 @@ def markdown(runs: list[dict]) -> str:
             if not mine:
                 continue
             used = " / ".join(f"{r['alpha_used']:.3f}" for r in mine) if mine[0]["alpha_used"] is not None else "—"
-            last3 = [normalised(r, np.mean([c[1] for c in r["curve"][-3:]])) if len(r["curve"]) > 1 else None
-                     for r in mine]
+            last3 = [train.Reference(r["random_return"], r["expert_return"]).normalise(last3_eval(r))
+                     if len(r["curve"]) > 1 else None for r in mine]
             wall = " / ".join(f"{r['wall_time_s']:.0f} s" for r in mine)
             lines.append(f"| {LABELS.get(method, method)} | {', '.join(str(r['seed']) for r in mine)} | {used} | "
                          f"{cell([r['final_normalised'] for r in mine])} | {cell(last3)} | "

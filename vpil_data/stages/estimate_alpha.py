@@ -158,6 +158,11 @@ def estimate(gamma: annotate.Gamma, config: EstimateAlphaConfig, direction: str,
     plus_episodes, minus_episodes = gamma.plus.episode_ids[plus_rows], gamma.minus.episode_ids[minus_rows]
     plus_fold = episode_folds(plus_episodes, config.folds, rng)
     minus_fold = episode_folds(minus_episodes, config.folds, rng)
+    # What the estimator sees and the selection counts: rows, or whole episodes (one row each).
+    by_episode = config.score_level == "episode"
+    plus_units, minus_units = (plus_episodes, minus_episodes) if by_episode else (None, None)
+    seen_plus, seen_minus = ((_first_rows(plus_episodes), _first_rows(minus_episodes)) if by_episode
+                             else (slice(None), slice(None)))
     # Which rows of Γ+ and of Γ− are in D+ and in D−; the reference schedule swaps some.
     plus_in_dplus, minus_in_dminus = np.ones(len(plus_x), bool), np.ones(len(minus_x), bool)
     minus_in_dplus, plus_in_dminus = np.zeros(len(minus_x), bool), np.zeros(len(plus_x), bool)
@@ -178,12 +183,8 @@ def estimate(gamma: annotate.Gamma, config: EstimateAlphaConfig, direction: str,
             reports.append(report)
         if not (np.isfinite(plus_scores).all() and np.isfinite(minus_scores).all()):
             raise InputError("the classifier produced non-finite scores")
-        if config.score_level == "episode":  # every row carries its trajectory's mean score
+        if by_episode:  # every row carries its trajectory's mean score
             plus_scores, minus_scores = episode_means(plus_scores, plus_episodes), episode_means(minus_scores, minus_episodes)
-            seen_plus, seen_minus = _first_rows(plus_episodes), _first_rows(minus_episodes)
-            plus_units, minus_units = plus_episodes, minus_episodes
-        else:
-            seen_plus, seen_minus, plus_units, minus_units = slice(None), slice(None), None, None
         if direction == "under":  # component Γ−: "looks like Γ−" is 1 − f
             result = ESTIMATORS[config.estimator](1 - minus_scores[seen_minus], 1 - plus_scores[seen_plus])
         else:  # component Γ+
@@ -191,19 +192,16 @@ def estimate(gamma: annotate.Gamma, config: EstimateAlphaConfig, direction: str,
         raw_alpha = alpha_from_beta(result.beta, direction)
         alpha = float(np.clip(raw_alpha, 1e-6, 1.0))
         sizes = (int(plus_in_dplus.sum() + minus_in_dplus.sum()), int(minus_in_dminus.sum() + plus_in_dminus.sum()))
-        everything_plus, everything_minus = np.ones(len(plus_x), bool), np.ones(len(minus_x), bool)
         if config.selection == "paper":
             # Algorithm 1, lines 7-8: D+ is the top (2α̂ − α̂²) of Γ+, D− the bottom (1 − α̂²) of Γ−.
-            plus_in_dplus = _top_fraction(plus_scores, everything_plus, 2 * alpha - alpha**2, highest=True,
-                                          units=plus_units)
-            minus_in_dminus = _top_fraction(minus_scores, everything_minus, 1 - alpha**2, highest=False,
-                                            units=minus_units)
+            plus_in_dplus = _top_fraction(plus_scores, 2 * alpha - alpha**2, highest=True, units=plus_units)
+            minus_in_dminus = _top_fraction(minus_scores, 1 - alpha**2, highest=False, units=minus_units)
         else:
             # The reference code: from the full sets, swap the (1 − α̂)²·thrown least Γ+-like of
             # Γ+ and the α̂²·thrown most Γ+-like of Γ− (its expected non-experts of Γ+, experts of Γ−).
-            plus_in_dminus = _top_fraction(plus_scores, everything_plus, (1 - alpha) ** 2 * thrown[iteration],
+            plus_in_dminus = _top_fraction(plus_scores, (1 - alpha) ** 2 * thrown[iteration],
                                            highest=False, at_least=0, units=plus_units)
-            minus_in_dplus = _top_fraction(minus_scores, everything_minus, alpha**2 * thrown[iteration],
+            minus_in_dplus = _top_fraction(minus_scores, alpha**2 * thrown[iteration],
                                            highest=True, at_least=0, units=minus_units)
             plus_in_dplus, minus_in_dminus = ~plus_in_dminus, ~minus_in_dplus
         trace.append({
@@ -233,22 +231,18 @@ def _first_rows(episode_ids: np.ndarray) -> np.ndarray:
     return np.unique(episode_ids, return_index=True)[1]
 
 
-def _top_fraction(scores: np.ndarray, eligible: np.ndarray, fraction: float, highest: bool,
-                  at_least: int = 1, units: np.ndarray | None = None) -> np.ndarray:
-    """Mask of the ``fraction`` of eligible units with the highest (or lowest) scores.
+def _top_fraction(scores: np.ndarray, fraction: float, highest: bool, at_least: int = 1,
+                  units: np.ndarray | None = None) -> np.ndarray:
+    """Mask of the ``fraction`` of units with the highest (or lowest) scores.
 
     A unit is a row, or with ``units`` (one id per row, rows of a unit sharing a score) a
     whole episode: the fraction is then counted in episodes and none is split.
     """
-    index = np.flatnonzero(eligible)
     unit_of = np.arange(len(scores)) if units is None else units
-    unit_ids, first = np.unique(unit_of[index], return_index=True)
-    unit_scores = scores[index[first]]
+    unit_ids, first = np.unique(unit_of, return_index=True)
     keep = max(at_least, int(round(np.clip(fraction, 0, 1) * len(unit_ids))))
-    order = np.argsort(-unit_scores if highest else unit_scores, kind="stable")
-    mask = np.zeros(len(scores), dtype=bool)
-    mask[index[np.isin(unit_of[index], unit_ids[order[:keep]])]] = True
-    return mask
+    order = np.argsort(-scores[first] if highest else scores[first], kind="stable")
+    return np.isin(unit_of, unit_ids[order[:keep]])
 
 
 def _auc(positive: np.ndarray, negative: np.ndarray) -> float:
