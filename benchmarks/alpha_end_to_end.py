@@ -1,20 +1,23 @@
 """Expert-ratio estimation end to end: Hopper pools -> vague annotation -> α̂.
 
-    python benchmarks/alpha_end_to_end.py --demonstrators hopper@1 --store /work/bench/store
+    python benchmarks/alpha_end_to_end.py --demonstrators hopper@1 --store /work/bench/store --mode expected
+    python benchmarks/alpha_end_to_end.py --demonstrators hopper@1 --store /work/bench/store   # pairwise
     python benchmarks/alpha_end_to_end.py --demonstrators hopper@1 --alphas 0.2 --seeds 0   # a quick look
-    python benchmarks/alpha_end_to_end.py --demonstrators hopper@1 --mode expected --estimators bbe \
-        --directions under --out benchmarks/results/alpha_end_to_end_expected.json  # no pairing noise
+    python benchmarks/alpha_end_to_end.py --demonstrators hopper@1 --score-level transition --iterations 3
+        # Algorithm 1 as printed
 
 For each α and seed: annotate a pool of N = 100 trajectories drawn from one `vpil collect`
-pool (the seed draws the trajectories and the pairs), then run `estimate-alpha` with each
-estimator in both directions, with the stage's defaults. Reports |α̂ − α| per run and its
-mean per (estimator, direction, α), the time of each estimate, and, for comparison, the
-α that the annotation's realised Γ± composition implies (what a perfect estimator of the
-under direction would return; it differs from α because the pairs are random; with
-`--mode expected` the annotation holds the expected composition and it does not). The
-targets (issue 4): mean |α̂ − α| ≤ 0.03 with under + BBE, and under below over at small α.
+pool (the seed draws the trajectories and, in pairwise mode, the pairs), then run
+`estimate-alpha` with each estimator in both directions, with the stage's defaults unless
+--score-level or --iterations say otherwise. `--mode expected` is the paper's protocol
+(section 6, "dataset generation process": Γ± hold the expected composition); `pairwise`
+simulates the annotator pair by pair. Reports |α̂ − α| per run and its mean per
+(estimator, direction, α), the time of each estimate, and, for comparison, the α that the
+annotation's realised Γ± composition implies (what a perfect estimator of the under
+direction would return; in pairwise mode it differs from α because the pairs are random).
+The targets (issue 4): mean |α̂ − α| ≤ 0.03 with under + BBE, and under below over at small α.
 
-Writes benchmarks/results/alpha_end_to_end.json and .png.
+Writes benchmarks/results/alpha_end_to_end[_MODE][_episode].json and .png (or --out).
 """
 
 from __future__ import annotations
@@ -55,16 +58,18 @@ def main() -> None:
     parser.add_argument("--score-level", choices=estimate_alpha.SCORE_LEVELS,
                         default=estimate_alpha.EstimateAlphaConfig.score_level)
     parser.add_argument("--iterations", type=int, default=estimate_alpha.EstimateAlphaConfig.iterations)
-    parser.add_argument("--out", default=str(RESULTS / "alpha_end_to_end.json"))
+    parser.add_argument("--out", help="results file (default: results/alpha_end_to_end[_MODE][_episode].json, "
+                                      "MODE unless pairwise)")
     args = parser.parse_args()
+    if args.out is None:
+        suffix = ("" if args.mode == "pairwise" else f"_{args.mode}") + ("_episode" if args.score_level == "episode" else "")
+        args.out = str(RESULTS / f"alpha_end_to_end{suffix}.json")
 
     store = Store(args.store)
     pool = collect.run(collect.CollectConfig(args.demonstrators, args.episodes), store).artifact
     runs = []
     prefix = "bench" if args.mode == "pairwise" else f"bench-{args.mode}"
-    defaults = estimate_alpha.EstimateAlphaConfig
-    variant = "" if (args.score_level, args.iterations) == (defaults.score_level, defaults.iterations) \
-        else f"-{args.score_level}-i{args.iterations}"
+    variant = f"-{args.score_level}-i{args.iterations}"
     for alpha in args.alphas:
         for seed in args.seeds:
             annotation = annotate.run(annotate.AnnotateConfig(pool.ref, alpha, 100, mode=args.mode, seed=seed,
@@ -94,8 +99,10 @@ def main() -> None:
                 summary.append({"estimator": estimator, "direction": direction, "alpha": alpha,
                                 "mean_estimate": float(np.mean(estimates)), "mean_abs_error": float(np.mean(errors))})
             overall = [abs(r[f"alpha_{direction}"] - r["alpha"]) for r in runs if r["estimator"] == estimator]
+            versus_implied = [abs(r[f"alpha_{direction}"] - r["implied_alpha"]) for r in runs if r["estimator"] == estimator]
             summary.append({"estimator": estimator, "direction": direction, "alpha": "all",
-                            "mean_abs_error": float(np.mean(overall))})
+                            "mean_abs_error": float(np.mean(overall)),
+                            "mean_abs_error_vs_implied_alpha": float(np.mean(versus_implied))})
     implied = [abs(r["implied_alpha"] - r["alpha"]) for r in runs if r["estimator"] == args.estimators[0]]
     out = {"benchmark": "alpha_end_to_end", "demonstrators": args.demonstrators, "pool": pool.ref, "mode": args.mode,
            "machine": {"platform": platform.platform(), "python": platform.python_version()},

@@ -7,7 +7,8 @@
 
 For each α: one annotation of N = 100 trajectories (annotation seed 0), then every method
 and seed through `vpil train` with the stage's defaults and the same `--steps`. COMPILER-E
-estimates α itself (estimate-alpha's defaults; the estimate is an artifact of its own).
+estimates α itself (estimate-alpha's defaults; the estimate is an artifact of its own);
+`compiler-e-transition` trains it on Algorithm 1's per-transition estimate instead.
 Reports per run the final deterministic evaluation (10 episodes, fixed seeds), its
 normalised value (random policy 0, the pool's expert tier 1), the paper's metric (mean
 return of the last 100 training episodes) and wall time; and a learning-curve plot per α.
@@ -30,9 +31,12 @@ import numpy as np
 
 from vpil_data.artifacts.store import Store
 from vpil_data.formats.tables import read_table, rows
-from vpil_data.stages import annotate, train
+from vpil_data.stages import annotate, estimate_alpha, train
 
 RESULTS = Path(__file__).parent / "results"
+# benchmark method -> `vpil train --method`; the variants change the objective or the α estimate
+METHODS = {"compiler": "compiler", "compiler-e": "compiler-e", "gail": "gail", "gail-expert": "gail-expert",
+           "bc": "bc", "compiler-reference": "compiler", "compiler-e-transition": "compiler-e"}
 
 
 class Reporter:
@@ -54,8 +58,8 @@ def main() -> None:
     parser.add_argument("--store", default="vpil-store")
     parser.add_argument("--alphas", type=float, nargs="+", default=[0.1, 0.3])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
-    parser.add_argument("--methods", nargs="+", default=["compiler", "compiler-e", "gail", "gail-expert", "bc",
-                                                         "compiler-reference"])
+    parser.add_argument("--methods", nargs="+", choices=list(METHODS), default=[
+        "compiler", "compiler-e", "gail", "gail-expert", "bc", "compiler-reference"])
     parser.add_argument("--steps", type=int, default=1_000_000)
     parser.add_argument("--out", default=str(RESULTS / "train_quality.json"))
     parser.add_argument("--report", action="store_true", help="print --out's results as Markdown tables")
@@ -74,8 +78,14 @@ def main() -> None:
         for seed in args.seeds:
             for method in args.methods:
                 objective = "reference" if method == "compiler-reference" else "paper"
-                config = train.TrainConfig(annotation.ref, method.replace("-reference", ""), objective=objective,
-                                           steps=args.steps, eval_every=max(1, args.steps // 10), seed=seed,
+                alpha_estimate = None
+                if method == "compiler-e-transition":  # α̂ from Algorithm 1 as printed: per (s, a), 3 iterations
+                    alpha_estimate = estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(
+                        annotation.ref, iterations=3, score_level="transition", seed=seed,
+                        name=f"quality-a{alpha}-transition-s{seed}"), store).artifact.ref
+                config = train.TrainConfig(annotation.ref, METHODS[method], objective=objective,
+                                           alpha_estimate=alpha_estimate, steps=args.steps,
+                                           eval_every=max(1, args.steps // 10), seed=seed,
                                            name=f"quality-a{alpha}-{method}-s{seed}")
                 result = train.run(config, store, progress=Reporter(f"a{alpha} {method} s{seed}"))
                 m = result.artifact.metrics
@@ -116,7 +126,8 @@ def main() -> None:
 
 LABELS = {"compiler": "COMPILER", "compiler-e": "COMPILER-E", "gail": "GAIL (Γ+ as demonstrations)",
           "gail-expert": "GAIL on the expert episodes (skyline)", "bc": "BC on Γ+",
-          "compiler-reference": "COMPILER, `--objective reference`"}
+          "compiler-reference": "COMPILER, `--objective reference`",
+          "compiler-e-transition": "COMPILER-E, α̂ per transition over 3 iterations (Algorithm 1 as printed)"}
 
 
 def last3_eval(run: dict) -> float:

@@ -196,7 +196,8 @@ def occupancy_command(store: Store, annotation_ref, gamma, alpha, name, force) -
 @click.option("--estimator", default="bbe", show_default=True, help="mixture-proportion estimator: bbe, km1, km2, en")
 @click.option("--direction", default="under", show_default=True,
               help="under (Γ− inside Γ+, the paper's choice), over (Γ+ inside Γ−), or both")
-@click.option("--iterations", type=int, default=3, show_default=True, help="rounds of Algorithm 1")
+@click.option("--iterations", type=int, default=estimate_alpha.EstimateAlphaConfig.iterations, show_default=True,
+              help="rounds of Algorithm 1 (classifier, estimate, data selection)")
 @click.option("--selection", type=click.Choice(estimate_alpha.SELECTIONS), default="paper", show_default=True,
               help="data selection between iterations: Algorithm 1's, or the reference code's swap schedule")
 @click.option("--per-episode", type=int, default=200, show_default=True,

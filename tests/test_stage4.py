@@ -121,7 +121,8 @@ def test_equal_weight_per_episode_recovers_the_trajectory_level_ratio():
     beta = (1 - 0.5) / (1 - 0.1)
     alpha = (1 - beta) / (1 + beta)
     gamma = synthetic_gamma()
-    config = estimate_alpha.EstimateAlphaConfig("unused", iterations=1, per_episode=50, classifier=SMALL_CLASSIFIER)
+    config = estimate_alpha.EstimateAlphaConfig("unused", iterations=1, per_episode=50, score_level="transition",
+                                                classifier=SMALL_CLASSIFIER)
     balanced = estimate_alpha.estimate(gamma, config, "under")
     assert balanced["alpha"] == pytest.approx(alpha, abs=0.05)
     per_transition = estimate_alpha.estimate(gamma, dataclasses.replace(config, per_episode=0), "under")
@@ -174,7 +175,7 @@ def test_episode_folds_keep_episodes_whole_and_balanced():
 def test_reference_selection_swaps_the_scheduled_fractions():
     gamma = synthetic_gamma(expert_length=20)
     config = estimate_alpha.EstimateAlphaConfig("unused", iterations=3, selection="reference", per_episode=20,
-                                                classifier=SMALL_CLASSIFIER)
+                                                score_level="transition", classifier=SMALL_CLASSIFIER)
     trace = estimate_alpha.estimate(gamma, config, "under")["trace"]
     n = 40 * 20
     assert (trace[0]["train_plus"], trace[0]["train_minus"]) == (n, n)

@@ -85,11 +85,11 @@ class EstimateAlphaConfig:
     annotation: str
     estimator: str = "bbe"
     directions: tuple[str, ...] = ("under",)
-    iterations: int = 3
+    iterations: int = 1
     folds: int = 2
     selection: str = "paper"
     per_episode: int = 200
-    score_level: str = "transition"
+    score_level: str = "episode"
     classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
     seed: int = 0
     name: str | None = None
