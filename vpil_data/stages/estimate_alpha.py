@@ -25,12 +25,15 @@ more than 2α − α² expert data. So every episode contributes the same number
 transitions (``per_episode``, drawn uniformly from its steps), which makes the
 transition-level mixture proportions the trajectory-level ones the estimator inverts.
 
-``score_level="episode"`` goes one step further: the estimator sees one score per
-trajectory, the mean of its transitions' held-out scores, and the selection keeps or drops
-whole trajectories. The mixture structure is the same (Γ+ and Γ− are mixtures of expert
-and non-expert *trajectories*), but the irreducibility MPE needs (a region that only the
-component reaches) holds far better for whole trajectories than for single (s, a): a
-hopper's first steps look alike whoever controls it.
+``score_level="episode"`` (the default) goes one step further: the estimator sees one
+score per trajectory, the mean of its transitions' held-out scores, and the selection
+keeps or drops whole trajectories. The mixture structure is the same (Γ+ and Γ− are
+mixtures of expert and non-expert *trajectories*), but the irreducibility MPE needs (a
+region that only the component reaches) holds far better for whole trajectories than for
+single (s, a): a hopper's first steps look alike whoever controls it. The default runs one
+iteration, because whole-trajectory selection moved later estimates away from α on
+Hopper; ``score_level="transition", iterations=3`` is Algorithm 1 as the paper prints it
+(docs/benchmarks.md measures both).
 
 Only :func:`vpil_data.stages.annotate.load_gamma` feeds this stage: it never reads the
 ground truth.
