@@ -6,7 +6,7 @@
     python benchmarks/alpha_end_to_end.py --demonstrators hopper@1 --score-level transition --iterations 3
         # Algorithm 1 as printed
 
-For each α and seed: annotate a pool of N = 100 trajectories drawn from one `vpil collect`
+For each α and seed: annotate N trajectories (default 100) drawn from one `vpil collect`
 pool (the seed draws the trajectories and, in pairwise mode, the pairs), then run
 `estimate-alpha` with each estimator in both directions, with the stage's defaults unless
 --score-level or --iterations say otherwise. `--mode expected` is the paper's protocol
@@ -46,9 +46,10 @@ def implied_alpha(truth: dict) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--demonstrators", required=True, help="demonstrators ref (Hopper-v5)")
+    parser.add_argument("--demonstrators", help="demonstrators ref (Hopper-v5)")
     parser.add_argument("--store", default="vpil-store")
     parser.add_argument("--episodes", type=int, default=100, help="pool episodes per tier")
+    parser.add_argument("--trajectories", type=int, default=100, help="N, trajectories per annotation")
     parser.add_argument("--alphas", type=float, nargs="+", default=[0.1, 0.2, 0.3, 0.4, 0.5])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--estimators", nargs="+", default=["bbe", "km1"])
@@ -60,19 +61,27 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=estimate_alpha.EstimateAlphaConfig.iterations)
     parser.add_argument("--out", help="results file (default: results/alpha_end_to_end[_MODE][_episode].json, "
                                       "MODE unless pairwise)")
+    parser.add_argument("--report", nargs="+", metavar="FILE", help="print these results files as Markdown tables")
     args = parser.parse_args()
+    if args.report:
+        print("\n\n".join(markdown(json.loads(Path(f).read_text())) for f in args.report))
+        return
+    if args.demonstrators is None:
+        parser.error("--demonstrators is required to estimate")
     if args.out is None:
-        suffix = ("" if args.mode == "pairwise" else f"_{args.mode}") + ("_episode" if args.score_level == "episode" else "")
+        suffix = ("" if args.mode == "pairwise" else f"_{args.mode}") + ("_episode" if args.score_level == "episode" else "") \
+            + ("" if args.trajectories == 100 else f"_n{args.trajectories}")
         args.out = str(RESULTS / f"alpha_end_to_end{suffix}.json")
 
     store = Store(args.store)
     pool = collect.run(collect.CollectConfig(args.demonstrators, args.episodes), store).artifact
     runs = []
-    prefix = "bench" if args.mode == "pairwise" else f"bench-{args.mode}"
+    prefix = ("bench" if args.mode == "pairwise" else f"bench-{args.mode}") + \
+        ("" if args.trajectories == 100 else f"-n{args.trajectories}")
     variant = f"-{args.score_level}-i{args.iterations}"
     for alpha in args.alphas:
         for seed in args.seeds:
-            annotation = annotate.run(annotate.AnnotateConfig(pool.ref, alpha, 100, mode=args.mode, seed=seed,
+            annotation = annotate.run(annotate.AnnotateConfig(pool.ref, alpha, args.trajectories, mode=args.mode, seed=seed,
                                                               name=f"{prefix}-a{alpha}-s{seed}"), store).artifact
             truth = annotate.load_truth(annotation)  # evaluation only: the estimator never reads it
             for estimator in args.estimators:
@@ -105,6 +114,7 @@ def main() -> None:
                             "mean_abs_error_vs_implied_alpha": float(np.mean(versus_implied))})
     implied = [abs(r["implied_alpha"] - r["alpha"]) for r in runs if r["estimator"] == args.estimators[0]]
     out = {"benchmark": "alpha_end_to_end", "demonstrators": args.demonstrators, "pool": pool.ref, "mode": args.mode,
+           "trajectories": args.trajectories,
            "machine": {"platform": platform.platform(), "python": platform.python_version()},
            "estimate_alpha_config": config_dict(estimate_alpha.EstimateAlphaConfig(
                "-", iterations=args.iterations, score_level=args.score_level)),
@@ -113,6 +123,35 @@ def main() -> None:
     for row in summary:
         print(row)
     plot(runs, args, Path(args.out).with_suffix(".png"))
+
+
+def markdown(results: dict) -> str:
+    """Mean α̂ and (mean |α̂ − α|) per α, estimator and direction; the last row: overall error, and
+    in brackets the error against the α the realised Γ± imply."""
+    runs = results["runs"]
+    columns = [(e, d) for e in dict.fromkeys(r["estimator"] for r in runs) for d in ("under", "over")
+               if f"alpha_{d}" in runs[0]]
+    first = columns[0][0]
+    lines = ["| α | α implied by the realised Γ± | " + " | ".join(f"{e.upper()} {d}" for e, d in columns) + " |",
+             "|---" * (2 + len(columns)) + "|"]
+    for alpha in sorted({r["alpha"] for r in runs}):
+        mine = [r for r in runs if r["alpha"] == alpha]
+        implied = np.mean([r["implied_alpha"] for r in mine if r["estimator"] == first])
+        cells = []
+        for estimator, direction in columns:
+            values = [r[f"alpha_{direction}"] for r in mine if r["estimator"] == estimator]
+            cells.append(f"{np.mean(values):.3f} ({np.mean(np.abs(np.subtract(values, alpha))):.3f})")
+        lines.append(f"| {alpha} | {implied:.3f} | " + " | ".join(cells) + " |")
+    floor = np.mean([abs(r["implied_alpha"] - r["alpha"]) for r in runs if r["estimator"] == first])
+    cells = []
+    for estimator, direction in columns:
+        mine = [r for r in runs if r["estimator"] == estimator]
+        error = np.mean([abs(r[f"alpha_{direction}"] - r["alpha"]) for r in mine])
+        versus_implied = np.mean([abs(r[f"alpha_{direction}"] - r["implied_alpha"]) for r in mine])
+        cells.append(f"**{error:.3f}** [{versus_implied:.3f}]")
+    lines.append(f"| all: mean \\|α̂ − α\\| [against the implied α] | ({floor:.3f}) | " + " | ".join(cells) + " |")
+    seconds = [r["seconds"] for r in runs]
+    return "\n".join(lines) + f"\n\nseconds per estimate: {min(seconds):.0f}–{max(seconds):.0f} (median {np.median(seconds):.0f})"
 
 
 def plot(runs: list[dict], args, path: Path) -> None:
