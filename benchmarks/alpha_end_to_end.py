@@ -61,6 +61,8 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=estimate_alpha.EstimateAlphaConfig.iterations)
     parser.add_argument("--out", help="results file (default: results/alpha_end_to_end[_MODE][_episode].json, "
                                       "MODE unless pairwise)")
+    parser.add_argument("--force", action="store_true",
+                        help="estimate anew even where the store holds an estimate of the same config")
     parser.add_argument("--report", nargs="+", metavar="FILE", help="print these results files as Markdown tables")
     args = parser.parse_args()
     if args.report:
@@ -89,7 +91,7 @@ def main() -> None:
                     annotation.ref, estimator, tuple(args.directions), iterations=args.iterations,
                     score_level=args.score_level, seed=seed, name=f"{prefix}-a{alpha}-s{seed}-{estimator}{variant}")
                 start = time.perf_counter()
-                result = estimate_alpha.run(config, store)
+                result = estimate_alpha.run(config, store, force=args.force)
                 seconds = time.perf_counter() - start
                 m = result.artifact.metrics
                 run = {"alpha": alpha, "seed": seed, "estimator": estimator, "annotation": annotation.ref,

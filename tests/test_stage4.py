@@ -1,6 +1,7 @@
 """Stage 4: occupancy measures and expert-ratio estimation on real (small) annotations."""
 
 import dataclasses
+import json
 import shutil
 
 import numpy as np
@@ -123,9 +124,9 @@ def test_equal_weight_per_episode_recovers_the_trajectory_level_ratio():
     gamma = synthetic_gamma()
     config = estimate_alpha.EstimateAlphaConfig("unused", iterations=1, per_episode=50, score_level="transition",
                                                 classifier=SMALL_CLASSIFIER)
-    balanced = estimate_alpha.estimate(gamma, config, "under")
+    balanced = estimate_alpha.estimate(gamma, config)[0]
     assert balanced["alpha"] == pytest.approx(alpha, abs=0.05)
-    per_transition = estimate_alpha.estimate(gamma, dataclasses.replace(config, per_episode=0), "under")
+    per_transition = estimate_alpha.estimate(gamma, dataclasses.replace(config, per_episode=0))[0]
     assert per_transition["alpha"] > alpha + 0.2
 
 
@@ -140,10 +141,23 @@ def test_episode_scores_recover_alpha_where_transitions_overlap():
     for seed in range(3):
         gamma = synthetic_gamma(expert_length=40, other_length=40, separation=1.0, shared_steps=20, seed=seed)
         for level in errors:
-            estimate = estimate_alpha.estimate(gamma, dataclasses.replace(config, score_level=level), "under")
+            estimate = estimate_alpha.estimate(gamma, dataclasses.replace(config, score_level=level))[0]
             errors[level].append(alpha - estimate["alpha"])
     assert abs(np.mean(errors["episode"])) < 0.04
     assert np.mean(errors["transition"]) > 0.08
+
+
+def test_directions_share_iteration_one_and_do_not_depend_on_each_other():
+    gamma = synthetic_gamma(expert_length=20)
+    config = estimate_alpha.EstimateAlphaConfig("unused", directions=("under", "over"), iterations=2, per_episode=20,
+                                                score_level="transition", classifier=SMALL_CLASSIFIER)
+    both = estimate_alpha.estimate(gamma, config)
+    alone = [estimate_alpha.estimate(gamma, dataclasses.replace(config, directions=(d,)))[0] for d in ("under", "over")]
+    as_json = lambda results: json.dumps(results, sort_keys=True, default=float)  # noqa: E731
+    assert as_json(both) == as_json(alone)
+    under, over = (result["trace"][0] for result in both)  # one set of classifiers, two readings (eq. 7)
+    assert under["held_out_auc"] == over["held_out_auc"] and under["validation_loss"] == over["validation_loss"]
+    assert under["alpha"] != over["alpha"]
 
 
 def test_episode_means_and_whole_episode_selection():
@@ -153,7 +167,7 @@ def test_episode_means_and_whole_episode_selection():
     gamma = synthetic_gamma(expert_length=20)
     config = estimate_alpha.EstimateAlphaConfig("unused", iterations=2, per_episode=20, score_level="episode",
                                                 classifier=SMALL_CLASSIFIER)
-    trace = estimate_alpha.estimate(gamma, config, "under")["trace"]
+    trace = estimate_alpha.estimate(gamma, config)[0]["trace"]
     assert trace[1]["train_plus"] % 20 == 0 and trace[1]["train_minus"] % 20 == 0  # whole episodes only
 
 
@@ -176,7 +190,7 @@ def test_reference_selection_swaps_the_scheduled_fractions():
     gamma = synthetic_gamma(expert_length=20)
     config = estimate_alpha.EstimateAlphaConfig("unused", iterations=3, selection="reference", per_episode=20,
                                                 score_level="transition", classifier=SMALL_CLASSIFIER)
-    trace = estimate_alpha.estimate(gamma, config, "under")["trace"]
+    trace = estimate_alpha.estimate(gamma, config)[0]["trace"]
     n = 40 * 20
     assert (trace[0]["train_plus"], trace[0]["train_minus"]) == (n, n)
     for step, thrown in zip(trace[1:], (0.1, 0.3)):  # chosen after iterations 1 and 2

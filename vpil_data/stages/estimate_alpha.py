@@ -41,9 +41,10 @@ ground truth.
 
 from __future__ import annotations
 
+import copy
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -146,72 +147,106 @@ def balanced_rows(episode_ids: np.ndarray, per_episode: int, rng: np.random.Gene
     return np.concatenate(rows)
 
 
-def estimate(gamma: annotate.Gamma, config: EstimateAlphaConfig, direction: str,
-             progress: Progress = no_progress) -> dict:
-    """Run Algorithm 1 in one direction; return α̂, β̂ and the trace per iteration."""
-    rng = np.random.default_rng([config.seed, DIRECTIONS.index(direction)])
-    features = lambda t: np.concatenate([t.observations, t.actions.astype(np.float64)], axis=1)  # noqa: E731
-    plus_x, minus_x = features(gamma.plus), features(gamma.minus)
-    for name, x in (("Γ+", plus_x), ("Γ−", minus_x)):
-        if not np.isfinite(x).all():
-            raise InputError(f"{name} holds non-finite observations or actions")
-    plus_rows = balanced_rows(gamma.plus.episode_ids, config.per_episode, rng)
-    minus_rows = balanced_rows(gamma.minus.episode_ids, config.per_episode, rng)
-    plus_x, minus_x = plus_x[plus_rows], minus_x[minus_rows]
-    plus_episodes, minus_episodes = gamma.plus.episode_ids[plus_rows], gamma.minus.episode_ids[minus_rows]
-    plus_fold = episode_folds(plus_episodes, config.folds, rng)
-    minus_fold = episode_folds(minus_episodes, config.folds, rng)
-    # What the estimator sees and the selection counts: rows, or whole episodes (one row each).
-    by_episode = config.score_level == "episode"
-    plus_units, minus_units = (plus_episodes, minus_episodes) if by_episode else (None, None)
-    seen_plus, seen_minus = ((_first_rows(plus_episodes), _first_rows(minus_episodes)) if by_episode
-                             else (slice(None), slice(None)))
+@dataclass(frozen=True)
+class _Side:
+    """One of Γ+ and Γ− as the estimator uses it: the drawn rows, their episodes and folds."""
+
+    x: np.ndarray  # concat(s, a) of the drawn rows
+    episodes: np.ndarray  # episode id of every row
+    fold: np.ndarray | None  # cross-fitting fold of every row (drawn once both sides are)
+    units: np.ndarray | None  # per row, the unit of selection: its episode, or None (the row)
+    seen: np.ndarray | slice  # the rows whose scores the estimator sees
+
+
+def estimate(gamma: annotate.Gamma, config: EstimateAlphaConfig, progress: Progress = no_progress) -> list[dict]:
+    """Run Algorithm 1 in each of ``config.directions``; per direction α̂, β̂ and the trace.
+
+    Iteration 1 fits Γ+ against Γ− whatever the direction, so its classifiers and scores are
+    shared: there the directions are two readings of the same scores (eq. 7); from
+    iteration 2 on they differ, since each selects data by its own α̂.
+    """
+    # One random stream for every direction (the one `under` has always drawn from), so a
+    # direction's estimate does not depend on which others were asked for.
+    rng = np.random.default_rng([config.seed, 0])
+    plus, minus = _side(gamma.plus, "Γ+", config, rng), _side(gamma.minus, "Γ−", config, rng)
+    plus, minus = (replace(side, fold=episode_folds(side.episodes, config.folds, rng)) for side in (plus, minus))
+    everything = (np.ones(len(plus.x), bool), np.ones(len(minus.x), bool),
+                  np.zeros(len(minus.x), bool), np.zeros(len(plus.x), bool))
+    first = _cross_fit(plus, minus, everything, config, rng)
+    return [_iterate(plus, minus, config, direction, first, copy.deepcopy(rng), progress)
+            for direction in config.directions]
+
+
+def _side(transitions, name: str, config: EstimateAlphaConfig, rng: np.random.Generator) -> _Side:
+    x = np.concatenate([transitions.observations, transitions.actions.astype(np.float64)], axis=1)
+    if not np.isfinite(x).all():
+        raise InputError(f"{name} holds non-finite observations or actions")
+    rows = balanced_rows(transitions.episode_ids, config.per_episode, rng)
+    episodes = transitions.episode_ids[rows]
+    by_episode = config.score_level == "episode"  # the estimator sees, and selection counts, whole episodes
+    return _Side(x[rows], episodes, None, episodes if by_episode else None,
+                 _first_rows(episodes) if by_episode else slice(None))
+
+
+def _cross_fit(plus: _Side, minus: _Side, masks: tuple[np.ndarray, ...], config: EstimateAlphaConfig,
+               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, list]:
+    """Held-out scores of every row: each fold scored by a classifier fitted on the others.
+
+    ``masks``: which rows of Γ+ are in D+, of Γ− in D−, of Γ− in D+ and of Γ+ in D−.
+    """
+    plus_in_dplus, minus_in_dminus, minus_in_dplus, plus_in_dminus = masks
+    plus_scores, minus_scores, reports = np.empty(len(plus.x)), np.empty(len(minus.x)), []
+    for fold in range(config.folds):
+        outside_plus, outside_minus = plus.fold != fold, minus.fold != fold
+        model, report = train_classifier(
+            np.concatenate([plus.x[plus_in_dplus & outside_plus], minus.x[minus_in_dplus & outside_minus]]),
+            np.concatenate([minus.x[minus_in_dminus & outside_minus], plus.x[plus_in_dminus & outside_plus]]),
+            config.classifier, rng)
+        plus_scores[~outside_plus], minus_scores[~outside_minus] = (
+            model.score(plus.x[~outside_plus]), model.score(minus.x[~outside_minus]))
+        reports.append(report)
+    if not (np.isfinite(plus_scores).all() and np.isfinite(minus_scores).all()):
+        raise InputError("the classifier produced non-finite scores")
+    if plus.units is not None:  # every row carries its trajectory's mean score
+        plus_scores, minus_scores = episode_means(plus_scores, plus.episodes), episode_means(minus_scores, minus.episodes)
+    return plus_scores, minus_scores, reports
+
+
+def _iterate(plus: _Side, minus: _Side, config: EstimateAlphaConfig, direction: str, first: tuple,
+             rng: np.random.Generator, progress: Progress) -> dict:
+    """Algorithm 1 in one direction, from the shared first iteration's scores."""
     # Which rows of Γ+ and of Γ− are in D+ and in D−; the reference schedule swaps some.
-    plus_in_dplus, minus_in_dminus = np.ones(len(plus_x), bool), np.ones(len(minus_x), bool)
-    minus_in_dplus, plus_in_dminus = np.zeros(len(minus_x), bool), np.zeros(len(plus_x), bool)
+    plus_in_dplus, minus_in_dminus = np.ones(len(plus.x), bool), np.ones(len(minus.x), bool)
+    minus_in_dplus, plus_in_dminus = np.zeros(len(minus.x), bool), np.zeros(len(plus.x), bool)
     thrown = np.linspace(0.1, 0.5, config.iterations)
     trace = []
     for iteration in range(config.iterations):
-        # Cross-fitting: every episode is scored by a classifier that never saw it.
-        plus_scores, minus_scores = np.empty(len(plus_x)), np.empty(len(minus_x))
-        reports = []
-        for fold in range(config.folds):
-            outside_plus, outside_minus = plus_fold != fold, minus_fold != fold
-            model, report = train_classifier(
-                np.concatenate([plus_x[plus_in_dplus & outside_plus], minus_x[minus_in_dplus & outside_minus]]),
-                np.concatenate([minus_x[minus_in_dminus & outside_minus], plus_x[plus_in_dminus & outside_plus]]),
-                config.classifier, rng)
-            plus_scores[~outside_plus], minus_scores[~outside_minus] = (
-                model.score(plus_x[~outside_plus]), model.score(minus_x[~outside_minus]))
-            reports.append(report)
-        if not (np.isfinite(plus_scores).all() and np.isfinite(minus_scores).all()):
-            raise InputError("the classifier produced non-finite scores")
-        if by_episode:  # every row carries its trajectory's mean score
-            plus_scores, minus_scores = episode_means(plus_scores, plus_episodes), episode_means(minus_scores, minus_episodes)
+        masks = (plus_in_dplus, minus_in_dminus, minus_in_dplus, plus_in_dminus)
+        plus_scores, minus_scores, reports = first if iteration == 0 else _cross_fit(plus, minus, masks, config, rng)
         if direction == "under":  # component Γ−: "looks like Γ−" is 1 − f
-            result = ESTIMATORS[config.estimator](1 - minus_scores[seen_minus], 1 - plus_scores[seen_plus])
+            result = ESTIMATORS[config.estimator](1 - minus_scores[minus.seen], 1 - plus_scores[plus.seen])
         else:  # component Γ+
-            result = ESTIMATORS[config.estimator](plus_scores[seen_plus], minus_scores[seen_minus])
+            result = ESTIMATORS[config.estimator](plus_scores[plus.seen], minus_scores[minus.seen])
         raw_alpha = alpha_from_beta(result.beta, direction)
         alpha = float(np.clip(raw_alpha, 1e-6, 1.0))
         sizes = (int(plus_in_dplus.sum() + minus_in_dplus.sum()), int(minus_in_dminus.sum() + plus_in_dminus.sum()))
         if config.selection == "paper":
             # Algorithm 1, lines 7-8: D+ is the top (2α̂ − α̂²) of Γ+, D− the bottom (1 − α̂²) of Γ−.
-            plus_in_dplus = _top_fraction(plus_scores, 2 * alpha - alpha**2, highest=True, units=plus_units)
-            minus_in_dminus = _top_fraction(minus_scores, 1 - alpha**2, highest=False, units=minus_units)
+            plus_in_dplus = _top_fraction(plus_scores, 2 * alpha - alpha**2, highest=True, units=plus.units)
+            minus_in_dminus = _top_fraction(minus_scores, 1 - alpha**2, highest=False, units=minus.units)
         else:
             # The reference code: from the full sets, swap the (1 − α̂)²·thrown least Γ+-like of
             # Γ+ and the α̂²·thrown most Γ+-like of Γ− (its expected non-experts of Γ+, experts of Γ−).
             plus_in_dminus = _top_fraction(plus_scores, (1 - alpha) ** 2 * thrown[iteration],
-                                           highest=False, at_least=0, units=plus_units)
+                                           highest=False, at_least=0, units=plus.units)
             minus_in_dplus = _top_fraction(minus_scores, alpha**2 * thrown[iteration],
-                                           highest=True, at_least=0, units=minus_units)
+                                           highest=True, at_least=0, units=minus.units)
             plus_in_dplus, minus_in_dminus = ~plus_in_dminus, ~minus_in_dplus
         trace.append({
             "iteration": iteration + 1, "beta": result.beta, "raw_beta": result.raw_beta, "alpha": alpha,
             "clipped": bool(result.clipped or raw_alpha != alpha),
             "train_plus": sizes[0], "train_minus": sizes[1],
-            "scored_plus": len(plus_x), "scored_minus": len(minus_x),
+            "scored_plus": len(plus.x), "scored_minus": len(minus.x),
             "classifier_epochs": [r.epochs for r in reports],
             "validation_loss": float(np.mean([r.validation_loss for r in reports])),
             "validation_accuracy": float(np.mean([r.validation_accuracy for r in reports])),
@@ -263,7 +298,7 @@ def run(config: EstimateAlphaConfig, store: Store, progress: Progress = no_progr
     def write(draft: Draft) -> None:
         start = time.perf_counter()
         gamma = annotate.load_gamma(annotation, store)
-        results = [estimate(gamma, config, direction, progress) for direction in config.directions]
+        results = estimate(gamma, config, progress)
         seconds = time.perf_counter() - start  # in the manifest only: data files stay byte-reproducible
         (draft.path / "estimate.json").write_text(json.dumps(results, indent=1, sort_keys=True, default=float) + "\n")
         write_table(draft.path / "trace.parquet", "alpha-trace", {
