@@ -170,9 +170,7 @@ def estimate(gamma: annotate.Gamma, config: EstimateAlphaConfig, progress: Progr
     rng = np.random.default_rng([config.seed, 0])
     plus, minus = _side(gamma.plus, "Γ+", config, rng), _side(gamma.minus, "Γ−", config, rng)
     plus, minus = (replace(side, fold=episode_folds(side.episodes, config.folds, rng)) for side in (plus, minus))
-    everything = (np.ones(len(plus.x), bool), np.ones(len(minus.x), bool),
-                  np.zeros(len(minus.x), bool), np.zeros(len(plus.x), bool))
-    first = _cross_fit(plus, minus, everything, config, rng)
+    first = _cross_fit(plus, minus, _full_sets(plus, minus), config, rng)
     return [_iterate(plus, minus, config, direction, first, copy.deepcopy(rng), progress)
             for direction in config.directions]
 
@@ -188,11 +186,18 @@ def _side(transitions, name: str, config: EstimateAlphaConfig, rng: np.random.Ge
                  _first_rows(episodes) if by_episode else slice(None))
 
 
+def _full_sets(plus: _Side, minus: _Side) -> tuple[np.ndarray, ...]:
+    """D+ = Γ+ and D− = Γ−, as the masks of :func:`_cross_fit`."""
+    return (np.ones(len(plus.x), bool), np.ones(len(minus.x), bool),
+            np.zeros(len(minus.x), bool), np.zeros(len(plus.x), bool))
+
+
 def _cross_fit(plus: _Side, minus: _Side, masks: tuple[np.ndarray, ...], config: EstimateAlphaConfig,
                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, list]:
     """Held-out scores of every row: each fold scored by a classifier fitted on the others.
 
-    ``masks``: which rows of Γ+ are in D+, of Γ− in D−, of Γ− in D+ and of Γ+ in D−.
+    ``masks``: which rows of Γ+ are in D+, of Γ− in D−, of Γ− in D+ and of Γ+ in D− (the
+    reference schedule swaps some rows between the sides).
     """
     plus_in_dplus, minus_in_dminus, minus_in_dplus, plus_in_dminus = masks
     plus_scores, minus_scores, reports = np.empty(len(plus.x)), np.empty(len(minus.x)), []
@@ -215,9 +220,7 @@ def _cross_fit(plus: _Side, minus: _Side, masks: tuple[np.ndarray, ...], config:
 def _iterate(plus: _Side, minus: _Side, config: EstimateAlphaConfig, direction: str, first: tuple,
              rng: np.random.Generator, progress: Progress) -> dict:
     """Algorithm 1 in one direction, from the shared first iteration's scores."""
-    # Which rows of Γ+ and of Γ− are in D+ and in D−; the reference schedule swaps some.
-    plus_in_dplus, minus_in_dminus = np.ones(len(plus.x), bool), np.ones(len(minus.x), bool)
-    minus_in_dplus, plus_in_dminus = np.zeros(len(minus.x), bool), np.zeros(len(plus.x), bool)
+    plus_in_dplus, minus_in_dminus, minus_in_dplus, plus_in_dminus = _full_sets(plus, minus)
     thrown = np.linspace(0.1, 0.5, config.iterations)
     trace = []
     for iteration in range(config.iterations):
