@@ -17,7 +17,8 @@ annotation's realised Γ± composition implies (what a perfect estimator of the 
 direction would return; in pairwise mode it differs from α because the pairs are random).
 The targets (issue 4): mean |α̂ − α| ≤ 0.03 with under + BBE, and under below over at small α.
 
-Writes benchmarks/results/alpha_end_to_end[_MODE][_episode].json and .png (or --out).
+Writes benchmarks/results/alpha_end_to_end[_MODE][_episode][_iI][_nN].json and .png (or --out;
+see --help).
 """
 
 from __future__ import annotations
@@ -59,8 +60,9 @@ def main() -> None:
     parser.add_argument("--score-level", choices=estimate_alpha.SCORE_LEVELS,
                         default=estimate_alpha.EstimateAlphaConfig.score_level)
     parser.add_argument("--iterations", type=int, default=estimate_alpha.EstimateAlphaConfig.iterations)
-    parser.add_argument("--out", help="results file (default: results/alpha_end_to_end[_MODE][_episode].json, "
-                                      "MODE unless pairwise)")
+    parser.add_argument("--out", help="results file (default: results/alpha_end_to_end[_MODE][_episode][_iI][_nN]"
+                                      ".json: MODE unless pairwise, I unless 1 per episode or 3 per transition, "
+                                      "N unless 100)")
     parser.add_argument("--force", action="store_true",
                         help="estimate anew even where the store holds an estimate of the same config")
     parser.add_argument("--report", nargs="+", metavar="FILE", help="print these results files as Markdown tables")
@@ -71,8 +73,10 @@ def main() -> None:
     if args.demonstrators is None:
         parser.error("--demonstrators is required to estimate")
     if args.out is None:
+        # the names of the committed results: the two settings measured, other iteration counts marked
+        usual = {"episode": 1, "transition": 3}[args.score_level] == args.iterations
         suffix = ("" if args.mode == "pairwise" else f"_{args.mode}") + ("_episode" if args.score_level == "episode" else "") \
-            + ("" if args.trajectories == 100 else f"_n{args.trajectories}")
+            + ("" if usual else f"_i{args.iterations}") + ("" if args.trajectories == 100 else f"_n{args.trajectories}")
         args.out = str(RESULTS / f"alpha_end_to_end{suffix}.json")
 
     store = Store(args.store)
@@ -118,8 +122,10 @@ def main() -> None:
     out = {"benchmark": "alpha_end_to_end", "demonstrators": args.demonstrators, "pool": pool.ref, "mode": args.mode,
            "trajectories": args.trajectories,
            "machine": {"platform": platform.platform(), "python": platform.python_version()},
-           "estimate_alpha_config": config_dict(estimate_alpha.EstimateAlphaConfig(
-               "-", iterations=args.iterations, score_level=args.score_level)),
+           "estimators": args.estimators,  # the settings shared by all estimates, the estimator aside:
+           "estimate_alpha_config": {k: v for k, v in config_dict(estimate_alpha.EstimateAlphaConfig(
+               "-", directions=tuple(args.directions), iterations=args.iterations, score_level=args.score_level
+           )).items() if k != "estimator"},
            "mean_abs_error_of_implied_alpha": float(np.mean(implied)), "summary": summary, "runs": runs}
     Path(args.out).write_text(json.dumps(out, indent=1, default=str) + "\n")
     for row in summary:

@@ -199,7 +199,8 @@ def occupancy_command(store: Store, annotation_ref, gamma, alpha, name, force) -
 @click.option("--iterations", type=int, default=estimate_alpha.EstimateAlphaConfig.iterations, show_default=True,
               help="rounds of Algorithm 1 (classifier, estimate, data selection)")
 @click.option("--selection", type=click.Choice(estimate_alpha.SELECTIONS), default="paper", show_default=True,
-              help="data selection between iterations: Algorithm 1's, or the reference code's swap schedule")
+              help="data selection between iterations (none with --iterations 1): Algorithm 1's, "
+                   "or the reference code's swap schedule")
 @click.option("--per-episode", type=int, default=200, show_default=True,
               help="transitions drawn from each episode so every trajectory weighs the same (0: all, unweighted)")
 @click.option("--score-level", type=click.Choice(estimate_alpha.SCORE_LEVELS),

@@ -147,15 +147,22 @@ def test_episode_scores_recover_alpha_where_transitions_overlap():
     assert np.mean(errors["transition"]) > 0.08
 
 
-def test_directions_share_iteration_one_and_do_not_depend_on_each_other():
+@pytest.mark.parametrize("score_level,selection,directions", [
+    ("transition", "paper", ("under", "over")),
+    ("episode", "reference", ("over", "under")),
+])
+def test_directions_share_iteration_one_and_do_not_depend_on_each_other(score_level, selection, directions):
     gamma = synthetic_gamma(expert_length=20)
-    config = estimate_alpha.EstimateAlphaConfig("unused", directions=("under", "over"), iterations=2, per_episode=20,
-                                                score_level="transition", classifier=SMALL_CLASSIFIER)
+    config = estimate_alpha.EstimateAlphaConfig("unused", directions=directions, iterations=2, per_episode=20,
+                                                score_level=score_level, selection=selection,
+                                                classifier=SMALL_CLASSIFIER)
     both = estimate_alpha.estimate(gamma, config)
-    alone = [estimate_alpha.estimate(gamma, dataclasses.replace(config, directions=(d,)))[0] for d in ("under", "over")]
+    alone = [estimate_alpha.estimate(gamma, dataclasses.replace(config, directions=(d,)))[0] for d in directions]
     as_json = lambda results: json.dumps(results, sort_keys=True, default=float)  # noqa: E731
     assert as_json(both) == as_json(alone)
-    under, over = (result["trace"][0] for result in both)  # one set of classifiers, two readings (eq. 7)
+    assert [result["direction"] for result in both] == list(directions)
+    under, over = (result["trace"][0] for result in sorted(both, key=lambda r: r["direction"] != "under"))
+    # one set of classifiers, two readings (eq. 7)
     assert under["held_out_auc"] == over["held_out_auc"] and under["validation_loss"] == over["validation_loss"]
     assert under["alpha"] != over["alpha"]
 

@@ -153,7 +153,7 @@ class _Side:
 
     x: np.ndarray  # concat(s, a) of the drawn rows
     episodes: np.ndarray  # episode id of every row
-    fold: np.ndarray | None  # cross-fitting fold of every row (drawn once both sides are)
+    fold: np.ndarray | None  # cross-fitting fold of every row (None until drawn: see estimate)
     units: np.ndarray | None  # per row, the unit of selection: its episode, or None (the row)
     seen: np.ndarray | slice  # the rows whose scores the estimator sees
 
@@ -169,9 +169,10 @@ def estimate(gamma: annotate.Gamma, config: EstimateAlphaConfig, progress: Progr
     # direction's estimate does not depend on which others were asked for.
     rng = np.random.default_rng([config.seed, 0])
     plus, minus = _side(gamma.plus, "Γ+", config, rng), _side(gamma.minus, "Γ−", config, rng)
+    # Folds only after both sides' rows: the order of draws that keeps earlier artifacts reproducible.
     plus, minus = (replace(side, fold=episode_folds(side.episodes, config.folds, rng)) for side in (plus, minus))
     first = _cross_fit(plus, minus, _full_sets(plus, minus), config, rng)
-    return [_iterate(plus, minus, config, direction, first, copy.deepcopy(rng), progress)
+    return [_run_direction(plus, minus, config, direction, first, copy.deepcopy(rng), progress)
             for direction in config.directions]
 
 
@@ -217,7 +218,7 @@ def _cross_fit(plus: _Side, minus: _Side, masks: tuple[np.ndarray, ...], config:
     return plus_scores, minus_scores, reports
 
 
-def _iterate(plus: _Side, minus: _Side, config: EstimateAlphaConfig, direction: str, first: tuple,
+def _run_direction(plus: _Side, minus: _Side, config: EstimateAlphaConfig, direction: str, first: tuple,
              rng: np.random.Generator, progress: Progress) -> dict:
     """Algorithm 1 in one direction, from the shared first iteration's scores."""
     plus_in_dplus, minus_in_dminus, minus_in_dplus, plus_in_dminus = _full_sets(plus, minus)
