@@ -105,19 +105,7 @@ def main() -> None:
                 runs.append(run)
                 print(json.dumps(run), flush=True)
 
-    summary = []
-    for estimator in args.estimators:
-        for direction in args.directions:
-            for alpha in args.alphas:
-                errors = [abs(r[f"alpha_{direction}"] - alpha) for r in runs if r["estimator"] == estimator and r["alpha"] == alpha]
-                estimates = [r[f"alpha_{direction}"] for r in runs if r["estimator"] == estimator and r["alpha"] == alpha]
-                summary.append({"estimator": estimator, "direction": direction, "alpha": alpha,
-                                "mean_estimate": float(np.mean(estimates)), "mean_abs_error": float(np.mean(errors))})
-            overall = [abs(r[f"alpha_{direction}"] - r["alpha"]) for r in runs if r["estimator"] == estimator]
-            versus_implied = [abs(r[f"alpha_{direction}"] - r["implied_alpha"]) for r in runs if r["estimator"] == estimator]
-            summary.append({"estimator": estimator, "direction": direction, "alpha": "all",
-                            "mean_abs_error": float(np.mean(overall)),
-                            "mean_abs_error_vs_implied_alpha": float(np.mean(versus_implied))})
+    summary = summarise(runs)
     implied = [abs(r["implied_alpha"] - r["alpha"]) for r in runs if r["estimator"] == args.estimators[0]]
     out = {"benchmark": "alpha_end_to_end", "demonstrators": args.demonstrators, "pool": pool.ref, "mode": args.mode,
            "trajectories": args.trajectories,
@@ -133,31 +121,45 @@ def main() -> None:
     plot(runs, args, Path(args.out).with_suffix(".png"))
 
 
+def summarise(runs: list[dict]) -> list[dict]:
+    """Per estimator, direction and α: mean α̂ and mean |α̂ − α|; per estimator and direction
+    (α "all"): mean |α̂ − α| and mean |α̂ − the α the realised Γ± imply|."""
+    directions = [d for d in estimate_alpha.DIRECTIONS if f"alpha_{d}" in runs[0]]
+    summary = []
+    for estimator in dict.fromkeys(r["estimator"] for r in runs):
+        mine = [r for r in runs if r["estimator"] == estimator]
+        for direction in directions:
+            key = f"alpha_{direction}"
+            for alpha in sorted({r["alpha"] for r in mine}):
+                estimates = [r[key] for r in mine if r["alpha"] == alpha]
+                summary.append({"estimator": estimator, "direction": direction, "alpha": alpha,
+                                "mean_estimate": float(np.mean(estimates)),
+                                "mean_abs_error": float(np.mean(np.abs(np.subtract(estimates, alpha))))})
+            summary.append({"estimator": estimator, "direction": direction, "alpha": "all",
+                            "mean_abs_error": float(np.mean([abs(r[key] - r["alpha"]) for r in mine])),
+                            "mean_abs_error_vs_implied_alpha": float(np.mean([abs(r[key] - r["implied_alpha"])
+                                                                              for r in mine]))})
+    return summary
+
+
 def markdown(results: dict) -> str:
     """Mean α̂ and (mean |α̂ − α|) per α, estimator and direction; the last row: overall error, and
     in brackets the error against the α the realised Γ± imply."""
     runs = results["runs"]
-    columns = [(e, d) for e in dict.fromkeys(r["estimator"] for r in runs) for d in ("under", "over")
-               if f"alpha_{d}" in runs[0]]
+    summary = {(s["estimator"], s["direction"], s["alpha"]): s for s in summarise(runs)}
+    columns = list(dict.fromkeys((estimator, direction) for estimator, direction, _ in summary))
     first = columns[0][0]
     lines = ["| α | α implied by the realised Γ± | " + " | ".join(f"{e.upper()} {d}" for e, d in columns) + " |",
              "|---" * (2 + len(columns)) + "|"]
     for alpha in sorted({r["alpha"] for r in runs}):
-        mine = [r for r in runs if r["alpha"] == alpha]
-        implied = np.mean([r["implied_alpha"] for r in mine if r["estimator"] == first])
-        cells = []
-        for estimator, direction in columns:
-            values = [r[f"alpha_{direction}"] for r in mine if r["estimator"] == estimator]
-            cells.append(f"{np.mean(values):.3f} ({np.mean(np.abs(np.subtract(values, alpha))):.3f})")
-        lines.append(f"| {alpha} | {implied:.3f} | " + " | ".join(cells) + " |")
+        implied = np.mean([r["implied_alpha"] for r in runs if r["alpha"] == alpha and r["estimator"] == first])
+        cells = [summary[(e, d, alpha)] for e, d in columns]
+        lines.append(f"| {alpha} | {implied:.3f} | "
+                     + " | ".join(f"{c['mean_estimate']:.3f} ({c['mean_abs_error']:.3f})" for c in cells) + " |")
     floor = np.mean([abs(r["implied_alpha"] - r["alpha"]) for r in runs if r["estimator"] == first])
-    cells = []
-    for estimator, direction in columns:
-        mine = [r for r in runs if r["estimator"] == estimator]
-        error = np.mean([abs(r[f"alpha_{direction}"] - r["alpha"]) for r in mine])
-        versus_implied = np.mean([abs(r[f"alpha_{direction}"] - r["implied_alpha"]) for r in mine])
-        cells.append(f"**{error:.3f}** [{versus_implied:.3f}]")
-    lines.append(f"| all: mean \\|α̂ − α\\| [against the implied α] | ({floor:.3f}) | " + " | ".join(cells) + " |")
+    cells = [summary[(e, d, "all")] for e, d in columns]
+    lines.append(f"| all: mean \\|α̂ − α\\| [against the implied α] | ({floor:.3f}) | " + " | ".join(
+        f"**{c['mean_abs_error']:.3f}** [{c['mean_abs_error_vs_implied_alpha']:.3f}]" for c in cells) + " |")
     seconds = [r["seconds"] for r in runs]
     return "\n".join(lines) + f"\n\nseconds per estimate: {min(seconds):.0f}–{max(seconds):.0f} (median {np.median(seconds):.0f})"
 

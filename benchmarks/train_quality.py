@@ -34,9 +34,10 @@ from vpil_data.formats.tables import read_table, rows
 from vpil_data.stages import annotate, estimate_alpha, train
 
 RESULTS = Path(__file__).parent / "results"
-# benchmark method -> `vpil train --method`; the variants change the objective or the α estimate
-METHODS = {"compiler": "compiler", "compiler-e": "compiler-e", "gail": "gail", "gail-expert": "gail-expert",
-           "bc": "bc", "compiler-reference": "compiler", "compiler-e-transition": "compiler-e"}
+# benchmark method -> (`vpil train --method`, `--objective`); compiler-e-transition also changes the α estimate
+METHODS = {"compiler": ("compiler", "paper"), "compiler-e": ("compiler-e", "paper"), "gail": ("gail", "paper"),
+           "gail-expert": ("gail-expert", "paper"), "bc": ("bc", "paper"),
+           "compiler-reference": ("compiler", "reference"), "compiler-e-transition": ("compiler-e", "paper")}
 
 
 class Reporter:
@@ -77,13 +78,13 @@ def main() -> None:
                                                           name=f"quality-a{alpha}"), store).artifact
         for seed in args.seeds:
             for method in args.methods:
-                objective = "reference" if method == "compiler-reference" else "paper"
+                train_method, objective = METHODS[method]
                 alpha_estimate = None
                 if method == "compiler-e-transition":  # α̂ from Algorithm 1 as printed: per (s, a), 3 iterations
                     alpha_estimate = estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(
                         annotation.ref, iterations=3, score_level="transition", seed=seed,
                         name=f"quality-a{alpha}-transition-s{seed}"), store).artifact.ref
-                config = train.TrainConfig(annotation.ref, METHODS[method], objective=objective,
+                config = train.TrainConfig(annotation.ref, train_method, objective=objective,
                                            alpha_estimate=alpha_estimate, steps=args.steps,
                                            eval_every=max(1, args.steps // 10), seed=seed,
                                            name=f"quality-a{alpha}-{method}-s{seed}")

@@ -44,7 +44,8 @@ from __future__ import annotations
 import copy
 import json
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -153,9 +154,18 @@ class _Side:
 
     x: np.ndarray  # concat(s, a) of the drawn rows
     episodes: np.ndarray  # episode id of every row
-    fold: np.ndarray | None  # cross-fitting fold of every row (None until drawn: see estimate)
-    units: np.ndarray | None  # per row, the unit of selection: its episode, or None (the row)
-    seen: np.ndarray | slice  # the rows whose scores the estimator sees
+    fold: np.ndarray  # cross-fitting fold of every row
+    by_episode: bool  # score_level "episode": the estimator sees, and selection counts, whole episodes
+
+    @property
+    def units(self) -> np.ndarray | None:
+        """Per row, the unit of selection: its episode, or None (the row itself)."""
+        return self.episodes if self.by_episode else None
+
+    @cached_property
+    def seen(self) -> np.ndarray | slice:
+        """The rows whose scores the estimator sees: one per episode, or all."""
+        return _first_rows(self.episodes) if self.by_episode else slice(None)
 
 
 def estimate(gamma: annotate.Gamma, config: EstimateAlphaConfig, progress: Progress = no_progress) -> list[dict]:
@@ -168,23 +178,24 @@ def estimate(gamma: annotate.Gamma, config: EstimateAlphaConfig, progress: Progr
     # One random stream for every direction (the one `under` has always drawn from), so a
     # direction's estimate does not depend on which others were asked for.
     rng = np.random.default_rng([config.seed, 0])
-    plus, minus = _side(gamma.plus, "Γ+", config, rng), _side(gamma.minus, "Γ−", config, rng)
+    drawn = [_draw_rows(transitions, name, config.per_episode, rng)
+             for transitions, name in ((gamma.plus, "Γ+"), (gamma.minus, "Γ−"))]
     # Folds only after both sides' rows: the order of draws that keeps earlier artifacts reproducible.
-    plus, minus = (replace(side, fold=episode_folds(side.episodes, config.folds, rng)) for side in (plus, minus))
+    plus, minus = (_Side(x, episodes, episode_folds(episodes, config.folds, rng), config.score_level == "episode")
+                   for x, episodes in drawn)
     first = _cross_fit(plus, minus, _full_sets(plus, minus), config, rng)
     return [_run_direction(plus, minus, config, direction, first, copy.deepcopy(rng), progress)
             for direction in config.directions]
 
 
-def _side(transitions, name: str, config: EstimateAlphaConfig, rng: np.random.Generator) -> _Side:
+def _draw_rows(transitions: annotate.Transitions, name: str, per_episode: int,
+               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """concat(s, a) and episode ids of ``per_episode`` rows drawn from every episode."""
     x = np.concatenate([transitions.observations, transitions.actions.astype(np.float64)], axis=1)
     if not np.isfinite(x).all():
         raise InputError(f"{name} holds non-finite observations or actions")
-    rows = balanced_rows(transitions.episode_ids, config.per_episode, rng)
-    episodes = transitions.episode_ids[rows]
-    by_episode = config.score_level == "episode"  # the estimator sees, and selection counts, whole episodes
-    return _Side(x[rows], episodes, None, episodes if by_episode else None,
-                 _first_rows(episodes) if by_episode else slice(None))
+    rows = balanced_rows(transitions.episode_ids, per_episode, rng)
+    return x[rows], transitions.episode_ids[rows]
 
 
 def _full_sets(plus: _Side, minus: _Side) -> tuple[np.ndarray, ...]:
@@ -213,13 +224,13 @@ def _cross_fit(plus: _Side, minus: _Side, masks: tuple[np.ndarray, ...], config:
         reports.append(report)
     if not (np.isfinite(plus_scores).all() and np.isfinite(minus_scores).all()):
         raise InputError("the classifier produced non-finite scores")
-    if plus.units is not None:  # every row carries its trajectory's mean score
+    if plus.by_episode:  # every row carries its trajectory's mean score
         plus_scores, minus_scores = episode_means(plus_scores, plus.episodes), episode_means(minus_scores, minus.episodes)
     return plus_scores, minus_scores, reports
 
 
 def _run_direction(plus: _Side, minus: _Side, config: EstimateAlphaConfig, direction: str, first: tuple,
-             rng: np.random.Generator, progress: Progress) -> dict:
+                   rng: np.random.Generator, progress: Progress) -> dict:
     """Algorithm 1 in one direction, from the shared first iteration's scores."""
     plus_in_dplus, minus_in_dminus, minus_in_dplus, plus_in_dminus = _full_sets(plus, minus)
     thrown = np.linspace(0.1, 0.5, config.iterations)
