@@ -148,6 +148,7 @@ def test_read_transitions_selection(pool: Path, episodes: list[Episode]) -> None
     lengths = [episodes[5].length, episodes[1].length, episodes[5].length]
     np.testing.assert_array_equal(data["episode_ids"], np.repeat([5, 1, 5], lengths))
     np.testing.assert_array_equal(data["steps"], np.concatenate([np.arange(n) for n in lengths]))
+    np.testing.assert_array_equal(data["trajectories"], np.repeat([0, 1, 2], lengths))  # the two copies of 5 apart
     np.testing.assert_array_equal(
         data["observations"],
         np.concatenate([episodes[i].observations[:-1] for i in (5, 1, 5)]))

@@ -109,8 +109,9 @@ def synthetic_gamma(experts_plus=20, experts_minus=4, per_side=40, expert_length
             episode[:shared_steps] = rng.normal(0.0, 1.0, (min(shared_steps, length), 2))
             obs.append(episode)
             ids.append(np.full(length, next(next_id))), steps.append(np.arange(length))
-        obs = np.concatenate(obs)
-        return annotate.Transitions(obs, np.zeros((len(obs), 1), np.float32), np.concatenate(ids), np.concatenate(steps))
+        obs, ids = np.concatenate(obs), np.concatenate(ids)
+        return annotate.Transitions(obs, np.zeros((len(obs), 1), np.float32), ids, np.concatenate(steps),
+                                    np.unique(ids, return_inverse=True)[1])
 
     plus, minus = side(experts_plus), side(experts_minus)
     return annotate.Gamma(plus, minus, sorted(set(plus.episode_ids.tolist())), sorted(set(minus.episode_ids.tolist())))

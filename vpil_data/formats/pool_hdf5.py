@@ -347,8 +347,9 @@ def read_transitions(path: Path, episode_ids: Iterable[int] | None = None) -> di
     :param episode_ids: the episodes, in the order their rows are concatenated (default:
         all, ascending); an id may repeat.
     :return: ``observations`` (N, obs_dim) float64, ``actions`` (N, act_dim) float32,
-        ``episode_ids`` (N,) int64 and ``steps`` (N,) int64 (the ``t`` of each row), where
-        N is the sum of the episodes' T.
+        ``episode_ids`` (N,) int64, ``steps`` (N,) int64 (the ``t`` of each row) and
+        ``trajectories`` (N,) int64 (the position of the row's episode in ``episode_ids``,
+        so the copies of a repeated id are told apart), where N is the sum of the episodes' T.
     """
     with _open(path) as file:
         ids = _ids(file) if episode_ids is None else [int(i) for i in episode_ids]
@@ -380,6 +381,7 @@ def read_transitions(path: Path, episode_ids: Iterable[int] | None = None) -> di
         "actions": actions,
         "episode_ids": np.repeat(np.asarray(ids, dtype=np.int64), lengths),
         "steps": np.arange(total, dtype=np.int64) - np.repeat(offsets, lengths),
+        "trajectories": np.repeat(np.arange(len(ids), dtype=np.int64), lengths),
     }
 
 

@@ -266,8 +266,9 @@ class Transitions:
 
     observations: np.ndarray  # (n, obs_dim) float64
     actions: np.ndarray  # (n, act_dim) float32
-    episode_ids: np.ndarray  # (n,) int64
+    episode_ids: np.ndarray  # (n,) int64: the pool episode of each row
     steps: np.ndarray  # (n,) int64: t within the episode
+    trajectories: np.ndarray  # (n,) int64: which of the set's trajectories; an episode drawn twice is two
 
 
 @dataclass
