@@ -79,9 +79,40 @@ REWARDS = {
 }
 
 
-def loss(objective: Objective, logits: dict[str, torch.Tensor]) -> torch.Tensor:
-    """The negated objective, normalised by the total weight (so learning rates transfer)."""
+def loss(objective: Objective, logits: dict[str, torch.Tensor],
+         weights: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+    """The negated objective, normalised by the total weight (so learning rates transfer).
+
+    ``logits[source]`` holds the discriminator's logits on that source's samples. Each term's
+    expectation is their mean, or, with ``weights``, the ``weights[source]``-weighted mean
+    (per-sample probabilities, scaled freely: each source's weights are normalised to sum to
+    1), which makes the loss an exact expectation over a discrete density.
+    """
     total = sum(t.weight for t in objective.terms)
-    value = sum(t.weight * F.binary_cross_entropy_with_logits(logits[t.source], torch.full_like(logits[t.source], t.label))
+    value = sum(t.weight * _expected_cross_entropy(logits[t.source], t.label,
+                                                   None if weights is None else weights[t.source])
                 for t in objective.terms if t.weight > 0)
     return value / total
+
+
+def _expected_cross_entropy(logits: torch.Tensor, label: float, weights: torch.Tensor | None) -> torch.Tensor:
+    targets = torch.full_like(logits, label)
+    if weights is None:
+        return F.binary_cross_entropy_with_logits(logits, targets)
+    summed = F.binary_cross_entropy_with_logits(logits, targets, weight=weights, reduction="sum")
+    return summed / weights.sum()
+
+
+def optimal_logits(objective: Objective, densities: dict[str, torch.Tensor]) -> torch.Tensor:
+    """The logit that maximises ``objective`` separately on each cell of a discrete space.
+
+    ``densities[source]`` is the source's probability of each cell (one shared shape). On a
+    cell the objective is ``Σ_t w_t p_t(x) [ℓ_t log σ(z) + (1 − ℓ_t) log(1 − σ(z))]``, which is
+    maximised by ``σ(z*) = Σ_t w_t ℓ_t p_t(x) / Σ_t w_t p_t(x)``; for COMPILER (eq. 8)
+    ``σ(z*) = (1+α) p+ / ((1+α) p+ + 2α p_π + (1−α) p−)``, which is 1/2 exactly where
+    ``p_π = p_E`` (Theorem 2). Returned as ``z* = log Σ w ℓ p − log Σ w (1 − ℓ) p``: ±inf
+    where only one side has mass, nan where no source has any (every logit is optimal).
+    """
+    positive = sum(t.weight * t.label * densities[t.source] for t in objective.terms)
+    negative = sum(t.weight * (1 - t.label) * densities[t.source] for t in objective.terms)
+    return torch.log(positive) - torch.log(negative)
