@@ -41,7 +41,7 @@ from vpil_data.mpe import bbe, elkan_noto, km1, km2  # noqa: E402
 RESULTS = Path(__file__).parent / "results"
 ESTIMATORS_1D = {
     "bbe": lambda p, u, mu: bbe(p, u),
-    "bbe_reference": lambda p, u, mu: bbe(p, u, variant="reference"),
+    "bbe-reference": lambda p, u, mu: bbe(p, u, variant="reference"),
     "en": lambda p, u, mu: elkan_noto(_posterior(p, mu), _posterior(u, mu)),
     "km1": lambda p, u, mu: km1(p, u),
     "km2": lambda p, u, mu: km2(p, u),
@@ -129,7 +129,7 @@ def run_demo(args: argparse.Namespace) -> dict:
 
 def summarise(rows: list[dict], args: argparse.Namespace) -> dict:
     targets = {}
-    for variant in ("bbe", "bbe_reference"):
+    for variant in ("bbe", "bbe-reference"):
         for mu, limit in TARGETS.items():
             chosen = [r for r in rows if r["estimator"] == variant and r["mu"] == mu and r["n"] == TARGET_N]
             if not chosen:

@@ -41,14 +41,19 @@ def test_bbe_recovers_known_beta(mu, beta, tolerance):
     assert np.mean(errors) > -tolerance / 2  # the bias is upward (q_u/q_p ≥ β), not downward
 
 
-def test_bbe_reference_variant_is_an_upper_bound_of_garg():
+def test_bbe_reference_variant_returns_the_bound_asked_for():
     for mu, beta, seed in itertools.product((1, 2), (0.1, 0.5, 0.9), range(3)):
         component, mixture = gaussian_scores(mu, beta, 2000, seed)
-        garg, reference = bbe(component, mixture), bbe(component, mixture, variant="reference")
-        assert reference.raw_beta >= garg.raw_beta
-        assert reference.raw_beta == pytest.approx(reference.details["upper_bound"])
-        assert garg.details["upper_bound"] >= garg.raw_beta
-        assert reference.details["variant"] == "reference"
+        garg, upper = bbe(component, mixture), bbe(component, mixture, variant="reference")
+        lower = bbe(component, mixture, variant="reference", reference_bound="lower")
+        assert upper.raw_beta > garg.raw_beta > lower.raw_beta
+        assert upper.raw_beta == pytest.approx(upper.details["upper_bound"])
+        # the reference's DKW_bound: t ± bound, both at the argmin of the upper bound
+        ratio, half_width = upper.details["ratio"], upper.details["confidence_width"] / upper.details["q_p"]
+        assert upper.raw_beta == pytest.approx(ratio + half_width)
+        assert lower.raw_beta == pytest.approx(ratio - half_width)
+        assert lower.details["threshold"] == upper.details["threshold"]
+        assert lower.details["reference_bound"] == "lower" and upper.details["variant"] == "reference"
 
 
 def test_bbe_uses_ranks_only_and_every_distinct_mixture_score():
@@ -174,10 +179,20 @@ def test_km_subsamples_and_caps_lambda():
     assert result.details["n_points"] == 200
     assert km(component, mixture, subsample=100, seed=1).beta == result.beta  # seeded
     identical = km(component, component)  # the component is all of the "mixture"
-    assert identical.beta >= 0.8
-    for rule in ("gradient", "sample_size"):  # λ* = 10 > lambda_max = 2: κ̂ stops at 1 − 1/2
+    assert identical.beta == 1.0 and identical.details["identical"]
+    for rule in ("gradient", "sample_size"):  # λ* = 10 > lambda_max = 2: λ̂ stops within ε/2 of 2
         capped = km(*gaussian_scores(2, 0.9, 2000, 0), rule=rule, lambda_max=2.0)
-        assert capped.details["hit_lambda_max"] and capped.beta == pytest.approx(0.5)
+        assert capped.details["hit_lambda_max"] and capped.details["lambda_hat"] == pytest.approx(2.0 - 0.04 / 2, abs=0.01)
+        assert capped.beta < 0.5
+
+
+def test_km_returns_the_bisection_midpoint():
+    """λ̂ = (lo + hi)/2 of the final interval, as Ramaswamy's code and the reference's PU/KM.py return it."""
+    result = km(*ramaswamy_demo(0))
+    lo, hi = result.details["lambda_interval"]
+    assert 0 < hi - lo <= result.details["epsilon"]
+    assert result.details["lambda_hat"] == (lo + hi) / 2
+    assert result.beta == pytest.approx(1 - 1 / ((lo + hi) / 2))
 
 
 # ----------------------------------------------------------------------------- Elkan–Noto
@@ -218,12 +233,16 @@ def test_clipping_is_flagged():
 def test_estimators_registry():
     rng = np.random.default_rng(0)
     component, mixture = rng.beta(5, 2, 300), np.concatenate([rng.beta(5, 2, 150), rng.beta(2, 5, 150)])
-    assert {"bbe", "km1", "km2", "en"} <= set(ESTIMATORS)
-    for name, estimator in ESTIMATORS.items():
-        result = estimator(component, mixture)
-        assert 0.0 <= result.beta <= 1.0, name
+    assert set(ESTIMATORS) == {"bbe", "bbe-reference", "km1", "km2", "en"}
+    # β = 0.5; Elkan–Noto with f(x) = x is biased to E_U x / E_P x = (0.5·5/7 + 0.5·2/7)/(5/7) = 0.7
+    expected = {"bbe": (0.5, 0.06), "km1": (0.5, 0.05), "km2": (0.5, 0.05), "en": (0.7, 0.04)}
+    for name, (beta, tolerance) in expected.items():
+        result = ESTIMATORS[name](component, mixture)
+        assert result.beta == pytest.approx(beta, abs=tolerance), name
         json.dumps(result.details)
-    assert ESTIMATORS["bbe_reference"](component, mixture).details["variant"] == "reference"
+    reference = ESTIMATORS["bbe-reference"](component, mixture)
+    assert reference.details["variant"] == "reference"
+    assert reference.beta == pytest.approx(reference.details["upper_bound"])
 
 
 @pytest.mark.parametrize("call, message", [
@@ -236,6 +255,7 @@ def test_estimators_registry():
     (lambda: bbe([0.1, 0.2], [0.1, 0.2], delta=0), "delta"),
     (lambda: bbe([0.1, 0.2], [0.1, 0.2], gamma=-1), "gamma"),
     (lambda: bbe([0.1, 0.2], [0.1, 0.2], variant="scott"), "variant"),
+    (lambda: bbe([0.1, 0.2], [0.1, 0.2], variant="reference", reference_bound="middle"), "bound"),
     (lambda: bbe([0.9, 1.0], [0.1, 0.2], variant="reference"), "no usable threshold"),
     (lambda: km(np.zeros((5, 2)), np.zeros((5, 3))), "dimension"),
     (lambda: km([0.1, 0.2], [0.1, 0.2], rule="KM1"), "rule"),

@@ -6,8 +6,9 @@ U = β·P + (1−β)·N, a higher score meaning "looks more like P" — and retu
 clipped). :data:`ESTIMATORS` maps the names used in configs to them, with defaults:
 
 * ``bbe`` — Best Bin Estimation (Garg et al. 2021), :func:`bbe`;
-* ``bbe_reference`` — BBE as the reference COMPILER code computes it (log(1/δ), the upper
-  confidence bound returned), ``bbe(..., variant="reference")``;
+* ``bbe-reference`` — BBE as the reference COMPILER code computes it (log(1/δ), a
+  confidence bound returned: the upper one by default; the reference code's ``over``
+  direction reads the lower one, ``reference_bound="lower"``), ``bbe(..., variant="reference")``;
 * ``km1`` / ``km2`` — Ramaswamy et al.'s kernel-mean estimator with the gradient rule (b)
   and the 1/√n rule (a), the names of the authors' demo, :func:`km1`, :func:`km2`;
 * ``en`` — Elkan–Noto, :func:`elkan_noto` (scores in [0, 1]).
@@ -21,7 +22,7 @@ from vpil_data.mpe.kernel_mean import km, km1, km2, simplex_qp
 
 ESTIMATORS: dict[str, Callable[..., MPEResult]] = {
     "bbe": bbe,
-    "bbe_reference": partial(bbe, variant="reference"),
+    "bbe-reference": partial(bbe, variant="reference"),
     "km1": km1,
     "km2": km2,
     "en": elkan_noto,

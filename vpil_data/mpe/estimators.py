@@ -83,7 +83,7 @@ def _count_at_least(sorted_values: np.ndarray, thresholds: np.ndarray) -> np.nda
 
 
 def bbe(component_scores: Any, mixture_scores: Any, *, delta: float = 0.1, gamma: float = 0.01,
-        variant: str = "garg") -> MPEResult:
+        variant: str = "garg", reference_bound: str = "upper") -> MPEResult:
     """Best Bin Estimation (Garg, Wu, Smola, Balakrishnan, Lipton, NeurIPS 2021).
 
     On held-out scores, with q̂_p(c) and q̂_u(c) the fractions of P and U scores ``>= c``,
@@ -104,15 +104,20 @@ def bbe(component_scores: Any, mixture_scores: Any, *, delta: float = 0.1, gamma
         gamma: slack γ ≥ 0 of the bound.
         variant: ``"garg"`` — the estimator as the paper states it (above). ``"reference"``
             — what the reference COMPILER code does: log(1/δ) in place of log(4/δ), and it
-            returns the *upper confidence bound* at ĉ (the minimised objective itself) as β̂,
-            above the ``"garg"`` estimate by about the confidence width over q̂_p(ĉ); it
-            also keeps the counting quirks of the published BBE code it copies — at a
-            threshold it counts one U score fewer than lie ``>= c``, requires more than one
-            U and more than one P score above it, and never uses the lowest U score.
+            returns a *confidence bound* at ĉ as β̂ (``reference_bound``); it also keeps the
+            counting quirks of the published BBE code it copies — at a threshold it counts
+            one U score fewer than lie ``>= c``, requires more than one U and more than one
+            P score above it, and never uses the lowest U score.
+        reference_bound: which bound the ``"reference"`` variant returns, both taken at ĉ
+            (the argmin of the upper bound): ``"upper"`` — the minimised objective itself,
+            above the ratio by the confidence width over q̂_p(ĉ) (the reference code's
+            ``under`` direction); ``"lower"`` — the ratio less that much (its ``over``
+            direction, which reads the second value of ``BBE_estimator``). Ignored by
+            ``"garg"``.
 
     Returns:
-        The estimate; ``details`` holds the threshold, q̂_u, q̂_p, the ratio and the upper
-        bound at it, the confidence width and the number of candidate thresholds.
+        The estimate; ``details`` holds the threshold, q̂_u, q̂_p, the ratio and both
+        bounds at it, the confidence width and the number of candidate thresholds.
 
     Raises:
         InputError: bad scores or settings, or no usable threshold (too few distinct scores).
@@ -125,6 +130,8 @@ def bbe(component_scores: Any, mixture_scores: Any, *, delta: float = 0.1, gamma
         raise InputError(f"gamma must be >= 0, got {gamma}")
     if variant not in ("garg", "reference"):
         raise InputError(f"unknown BBE variant {variant!r} (choose 'garg' or 'reference')")
+    if reference_bound not in ("upper", "lower"):
+        raise InputError(f"unknown BBE reference bound {reference_bound!r} (choose 'upper' or 'lower')")
     n_p, n_u = p.size, u.size
 
     candidates = np.unique(u)
@@ -146,13 +153,20 @@ def bbe(component_scores: Any, mixture_scores: Any, *, delta: float = 0.1, gamma
     ratio = q_u / q_p
     upper = ratio + width / q_p
     best = int(np.argmin(upper))
-    raw = upper[best] if variant == "reference" else ratio[best]
+    lower = ratio[best] - width / q_p[best]
+    if variant == "garg":
+        raw = ratio[best]
+    else:
+        raw = upper[best] if reference_bound == "upper" else lower
     details = {
         "estimator": "bbe", "variant": variant, "delta": float(delta), "gamma": float(gamma),
         "threshold": float(candidates[best]), "q_u": float(q_u[best]), "q_p": float(q_p[best]),
-        "ratio": float(ratio[best]), "upper_bound": float(upper[best]), "confidence_width": float(width),
+        "ratio": float(ratio[best]), "upper_bound": float(upper[best]), "lower_bound": float(lower),
+        "confidence_width": float(width),
         "n_candidates": int(candidates.size), "n_component": int(n_p), "n_mixture": int(n_u),
     }
+    if variant == "reference":
+        details["reference_bound"] = reference_bound
     return make_result(raw, details)
 
 

@@ -221,8 +221,9 @@ def km(component_scores: Any, mixture_scores: Any, *, rule: str = "gradient", n_
     ``logspace(−1, 1, 5)`` × the median pairwise distance as the one maximising the MMD
     ‖μ̂_F − μ̂_H‖. λ̂ is found by bisection on ``[1, lambda_max]`` down to width ``epsilon``:
     at the midpoint λ the slope (d̂(λ+ε/2) − d̂(λ))/(ε/2) is compared with a threshold,
-    ``hi`` moving left when it is above, and λ̂ = the final ``hi`` (the smallest λ tested
-    past the kink). κ̂ = (λ̂−1)/λ̂, so κ̂ ≤ 1 − 1/lambda_max (0.875 by default).
+    ``hi`` moving left when it is above, and λ̂ = the final interval's midpoint
+    (lo + hi)/2, as Ramaswamy et al.'s code and the reference COMPILER code (``mpe`` in
+    its PU/KM.py) return it. κ̂ = (λ̂−1)/λ̂, so κ̂ < 1 − 1/lambda_max (0.875 by default).
 
     Threshold rules (``rule``):
 
@@ -254,8 +255,9 @@ def km(component_scores: Any, mixture_scores: Any, *, rule: str = "gradient", n_
             qp_tol·max(d̂, MMD) (d̂ − d* ≤ gap/d̂ and ≤ √gap).
 
     Returns:
-        The estimate; ``details`` holds λ̂, the kernel width, the MMD, the threshold, the
-        slopes tried, whether λ̂ hit ``lambda_max``, QP counts, and the sizes used. When the
+        The estimate; ``details`` holds λ̂ and the final bisection interval, the kernel
+        width, the MMD, the threshold, the slopes tried, whether the search never moved
+        ``hi`` off ``lambda_max`` (no kink found), QP counts, and the sizes used. When the
         two samples have the same embedding (MMD = 0) it returns κ̂ = 1 (``identical``).
 
     Raises:
@@ -314,7 +316,7 @@ def km(component_scores: Any, mixture_scores: Any, *, rule: str = "gradient", n_
         "epsilon": float(epsilon),
     }
     if mmd <= 1e-12:  # the samples look identical: the component can be all of the mixture
-        details.update(lambda_hat=None, threshold=None, fallback=False, hit_lambda_max=False, search=[],
+        details.update(lambda_hat=None, lambda_interval=None, threshold=None, fallback=False, hit_lambda_max=False, search=[],
                        identical=True)
         return make_result(1.0, details)
 
@@ -353,9 +355,10 @@ def km(component_scores: Any, mixture_scores: Any, *, rule: str = "gradient", n_
             hi = mid
         else:
             lo = mid
-    lambda_hat = hi
-    details.update(lambda_hat=lambda_hat, threshold=threshold, nu=threshold / mmd, start_slope=start_slope,
-                   fallback=fallback, hit_lambda_max=lambda_hat == float(lambda_max), search=search, **qp_stats)
+    lambda_hat = (lo + hi) / 2.0  # the bisection's midpoint, as both published codes return it
+    details.update(lambda_hat=lambda_hat, lambda_interval=[lo, hi], threshold=threshold, nu=threshold / mmd,
+                   start_slope=start_slope, fallback=fallback, hit_lambda_max=hi == float(lambda_max), search=search,
+                   **qp_stats)
     return make_result((lambda_hat - 1.0) / lambda_hat, details)
 
 
