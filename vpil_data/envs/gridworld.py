@@ -381,11 +381,24 @@ class GridWorld:
         best = np.argmax(q >= q.max(axis=1, keepdims=True) - tie_tol, axis=1)
         return np.eye(self.n_actions)[best]
 
-    def policy_values(self, policy: np.ndarray) -> np.ndarray:
-        """``V_π = (I − γ P_π)^{-1} r_π`` with ``r_π(s) = Σ_a π(a|s) R[s, a]``."""
+    def policy_values(self, policy: np.ndarray, reward: np.ndarray | None = None) -> np.ndarray:
+        """``V_π = (I − γ P_π)^{-1} r_π`` with ``r_π(s) = Σ_a π(a|s) r[s, a]``; ``r`` defaults to ``R``."""
         policy = self.check_policy(policy)
-        r_pi = (policy * self.R).sum(axis=1)
+        r_pi = (policy * self._reward(reward)).sum(axis=1)
         return np.linalg.solve(np.eye(self.n_states) - self.gamma * self.state_transitions(policy), r_pi)
+
+    def action_values(self, policy: np.ndarray, reward: np.ndarray | None = None) -> np.ndarray:
+        """``Q_π[s, a] = r[s, a] + γ Σ_s' P[s, a, s'] V_π(s')``; ``r`` defaults to ``R``."""
+        reward = self._reward(reward)
+        return reward + self.gamma * self.P @ self.policy_values(policy, reward)
+
+    def _reward(self, reward: np.ndarray | None) -> np.ndarray:
+        if reward is None:
+            return self.R
+        reward = np.asarray(reward, dtype=np.float64)
+        if reward.shape != (self.n_states, self.n_actions):
+            raise InputError(f"reward must have shape {(self.n_states, self.n_actions)}, got {reward.shape}")
+        return reward
 
     def expected_return(self, policy: np.ndarray) -> float:
         """``E[Σ_t γ^t r_t] = μ0 · V_π`` (equal to ``Σ p_π R / (1 − γ)``)."""
