@@ -31,13 +31,17 @@ import numpy as np
 
 from vpil_data.artifacts.store import Store
 from vpil_data.formats.tables import read_table, rows
+from vpil_data.imitation.adversarial import AdversarialConfig
+from vpil_data.imitation.discriminator import DiscriminatorConfig
 from vpil_data.stages import annotate, estimate_alpha, train
 
 RESULTS = Path(__file__).parent / "results"
-# benchmark method -> (`vpil train --method`, `--objective`); compiler-e-transition also changes the α estimate
-METHODS = {"compiler": ("compiler", "paper"), "compiler-e": ("compiler-e", "paper"), "gail": ("gail", "paper"),
-           "gail-expert": ("gail-expert", "paper"), "bc": ("bc", "paper"),
-           "compiler-reference": ("compiler", "reference"), "compiler-e-transition": ("compiler-e", "paper")}
+# benchmark method -> (`vpil train --method`, `--objective`, `--d-sampling`: None is the method's own);
+# compiler-e-transition also changes the α estimate
+METHODS = {"compiler": ("compiler", "paper", None), "compiler-e": ("compiler-e", "paper", None),
+           "gail": ("gail", "paper", None), "gail-expert": ("gail-expert", "paper", None), "bc": ("bc", "paper", None),
+           "compiler-reference": ("compiler", "reference", None), "compiler-e-transition": ("compiler-e", "paper", None),
+           "compiler-uniform": ("compiler", "paper", "transition")}
 
 
 class Reporter:
@@ -78,14 +82,15 @@ def main() -> None:
                                                           name=f"quality-a{alpha}"), store).artifact
         for seed in args.seeds:
             for method in args.methods:
-                train_method, objective = METHODS[method]
+                train_method, objective, sampling = METHODS[method]
                 alpha_estimate = None
                 if method == "compiler-e-transition":  # α̂ from Algorithm 1 as printed: per (s, a), 3 iterations
                     alpha_estimate = estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(
                         annotation.ref, iterations=3, score_level="transition", seed=seed,
                         name=f"quality-a{alpha}-transition-s{seed}"), store).artifact.ref
+                adversarial = AdversarialConfig(discriminator=DiscriminatorConfig(sampling=sampling))
                 config = train.TrainConfig(annotation.ref, train_method, objective=objective,
-                                           alpha_estimate=alpha_estimate, steps=args.steps,
+                                           alpha_estimate=alpha_estimate, steps=args.steps, adversarial=adversarial,
                                            eval_every=max(1, args.steps // 10), seed=seed,
                                            name=f"quality-a{alpha}-{method}-s{seed}")
                 result = train.run(config, store, progress=Reporter(f"a{alpha} {method} s{seed}"))
@@ -95,8 +100,12 @@ def main() -> None:
                        "alpha_used": m["alpha"], "final_return": m["final_return_mean"],
                        "final_normalised": m["final_normalised_return"], "last100": m["train_return_last100"],
                        "last100_normalised": m["train_normalised_last100"], "env_steps": m["env_steps"],
-                       "wall_time_s": m["wall_time_s"], "expert_return": m["expert_return"],
-                       "random_return": m["random_return"],
+                       "wall_time_s": m["wall_time_s"], "random_return": m["random_return"],
+                       "expert_return_deterministic": m["expert_return_deterministic"],
+                       "expert_return_stochastic": m["expert_return_stochastic"],
+                       "final_stochastic_return": m["final_stochastic_return_mean"],
+                       "final_stochastic_normalised": m["final_stochastic_normalised_return"],
+                       "sampling": m.get("discriminator_sampling"),
                        "curve": [(r["step"], r["eval_return_mean"], r["train_return_last100"]) for r in curve]}
                 runs = [r for r in runs if (r["alpha"], r["seed"], r["method"]) != (alpha, seed, method)] + [run]
                 print(json.dumps({k: v for k, v in run.items() if k != "curve"}), flush=True)
@@ -128,7 +137,14 @@ def main() -> None:
 LABELS = {"compiler": "COMPILER", "compiler-e": "COMPILER-E", "gail": "GAIL (Γ+ as demonstrations)",
           "gail-expert": "GAIL on the expert episodes (skyline)", "bc": "BC on Γ+",
           "compiler-reference": "COMPILER, `--objective reference`",
-          "compiler-e-transition": "COMPILER-E, α̂ per transition over 3 iterations (Algorithm 1 as printed)"}
+          "compiler-e-transition": "COMPILER-E, α̂ per transition over 3 iterations (Algorithm 1 as printed)",
+          "compiler-uniform": "COMPILER, `--d-sampling transition` (every transition weighs the same)"}
+
+
+def expert_deterministic(run: dict) -> float:
+    """The deterministic expert return a run is normalised by (runs before the per-mode
+    reference carry the pool's sampled expert-tier mean as ``expert_return``)."""
+    return run.get("expert_return_deterministic", run.get("expert_return"))
 
 
 def last3_eval(run: dict) -> float:
@@ -137,30 +153,52 @@ def last3_eval(run: dict) -> float:
 
 
 def markdown(runs: list[dict]) -> str:
-    """One table per α: per method, each seed's normalised returns and their mean."""
-    def cell(values: list[float | None]) -> str:
+    """One table per α: per method, each seed's value and their mean. Runs with the per-mode
+    reference get raw returns with the normalised ones in brackets, in both action modes."""
+    def cell(values: list[float | None], digits: int = 2) -> str:
         values = [v for v in values if v is not None]
         if not values:
             return "—"
-        each = " / ".join(f"{v:.2f}" for v in values)
-        return f"{each} (**{np.mean(values):.2f}**)" if len(values) > 1 else each
+        each = " / ".join(f"{v:.{digits}f}" for v in values)
+        return f"{each} (**{np.mean(values):.{digits}f}**)" if len(values) > 1 else each
 
+    def raw_and_normalised(mine: list[dict], raw: str, normalised: str) -> str:
+        if any(r.get(raw) is None for r in mine):
+            return "—"
+        return f"{cell([r[raw] for r in mine], 0)} [{cell([r[normalised] for r in mine])}]"
+
+    both_modes = all("final_stochastic_return" in r for r in runs)
     lines = []
     for alpha in sorted({r["alpha"] for r in runs}):
-        lines += [f"α = {alpha}:", "", "| method | seeds | α used | final deterministic eval (10 episodes) | "
-                  "mean of the last 3 evaluations | last 100 training episodes (the paper's metric) | wall time |",
-                  "|---|---|---|---|---|---|---|"]
+        if both_modes:
+            lines += [f"α = {alpha}:", "", "| method | seeds | α used | final eval, mean action: return [normalised] | "
+                      "final eval, sampled actions | last 100 training episodes (sampled; the paper's metric) | wall time |",
+                      "|---|---|---|---|---|---|---|"]
+        else:
+            lines += [f"α = {alpha}:", "", "| method | seeds | α used | final deterministic eval (10 episodes) | "
+                      "mean of the last 3 evaluations | last 100 training episodes (the paper's metric) | wall time |",
+                      "|---|---|---|---|---|---|---|"]
         for method in dict.fromkeys([*LABELS, *(r["method"] for r in runs)]):
             mine = sorted((r for r in runs if r["alpha"] == alpha and r["method"] == method), key=lambda r: r["seed"])
             if not mine:
                 continue
             used = " / ".join(f"{r['alpha_used']:.3f}" for r in mine) if mine[0]["alpha_used"] is not None else "—"
-            last3 = [train.Reference(r["random_return"], r["expert_return"]).normalise(last3_eval(r))
-                     if len(r["curve"]) > 1 else None for r in mine]
             wall = " / ".join(f"{r['wall_time_s']:.0f} s" for r in mine)
-            lines.append(f"| {LABELS.get(method, method)} | {', '.join(str(r['seed']) for r in mine)} | {used} | "
-                         f"{cell([r['final_normalised'] for r in mine])} | {cell(last3)} | "
+            head = f"| {LABELS.get(method, method)} | {', '.join(str(r['seed']) for r in mine)} | {used} | "
+            if both_modes:
+                lines.append(head + f"{raw_and_normalised(mine, 'final_return', 'final_normalised')} | "
+                             f"{raw_and_normalised(mine, 'final_stochastic_return', 'final_stochastic_normalised')} | "
+                             f"{raw_and_normalised(mine, 'last100', 'last100_normalised')} | {wall} |")
+                continue
+            last3 = [(last3_eval(r) - r["random_return"]) / (expert_deterministic(r) - r["random_return"])
+                     if len(r["curve"]) > 1 else None for r in mine]
+            lines.append(head + f"{cell([r['final_normalised'] for r in mine])} | {cell(last3)} | "
                          f"{cell([r['last100_normalised'] for r in mine])} | {wall} |")
+        if both_modes:
+            r = next(r for r in runs if r["alpha"] == alpha)
+            lines += ["", f"The expert tier on the same seeds: {r['expert_return_deterministic']:.0f} with the mean "
+                          f"action, {r['expert_return_stochastic']:.0f} with sampled actions; a uniform random policy "
+                          f"{r['random_return']:.0f}."]
         lines.append("")
     return "\n".join(lines)
 
@@ -193,7 +231,7 @@ def plot(runs: list[dict], alphas: list[float], methods: list[str], path: Path) 
             ax.plot(steps, values, marker=".", label=f"{method} ({len(mine)} seeds)")
         reference = [r for r in runs if r["alpha"] == alpha]
         if reference:
-            ax.axhline(reference[0]["expert_return"], color="k", ls="--", lw=0.8, label="expert tier")
+            ax.axhline(expert_deterministic(reference[0]), color="k", ls="--", lw=0.8, label="expert tier")
         for method in methods:
             flat = [r for r in runs if r["alpha"] == alpha and r["method"] == method and len(r["curve"]) == 1]
             if flat:

@@ -19,6 +19,7 @@ from vpil_data.rl import ppo
 from vpil_data.imitation.adversarial import AdversarialConfig
 from vpil_data.imitation.discriminator import DiscriminatorConfig
 from vpil_data.imitation.objectives import REWARDS
+from vpil_data.imitation.sampling import SAMPLINGS
 from vpil_data.stages import annotate, collect, demo, demonstrators, estimate_alpha, evaluate, export, occupancy, train
 
 
@@ -229,7 +230,8 @@ def estimate_alpha_command(store: Store, annotation_ref, estimator, direction, i
 @click.option("--annotation", "annotation_ref", required=True, help="annotation ref")
 @click.option("--method", type=click.Choice(train.METHODS), default="compiler-e", show_default=True,
               help="compiler (α known), compiler-e (α estimated), gail (Γ+ as demonstrations), "
-                   "gail-expert (the skyline: the pool's expert episodes), bc (behaviour cloning on Γ+)")
+                   "gail-expert (the skyline, the paper's GAIL_expert: as many of the pool's expert-tier episodes "
+                   "as Γ+ has trajectories, the one method that reads which are expert), bc (behaviour cloning on Γ+)")
 @click.option("--env", "env_id", default=None, help="expected env id; an annotation of another env is refused")
 @click.option("--alpha", type=float, default=None, help="compiler: α (default: the annotation's configured α)")
 @click.option("--alpha-estimate", "alpha_estimate", default=None,
@@ -249,6 +251,10 @@ def estimate_alpha_command(store: Store, annotation_ref, estimator, direction, i
 @click.option("--gradient-penalty", type=float, default=0.0, show_default=True, help="discriminator gradient penalty weight")
 @click.option("--d-entropy", type=float, default=1e-3, show_default=True, help="discriminator entropy bonus")
 @click.option("--no-d-normalize", is_flag=True, help="feed the discriminator raw inputs (as the reference does)")
+@click.option("--d-sampling", type=click.Choice(SAMPLINGS), default=None,
+              help="how the discriminator draws every source, the policy's included: episode (each trajectory "
+                   "weighs the same, Theorem 2's occupancy) or transition (each transition the same) "
+                   "[default: episode for compiler and compiler-e, transition for gail, gail-expert, --objective reference]")
 @click.option("--policy-updates-per-round", type=int, default=1, show_default=True,
               help="PPO updates per discriminator round (the reference runs 3)")
 @click.option("--seed", type=int, default=0, show_default=True)
@@ -261,11 +267,11 @@ def estimate_alpha_command(store: Store, annotation_ref, estimator, direction, i
 @handle_errors
 def train_command(store: Store, annotation_ref, method, env_id, alpha, alpha_estimate, objective, reward, steps,
                   preset_name, eval_every, eval_episodes, d_lr, d_batch, d_updates, gradient_penalty, d_entropy,
-                  no_d_normalize, policy_updates_per_round, seed, name, force, resume, resume_from) -> None:
+                  no_d_normalize, d_sampling, policy_updates_per_round, seed, name, force, resume, resume_from) -> None:
     """Learn a policy from an annotation: COMPILER, COMPILER-E or a baseline, with evaluation."""
     discriminator = DiscriminatorConfig(learning_rate=d_lr, batch_size=d_batch, updates=d_updates,
                                         normalize=not no_d_normalize, gradient_penalty=gradient_penalty,
-                                        entropy_coef=d_entropy)
+                                        entropy_coef=d_entropy, sampling=d_sampling)
     config = train.TrainConfig(
         annotation_ref, method, env_id=env_id, alpha=alpha, alpha_estimate=alpha_estimate, objective=objective,
         steps=steps, eval_every=eval_every, eval_episodes=eval_episodes,

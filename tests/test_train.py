@@ -91,9 +91,11 @@ def test_every_method_writes_a_policy(pipeline, annotation, method):
     assert {"policy.pt", "curve.parquet", "training_episodes.parquet", "learning_curve.png", "evaluation.json"} \
         <= set(art.manifest["files"])
     assert m["env_steps"] == (0 if method == "bc" else 1024)
-    assert np.isfinite(m["final_return_mean"]) and m["expert_return"] > m["random_return"]
-    assert m["final_normalised_return"] == pytest.approx(
-        (m["final_return_mean"] - m["random_return"]) / (m["expert_return"] - m["random_return"]))
+    # every return is normalised against the expert tier measured in the same action mode
+    for key, expert in (("final", "expert_return_deterministic"), ("final_stochastic", "expert_return_stochastic")):
+        assert m[f"{key}_normalised_return"] == pytest.approx(
+            (m[f"{key}_return_mean"] - m["random_return"]) / (m[expert] - m["random_return"]))
+    assert m["expert_return_deterministic"] != m["expert_return_stochastic"]
     if method != "bc":
         assert len(train.load_policy(art).state_dict()) > 0
         assert art.metrics["train_return_last100"] is not None
@@ -125,8 +127,22 @@ def test_compiler_e_never_reads_the_truth(pipeline, annotation, tmp_path):
     (copy.resolve(f"annotation/{annotation.ref}").path / annotate.TRUTH).unlink()
     blind = train.run(config, copy, force=True).artifact
     assert blind.manifest["files"]["policy.pt"]["sha256"] == art.manifest["files"]["policy.pt"]["sha256"]
-    with pytest.raises(InputError, match="ground truth"):  # the skyline, and only it, needs the truth
-        train.run(tiny_train(annotation, "gail-expert"), copy, force=True)
+
+
+def test_gail_expert_learns_from_the_pools_expert_tier(pipeline, annotation):
+    """The skyline's demonstrations: as many expert-tier episodes of the pool as Γ+ has
+    trajectories (not only the experts inside Γ±), drawn by the seed."""
+    store, _, pool = pipeline
+    n_plus = len(annotate.gamma_episodes(annotation)[0])
+    tiers = {e["id"]: e["tier"] for e in rows(read_table(pool.file("episodes.parquet"), "episodes"))}
+    drawn = train.expert_transitions(pool, n_plus, seed=0)
+    assert len(np.unique(drawn.trajectories)) == n_plus
+    assert {tiers[i] for i in drawn.episode_ids.tolist()} == {"expert"}
+    assert not np.array_equal(np.unique(train.expert_transitions(pool, n_plus, seed=1).episode_ids),
+                              np.unique(drawn.episode_ids))
+    art = train.run(tiny_train(annotation, "gail-expert"), store).artifact
+    assert art.metrics["demonstration_trajectories"] == {"expert": n_plus}
+    assert art.metrics["discriminator_sampling"] == "transition"
 
 
 class Killed(Exception):
@@ -238,7 +254,8 @@ def test_discriminator_learns_to_reward_demonstration_like_samples(penalty):
     rng = np.random.default_rng(0)
     demonstrations = rng.normal(1.0, 0.5, (2000, 3))
     policy_samples = rng.normal(-1.0, 0.5, (2000, 3))
-    trainer = DiscriminatorTrainer({objectives.GAMMA_PLUS: demonstrations}, objectives.gail(),
+    trainer = DiscriminatorTrainer({objectives.GAMMA_PLUS: demonstrations},
+                                   {objectives.GAMMA_PLUS: np.arange(len(demonstrations)) // 100}, objectives.gail(),
                                    DiscriminatorConfig(hidden=(32,), updates=300, learning_rate=1e-3,
                                                        gradient_penalty=penalty), seed=0)
     stats = trainer.update(policy_samples)
@@ -257,7 +274,9 @@ def test_discriminator_state_round_trip():
 
     rng = np.random.default_rng(1)
     data = {objectives.GAMMA_PLUS: rng.normal(size=(100, 2)), objectives.GAMMA_MINUS: rng.normal(size=(100, 2))}
-    make = lambda: DiscriminatorTrainer(data, objectives.compiler(0.3), DiscriminatorConfig(hidden=(8,)), seed=0)  # noqa: E731
+    trajectories = {k: np.arange(100) // 10 for k in data}
+    make = lambda: DiscriminatorTrainer(data, trajectories, objectives.compiler(0.3), DiscriminatorConfig(hidden=(8,)),  # noqa: E731
+                                        seed=0)
     a, policy = make(), rng.normal(size=(64, 2))
     a.update(policy)
     buffer = io.BytesIO()
@@ -266,3 +285,32 @@ def test_discriminator_state_round_trip():
     b = make()
     b.load_state(torch.load(buffer, weights_only=False))
     assert a.update(policy) == b.update(policy)
+
+
+def test_rollout_weights_count_every_policy_episode_once():
+    from vpil_data.imitation.sampling import rollout_weights
+
+    dones = np.zeros((6, 2))
+    dones[1, 0] = dones[4, 1] = 1
+    # env 0: an episode begun 3 steps before the rollout ends after step 1 (T = 5), then one runs on
+    # (4 steps so far, typical length 10: T = 10); env 1: T = 5, then a new one 1 step old (T = 10).
+    weights = rollout_weights(dones, np.array([3, 0]), 10.0, "episode").reshape(6, 2)
+    np.testing.assert_allclose(weights[:, 0], [1 / 5] * 2 + [1 / 10] * 4)
+    np.testing.assert_allclose(weights[:, 1], [1 / 5] * 5 + [1 / 10])
+    # a running episode already longer than the typical one counts its length so far
+    assert rollout_weights(np.zeros((4, 1)), np.array([20]), 10.0, "episode")[0] == pytest.approx(1 / 24)
+    assert rollout_weights(dones, np.array([3, 0]), 10.0, "transition") is None
+
+
+def test_d_sampling_overrides_the_methods_own(pipeline, annotation):
+    from vpil_data.imitation.discriminator import DiscriminatorConfig
+
+    store, _, _ = pipeline
+    balanced = train.run(tiny_train(annotation, "compiler"), store).artifact
+    assert balanced.metrics["discriminator_sampling"] == "episode"
+    uniform = train.run(tiny_train(annotation, "compiler", name="uniform", adversarial=AdversarialConfig(
+        ppo=TINY.ppo, discriminator=DiscriminatorConfig(sampling="transition"))), store).artifact
+    assert uniform.metrics["discriminator_sampling"] == "transition"
+    assert uniform.manifest["files"]["policy.pt"]["sha256"] != balanced.manifest["files"]["policy.pt"]["sha256"]
+    result = vpil(store.root, "train", "--annotation", annotation.ref, "--method", "gail", "--d-sampling", "nope")
+    assert result.returncode == 2 and "nope" in result.stderr

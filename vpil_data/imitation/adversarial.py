@@ -17,6 +17,7 @@ from vpil_data.envs.spec import EnvInfo
 from vpil_data.errors import InputError
 from vpil_data.imitation.discriminator import DiscriminatorConfig, DiscriminatorTrainer
 from vpil_data.imitation.objectives import Objective, REWARDS
+from vpil_data.imitation.sampling import rollout_weights
 from vpil_data.rl.ppo import PPO, PPOConfig, preset
 from vpil_data.rl.vec_env import VecEnv
 
@@ -51,22 +52,26 @@ class AdversarialConfig:
 class AdversarialTrainer:
     """A PPO learner and a discriminator, advanced one rollout at a time."""
 
-    def __init__(self, info: EnvInfo, sources: dict[str, np.ndarray], objective: Objective,
-                 config: AdversarialConfig, total_steps: int, seed: int) -> None:
+    def __init__(self, info: EnvInfo, sources: dict[str, np.ndarray], trajectories: dict[str, np.ndarray],
+                 objective: Objective, config: AdversarialConfig, total_steps: int, seed: int) -> None:
         config.validate()
         self.info, self.objective, self.config = info, objective, config
         self.reward_kind = config.reward or objective.reward
         self.learner = PPO(info, config.ppo, total_steps, seed)
-        self.discriminator = DiscriminatorTrainer(sources, objective, config.discriminator, seed + 1)
+        self.discriminator = DiscriminatorTrainer(sources, trajectories, objective, config.discriminator, seed + 1)
         self.last_discriminator: dict[str, float] = {}
 
     def round(self, envs: VecEnv) -> dict[str, float]:
+        start_lengths = self.learner.episode_length.copy()
         rollout = self.learner.collect(envs)
         observations, actions = rollout.transitions()
         # The pools hold actions as the env executed them (clipped); so must the policy's.
         samples = np.concatenate([observations, np.clip(actions, self.info.action_low, self.info.action_high)], axis=1)
         if self.learner.rollouts_done % self.config.policy_updates_per_round == 0:
-            self.last_discriminator = self.discriminator.update(samples)
+            recent = [length for _, _, length in self.learner.episodes[-100:]]
+            weights = rollout_weights(rollout.dones, start_lengths, float(np.mean(recent)) if recent else None,
+                                      self.discriminator.sampling)
+            self.last_discriminator = self.discriminator.update(samples, weights)
         rewards = self.discriminator.reward(samples, self.reward_kind).reshape(rollout.env_rewards.shape)
         stats = self.learner.learn(rollout, rewards)
         return {**stats, **self.last_discriminator, "imitation_reward": float(rewards.mean())}

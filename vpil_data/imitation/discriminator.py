@@ -12,6 +12,7 @@ from torch.nn import functional as F
 from vpil_data.errors import InputError
 from vpil_data.imitation import objectives
 from vpil_data.imitation.objectives import Objective
+from vpil_data.imitation.sampling import DEFAULT_SAMPLING, SourceSampler, check_sampling
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,10 @@ class DiscriminatorConfig:
             samples (Gulrajani et al. 2017, as DAC uses it for GAIL); 0 turns it off.
         entropy_coef: bonus on the entropy of σ(z), keeping it from saturating (the
             reference code and OpenAI baselines' GAIL use 1e-3).
+        sampling: how each source's samples are drawn, the policy's included: ``episode``
+            (every trajectory weighs the same: Theorem 2's occupancy) or ``transition``
+            (every transition the same); ``None`` takes the objective's own
+            (:data:`vpil_data.imitation.sampling.DEFAULT_SAMPLING`).
     """
 
     hidden: tuple[int, ...] = (100, 100)
@@ -40,8 +45,11 @@ class DiscriminatorConfig:
     normalize: bool = True
     gradient_penalty: float = 0.0
     entropy_coef: float = 1e-3
+    sampling: str | None = None
 
     def validate(self) -> None:
+        if self.sampling is not None:
+            check_sampling(self.sampling)
         if self.activation not in ("tanh", "relu"):
             raise InputError(f"unknown discriminator activation {self.activation!r}: use tanh or relu")
         if not self.hidden or min(self.hidden) < 1 or self.batch_size < 1 or self.updates < 0:
@@ -73,17 +81,21 @@ class DiscriminatorTrainer:
     Args:
         sources: the fixed data, ``{source: (n, obs_dim + act_dim)}`` (Γ+, Γ−, expert);
             the policy's samples arrive with each :meth:`update`.
+        trajectories: ``{source: (n,)}``, the trajectory of every row (for ``episode``
+            sampling).
         objective: which sources, labels and weights.
     """
 
-    def __init__(self, sources: dict[str, np.ndarray], objective: Objective, config: DiscriminatorConfig,
-                 seed: int) -> None:
+    def __init__(self, sources: dict[str, np.ndarray], trajectories: dict[str, np.ndarray], objective: Objective,
+                 config: DiscriminatorConfig, seed: int) -> None:
         config.validate()
         missing = [s for s in objective.sources if s != objectives.POLICY and s not in sources]
         if missing:
             raise InputError(f"objective {objective.name} needs data for {', '.join(missing)}")
         self.config, self.objective = config, objective
+        self.sampling = config.sampling or DEFAULT_SAMPLING[objective.name]
         self.sources = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in sources.items()}
+        self.samplers = {k: SourceSampler(trajectories[k], self.sampling) for k in sources}
         data = np.concatenate([v for v in sources.values()])
         in_dim = data.shape[1]
         mean, std = (data.mean(0), data.std(0) + 1e-6) if config.normalize else (np.zeros(in_dim), np.ones(in_dim))
@@ -92,15 +104,18 @@ class DiscriminatorTrainer:
         self.network = Discriminator(in_dim, config, mean, std)
         self.optimiser = torch.optim.Adam(self.network.parameters(), lr=config.learning_rate)
 
-    def _batch(self, data: torch.Tensor) -> torch.Tensor:
-        return data[torch.randint(len(data), (self.config.batch_size,), generator=self.generator)]
+    def update(self, policy_samples: np.ndarray, policy_weights: np.ndarray | None = None) -> dict[str, float]:
+        """``updates`` minibatch steps; returns the last loss and the accuracy on its batch.
 
-    def update(self, policy_samples: np.ndarray) -> dict[str, float]:
-        """``updates`` minibatch steps; returns the last loss and the accuracy on its batch."""
-        policy_data = torch.as_tensor(policy_samples, dtype=torch.float32)
+        ``policy_weights``: per row of ``policy_samples``, its weight under this
+        discriminator's sampling (:func:`vpil_data.imitation.sampling.rollout_weights`);
+        ``None`` draws them uniformly.
+        """
+        data = {**self.sources, objectives.POLICY: torch.as_tensor(policy_samples, dtype=torch.float32)}
+        samplers = {**self.samplers, objectives.POLICY: SourceSampler.from_weights(policy_weights, len(policy_samples))}
         stats: dict[str, float] = {}
         for _ in range(self.config.updates):
-            batches = {s: self._batch(policy_data if s == objectives.POLICY else self.sources[s])
+            batches = {s: data[s][samplers[s].sample(self.config.batch_size, self.generator)]
                        for s in self.objective.sources}
             logits = {s: self.network(x) for s, x in batches.items()}
             loss = objectives.loss(self.objective, logits)

@@ -149,14 +149,27 @@ def alpha_table(estimate: Artifact) -> RowTable:
 
 
 def policy_table(policies: list[Artifact]) -> RowTable:
-    """One row per trained policy: method, α used, returns raw and normalised."""
-    table = RowTable("trained policies", ["policy", "method", "α", "final return", "normalised",
-                                          "last 100 training", "env steps", "wall s"])
+    """One row per trained policy: method, α used, raw returns with their normalised values
+    in brackets, each against the expert tier measured in the same action mode."""
+    table = RowTable("trained policies (normalised: random 0, the expert tier in the same action mode 1)",
+                     ["policy", "method", "α", "sampling", "deterministic eval", "stochastic eval",
+                      "last 100 training", "env steps", "wall s"])
+
+    def cell(raw, normalised, spread=None) -> str:
+        if raw is None:
+            return "—"
+        return f"{raw:.1f}" + (f" ± {spread:.1f}" if spread is not None else "") + \
+            (f" [{normalised:.2f}]" if normalised is not None else "")
+
     for p in policies:
         m = p.metrics
         alpha = "—" if m.get("alpha") is None else f"{m['alpha']:.3f}"
-        last = "—" if m.get("train_return_last100") is None else f"{m['train_return_last100']:.1f}"
-        table.rows.append([p.ref, m["method"] + (" (reference)" if m.get("objective") == "compiler-reference" else ""),
-                           alpha, f"{m['final_return_mean']:.1f} ± {m['final_return_std']:.1f}",
-                           f"{m['final_normalised_return']:.2f}", last, f"{m['env_steps']:,}", m["wall_time_s"]])
+        table.rows.append([
+            p.ref, m["method"] + (" (reference)" if m.get("objective") == "compiler-reference" else ""), alpha,
+            m.get("discriminator_sampling", "—"),
+            cell(m["final_return_mean"], m["final_normalised_return"], m["final_return_std"]),
+            cell(m.get("final_stochastic_return_mean"), m.get("final_stochastic_normalised_return"),
+                 m.get("final_stochastic_return_std")),
+            cell(m.get("train_return_last100"), m.get("train_normalised_last100")),
+            f"{m['env_steps']:,}", m["wall_time_s"]])
     return table

@@ -6,6 +6,7 @@ asked, goes to a new file, atomically).
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -58,7 +59,7 @@ def run(policy_ref: str, store: Store, episodes: int = 10, seed: int | None = No
         mcap_log.write_episodes(Path(mcap), logged, env_id=spec.env_id, dt=spec.describe().dt,
                                 metadata={"policy": artifact.ref, "deterministic": str(deterministic)})
     returns = np.array([r.total_return for r in records])
-    m = artifact.metrics
-    normalised = (returns.mean() - m["random_return"]) / (m["expert_return"] - m["random_return"])
+    reference = train.Reference(**json.loads(artifact.file("evaluation.json").read_text())["reference"])
+    normalised = reference.normalise(float(returns.mean()), deterministic)
     return Evaluation(artifact.ref, spec.env_id, returns, np.array([r.length for r in records]), float(normalised),
                       Path(mcap) if mcap is not None else None)

@@ -6,15 +6,26 @@ Methods:
 - ``compiler-e``: α from an ``alpha-estimate`` artifact of the same annotation, or
   estimated here with ``estimate-alpha``'s defaults (and written as its own artifact).
 - ``gail``: GAIL with Γ+ as the demonstrations (the paper's main baseline).
-- ``gail-expert``: GAIL on the expert episodes of Γ+ ∪ Γ− (the skyline: the one method
-  that reads the ground truth).
+- ``gail-expert``: GAIL on expert-level demonstrations (the skyline, the paper's
+  GAIL_expert): as many episodes of the pool's expert tier as Γ+ has trajectories, drawn
+  by the seed; the one method that reads which episodes are expert.
 - ``bc``: behaviour cloning on Γ+.
 
 ``objective="reference"`` swaps eq. 8 for the reference code's coded loss (compiler
 methods only). Evaluation: the deterministic policy every ``eval_every`` env steps on
-``eval_episodes`` fixed seeds drawn apart from the training seeds, plus the paper's metric
-(the mean env return of the last 100 training episodes). The normalised return maps a
-uniform random policy to 0 and the pool's expert tier (its episodes' mean return) to 1.
+``eval_episodes`` fixed seeds drawn apart from the training seeds, the final policy also
+with sampled actions, plus the paper's metric (the mean env return of the last 100
+training episodes, whose actions are sampled). Every return is normalised against a
+reference measured the same way: a uniform random policy is 0, and the pool's expert-tier
+policy, run on the same evaluation seeds with the same action mode (mean action for the
+deterministic evaluation, sampled actions for the stochastic one and for the training
+episodes), is 1. A learner that imitates the expert well therefore sits near 1 in every
+column; one far above 1 would mean the scale is wrong.
+
+The discriminator draws each source's samples, the policy's included, per trajectory for
+COMPILER and COMPILER-E (every trajectory weighs the same: the occupancy Theorem 2 counts)
+and per transition for GAIL (``adversarial.discriminator.sampling`` overrides either; see
+:mod:`vpil_data.imitation.sampling`).
 
 A run checkpoints to ``<store>/.runs/<fingerprint>/checkpoint.pt`` every
 ``checkpoint_every`` steps; ``resume=True`` continues from there. Episodes that were
@@ -42,10 +53,11 @@ from vpil_data.formats.tables import read_table, rows, write_table
 from vpil_data.imitation import objectives
 from vpil_data.imitation.adversarial import AdversarialConfig, AdversarialTrainer
 from vpil_data.imitation.bc import BCConfig, train_bc
+from vpil_data.imitation.sampling import DEFAULT_SAMPLING
 from vpil_data.rl.policy import ActorCritic
 from vpil_data.rl.rollout import evaluate
 from vpil_data.rl.vec_env import VecEnv
-from vpil_data.stages import annotate, collect, estimate_alpha
+from vpil_data.stages import annotate, collect, demonstrators, estimate_alpha
 from vpil_data.stages.base import Progress, StageResult, config_dict, find_or_create, no_progress
 
 KIND = "policy"
@@ -131,25 +143,30 @@ class RandomPolicy:
 
 @dataclass(frozen=True)
 class Reference:
-    """The two ends of the normalised return."""
+    """The two ends of the normalised return, per action mode: 0 is a uniform random policy,
+    1 the pool's expert-tier policy run on the same seeds in the same mode."""
 
     random_return: float
-    expert_return: float
+    expert_deterministic: float
+    expert_stochastic: float
 
-    def normalise(self, value: float) -> float:
-        return (value - self.random_return) / (self.expert_return - self.random_return)
+    def normalise(self, value: float, deterministic: bool) -> float:
+        expert = self.expert_deterministic if deterministic else self.expert_stochastic
+        return (value - self.random_return) / (expert - self.random_return)
 
 
-def reference_returns(pool: Artifact, spec: EnvSpec, info: EnvInfo, seeds: list[int], envs: VecEnv) -> Reference:
-    """The random policy's mean return on the evaluation seeds, the pool's expert-tier mean return."""
+def reference_returns(pool: Artifact, store: Store, spec: EnvSpec, info: EnvInfo, seeds: list[int],
+                      envs: VecEnv) -> Reference:
+    """The random policy's and the expert tier's mean returns on the evaluation seeds, both modes."""
     random_returns, _ = evaluate(RandomPolicy(info), spec, seeds, envs=envs)
-    episodes = rows(read_table(pool.file("episodes.parquet"), "episodes"))
-    expert = [e["return"] for e in episodes if e["tier"] == annotate.EXPERT]
-    return Reference(float(random_returns.mean()), float(np.mean(expert)))
+    made_by = store.resolve(pool.manifest["inputs"][0]["ref"], demonstrators.KIND)
+    expert = demonstrators.load_policy(made_by, annotate.EXPERT)
+    return Reference(float(random_returns.mean()), evaluate_policy(expert, spec, seeds, envs, True)[0],
+                     evaluate_policy(expert, spec, seeds, envs, False)[0])
 
 
-def evaluate_policy(policy, spec: EnvSpec, seeds: list[int], envs: VecEnv) -> tuple[float, float]:
-    returns, _ = evaluate(policy, spec, seeds, deterministic=True, envs=envs)
+def evaluate_policy(policy, spec: EnvSpec, seeds: list[int], envs: VecEnv, deterministic: bool = True) -> tuple[float, float]:
+    returns, _ = evaluate(policy, spec, seeds, deterministic=deterministic, envs=envs)
     return float(returns.mean()), float(returns.std())
 
 
@@ -160,13 +177,16 @@ def _pairs(transitions: annotate.Transitions) -> np.ndarray:
     return np.concatenate([transitions.observations, transitions.actions.astype(np.float64)], axis=1)
 
 
-def expert_transitions(annotation: Artifact, pool: Artifact) -> annotate.Transitions:
-    """The expert episodes of Γ+ ∪ Γ−: ground truth, for the ``gail-expert`` skyline only."""
-    truth = annotate.load_truth(annotation)
-    ids = [e["episode_id"] for e in truth["episodes"] if e["expert"]]
+def expert_transitions(pool: Artifact, count: int, seed: int) -> annotate.Transitions:
+    """``count`` episodes of the pool's expert tier (all of them if it has fewer), drawn by
+    ``seed``: the ``gail-expert`` skyline's demonstrations, ground truth that no other
+    method reads."""
+    episodes = rows(read_table(pool.file("episodes.parquet"), "episodes"))
+    ids = [e["id"] for e in episodes if e["tier"] == annotate.EXPERT]
     if not ids:
-        raise InputError(f"annotation {annotation.ref} holds no expert episode for gail-expert")
-    return annotate.Transitions(**pool_hdf5.read_transitions(pool.file("trajectories.h5"), ids))
+        raise InputError(f"pool {pool.ref} has no expert tier for gail-expert")
+    drawn = np.random.default_rng([seed, 0x5C1]).choice(ids, min(count, len(ids)), replace=False)
+    return annotate.Transitions(**pool_hdf5.read_transitions(pool.file("trajectories.h5"), sorted(drawn.tolist())))
 
 
 def resolve_alpha(config: TrainConfig, annotation: Artifact, store: Store,
@@ -255,23 +275,26 @@ def run(config: TrainConfig, store: Store, progress: Progress = no_progress, for
         seeds = evaluation_seeds(config.seed, config.eval_episodes)
         start = time.perf_counter()
         with VecEnv(spec, min(8, config.eval_episodes), n_workers=1) as eval_envs:
-            reference = reference_returns(pool, spec, info, seeds, eval_envs)
+            reference = reference_returns(pool, store, spec, info, seeds, eval_envs)
             if config.method == "bc":
                 policy, fit = train_bc(info, gamma.plus.observations, gamma.plus.actions, config.bc, config.seed)
                 mean, std = evaluate_policy(policy, spec, seeds, eval_envs)
                 curve = [{"step": 0, "eval_return_mean": mean, "eval_return_std": std,
-                          "eval_normalised_return": reference.normalise(mean), "train_return_last100": float("nan"),
+                          "eval_normalised_return": reference.normalise(mean, True), "train_return_last100": float("nan"),
                           "discriminator_accuracy": float("nan")}]
                 episodes, env_steps, extra = [], 0, fit
             else:
-                sources = {objectives.GAMMA_PLUS: _pairs(gamma.plus), objectives.GAMMA_MINUS: _pairs(gamma.minus)}
+                demonstrations = {objectives.GAMMA_PLUS: gamma.plus, objectives.GAMMA_MINUS: gamma.minus}
                 if config.method == "gail-expert":
-                    sources = {objectives.EXPERT: _pairs(expert_transitions(annotation, pool))}
+                    demonstrations = {objectives.EXPERT: expert_transitions(pool, len(gamma.plus_episodes), config.seed)}
                 policy, curve, episodes, env_steps, earlier_wall = _train_adversarial(
-                    config, info, spec, sources, objective, seeds, eval_envs, reference, state,
+                    config, info, spec, demonstrations, objective, seeds, eval_envs, reference, state,
                     checkpoint, fingerprint, plain, progress)
-                extra = {}
+                extra = {"discriminator_sampling": _sampling(config, objective),
+                         "demonstration_trajectories": {k: int(len(np.unique(v.trajectories)))
+                                                        for k, v in demonstrations.items()}}
                 start -= earlier_wall  # the wall time of the run before a resume counts too
+            stochastic_mean, stochastic_std = evaluate_policy(policy, spec, seeds, eval_envs, deterministic=False)
         policy.save(draft.path / "policy.pt")
         write_table(draft.path / "curve.parquet", "learning-curve", {k: [row[k] for row in curve] for k in curve[0]})
         write_table(draft.path / "training_episodes.parquet", "training-episodes", {
@@ -283,13 +306,18 @@ def run(config: TrainConfig, store: Store, progress: Progress = no_progress, for
             "method": config.method, "objective": objective.name if config.method != "bc" else None,
             "alpha": alpha, "final_return_mean": final["eval_return_mean"], "final_return_std": final["eval_return_std"],
             "final_normalised_return": final["eval_normalised_return"],
+            "final_stochastic_return_mean": stochastic_mean, "final_stochastic_return_std": stochastic_std,
+            "final_stochastic_normalised_return": reference.normalise(stochastic_mean, False),
             "train_return_last100": float(np.mean(last100)) if last100 else None,
-            "train_normalised_last100": reference.normalise(float(np.mean(last100))) if last100 else None,
-            "random_return": reference.random_return, "expert_return": reference.expert_return,
+            "train_normalised_last100": reference.normalise(float(np.mean(last100)), False) if last100 else None,
+            "random_return": reference.random_return, "expert_return_deterministic": reference.expert_deterministic,
+            "expert_return_stochastic": reference.expert_stochastic,
             "env_steps": env_steps, "wall_time_s": round(time.perf_counter() - start, 1), **extra,
         })
         (draft.path / "evaluation.json").write_text(json.dumps(
-            {"seeds": seeds, "reference": reference.__dict__, "final": final}, indent=1, sort_keys=True) + "\n")
+            {"seeds": seeds, "reference": reference.__dict__, "final": final,
+             "final_stochastic": {"return_mean": stochastic_mean, "return_std": stochastic_std}},
+            indent=1, sort_keys=True) + "\n")
 
     result = find_or_create(store, KIND, name, plain, inputs, write, force or state is not None)
     if checkpoint.is_file() and not result.reused:
@@ -297,10 +325,17 @@ def run(config: TrainConfig, store: Store, progress: Progress = no_progress, for
     return result
 
 
-def _train_adversarial(config: TrainConfig, info: EnvInfo, spec: EnvSpec, sources: dict, objective,
-                       seeds: list[int], eval_envs: VecEnv, reference: Reference, state: dict | None,
+def _sampling(config: TrainConfig, objective: objectives.Objective) -> str:
+    return config.adversarial.discriminator.sampling or DEFAULT_SAMPLING[objective.name]
+
+
+def _train_adversarial(config: TrainConfig, info: EnvInfo, spec: EnvSpec,
+                       demonstrations: dict[str, annotate.Transitions], objective, seeds: list[int],
+                       eval_envs: VecEnv, reference: Reference, state: dict | None,
                        checkpoint: Path, fingerprint: str, plain: dict, progress: Progress):
-    trainer = AdversarialTrainer(info, sources, objective, config.adversarial, config.steps, config.seed)
+    trainer = AdversarialTrainer(info, {k: _pairs(v) for k, v in demonstrations.items()},
+                                 {k: v.trajectories for k, v in demonstrations.items()}, objective,
+                                 config.adversarial, config.steps, config.seed)
     curve: list[dict[str, Any]] = []
     wall_before = 0.0
     if state is not None:
@@ -317,7 +352,7 @@ def _train_adversarial(config: TrainConfig, info: EnvInfo, spec: EnvSpec, source
         mean, std = evaluate_policy(learner.policy, spec, seeds, eval_envs)
         last100 = [e[1] for e in learner.episodes[-100:]]
         return {"step": learner.steps, "eval_return_mean": mean, "eval_return_std": std,
-                "eval_normalised_return": reference.normalise(mean),
+                "eval_normalised_return": reference.normalise(mean, True),
                 "train_return_last100": float(np.mean(last100)) if last100 else float("nan"),
                 "discriminator_accuracy": stats.get("discriminator_accuracy", float("nan"))}
 
