@@ -471,6 +471,23 @@ class GridWorld:
             s = (rng.random(n)[:, None] >= transition_cdf[s, a]).sum(axis=1)
         return [Trajectory(states[i], actions[i]) for i in range(n)]
 
+    def stop_at_goal(self, trajectories: Sequence[Trajectory]) -> list[Trajectory]:
+        """Each trajectory cut after its first step in the goal cell: episodes that terminate there.
+
+        :meth:`sample_trajectories` runs every episode for the full horizon; cut so, a
+        policy that reaches the goal quickly has short episodes and one that does not keeps
+        long ones, the unequal lengths of a terminating task (the goal's step, whose reward
+        is collected, is the last one kept). A trajectory that never reaches the goal is
+        returned unchanged.
+        """
+        goal = self.state(*self.goal)
+        cut = []
+        for trajectory in trajectories:
+            arrivals = np.flatnonzero(np.asarray(trajectory.states) == goal)
+            end = int(arrivals[0]) + 1 if arrivals.size else len(trajectory)
+            cut.append(Trajectory(trajectory.states[:end], trajectory.actions[:end]))
+        return cut
+
     def sample_pool(self, expert_policy: np.ndarray, nonexpert_policies: Sequence[np.ndarray],
                     alpha: float, n: int, horizon: int | None = None, rng=None,
                     nonexpert_weights: Sequence[float] | None = None,
