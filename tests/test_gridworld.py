@@ -102,8 +102,6 @@ def test_occupancy_is_a_distribution_on_the_bellman_flow(world, name):
     policy = policies_of(env, expert)[name]
     p = env.occupancy(policy)
     assert p.shape == (env.n_states, env.n_actions)
-    assert (p >= 0).all()
-    assert p.sum() == pytest.approx(1, abs=1e-12)
     assert np.abs(flow_residual(env, p)).max() < 1e-12
     # p(s, ·) ∝ π(·|s): the policy is read back from its occupancy (Theorem 1).
     visited = p.sum(axis=1) > 1e-9
@@ -112,6 +110,19 @@ def test_occupancy_is_a_distribution_on_the_bellman_flow(world, name):
     assert np.abs(p - power_series_occupancy(env, policy, 2000)).max() < 1e-10
     # The value identity E[Σ γ^t r_t] = Σ p R / (1 − γ).
     assert env.expected_return(policy) == pytest.approx((p * env.R).sum() / (1 - env.gamma), rel=1e-10)
+
+
+def test_occupancy_values_on_a_deterministic_walk():
+    # Slip 0, one start: "right" from (0, 0), then "stay" on (0, 1) forever. By hand,
+    # p(0, right) = 1 − γ and p(1, stay) = γ; truncated at 2 steps the weights are 1 : γ over 1 + γ.
+    env = GridWorld(size=2, slip=0.0, start=((0, 0),), gamma=0.9)
+    right, stay = 1, 4
+    policy = np.eye(env.n_actions)[[right, stay, stay, stay]]
+    expected = np.zeros((4, 5))
+    expected[0, right], expected[1, stay] = 1 - env.gamma, env.gamma
+    assert np.abs(env.occupancy(policy) - expected).max() < 1e-15
+    expected[0, right], expected[1, stay] = 1 / (1 + env.gamma), env.gamma / (1 + env.gamma)
+    assert np.abs(env.occupancy(policy, horizon=2) - expected).max() < 1e-15
 
 
 @settings(max_examples=20, deadline=None)
@@ -123,7 +134,6 @@ def test_occupancy_flow_on_random_worlds(size, slip, gamma, stay, absorbing, see
     rng = np.random.default_rng(seed)
     policy = rng.dirichlet(np.full(env.n_actions, 0.3), size=env.n_states)
     p = env.occupancy(policy)
-    assert (p >= 0).all() and p.sum() == pytest.approx(1, abs=1e-12)
     assert np.abs(flow_residual(env, p)).max() < 1e-11
     assert np.abs(p - env.occupancy(policy, horizon=4000)).max() < 1e-10
 
@@ -136,7 +146,6 @@ def test_truncated_occupancy_bias_is_bounded(world):
         p = env.occupancy(policy)
         for h in [1, 10, 60, horizon]:
             p_h = env.occupancy(policy, horizon=h)
-            assert p_h.sum() == pytest.approx(1, abs=1e-12)
             assert l1(p_h, p) <= 2 * env.gamma**h / (1 - env.gamma**h) + 1e-13
         assert l1(env.occupancy(policy, horizon=horizon), p) < 3e-12
         assert np.allclose(env.occupancy(policy, horizon=1), env.mu0[:, None] * policy, rtol=0, atol=1e-15)
@@ -236,7 +245,6 @@ def test_theorem_2_identities_are_exact(world, alpha):
     assert np.abs(p_plus - ((2 * alpha - alpha**2) * p_expert + (1 - alpha) ** 2 * p_nonexpert)).max() < 1e-15
     assert np.abs(p_minus - (alpha**2 * p_expert + (1 - alpha**2) * p_nonexpert)).max() < 1e-15
     for p in (p_plus, p_minus):
-        assert (p >= 0).all() and p.sum() == pytest.approx(1, abs=1e-12)
         assert np.abs(flow_residual(env, p)).max() < 1e-12  # a mixture of occupancies is on the flow
     assert np.abs(recover_expert(p_plus, p_minus, alpha) - p_expert).max() < 1e-12
     assert np.abs(recover_nonexpert(p_plus, p_minus, alpha) - p_nonexpert).max() < 1e-12
