@@ -131,7 +131,9 @@ def export_command(store: Store, format_name: str, ref: str, directory: str) -> 
 @click.option("--alpha", type=float, default=None, help="expert ratio α of the drawn pool, in (0, 1)")
 @click.option("--n-trajectories", type=int, default=100, show_default=True, help="size N of the drawn pool")
 @click.option("--mode", type=click.Choice(annotate.MODES), default="pairwise", show_default=True,
-              help="pairwise: random pairs (the paper's process); expected: exact expected counts")
+              help="pairwise: random pairs (the paper's annotator); expected: the paper's dataset formula "
+                   "(section 6.1: N per side with the expected counts, drawn with replacement); expected-split: "
+                   "the drawn N split N/2 per side with the expected counts, each trajectory once")
 @click.option("--flip-rate", type=float, default=0.0, show_default=True,
               help="probability the annotator gets a distinguishable pair wrong")
 @click.option("--non-expert-mix", default=None, help="weights of the non-expert tiers, e.g. 1,1 (default equal)")

@@ -25,7 +25,8 @@ def realised(alpha, n, seed, flip_rate=0.0, mode="pairwise"):
         plus, minus = [p.plus for p in pairs], [p.minus for p in pairs]
     else:
         pairs = []
-        plus, minus = annotate.expected_split(experts, others, alpha, flip_rate, rng)
+        split = annotate.expected_sample if mode == "expected" else annotate.expected_split
+        plus, minus = split(experts, others, alpha, flip_rate, rng)
     fraction = lambda ids: np.mean([i in EXPERT_IDS for i in ids])  # noqa: E731
     return fraction(plus), fraction(minus), pairs
 
@@ -47,10 +48,25 @@ def test_realised_fractions_match_theorem_2(alpha):
 
 
 @pytest.mark.parametrize("alpha", [0.1, 0.2, 0.3, 0.4, 0.5])
-def test_expected_mode_is_exact(alpha):
-    plus, minus, _ = realised(alpha, 200, seed=3, mode="expected")
+def test_expected_split_is_exact(alpha):
+    plus, minus, _ = realised(alpha, 200, seed=3, mode="expected-split")
     assert plus == pytest.approx(2 * alpha - alpha**2, abs=1e-12)
     assert minus == pytest.approx(alpha**2, abs=1e-12)
+
+
+@pytest.mark.parametrize("alpha", [0.1, 0.2, 0.3, 0.4, 0.5])
+def test_expected_mode_is_the_papers_formula(alpha):
+    """Section 6.1: Γ+ = sample(D+, (2α−α²)N) ∪ sample(D−, (1−α)²N), Γ− = sample(D+, α²N) ∪
+    sample(D−, (1−α²)N), N per side, with replacement from the drawn pool's two parts."""
+    n = 100
+    rng = np.random.default_rng(7)
+    experts, others = annotate.draw_pool(POOL, alpha, n, None, rng)
+    plus, minus = annotate.expected_sample(experts, others, alpha, 0.0, rng)
+    assert len(plus) == len(minus) == n
+    assert sum(i in EXPERT_IDS for i in plus) == round((2 * alpha - alpha**2) * n)
+    assert sum(i in EXPERT_IDS for i in minus) == round(alpha**2 * n)  # 1 expert in Γ− at α = 0.1, not 0
+    assert set(plus + minus) <= set(experts + others)
+    assert len(set(plus)) < len(plus)  # drawn with replacement: (2α−α²)N > αN, so experts repeat
 
 
 @pytest.mark.parametrize("flip_rate", [0.1, 0.3])
@@ -74,7 +90,7 @@ def test_expected_fractions_with_flips():
 
 @settings(max_examples=200, deadline=None)
 @given(n_half=st.integers(1, 60), alpha=st.floats(0.02, 0.98), flip=st.floats(0, 1), seed=st.integers(0, 2**31),
-       mode=st.sampled_from(["pairwise", "expected"]))
+       mode=st.sampled_from(["pairwise", "expected-split"]))
 def test_pairing_loses_and_duplicates_nothing(n_half, alpha, flip, seed, mode):
     n = 2 * n_half
     if not 1 <= round(alpha * n) <= n - 1:
@@ -179,6 +195,20 @@ def test_annotation_artifact_round_trip(pipeline, tmp_path):
     again = annotate.run(annotate.AnnotateConfig(pool.ref, 1 / 3, 6, seed=2, name="ann"), store, force=True).artifact
     for name in ("gamma.parquet", "pairs.parquet", "truth.json"):
         assert again.manifest["files"][name]["sha256"] == art.manifest["files"][name]["sha256"], name
+
+
+def test_expected_mode_artifact_keeps_every_copy(pipeline):
+    store, _, pool = pipeline
+    art = annotate.run(annotate.AnnotateConfig(pool.ref, 1 / 3, 6, mode="expected", seed=4, name="paper"), store).artifact
+    plus, minus = annotate.gamma_episodes(art)
+    assert len(plus) == len(minus) == 6
+    truth = annotate.load_truth(art)
+    assert truth["realised_expert_fraction"]["gamma_plus"] == pytest.approx(round((2 / 3 - 1 / 9) * 6) / 6)
+    gamma = annotate.load_gamma(art, store)
+    # every copy is a trajectory of its own, in the order of gamma.parquet
+    assert len(np.unique(gamma.plus.trajectories)) == 6
+    first_rows = np.unique(gamma.plus.trajectories, return_index=True)[1]
+    assert gamma.plus.episode_ids[first_rows].tolist() == plus
 
 
 def test_loader_never_reads_the_truth(pipeline, tmp_path):

@@ -5,9 +5,18 @@ of N trajectories, a fraction α from the expert tier and the rest from the non-
 tiers; pair them at random; a pair with one expert and one non-expert sends the expert to
 Γ+ (the non-expert with probability ``flip_rate``: annotator error), a pair from the same
 source is split at random. In the i.i.d. model this puts a fraction 2α − α² of experts in
-Γ+ and α² in Γ− (Theorem 2). ``mode="expected"`` builds Γ± with exactly the expected
-counts instead (the paper's dataset-generation formula in 6.1, at N/2 trajectories per
-side so that it draws from the same N-trajectory pool). Human labels (``labels``) replace
+Γ+ and α² in Γ− (Theorem 2). ``mode="expected"`` is the paper's dataset-generation
+process as section 6.1 prints it: with D+ the αN expert and D− the (1 − α)N non-expert
+trajectories of the drawn pool,
+
+    Γ+ = sample(D+, (2α − α²)N) ∪ sample(D−, (1 − α)²N),
+    Γ− = sample(D+, α²N) ∪ sample(D−, (1 − α²)N),
+
+N trajectories on each side drawn with replacement (so a trajectory can appear more than
+once, and on both sides; each copy counts as a trajectory of its own downstream).
+``mode="expected-split"`` keeps the drawn pool's N trajectories, each once, split N/2 per
+side with the expected expert counts rounded (no trajectory repeats, but at N = 100 and
+α = 0.1 Γ− then holds no expert at all). Human labels (``labels``) replace
 the simulated verdicts: a decided pair sends the better episode to Γ+, a tie is split at
 random.
 
@@ -35,7 +44,7 @@ from vpil_data.stages.demonstrators import EXPERT
 
 KIND = "annotation"
 TRUTH = "truth.json"
-MODES = ("pairwise", "expected")
+MODES = ("pairwise", "expected", "expected-split")
 
 
 @dataclass(frozen=True)
@@ -46,8 +55,10 @@ class AnnotateConfig:
         pool: ref of the pool artifact.
         alpha: expert ratio α of the drawn demonstration pool, in (0, 1) (simulated only).
         n_trajectories: N, the size of the drawn pool (even; N/2 pairs).
-        mode: ``pairwise`` (random pairs, the paper's process) or ``expected`` (exact
-            expected counts, no sampling noise in the composition of Γ±).
+        mode: ``pairwise`` (random pairs, the paper's annotator), ``expected`` (the paper's
+            dataset-generation formula: N per side with the expected counts, drawn with
+            replacement) or ``expected-split`` (the drawn N split N/2 per side with the
+            expected counts, each trajectory once).
         flip_rate: probability ε that the annotator gets a distinguishable pair wrong.
         non_expert_mix: weights of the non-expert tiers in the drawn pool (default equal).
         labels: a human label file (JSONL or CSV); replaces the simulated annotator.
@@ -81,7 +92,7 @@ class AnnotateConfig:
             detail = " (α = 1 leaves no non-expert to compare with)" if self.alpha == 1 else ""
             raise InputError(f"--alpha must be inside (0, 1), got {self.alpha}{detail}")
         if self.mode not in MODES:
-            raise InputError(f"unknown --mode {self.mode!r}: use pairwise or expected")
+            raise InputError(f"unknown --mode {self.mode!r}: use {', '.join(MODES)}")
         if self.n_trajectories < 2 or self.n_trajectories % 2:
             raise InputError(f"--n-trajectories must be an even number >= 2, got {self.n_trajectories}")
         if not 0 <= self.flip_rate <= 1:
@@ -165,9 +176,23 @@ def simulate_pairs(experts: list[int], others: list[int], flip_rate: float, rng:
     return pairs
 
 
+def expected_sample(experts: list[int], others: list[int], alpha: float, flip_rate: float,
+                    rng: np.random.Generator) -> tuple[list[int], list[int]]:
+    """The paper's section 6.1: N trajectories per side, the expected expert counts rounded,
+    each side drawn with replacement from D+ (``experts``) and D− (``others``)."""
+    n = len(experts) + len(others)
+    plus_fraction, minus_fraction = expected_fractions(alpha, flip_rate)
+
+    def side(expert_fraction: float) -> list[int]:
+        k = int(round(expert_fraction * n))  # (2α − α²)N for Γ+, α²N for Γ−
+        return rng.choice(experts, k, replace=True).tolist() + rng.choice(others, n - k, replace=True).tolist()
+
+    return side(plus_fraction), side(minus_fraction)
+
+
 def expected_split(experts: list[int], others: list[int], alpha: float, flip_rate: float,
                    rng: np.random.Generator) -> tuple[list[int], list[int]]:
-    """Γ+ and Γ− (N/2 each) with the expected expert counts, rounded."""
+    """Γ+ and Γ− (N/2 each) with the expected expert counts, rounded: ``expected-split``."""
     half = (len(experts) + len(others)) // 2
     plus_fraction, _ = expected_fractions(alpha, flip_rate)
     plus_experts = min(len(experts), half, max(0, len(experts) - half, int(round(plus_fraction * half))))
@@ -215,7 +240,8 @@ def run(config: AnnotateConfig, store: Store, progress: Progress = no_progress, 
             plus, minus = [p.plus for p in pairs], [p.minus for p in pairs]
         else:
             pairs = []
-            plus, minus = expected_split(experts, others, config.alpha, config.flip_rate, rng)
+            split = expected_sample if config.mode == "expected" else expected_split
+            plus, minus = split(experts, others, config.alpha, config.flip_rate, rng)
     plain = config_dict(config) | {"pool": pool.ref, "name": config.name or pool.name}
 
     def write(draft: Draft) -> None:
