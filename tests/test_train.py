@@ -96,9 +96,9 @@ def test_every_method_writes_a_policy(pipeline, annotation, method):
         assert m[f"{key}_normalised_return"] == pytest.approx(
             (m[f"{key}_return_mean"] - m["random_return"]) / (m[expert] - m["random_return"]))
     assert m["expert_return_deterministic"] != m["expert_return_stochastic"]
-    if method != "bc":
-        assert len(train.load_policy(art).state_dict()) > 0
-        assert art.metrics["train_return_last100"] is not None
+    if method != "bc":  # the summary is the mean of the last 100 logged training episodes
+        returns = [row["return"] for row in rows(read_table(art.file("training_episodes.parquet"), "training-episodes"))]
+        assert returns and m["train_return_last100"] == pytest.approx(np.mean(returns[-100:]))
     # the evaluation re-runs to the same numbers on the same seeds
     again = evaluate.run(art.ref, store, episodes=2)
     assert again.mean == pytest.approx(m["final_return_mean"])
