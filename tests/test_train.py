@@ -97,7 +97,8 @@ def test_every_method_writes_a_policy(pipeline, annotation, method):
             (m[f"{key}_return_mean"] - m["random_return"]) / (m[expert] - m["random_return"]))
     assert m["expert_return_deterministic"] != m["expert_return_stochastic"]
     if method != "bc":  # the summary is the mean of the last 100 logged training episodes
-        returns = [row["return"] for row in rows(read_table(art.file("training_episodes.parquet"), "training-episodes"))]
+        episodes = rows(read_table(art.file("training_episodes.parquet"), "training-episodes"))
+        returns = [row["return"] for row in episodes]
         assert returns and m["train_return_last100"] == pytest.approx(np.mean(returns[-100:]))
     # the evaluation re-runs to the same numbers on the same seeds
     again = evaluate.run(art.ref, store, episodes=2)
