@@ -47,6 +47,30 @@ def test_demonstrators_artifact(pipeline):
         assert policy.obs_dim == 4 and policy.act_dim == 1
     assert store.verify(trained) == []
     assert trained.config["ppo"]["n_envs"] == 4  # the full config is in the manifest
+    # every tier measured in both action modes on the same seeds; return_mean is the configured (sampled) one
+    for tier in tiers:
+        assert tier["return_mean"] == tier["stochastic_return_mean"]
+        assert tier["return_std"] == tier["stochastic_return_std"]
+    assert any(t["deterministic_return_mean"] != t["stochastic_return_mean"] for t in tiers)
+
+
+def test_a_table_written_before_an_optional_column_still_reads(tmp_path):
+    from vpil_data.formats.tables import arrow_schema
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    old = arrow_schema("tiers")
+    old = pa.schema([f for f in old if not f.name.startswith(("deterministic_", "stochastic_"))])
+    path = tmp_path / "tiers.parquet"
+    pq.write_table(pa.table({f.name: pa.array([1.0 if f.type == pa.float64() else 1 if f.type == pa.int64() else "x"],
+                                               type=f.type) for f in old}), path)
+    assert "stochastic_return_mean" not in rows(read_table(path, "tiers"))[0]
+    broken = pa.schema([f for f in old if f.name != "return_mean"])  # a required column missing is damage
+    pq.write_table(pa.table({f.name: pa.array([1.0 if f.type == pa.float64() else 1 if f.type == pa.int64() else "x"],
+                                               type=f.type) for f in broken}), path)
+    with pytest.raises(InputError, match="does not match schema"):
+        read_table(path, "tiers")
 
 
 def test_pool_contents_match_table_and_seeds(pipeline):

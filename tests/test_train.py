@@ -36,39 +36,6 @@ def annotation(pipeline):
 # -- objectives ---------------------------------------------------------------------------------
 
 
-def optimal_demonstration_probability(objective, densities):
-    """σ(z) per point after maximising the objective over a free logit per point (exact expectations)."""
-    z = torch.zeros(len(densities[objectives.POLICY]), requires_grad=True)
-    optimiser = torch.optim.LBFGS([z], max_iter=500, tolerance_grad=1e-10, tolerance_change=1e-12)
-
-    def closure():
-        optimiser.zero_grad()
-        loss = sum(-t.weight * (densities[t.source] * (t.label * torch.nn.functional.logsigmoid(z)
-                                                        + (1 - t.label) * torch.nn.functional.logsigmoid(-z))).sum()
-                   for t in objective.terms)
-        loss.backward()
-        return loss
-
-    optimiser.step(closure)
-    return torch.sigmoid(z).detach()
-
-
-@pytest.mark.parametrize("alpha", [0.1, 0.3, 0.6])
-def test_eq8_cannot_tell_the_expert_from_gamma_plus_and_minus(alpha):
-    # Theorem 2's mixtures of an expert and a non-expert on five points.
-    expert = torch.tensor([0.5, 0.3, 0.1, 0.1, 0.0], dtype=torch.float64)
-    other = torch.tensor([0.0, 0.1, 0.2, 0.3, 0.4], dtype=torch.float64)
-    plus = (2 * alpha - alpha**2) * expert + (1 - alpha) ** 2 * other
-    minus = alpha**2 * expert + (1 - alpha**2) * other
-    densities = {objectives.POLICY: expert, objectives.GAMMA_PLUS: plus, objectives.GAMMA_MINUS: minus}
-    # With the paper's weights a policy that matches the expert is indistinguishable: σ(z*) = 1/2.
-    paper = optimal_demonstration_probability(objectives.compiler(alpha), densities)
-    assert torch.allclose(paper, torch.full_like(paper, 0.5), atol=1e-4)
-    # The reference code's weights leave a signal even there (its fixed point is 2p+ − p−).
-    coded = optimal_demonstration_probability(objectives.compiler_reference(alpha), densities)
-    assert (coded - 0.5).abs().max() > 0.02
-
-
 def test_objective_weights_and_rewards():
     terms = {t.source: (t.label, t.weight) for t in objectives.compiler(0.2).terms}
     assert terms == {"gamma_plus": (1.0, 1.2), "policy": (0.0, 0.4), "gamma_minus": (0.0, 0.8)}

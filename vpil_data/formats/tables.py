@@ -2,7 +2,9 @@
 
 Each table schema (``table-<name>.schema.json``) describes one row; the ``x-arrow``
 annotation of a property gives its Arrow type. Writing validates the columns against it,
-so a table on disk always matches its documented schema.
+so a table on disk always matches its documented schema. A column that a later version
+added and left out of ``required`` may be missing from a table written before it: reading
+accepts its absence (the rows then lack that key), so older artifacts stay readable.
 """
 
 from __future__ import annotations
@@ -46,7 +48,9 @@ def read_table(path: Path, table: str) -> pa.Table:
     except (OSError, pa.ArrowException) as error:
         raise InputError(f"cannot read table {path}: {str(error).splitlines()[0]}") from None
     expected = arrow_schema(table)
-    if not data.schema.equals(expected, check_metadata=False):
+    required = set(vpil_schemas.load(f"table-{table}").get("required", expected.names))
+    present = pa.schema([field for field in expected if field.name in data.schema.names or field.name in required])
+    if not data.schema.equals(present, check_metadata=False):
         raise InputError(f"table {path} does not match schema table-{table}")
     return data
 

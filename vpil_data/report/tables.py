@@ -31,11 +31,16 @@ def demonstrators_table(artifact: Artifact, tiers: list[dict]) -> RowTable:
 
 
 def tier_detail_table(tiers: list[dict]) -> RowTable:
-    table = RowTable("tiers", ["tier", "checkpoint step", "target", "return", "min", "max", "episodes", "mean length"])
+    """Every tier, with its return in both action modes where measured (artifacts made before
+    that have only the configured mode's)."""
+    table = RowTable("tiers", ["tier", "checkpoint step", "target", "return", "min", "max", "episodes", "mean length",
+                               "sampled actions", "mean action"])
     for t in tiers:
+        modes = [mean_std(t[f"{mode}_return_mean"], t[f"{mode}_return_std"]) if t.get(f"{mode}_return_mean") is not None
+                 else "—" for mode in ("stochastic", "deterministic")]
         table.rows.append([t["tier"], t["checkpoint_step"], f"{t['target_fraction']:.0%} of expert",
                            mean_std(t["return_mean"], t["return_std"]), f"{t['return_min']:,.1f}",
-                           f"{t['return_max']:,.1f}", t["episodes"], f"{t['length_mean']:.1f}"])
+                           f"{t['return_max']:,.1f}", t["episodes"], f"{t['length_mean']:.1f}", *modes])
     return table
 
 

@@ -87,6 +87,10 @@ class DemonstratorsConfig:
         self.ppo.validate()
 
 
+MODE_COLUMNS = ("deterministic_return_mean", "deterministic_return_std", "stochastic_return_mean", "stochastic_return_std")
+"""Tier returns in each action mode (mean action, sampled actions); ``return_mean`` is the configured one's."""
+
+
 def tier_names(n_non_experts: int) -> list[str]:
     return [f"non-expert-{k + 1}" for k in range(n_non_experts)] + [EXPERT]
 
@@ -154,16 +158,22 @@ def run(config: DemonstratorsConfig, store: Store, progress: Progress = no_progr
             (draft.path / "policies").mkdir()
             eval_seeds = np.random.default_rng(eval_seed).integers(0, 2**31 - 1, config.eval_episodes)
             table = {name: [] for name in ("tier", "checkpoint_step", "target_fraction", "return_mean", "return_std",
-                                           "return_min", "return_max", "episodes", "length_mean", "policy_file")}
+                                           "return_min", "return_max", "episodes", "length_mean", "policy_file",
+                                           *MODE_COLUMNS)}
             for k, tier in enumerate(tier_names(len(config.tier_fractions))):
                 index, fraction = chosen[tier]
                 policy_file = f"policies/{tier}.pt"
                 torch.save(checkpoints[index][1], draft.path / policy_file)
-                returns, lengths = evaluate(policies[index], env, eval_seeds, deterministic=config.deterministic,
-                                            action_seed=eval_seed + k, envs=envs)
+                # Both action modes on the same seeds, so a learner evaluated either way has its own 1.
+                by_mode = {deterministic: evaluate(policies[index], env, eval_seeds, deterministic=deterministic,
+                                                   action_seed=eval_seed + k, envs=envs)
+                           for deterministic in (config.deterministic, not config.deterministic)}
+                returns, lengths = by_mode[config.deterministic]
                 progress("evaluate", k + 1, len(chosen), tier=tier, ret=float(returns.mean()))
                 for column, value in zip(table, (tier, steps[index], fraction, returns.mean(), returns.std(), returns.min(),
-                                                 returns.max(), len(returns), lengths.mean(), policy_file)):
+                                                 returns.max(), len(returns), lengths.mean(), policy_file,
+                                                 by_mode[True][0].mean(), by_mode[True][0].std(),
+                                                 by_mode[False][0].mean(), by_mode[False][0].std())):
                     table[column].append(value)
         write_table(draft.path / "tiers.parquet", "tiers", table)
         write_table(draft.path / "training_episodes.parquet", "training-episodes", {
