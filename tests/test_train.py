@@ -212,7 +212,8 @@ def test_demo_outcome_table(pipeline, annotation):
     row = table.rows[0]
     assert row[:2] == ["0.50", "0.420"]
     assert row[2].startswith(f"{policies[0].metrics['final_return_mean']:.1f}")
-    assert row[5] == f"{next(t for t in tiers if t['tier'] == 'expert')['return_mean']:.1f}"
+    # the tiers in the learners' action mode (the mean action), not the sampled mode the pool was collected in
+    assert row[5] == f"{next(t for t in tiers if t['tier'] == 'expert')['deterministic_return_mean']:.1f}"
 
 
 @pytest.mark.parametrize("penalty", [0.0, 10.0])

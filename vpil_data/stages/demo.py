@@ -89,11 +89,12 @@ def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> D
 
 
 def outcome_table(alpha: float, alpha_hat: float, policies: list[Artifact], tiers: list[dict]) -> RowTable:
-    """The demo's last word: α, α̂, each learner's return, and the demonstrator tiers' returns."""
+    """The demo's last word: α, α̂, each learner's return, and the demonstrator tiers' returns,
+    all with the mean action (the tiers' as the demonstrators stage measured them)."""
     learners = [p.metrics["method"] for p in policies]
     tier_names = [t["tier"] for t in reversed(tiers)]  # expert first
     row = [f"{alpha:.2f}", f"{alpha_hat:.3f}"]
     row += [f"{p.metrics['final_return_mean']:.1f} ({p.metrics['final_normalised_return']:.2f})" for p in policies]
-    row += [f"{t['return_mean']:.1f}" for t in reversed(tiers)]
-    return RowTable("outcome: deterministic evaluation returns (normalised: random 0, expert tier 1)",
-                    ["true α", "α̂", *learners, *tier_names], [row])
+    row += [f"{t['deterministic_return_mean']:.1f}" for t in reversed(tiers)]
+    return RowTable("outcome: returns with the mean action (normalised: random 0, the expert tier on the "
+                    "evaluation seeds 1)", ["true α", "α̂", *learners, *tier_names], [row])
