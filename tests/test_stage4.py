@@ -13,6 +13,7 @@ from vpil_data.mpe.classifier import ClassifierConfig
 from vpil_data.stages import annotate, estimate_alpha, occupancy
 
 SMALL_CLASSIFIER = ClassifierConfig(hidden=(32, 16), max_epochs=5, batch_size=256)
+FITTED_CLASSIFIER = dataclasses.replace(SMALL_CLASSIFIER, batch_size=64, max_epochs=20)  # fitted, not just started
 
 
 @pytest.mark.parametrize("alpha", [0.1, 0.3, 0.5, 0.9])
@@ -62,8 +63,17 @@ def test_estimate_alpha_artifact_and_blindness(pipeline, annotation, tmp_path):
     config = estimate_alpha.EstimateAlphaConfig(annotation.ref, "bbe", ("under", "over"), iterations=2,
                                                 classifier=SMALL_CLASSIFIER, seed=1, name="est")
     art = estimate_alpha.run(config, store).artifact
-    assert 0 < art.metrics["alpha_under"] <= 1 and 0 < art.metrics["alpha_over"] <= 1
+    results = {r["direction"]: r for r in json.loads(art.file("estimate.json").read_text())}
+    for direction in ("under", "over"):  # the metrics report the last iteration's eq. 7 of β̂
+        assert art.metrics[f"alpha_{direction}"] == results[direction]["alpha"]
+        if not results[direction]["clipped"]:
+            assert results[direction]["alpha"] == pytest.approx(
+                estimate_alpha.alpha_from_beta(results[direction]["beta"], direction))
     assert art.metrics["alpha"] == art.metrics["alpha_under"]
+    assert art.metrics["alpha_interval"] == results["under"]["alpha_interval"]
+    assert art.metrics["held_out_auc"] == results["under"]["trace"][0]["held_out_auc"]
+    assert art.metrics["protocol"] == art.manifest["config"]["protocol"] == "measured"
+    assert art.metrics["flags"] == estimate_alpha.alpha_flags(list(results.values()))
     assert {"estimate.json", "trace.parquet", "alpha.png"} <= set(art.manifest["files"])
     # The truth file removed, the estimate is the same: the estimator never reads it.
     copy = Store(tmp_path / "copy")
@@ -136,8 +146,7 @@ def test_episode_scores_recover_alpha_where_transitions_overlap():
     # only, so per-transition MPE over-estimates β (α̂ too low); whole trajectories separate.
     beta = (1 - 0.5) / (1 - 0.1)
     alpha = (1 - beta) / (1 + beta)
-    classifier = dataclasses.replace(SMALL_CLASSIFIER, batch_size=64, max_epochs=20)
-    config = estimate_alpha.EstimateAlphaConfig("unused", iterations=1, per_episode=40, classifier=classifier)
+    config = estimate_alpha.EstimateAlphaConfig("unused", iterations=1, per_episode=40, classifier=FITTED_CLASSIFIER)
     errors = {"transition": [], "episode": []}
     for seed in range(3):
         gamma = synthetic_gamma(expert_length=40, other_length=40, separation=1.0, shared_steps=20, seed=seed)
@@ -165,12 +174,15 @@ def test_directions_share_iteration_one_and_do_not_depend_on_each_other(score_le
     under, over = (result["trace"][0] for result in sorted(both, key=lambda r: r["direction"] != "under"))
     # one set of classifiers, two readings (eq. 7)
     assert under["held_out_auc"] == over["held_out_auc"] and under["validation_loss"] == over["validation_loss"]
-    assert under["alpha"] != over["alpha"]
+    # ... each near its own β: non-expert fractions 0.5 of Γ+ and 0.9 of Γ− give β_under = 0.5/0.9,
+    # expert fractions 0.5 and 0.1 give β_over = 0.1/0.5 (this Γ± does not follow the paper's model exactly)
+    assert under["beta"] == pytest.approx(0.5 / 0.9, abs=0.1)
+    assert 0.1 / 0.5 - 0.02 < over["beta"] < 0.1 / 0.5 + 0.15  # BBE's bias is upward
 
 
-def test_episode_means_and_whole_episode_selection():
+def test_trajectory_means_and_whole_trajectory_selection():
     ids = np.array([4, 4, 9, 9, 9, 2])
-    means = estimate_alpha.episode_means(np.array([0.0, 1.0, 0.3, 0.3, 0.6, 0.8]), ids)
+    means = estimate_alpha.trajectory_means(np.array([0.0, 1.0, 0.3, 0.3, 0.6, 0.8]), ids)
     np.testing.assert_allclose(means, [0.5, 0.5, 0.4, 0.4, 0.4, 0.8])
     gamma = synthetic_gamma(expert_length=20)
     config = estimate_alpha.EstimateAlphaConfig("unused", iterations=2, per_episode=20, score_level="episode",
@@ -207,3 +219,136 @@ def test_reference_selection_swaps_the_scheduled_fractions():
         moved_in = round(previous**2 * thrown * n)
         assert step["train_plus"] == n - moved_out + moved_in
         assert step["train_minus"] == n - moved_in + moved_out
+
+
+def expert_share(rows_per_trajectory, episode_ids, experts):
+    """The fraction of rows that come from expert episodes (the test knows which are)."""
+    rows = np.asarray(rows_per_trajectory)
+    return rows[np.isin(episode_ids, experts)].sum() / rows.sum()
+
+
+@pytest.mark.parametrize("score_level", ["transition", "episode"])
+def test_paper_selection_makes_d_plus_more_expert_and_d_minus_less(score_level):
+    # synthetic_gamma numbers Γ+ episodes 0-39 (experts 0-19) and Γ− episodes 40-79 (experts 40-43).
+    gamma = synthetic_gamma(expert_length=20)
+    experts = list(range(20)) + list(range(40, 44))
+    config = estimate_alpha.EstimateAlphaConfig("unused", iterations=3, per_episode=20, score_level=score_level,
+                                                classifier=FITTED_CLASSIFIER, bootstrap_resamples=0)
+    result = estimate_alpha.estimate(gamma, config)[0]
+    plus, minus = result["trajectories"]["plus"], result["trajectories"]["minus"]
+    gamma_plus = expert_share(plus["drawn_rows"], plus["episode_id"], experts)
+    gamma_minus = expert_share(minus["drawn_rows"], minus["episode_id"], experts)
+    assert (gamma_plus, gamma_minus) == (0.5, 0.1)
+    for step in result["trace"]:
+        selected = step["selection"]
+        assert sum(selected["d_plus"]["minus"]) == sum(selected["d_minus"]["plus"]) == 0  # no swaps: subsets
+        assert expert_share(selected["d_plus"]["plus"], plus["episode_id"], experts) > gamma_plus + 0.2
+        assert expert_share(selected["d_minus"]["minus"], minus["episode_id"], experts) < gamma_minus
+
+
+def test_a_trajectory_drawn_twice_weighs_twice():
+    # Γ+ holds its 10 expert episodes twice each (20 expert trajectories of 40); counted once
+    # per episode Γ+ would be 10 experts of 30, and α̂ far lower (0.15 instead of 0.29).
+    gamma = synthetic_gamma(experts_plus=10, experts_minus=3, expert_length=20, per_side=30)
+    plus = gamma.plus
+    twice = np.concatenate([np.flatnonzero(plus.episode_ids == episode) for episode in range(10)])
+    rows = np.concatenate([np.arange(len(plus.episode_ids)), twice])
+    trajectories = np.concatenate([plus.trajectories, 30 + plus.trajectories[twice]])
+    doubled = annotate.Transitions(plus.observations[rows], plus.actions[rows], plus.episode_ids[rows],
+                                   plus.steps[rows], trajectories)
+    gamma = annotate.Gamma(doubled, gamma.minus, gamma.plus_episodes + list(range(10)), gamma.minus_episodes)
+    config = estimate_alpha.EstimateAlphaConfig("unused", per_episode=20, classifier=FITTED_CLASSIFIER,
+                                                bootstrap_resamples=0)
+    result = estimate_alpha.estimate(gamma, config)[0]
+    described = result["trajectories"]["plus"]
+    assert len(described["episode_id"]) == 40 and described["episode_id"][:2] == [0, 0]
+    assert described["drawn_rows"] == [20] * 40
+    assert result["trace"][0]["estimator_details"]["n_mixture"] == 40  # under: Γ+ is the mixture
+    beta = (1 - 0.5) / (1 - 0.1)
+    assert result["alpha"] == pytest.approx((1 - beta) / (1 + beta), abs=0.06)
+
+
+def test_copies_of_an_episode_share_a_fold():
+    ids = np.array([5, 5, 8, 8, 5, 5, 3, 3])  # episode 5 drawn twice
+    trajectories = estimate_alpha.trajectory_units(ids, np.array([0, 0, 1, 1, 2, 2, 3, 3]))
+    assert trajectories.tolist() == [1, 1, 3, 3, 2, 2, 0, 0]  # ranked by (episode id, trajectory)
+    folds = estimate_alpha.episode_folds(ids, 2, np.random.default_rng(0))
+    assert folds[0] == folds[4]
+
+
+def test_protocols_name_their_settings_and_flags_override_them():
+    measured = estimate_alpha.protocol_config("measured", "ann", seed=3)
+    assert measured == estimate_alpha.EstimateAlphaConfig("ann", seed=3)
+    paper = estimate_alpha.protocol_config("paper", "ann")
+    assert (paper.protocol, paper.score_level, paper.iterations, paper.selection) == ("paper", "transition", 3, "paper")
+    assert (paper.classifier.optimizer, paper.classifier.batch_size, paper.classifier.max_epochs) == (
+        "sgd-paper", 1024, 1000)
+    overridden = estimate_alpha.protocol_config("paper", "ann", iterations=1, optimizer="adam", score_level=None)
+    assert (overridden.iterations, overridden.classifier.optimizer, overridden.score_level) == (1, "adam", "transition")
+    assert overridden.classifier.batch_size == 1024 and overridden.protocol == "paper"
+    assert estimate_alpha.protocol_value("paper", "optimizer") == "sgd-paper"
+    with pytest.raises(InputError, match="unknown protocol"):
+        estimate_alpha.protocol_config("folklore", "ann")
+    with pytest.raises(InputError, match="setting"):
+        estimate_alpha.protocol_config("paper", "ann", iteration=2)
+
+
+def test_paper_sgd_decays_its_step_size_every_step():
+    import torch
+
+    from vpil_data.mpe.classifier import train_classifier
+
+    seen = []
+    original = torch.optim.SGD.step
+
+    def recording_step(self, *args, **kwargs):
+        seen.append(self.param_groups[0]["lr"])
+        return original(self, *args, **kwargs)
+
+    rng = np.random.default_rng(0)
+    positive, negative = rng.normal(1, 1, (300, 2)), rng.normal(-1, 1, (300, 2))
+    torch.optim.SGD.step = recording_step
+    try:
+        train_classifier(positive, negative, dataclasses.replace(SMALL_CLASSIFIER, optimizer="sgd-paper", max_epochs=2),
+                         np.random.default_rng(0))
+        paper, seen[:] = list(seen), []
+        train_classifier(positive, negative, dataclasses.replace(SMALL_CLASSIFIER, optimizer="sgd-reference",
+                                                                 max_epochs=2), np.random.default_rng(0))
+    finally:
+        torch.optim.SGD.step = original
+    np.testing.assert_allclose(paper, 5e-4 * 0.99 ** np.arange(len(paper)))
+    assert len(paper) > 2 and seen == [5e-4] * len(seen)
+
+
+def test_bbe_reference_reads_the_lower_bound_in_the_over_direction():
+    gamma = synthetic_gamma(expert_length=20)
+    config = estimate_alpha.EstimateAlphaConfig("unused", "bbe-reference", ("under", "over"), per_episode=20,
+                                                score_level="transition", classifier=SMALL_CLASSIFIER,
+                                                bootstrap_resamples=0)
+    under, over = (r["trace"][0] for r in estimate_alpha.estimate(gamma, config))
+    assert under["raw_beta"] == under["estimator_details"]["upper_bound"]
+    assert over["raw_beta"] == over["estimator_details"]["lower_bound"]
+
+
+def test_well_separated_gamma_gives_a_narrow_interval_around_alpha():
+    beta = (1 - 0.5) / (1 - 0.1)
+    alpha = (1 - beta) / (1 + beta)
+    gamma = synthetic_gamma(experts_plus=100, experts_minus=20, per_side=200, expert_length=10, other_length=10,
+                            separation=3.0)
+    config = estimate_alpha.EstimateAlphaConfig("unused", per_episode=10, classifier=SMALL_CLASSIFIER)
+    results = estimate_alpha.estimate(gamma, config)
+    low, high = results[0]["alpha_interval"]
+    assert low < alpha < high and high - low < estimate_alpha.MAX_INTERVAL_WIDTH
+    assert results[0]["bootstrap_resamples"] == 200 and results[0]["bootstrap_failures"] == 0
+    assert estimate_alpha.alpha_flags(results) == []
+    fewer = estimate_alpha.estimate(gamma, dataclasses.replace(config, bootstrap_resamples=50))[0]
+    assert fewer["alpha"] == results[0]["alpha"]  # the bootstrap draws on a stream of its own
+
+
+def test_overlapping_gamma_is_flagged():
+    gamma = synthetic_gamma(expert_length=20, separation=0.0)
+    config = estimate_alpha.EstimateAlphaConfig("unused", per_episode=20, classifier=SMALL_CLASSIFIER)
+    results = estimate_alpha.estimate(gamma, config)
+    assert results[0]["trace"][0]["held_out_auc"] < estimate_alpha.MIN_SEPARATING_AUC
+    flags = estimate_alpha.alpha_flags(results)
+    assert any("barely separate" in flag and "more trajectories" in flag for flag in flags)

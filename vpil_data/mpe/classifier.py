@@ -2,8 +2,11 @@
 
 The paper's network, 1000-1000-100-50 ReLU with a sigmoid output, on concat(s, a)
 standardised with statistics of the training data. Trained with Adam and early stopping
-on a validation split by default; ``optimizer="sgd-reference"`` is the reference code's
-plain SGD (lr 5e-4, batch 1024 per side), far slower to converge.
+on a validation split by default. Two SGD recipes at the paper's initial step size 5e-4:
+``sgd-reference`` is the reference code's plain SGD (its decay never fires), far slower
+to converge; ``sgd-paper`` is what the paper prints (section 6, "Implementation of α
+estimation"): the step size decayed by ×0.99 after every optimiser step. Every optimizer
+keeps the validation early stopping, a guard the paper does not mention.
 """
 
 from __future__ import annotations
@@ -16,6 +19,12 @@ from torch import nn
 
 from vpil_data.errors import InputError
 
+OPTIMIZERS = ("adam", "sgd-reference", "sgd-paper")
+SGD_LEARNING_RATE = 5e-4
+"""The initial step size of both SGD recipes (paper and reference code)."""
+PAPER_DECAY_PER_STEP = 0.99
+"""``sgd-paper``: the step size is multiplied by this after every optimiser step."""
+
 
 @dataclass(frozen=True)
 class ClassifierConfig:
@@ -23,8 +32,8 @@ class ClassifierConfig:
 
     Attributes:
         hidden: hidden layer sizes (the paper's 1000-1000-100-50).
-        optimizer: ``adam`` or ``sgd-reference``.
-        learning_rate: Adam's step size (SGD uses the reference's 5e-4).
+        optimizer: ``adam``, ``sgd-reference`` or ``sgd-paper`` (module docstring).
+        learning_rate: Adam's step size (both SGD recipes start at :data:`SGD_LEARNING_RATE`).
         batch_size: minibatch size.
         max_epochs: upper bound on passes over the training data.
         patience: stop after this many epochs without a better validation loss.
@@ -44,8 +53,8 @@ class ClassifierConfig:
     threads: int = 2
 
     def validate(self) -> None:
-        if self.optimizer not in ("adam", "sgd-reference"):
-            raise InputError(f"unknown classifier optimizer {self.optimizer!r}: use adam or sgd-reference")
+        if self.optimizer not in OPTIMIZERS:
+            raise InputError(f"unknown classifier optimizer {self.optimizer!r}: use {', '.join(OPTIMIZERS)}")
         if not self.hidden or min(self.hidden) < 1 or self.batch_size < 1 or self.max_epochs < 1:
             raise InputError("classifier needs positive layer sizes, batch size and epochs")
 
@@ -100,7 +109,10 @@ def train_classifier(positive: np.ndarray, negative: np.ndarray, config: Classif
     if config.optimizer == "adam":
         optimiser = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
     else:
-        optimiser = torch.optim.SGD(model.parameters(), lr=5e-4)
+        optimiser = torch.optim.SGD(model.parameters(), lr=SGD_LEARNING_RATE)
+    # sgd-paper: "an exponential decay rate of 0.99 at each step"; the others keep their rate
+    decay = (torch.optim.lr_scheduler.ExponentialLR(optimiser, PAPER_DECAY_PER_STEP)
+             if config.optimizer == "sgd-paper" else None)
     x_train, y_train = torch.as_tensor(x[train]), torch.as_tensor(y[train])
     x_val, y_val = torch.as_tensor(x[val]), torch.as_tensor(y[val])
     best, best_state, stale, epoch, train_loss = float("inf"), None, 0, 0, float("nan")
@@ -114,6 +126,8 @@ def train_classifier(positive: np.ndarray, negative: np.ndarray, config: Classif
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
+            if decay is not None:
+                decay.step()
             losses.append(float(loss.detach()))
         train_loss = float(np.mean(losses))
         with torch.no_grad():

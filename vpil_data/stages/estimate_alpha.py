@@ -21,9 +21,16 @@ is scored by a classifier that saw it and every trajectory is scored.
 
 α is a ratio of *trajectories*, but a classifier sees transitions, and expert episodes
 are usually longer (a non-expert hopper falls): counted per transition, Γ+ holds far
-more than 2α − α² expert data. So every episode contributes the same number of
+more than 2α − α² expert data. So every trajectory contributes the same number of
 transitions (``per_episode``, drawn uniformly from its steps), which makes the
 transition-level mixture proportions the trajectory-level ones the estimator inverts.
+
+The unit is the *trajectory*, not the pool episode: the paper's expected-mode protocol
+samples with replacement, so a side may hold one episode twice (two trajectories, each
+drawn, weighed and selected on its own) and an expert episode may sit in both Γ+ and Γ−.
+Trajectories are numbered by the rank of (episode id, trajectory), so with unique ids
+the numbering is the episode-id order. Cross-fitting folds stay keyed by episode id: the
+copies of an episode share a fold, so no classifier scores a trajectory it trained on.
 
 ``score_level="episode"`` (the default) goes one step further: the estimator sees one
 score per trajectory, the mean of its transitions' held-out scores, and the selection
@@ -32,8 +39,14 @@ mixtures of expert and non-expert *trajectories*), but the irreducibility MPE ne
 region that only the component reaches) holds far better for whole trajectories than for
 single (s, a): a hopper's first steps look alike whoever controls it. The default runs one
 iteration, because whole-trajectory selection moved later estimates away from α on
-Hopper; ``score_level="transition", iterations=3`` is Algorithm 1 as the paper prints it
-(docs/benchmarks.md measures both).
+Hopper. Two named settings (:data:`PROTOCOLS`, :func:`protocol_config`): ``measured``,
+these defaults, the most accurate in docs/benchmarks.md, and ``paper``, Algorithm 1 as
+the paper prints it (per-transition scores, three iterations of its selection, its SGD
+classifier training).
+
+Every α̂ comes with a percentile bootstrap interval over trajectories
+(:func:`bootstrap_interval`), and the artifact's ``flags`` warn when Γ+ and Γ− barely
+separate or the interval is wide (:func:`alpha_flags`).
 
 Only :func:`vpil_data.stages.annotate.load_gamma` feeds this stage: it never reads the
 ground truth.
@@ -42,17 +55,19 @@ ground truth.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import time
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, partial
+from typing import Any, Mapping
 
 import numpy as np
 
 from vpil_data.artifacts.store import Draft, Store
 from vpil_data.errors import InputError
 from vpil_data.formats.tables import write_table
-from vpil_data.mpe import ESTIMATORS
+from vpil_data.mpe import ESTIMATORS, MPEResult
 from vpil_data.mpe.classifier import ClassifierConfig, train_classifier
 from vpil_data.stages import annotate
 from vpil_data.stages.base import Progress, StageResult, config_dict, find_or_create, no_progress
@@ -62,6 +77,33 @@ DIRECTIONS = ("under", "over")
 SELECTIONS = ("paper", "reference")
 SCORE_LEVELS = ("transition", "episode")
 
+PAPER_CLASSIFIER = ClassifierConfig(optimizer="sgd-paper", batch_size=1024, max_epochs=1000)
+"""The paper's classifier training (section 6): SGD from lr 5e-4 decayed ×0.99 per step, batch
+1024, 1,000 epochs; the validation early stopping stays on as a guard (the paper has none)."""
+
+PROTOCOLS: Mapping[str, Mapping[str, Any]] = {
+    # today's measured-best: the config's own defaults (one score per trajectory, one iteration, Adam)
+    "measured": {},
+    # Algorithm 1 as printed: per-transition scores, the paper selection over 3 iterations, SGD
+    "paper": {"score_level": "transition", "iterations": 3, "selection": "paper", "classifier": PAPER_CLASSIFIER},
+}
+"""Named settings of estimate-alpha: what each changes from :class:`EstimateAlphaConfig`'s defaults."""
+
+ESTIMATOR_OPTIONS: Mapping[tuple[str, str], Mapping[str, Any]] = {
+    # the reference code's over direction reads BBE_estimator's second value, the lower bound
+    ("bbe-reference", "over"): {"reference_bound": "lower"},
+}
+"""Per (estimator, direction), options passed to the estimator beyond its defaults."""
+
+INTERVAL_LEVEL = 0.95
+"""Coverage of the bootstrap interval of α̂."""
+MIN_SEPARATING_AUC = 0.55
+"""Below this held-out AUC of Γ+ against Γ−, the flags say the two barely separate. Low on
+purpose: both sides are mixtures, so even a perfect expert detector reaches only
+0.5 + α(1 − α) in the paper's model (0.59 at α = 0.1)."""
+MAX_INTERVAL_WIDTH = 0.2
+"""Above this width of the α̂ interval, the flags say the estimate is loose."""
+
 
 @dataclass(frozen=True)
 class EstimateAlphaConfig:
@@ -69,7 +111,8 @@ class EstimateAlphaConfig:
 
     Attributes:
         annotation: ref of the annotation artifact.
-        estimator: mixture-proportion estimator: ``bbe``, ``km1``, ``km2`` or ``en``.
+        estimator: mixture-proportion estimator, a key of :data:`vpil_data.mpe.ESTIMATORS`
+            (``bbe``, ``bbe-reference``, ``km1``, ``km2``, ``en``).
         directions: ``("under",)``, ``("over",)`` or both; the first is the reported α̂.
         iterations: I, rounds of classifier training and data selection.
         folds: cross-fitting folds: episodes are split into this many folds and each fold
@@ -77,13 +120,19 @@ class EstimateAlphaConfig:
             held-out score (one fixed held-out split would leave the estimate at the
             mercy of how many experts happen to land in it).
         selection: data-selection schedule, ``paper`` or ``reference`` (module docstring).
-        per_episode: transitions drawn from each episode, so each trajectory weighs the
-            same; 0 uses every transition as it is (per-transition proportions).
+        per_episode: transitions drawn from each trajectory, so each weighs the same (an
+            episode drawn twice into a side is two trajectories and draws twice); 0 uses
+            every transition as it is (per-transition proportions).
         score_level: ``transition`` (Algorithm 1: the estimator sees every (s, a) score) or
             ``episode`` (one score per trajectory, the mean of its transitions'; module
             docstring).
         classifier: the Γ+ vs Γ− classifier.
-        seed: seeds the split, the subsets and the classifier.
+        bootstrap_resamples: resamples of the α̂ interval (:func:`bootstrap_interval`); 0
+            reports none.
+        protocol: the named setting (:data:`PROTOCOLS`) the other fields started from, so
+            the manifest says which made α̂; the fields are what ran (see
+            :func:`protocol_config`).
+        seed: seeds the split, the subsets, the classifier and the bootstrap.
         name: the artifact's name (default: the annotation's name).
     """
 
@@ -96,10 +145,14 @@ class EstimateAlphaConfig:
     per_episode: int = 200
     score_level: str = "episode"
     classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
+    bootstrap_resamples: int = 200
+    protocol: str = "measured"
     seed: int = 0
     name: str | None = None
 
     def validate(self) -> None:
+        if self.protocol not in PROTOCOLS:
+            raise InputError(f"unknown protocol {self.protocol!r}: choose from {', '.join(PROTOCOLS)}")
         if self.estimator not in ESTIMATORS:
             raise InputError(f"unknown estimator {self.estimator!r}: choose from {', '.join(ESTIMATORS)}")
         if not self.directions or any(d not in DIRECTIONS for d in self.directions) or len(set(self.directions)) != len(self.directions):
@@ -112,11 +165,50 @@ class EstimateAlphaConfig:
             raise InputError(f"unknown score level {self.score_level!r}: choose from {', '.join(SCORE_LEVELS)}")
         if self.per_episode < 0:
             raise InputError(f"--per-episode must be non-negative, got {self.per_episode}")
+        if self.bootstrap_resamples < 0:
+            raise InputError(f"--bootstrap must be non-negative, got {self.bootstrap_resamples}")
         if self.folds < 2:
             raise InputError(f"--folds must be at least 2, got {self.folds}")
         if self.seed < 0:
             raise InputError(f"--seed must be non-negative, got {self.seed}")
         self.classifier.validate()
+
+
+_CLASSIFIER_FIELDS = frozenset(f.name for f in dataclasses.fields(ClassifierConfig))
+_OVERRIDABLE = frozenset(f.name for f in dataclasses.fields(EstimateAlphaConfig)) - {"annotation", "protocol", "seed"}
+
+
+def protocol_config(protocol: str, annotation: str, seed: int = 0, **overrides: Any) -> EstimateAlphaConfig:
+    """The config of a named protocol (:data:`PROTOCOLS`), with ``overrides`` on top.
+
+    Args:
+        protocol: ``measured`` or ``paper``.
+        annotation: ref of the annotation artifact.
+        seed: the config's seed.
+        overrides: fields of :class:`EstimateAlphaConfig` or of its
+            :class:`~vpil_data.mpe.classifier.ClassifierConfig` (``optimizer=...``), set
+            over the protocol's values; a ``None`` leaves the protocol's value (what a CLI
+            flag not given passes).
+
+    Raises:
+        InputError: an unknown protocol or setting.
+    """
+    if protocol not in PROTOCOLS:
+        raise InputError(f"unknown protocol {protocol!r}: choose from {', '.join(PROTOCOLS)}")
+    given = {key: value for key, value in overrides.items() if value is not None}
+    unknown = sorted(set(given) - _OVERRIDABLE - _CLASSIFIER_FIELDS)
+    if unknown:
+        raise InputError(f"unknown estimate-alpha setting(s): {', '.join(unknown)}")
+    settings = {**PROTOCOLS[protocol], **{k: v for k, v in given.items() if k in _OVERRIDABLE}}
+    classifier = dataclasses.replace(settings.pop("classifier", ClassifierConfig()),
+                                     **{k: v for k, v in given.items() if k in _CLASSIFIER_FIELDS})
+    return EstimateAlphaConfig(annotation, classifier=classifier, protocol=protocol, seed=seed, **settings)
+
+
+def protocol_value(protocol: str, setting: str) -> Any:
+    """The value ``protocol`` gives ``setting`` (a config or classifier field), for help texts."""
+    config = protocol_config(protocol, "")
+    return getattr(config.classifier if setting in _CLASSIFIER_FIELDS else config, setting)
 
 
 def alpha_from_beta(beta: float, direction: str) -> float:
@@ -133,43 +225,70 @@ def episode_folds(ids: np.ndarray, folds: int, rng: np.random.Generator) -> np.n
     return np.array([fold_of[i] for i in ids.tolist()], dtype=np.int64)
 
 
-def balanced_rows(episode_ids: np.ndarray, per_episode: int, rng: np.random.Generator) -> np.ndarray:
-    """Row indices drawing ``per_episode`` transitions from every episode (all rows if 0).
+def trajectory_units(episode_ids: np.ndarray, trajectories: np.ndarray) -> np.ndarray:
+    """Per row, its trajectory's number: the rank of (episode id, trajectory).
 
-    Without replacement where an episode is long enough, with replacement where it is
-    shorter, so every episode carries the same weight.
+    An episode drawn twice into a side is two trajectories; where ids are unique the
+    numbers follow the episode ids, so every ``np.unique`` over them keeps its order.
+    """
+    return np.unique(np.stack([episode_ids, trajectories], axis=1), axis=0, return_inverse=True)[1].reshape(-1)
+
+
+def balanced_rows(trajectories: np.ndarray, per_episode: int, rng: np.random.Generator) -> np.ndarray:
+    """Row indices drawing ``per_episode`` transitions from every trajectory (all rows if 0).
+
+    Without replacement where a trajectory is long enough, with replacement where it is
+    shorter, so every trajectory carries the same weight.
     """
     if per_episode == 0:
-        return np.arange(len(episode_ids))
+        return np.arange(len(trajectories))
     rows = []
-    for episode in np.unique(episode_ids):
-        own = np.flatnonzero(episode_ids == episode)
+    for trajectory in np.unique(trajectories):
+        own = np.flatnonzero(trajectories == trajectory)
         rows.append(np.sort(rng.choice(own, per_episode, replace=len(own) < per_episode)))
     return np.concatenate(rows)
 
 
 @dataclass(frozen=True)
 class _Side:
-    """One of Γ+ and Γ− as the estimator uses it: the drawn rows, their episodes and folds."""
+    """One of Γ+ and Γ− as the estimator uses it: the drawn rows, their trajectories and folds."""
 
     x: np.ndarray  # concat(s, a) of the drawn rows
-    episodes: np.ndarray  # episode id of every row
+    episodes: np.ndarray  # pool episode id of every row (keys the folds)
+    trajectories: np.ndarray  # trajectory number of every row (the unit: trajectory_units)
     fold: np.ndarray  # cross-fitting fold of every row
-    by_episode: bool  # score_level "episode": the estimator sees, and selection counts, whole episodes
+    by_trajectory: bool  # score_level "episode": the estimator sees, and selection counts, whole trajectories
 
     @property
     def units(self) -> np.ndarray | None:
-        """Per row, the unit of selection: its episode, or None (the row itself)."""
-        return self.episodes if self.by_episode else None
+        """Per row, the unit of selection: its trajectory, or None (the row itself)."""
+        return self.trajectories if self.by_trajectory else None
 
     @cached_property
     def seen(self) -> np.ndarray | slice:
-        """The rows whose scores the estimator sees: one per episode, or all."""
-        return _first_rows(self.episodes) if self.by_episode else slice(None)
+        """The rows whose scores the estimator sees: one per trajectory, or all."""
+        return _first_rows(self.trajectories) if self.by_trajectory else slice(None)
+
+    @cached_property
+    def seen_by_trajectory(self) -> list[np.ndarray]:
+        """The seen rows grouped by trajectory, in trajectory order (what the bootstrap resamples)."""
+        seen = np.arange(len(self.x))[self.seen]
+        owner = self.trajectories[seen]
+        order = np.argsort(owner, kind="stable")
+        return np.split(seen[order], np.flatnonzero(np.diff(owner[order])) + 1)
+
+    def rows_per_trajectory(self, mask: np.ndarray) -> list[int]:
+        """How many of each trajectory's drawn rows ``mask`` holds."""
+        return np.bincount(self.trajectories, weights=mask, minlength=self.trajectories.max() + 1).astype(int).tolist()
+
+    def description(self) -> dict:
+        """Per trajectory (in number order) its episode id and drawn rows: what the selection record counts."""
+        return {"episode_id": self.episodes[_first_rows(self.trajectories)].tolist(),
+                "drawn_rows": self.rows_per_trajectory(np.ones(len(self.x)))}
 
 
 def estimate(gamma: annotate.Gamma, config: EstimateAlphaConfig, progress: Progress = no_progress) -> list[dict]:
-    """Run Algorithm 1 in each of ``config.directions``; per direction α̂, β̂ and the trace.
+    """Run Algorithm 1 in each of ``config.directions``; per direction α̂, β̂, its interval and the trace.
 
     Iteration 1 fits Γ+ against Γ− whatever the direction, so its classifiers and scores are
     shared: there the directions are two readings of the same scores (eq. 7); from
@@ -181,21 +300,23 @@ def estimate(gamma: annotate.Gamma, config: EstimateAlphaConfig, progress: Progr
     drawn = [_draw_rows(transitions, name, config.per_episode, rng)
              for transitions, name in ((gamma.plus, "Γ+"), (gamma.minus, "Γ−"))]
     # Folds only after both sides' rows: the order of draws that keeps earlier artifacts reproducible.
-    plus, minus = (_Side(x, episodes, episode_folds(episodes, config.folds, rng), config.score_level == "episode")
-                   for x, episodes in drawn)
+    plus, minus = (_Side(x, episodes, trajectories, episode_folds(episodes, config.folds, rng),
+                         config.score_level == "episode")
+                   for x, episodes, trajectories in drawn)
     first = _cross_fit(plus, minus, _full_sets(plus, minus), config, rng)
     return [_run_direction(plus, minus, config, direction, first, copy.deepcopy(rng), progress)
             for direction in config.directions]
 
 
 def _draw_rows(transitions: annotate.Transitions, name: str, per_episode: int,
-               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """concat(s, a) and episode ids of ``per_episode`` rows drawn from every episode."""
+               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """concat(s, a), episode ids and trajectory numbers of ``per_episode`` rows drawn from every trajectory."""
     x = np.concatenate([transitions.observations, transitions.actions.astype(np.float64)], axis=1)
     if not np.isfinite(x).all():
         raise InputError(f"{name} holds non-finite observations or actions")
-    rows = balanced_rows(transitions.episode_ids, per_episode, rng)
-    return x[rows], transitions.episode_ids[rows]
+    trajectories = trajectory_units(transitions.episode_ids, transitions.trajectories)
+    rows = balanced_rows(trajectories, per_episode, rng)
+    return x[rows], transitions.episode_ids[rows], trajectories[rows]
 
 
 def _full_sets(plus: _Side, minus: _Side) -> tuple[np.ndarray, ...]:
@@ -224,9 +345,25 @@ def _cross_fit(plus: _Side, minus: _Side, masks: tuple[np.ndarray, ...], config:
         reports.append(report)
     if not (np.isfinite(plus_scores).all() and np.isfinite(minus_scores).all()):
         raise InputError("the classifier produced non-finite scores")
-    if plus.by_episode:  # every row carries its trajectory's mean score
-        plus_scores, minus_scores = episode_means(plus_scores, plus.episodes), episode_means(minus_scores, minus.episodes)
+    if plus.by_trajectory:  # every row carries its trajectory's mean score
+        plus_scores = trajectory_means(plus_scores, plus.trajectories)
+        minus_scores = trajectory_means(minus_scores, minus.trajectories)
     return plus_scores, minus_scores, reports
+
+
+def _estimate_beta(plus_scores: np.ndarray, minus_scores: np.ndarray, config: EstimateAlphaConfig,
+                   direction: str) -> MPEResult:
+    """Eq. 4-6: β̂, the weight of the direction's component inside its mixture, from seen scores."""
+    estimator = partial(ESTIMATORS[config.estimator], **ESTIMATOR_OPTIONS.get((config.estimator, direction), {}))
+    if direction == "under":  # component Γ−: "looks like Γ−" is 1 − f
+        return estimator(1 - minus_scores, 1 - plus_scores)
+    return estimator(plus_scores, minus_scores)  # component Γ+
+
+
+def _clipped_alpha(beta: float, direction: str) -> tuple[float, float]:
+    """Eq. 7's α̂, raw and clipped to (0, 1]."""
+    raw_alpha = alpha_from_beta(beta, direction)
+    return raw_alpha, float(np.clip(raw_alpha, 1e-6, 1.0))
 
 
 def _run_direction(plus: _Side, minus: _Side, config: EstimateAlphaConfig, direction: str, first: tuple,
@@ -238,12 +375,8 @@ def _run_direction(plus: _Side, minus: _Side, config: EstimateAlphaConfig, direc
     for iteration in range(config.iterations):
         masks = (plus_in_dplus, minus_in_dminus, minus_in_dplus, plus_in_dminus)
         plus_scores, minus_scores, reports = first if iteration == 0 else _cross_fit(plus, minus, masks, config, rng)
-        if direction == "under":  # component Γ−: "looks like Γ−" is 1 − f
-            result = ESTIMATORS[config.estimator](1 - minus_scores[minus.seen], 1 - plus_scores[plus.seen])
-        else:  # component Γ+
-            result = ESTIMATORS[config.estimator](plus_scores[plus.seen], minus_scores[minus.seen])
-        raw_alpha = alpha_from_beta(result.beta, direction)
-        alpha = float(np.clip(raw_alpha, 1e-6, 1.0))
+        result = _estimate_beta(plus_scores[plus.seen], minus_scores[minus.seen], config, direction)
+        raw_alpha, alpha = _clipped_alpha(result.beta, direction)
         sizes = (int(plus_in_dplus.sum() + minus_in_dplus.sum()), int(minus_in_dminus.sum() + plus_in_dminus.sum()))
         if config.selection == "paper":
             # Algorithm 1, lines 7-8: D+ is the top (2α̂ − α̂²) of Γ+, D− the bottom (1 − α̂²) of Γ−.
@@ -266,22 +399,79 @@ def _run_direction(plus: _Side, minus: _Side, config: EstimateAlphaConfig, direc
             "validation_loss": float(np.mean([r.validation_loss for r in reports])),
             "validation_accuracy": float(np.mean([r.validation_accuracy for r in reports])),
             "held_out_auc": _auc(plus_scores, minus_scores), "estimator_details": result.details,
+            # What this α̂ selects (the next iteration's training sets): per trajectory of each
+            # side, in number order, how many of its drawn rows go to D+ and to D−.
+            "selection": {
+                "d_plus": {"plus": plus.rows_per_trajectory(plus_in_dplus),
+                           "minus": minus.rows_per_trajectory(minus_in_dplus)},
+                "d_minus": {"plus": plus.rows_per_trajectory(plus_in_dminus),
+                            "minus": minus.rows_per_trajectory(minus_in_dminus)},
+            },
         })
         progress(f"α̂ {direction}", iteration + 1, config.iterations, alpha=alpha)
     last = trace[-1]
+    interval = bootstrap_interval(plus, minus, plus_scores, minus_scores, config, direction)
     return {"direction": direction, "alpha": last["alpha"], "beta": last["beta"], "clipped": last["clipped"],
-            "trace": trace}
+            **interval, "trajectories": {"plus": plus.description(), "minus": minus.description()}, "trace": trace}
 
 
-def episode_means(scores: np.ndarray, episode_ids: np.ndarray) -> np.ndarray:
-    """Every row's score replaced by the mean score of its episode."""
-    _, inverse = np.unique(episode_ids, return_inverse=True)
+def bootstrap_interval(plus: _Side, minus: _Side, plus_scores: np.ndarray, minus_scores: np.ndarray,
+                       config: EstimateAlphaConfig, direction: str) -> dict:
+    """Percentile interval of α̂ from ``config.bootstrap_resamples`` resamples of trajectories.
+
+    Each resample draws each side's trajectories with replacement, keeps their held-out
+    scores (the last iteration's) fixed, and re-runs the MPE estimator and eq. 7. Cheap,
+    since no classifier is refitted — one MPE estimate per resample — but so the interval
+    leaves out the classifier's own variability. Seeded from ``config.seed`` on a stream
+    of its own, so the estimate itself draws what it always drew.
+
+    Returns:
+        ``alpha_interval`` ([low, high] at :data:`INTERVAL_LEVEL`, None without resamples),
+        ``interval_level``, ``bootstrap_resamples`` and ``bootstrap_failures`` (resamples
+        on which the estimator found no estimate, left out).
+    """
+    rng = np.random.default_rng([config.seed, 1])
+    alphas, failures = [], 0
+    for _ in range(config.bootstrap_resamples):
+        plus_rows, minus_rows = (
+            np.concatenate([groups[i] for i in rng.integers(len(groups), size=len(groups))])
+            for groups in (plus.seen_by_trajectory, minus.seen_by_trajectory))
+        try:
+            result = _estimate_beta(plus_scores[plus_rows], minus_scores[minus_rows], config, direction)
+        except InputError:  # e.g. BBE finds no usable threshold on a degenerate resample
+            failures += 1
+            continue
+        alphas.append(_clipped_alpha(result.beta, direction)[1])
+    tail = 100 * (1 - INTERVAL_LEVEL) / 2
+    interval = np.percentile(alphas, [tail, 100 - tail]).tolist() if alphas else None
+    return {"alpha_interval": interval, "interval_level": INTERVAL_LEVEL,
+            "bootstrap_resamples": config.bootstrap_resamples, "bootstrap_failures": failures}
+
+
+def alpha_flags(results: list[dict]) -> list[str]:
+    """Warnings on :func:`estimate`'s results, each a sentence that says what to do."""
+    flags = [f"{r['direction']}: estimate outside (0, 1] was clipped" for r in results if r["clipped"]]
+    auc = results[0]["trace"][0]["held_out_auc"]  # iteration 1: Γ+ against Γ−, shared by the directions
+    if auc < MIN_SEPARATING_AUC:
+        flags.append(f"Γ+ and Γ− barely separate (held-out AUC {auc:.2f} < {MIN_SEPARATING_AUC}), so α̂ is "
+                     "close to a guess: annotate more trajectories, or draw the pool from more distinct tiers")
+    for r in results:
+        if r["alpha_interval"] is not None and r["alpha_interval"][1] - r["alpha_interval"][0] > MAX_INTERVAL_WIDTH:
+            low, high = r["alpha_interval"]
+            flags.append(f"{r['direction']}: the {r['interval_level']:.0%} interval of α̂, [{low:.3f}, {high:.3f}], "
+                         f"is wider than {MAX_INTERVAL_WIDTH}: annotate more trajectories, or use more distinct tiers")
+    return flags
+
+
+def trajectory_means(scores: np.ndarray, trajectories: np.ndarray) -> np.ndarray:
+    """Every row's score replaced by the mean score of its trajectory."""
+    _, inverse = np.unique(trajectories, return_inverse=True)
     return (np.bincount(inverse, weights=scores) / np.bincount(inverse))[inverse]
 
 
-def _first_rows(episode_ids: np.ndarray) -> np.ndarray:
-    """One row index per episode."""
-    return np.unique(episode_ids, return_index=True)[1]
+def _first_rows(units: np.ndarray) -> np.ndarray:
+    """One row index per unit (trajectory), in unit order."""
+    return np.unique(units, return_index=True)[1]
 
 
 def _top_fraction(scores: np.ndarray, fraction: float, highest: bool, at_least: int = 1,
@@ -289,7 +479,7 @@ def _top_fraction(scores: np.ndarray, fraction: float, highest: bool, at_least: 
     """Mask of the ``fraction`` of units with the highest (or lowest) scores.
 
     A unit is a row, or with ``units`` (one id per row, rows of a unit sharing a score) a
-    whole episode: the fraction is then counted in episodes and none is split.
+    whole trajectory: the fraction is then counted in trajectories and none is split.
     """
     unit_of = np.arange(len(scores)) if units is None else units
     unit_ids, first = np.unique(unit_of, return_index=True)
@@ -326,9 +516,10 @@ def run(config: EstimateAlphaConfig, store: Store, progress: Progress = no_progr
         _plot(results, draft.path / "alpha.png", config.estimator)
         draft.metrics.update({
             "alpha": results[0]["alpha"], "beta": results[0]["beta"], "direction": results[0]["direction"],
-            "clipped": results[0]["clipped"],
+            "clipped": results[0]["clipped"], "alpha_interval": results[0]["alpha_interval"],
+            "held_out_auc": results[0]["trace"][0]["held_out_auc"], "protocol": config.protocol,
             **{f"alpha_{r['direction']}": r["alpha"] for r in results},
-            "flags": [f"{r['direction']}: estimate outside (0, 1] was clipped" for r in results if r["clipped"]],
+            "flags": alpha_flags(results),
             "gamma_plus_transitions": len(gamma.plus.steps), "gamma_minus_transitions": len(gamma.minus.steps),
             "wall_time_s": round(seconds, 2),
         })
