@@ -12,7 +12,8 @@ from rich.table import Table
 from vpil_cli.main import cli, err, fail, handle_errors, out, pass_store, print_ref, run_stage
 from vpil_data.artifacts.store import KINDS, Store
 from vpil_data.errors import InputError
-from vpil_data.mpe.classifier import ClassifierConfig
+from vpil_data.mpe import ESTIMATORS
+from vpil_data.mpe.classifier import OPTIMIZERS
 from vpil_data.report import inspect as inspect_report
 from vpil_data.report.tables import RowTable, artifacts_table, demonstrators_table, tier_detail_table
 from vpil_data.rl import ppo
@@ -194,37 +195,59 @@ def occupancy_command(store: Store, annotation_ref, gamma, alpha, name, force) -
 # -- expert-ratio estimation ------------------------------------------------------------------
 
 
+def _protocol_default(setting: str) -> str:
+    """Help text naming each protocol's value of ``setting`` (the values live in estimate_alpha.PROTOCOLS)."""
+    values = ", ".join(f"{p} {estimate_alpha.protocol_value(p, setting)}" for p in estimate_alpha.PROTOCOLS)
+    return f"[default: the protocol's: {values}]"
+
+
 @cli.command("estimate-alpha")
 @click.option("--annotation", "annotation_ref", required=True, help="annotation ref")
-@click.option("--estimator", default="bbe", show_default=True, help="mixture-proportion estimator: bbe, km1, km2, en")
+@click.option("--protocol", type=click.Choice(list(estimate_alpha.PROTOCOLS)), default="measured", show_default=True,
+              help="named setting: measured (one score per trajectory, one iteration, Adam: the most accurate "
+                   "measured) or paper (Algorithm 1 as printed: per-transition scores, 3 iterations, the paper's "
+                   "decayed SGD); the flags below override its values")
+@click.option("--estimator", type=click.Choice(list(ESTIMATORS)), default=None,
+              help="mixture-proportion estimator: bbe (Garg et al.), bbe-reference (BBE as the reference code "
+                   "computes it), km1 / km2 (Ramaswamy et al.'s kernel mean, rules b / a), en (Elkan-Noto) "
+                   + _protocol_default("estimator"))
 @click.option("--direction", default="under", show_default=True,
               help="under (Γ− inside Γ+, the paper's choice), over (Γ+ inside Γ−), or both")
-@click.option("--iterations", type=int, default=estimate_alpha.EstimateAlphaConfig.iterations, show_default=True,
-              help="rounds of Algorithm 1 (classifier, estimate, data selection)")
-@click.option("--selection", type=click.Choice(estimate_alpha.SELECTIONS), default="paper", show_default=True,
+@click.option("--iterations", type=int, default=None,
+              help="rounds of Algorithm 1 (classifier, estimate, data selection) " + _protocol_default("iterations"))
+@click.option("--selection", type=click.Choice(estimate_alpha.SELECTIONS), default=None,
               help="data selection between iterations (none with --iterations 1): Algorithm 1's, "
-                   "or the reference code's swap schedule")
-@click.option("--per-episode", type=int, default=200, show_default=True,
-              help="transitions drawn from each episode so every trajectory weighs the same (0: all, unweighted)")
-@click.option("--score-level", type=click.Choice(estimate_alpha.SCORE_LEVELS),
-              default=estimate_alpha.EstimateAlphaConfig.score_level, show_default=True,
-              help="what the estimator sees: every (s, a) score (Algorithm 1) or one mean score per trajectory")
-@click.option("--optimizer", type=click.Choice(["adam", "sgd-reference"]), default="adam", show_default=True,
-              help="classifier training: Adam with early stopping, or the reference code's plain SGD")
+                   "or the reference code's swap schedule " + _protocol_default("selection"))
+@click.option("--per-episode", type=int, default=None,
+              help="transitions drawn from each trajectory so every one weighs the same (0: all, unweighted) "
+                   + _protocol_default("per_episode"))
+@click.option("--score-level", type=click.Choice(estimate_alpha.SCORE_LEVELS), default=None,
+              help="what the estimator sees: every (s, a) score (Algorithm 1) or one mean score per trajectory "
+                   + _protocol_default("score_level"))
+@click.option("--optimizer", type=click.Choice(OPTIMIZERS), default=None,
+              help="classifier training: Adam with early stopping, the reference code's plain SGD, or the paper's "
+                   "SGD decayed ×0.99 per step (both SGDs keep early stopping as a guard) "
+                   + _protocol_default("optimizer"))
+@click.option("--bootstrap", "bootstrap_resamples", type=int, default=None,
+              help="bootstrap resamples of trajectories for the α̂ interval (0: none) "
+                   + _protocol_default("bootstrap_resamples"))
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--name", default=None, help="artifact name (default: the annotation's name)")
 @click.option("--force", is_flag=True, help="make a new version even if this config was run before")
 @pass_store
 @handle_errors
-def estimate_alpha_command(store: Store, annotation_ref, estimator, direction, iterations, selection, per_episode,
-                           score_level, optimizer, seed, name, force) -> None:
-    """Estimate the expert ratio α from Γ+ and Γ− alone (Algorithm 1)."""
+def estimate_alpha_command(store: Store, annotation_ref, protocol, estimator, direction, iterations, selection,
+                           per_episode, score_level, optimizer, bootstrap_resamples, seed, name, force) -> None:
+    """Estimate the expert ratio α from Γ+ and Γ− alone (Algorithm 1), with a bootstrap interval."""
     directions = estimate_alpha.DIRECTIONS if direction == "both" else (direction,)
-    config = estimate_alpha.EstimateAlphaConfig(
-        annotation_ref, estimator, directions, iterations, selection=selection, per_episode=per_episode,
-        score_level=score_level, classifier=ClassifierConfig(optimizer=optimizer), seed=seed, name=name)
+    config = estimate_alpha.protocol_config(
+        protocol, annotation_ref, seed, estimator=estimator, directions=directions, iterations=iterations,
+        selection=selection, per_episode=per_episode, score_level=score_level, optimizer=optimizer,
+        bootstrap_resamples=bootstrap_resamples, name=name)
     result = run_stage(estimate_alpha.run, config, store, force)
     render(inspect_report.alpha_table(result.artifact))
+    for flag in result.artifact.metrics["flags"]:
+        err.print(f"warning: {flag}")
     print_ref(result.artifact)
 
 

@@ -352,3 +352,25 @@ def test_overlapping_gamma_is_flagged():
     assert results[0]["trace"][0]["held_out_auc"] < estimate_alpha.MIN_SEPARATING_AUC
     flags = estimate_alpha.alpha_flags(results)
     assert any("barely separate" in flag and "more trajectories" in flag for flag in flags)
+
+
+def test_cli_protocol_with_a_flag_over_it_and_warnings_on_stderr(pipeline, annotation, monkeypatch):
+    from click.testing import CliRunner
+
+    from vpil_cli import commands  # noqa: F401  (registers the commands)
+    from vpil_cli.main import cli
+
+    store, _, _ = pipeline
+    small_paper = {**estimate_alpha.PROTOCOLS["paper"],
+                   "classifier": dataclasses.replace(estimate_alpha.PAPER_CLASSIFIER, hidden=(32, 16), max_epochs=3)}
+    monkeypatch.setitem(estimate_alpha.PROTOCOLS, "paper", small_paper)
+    result = CliRunner().invoke(cli, ["--store", str(store.root), "estimate-alpha", "--annotation", annotation.ref,
+                                      "--protocol", "paper", "--iterations", "1", "--name", "cli-paper"])
+    assert result.exit_code == 0, result.output
+    art = store.resolve("alpha-estimate/cli-paper", estimate_alpha.KIND)
+    config = art.manifest["config"]
+    assert (config["protocol"], config["iterations"], config["score_level"]) == ("paper", 1, "transition")
+    assert config["classifier"]["optimizer"] == "sgd-paper" and art.metrics["protocol"] == "paper"
+    warnings = [line[len("warning: "):] for line in result.stderr.splitlines() if line.startswith("warning: ")]
+    assert art.metrics["flags"] and len(warnings) == len(art.metrics["flags"])  # six trajectories: a wide interval
+    assert "interval" in result.stderr and "protocol paper" in result.stderr

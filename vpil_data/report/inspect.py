@@ -136,16 +136,28 @@ def pool_returns_table(pool: Artifact) -> RowTable:
 
 
 def alpha_table(estimate: Artifact) -> RowTable:
-    """α̂ per direction and iteration (the estimate never saw the truth; this table does not either)."""
+    """α̂ per direction and iteration, the final one with its bootstrap interval (the estimate
+    never saw the truth; this table does not either)."""
     results = json.loads(estimate.file("estimate.json").read_text())
-    table = RowTable(f"alpha-estimate {estimate.ref} ({estimate.config['estimator']})",
-                     ["direction", "iteration", "β̂", "α̂", "|D+|", "|D−|", "held-out AUC", "classifier epochs"])
+    protocol = estimate.config.get("protocol", "measured")  # artifacts from before protocols: today's defaults
+    table = RowTable(f"alpha-estimate {estimate.ref} ({estimate.config['estimator']}, protocol {protocol})",
+                     ["direction", "iteration", "β̂", "α̂", "α̂ interval", "|D+|", "|D−|", "held-out AUC",
+                      "classifier epochs"])
     for r in results:
         for t in r["trace"]:
+            final = t is r["trace"][-1]
             table.rows.append([r["direction"], t["iteration"], f"{t['beta']:.4f}", f"{t['alpha']:.4f}"
-                               + (" (clipped)" if t["clipped"] else ""), t["train_plus"], t["train_minus"],
-                               f"{t['held_out_auc']:.3f}", t["classifier_epochs"]])
+                               + (" (clipped)" if t["clipped"] else ""), _interval(r) if final else "",
+                               t["train_plus"], t["train_minus"], f"{t['held_out_auc']:.3f}", t["classifier_epochs"]])
     return table
+
+
+def _interval(result: dict) -> str:
+    """A direction's bootstrap interval of α̂, e.g. "[0.210, 0.320] (95%)", or "—" without one."""
+    if result.get("alpha_interval") is None:
+        return "—"
+    low, high = result["alpha_interval"]
+    return f"[{low:.3f}, {high:.3f}] ({result['interval_level']:.0%})"
 
 
 def policy_table(policies: list[Artifact]) -> RowTable:
