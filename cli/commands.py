@@ -261,6 +261,10 @@ def estimate_alpha_command(store: Store, annotation_ref, protocol, estimator, di
 @click.option("--alpha", type=float, default=None, help="compiler: α (default: the annotation's configured α)")
 @click.option("--alpha-estimate", "alpha_estimate", default=None,
               help="compiler-e: alpha-estimate ref of this annotation (default: estimate it now)")
+@click.option("--alpha-protocol", type=click.Choice(sorted(estimate_alpha.PROTOCOLS)),
+              default=train.TrainConfig.alpha_protocol, show_default=True,
+              help="compiler-e without --alpha-estimate: the estimate-alpha protocol that estimates α now "
+                   "(measured: the measured-best default; paper: Algorithm 1 as printed)")
 @click.option("--objective", type=click.Choice(train.OBJECTIVES), default="paper", show_default=True,
               help="paper: eq. 8's weights; reference: the authors' coded loss (weights 1, 1+α, 1; reward σ)")
 @click.option("--reward", type=click.Choice(sorted(REWARDS)), default=None,
@@ -290,7 +294,8 @@ def estimate_alpha_command(store: Store, annotation_ref, protocol, estimator, di
               help="continue from this checkpoint file (it must be of the same config)")
 @pass_store
 @handle_errors
-def train_command(store: Store, annotation_ref, method, env_id, alpha, alpha_estimate, objective, reward, steps,
+def train_command(store: Store, annotation_ref, method, env_id, alpha, alpha_estimate, alpha_protocol, objective,
+                  reward, steps,
                   preset_name, eval_every, eval_episodes, d_lr, d_batch, d_updates, gradient_penalty, d_entropy,
                   no_d_normalize, d_sampling, policy_updates_per_round, seed, name, force, resume, resume_from) -> None:
     """Learn a policy from an annotation: COMPILER, COMPILER-E or a baseline, with evaluation."""
@@ -298,7 +303,8 @@ def train_command(store: Store, annotation_ref, method, env_id, alpha, alpha_est
                                         normalize=not no_d_normalize, gradient_penalty=gradient_penalty,
                                         entropy_coef=d_entropy, sampling=d_sampling)
     config = train.TrainConfig(
-        annotation_ref, method, env_id=env_id, alpha=alpha, alpha_estimate=alpha_estimate, objective=objective,
+        annotation_ref, method, env_id=env_id, alpha=alpha, alpha_estimate=alpha_estimate,
+        alpha_protocol=alpha_protocol, objective=objective,
         steps=steps, eval_every=eval_every, eval_episodes=eval_episodes,
         adversarial=AdversarialConfig(ppo.preset(preset_name), discriminator, reward, policy_updates_per_round),
         seed=seed, name=name)
@@ -307,6 +313,13 @@ def train_command(store: Store, annotation_ref, method, env_id, alpha, alpha_est
         result = run_stage(stage, config, store, force)
     except KeyboardInterrupt:
         fail("interrupted; nothing was committed, the last checkpoint is kept: add --resume to continue", 130)
+    m = result.artifact.metrics
+    if m.get("alpha_protocol"):
+        interval = m.get("alpha_interval")
+        shown = f" (95 % interval {interval[0]:.3f}–{interval[1]:.3f})" if interval else ""
+        err.print(f"α̂ = {m['alpha']:.3f}{shown}, estimated with estimate-alpha's {m['alpha_protocol']} protocol")
+        for flag in m.get("alpha_flags", []):
+            err.print(f"warning: {flag}")
     render(inspect_report.policy_table([result.artifact]))
     print_ref(result.artifact)
 

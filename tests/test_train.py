@@ -90,6 +90,10 @@ def test_compiler_e_never_reads_the_truth(pipeline, annotation, tmp_path):
     art = train.run(config, store).artifact
     assert art.metrics["alpha"] == estimate.metrics["alpha"]
     assert estimate.ref in [i["ref"] for i in art.manifest["inputs"]]
+    # the policy records which estimate-alpha setting made its α̂, and how sure that was
+    assert art.metrics["alpha_protocol"] == "measured"
+    assert art.metrics["alpha_interval"] == estimate.metrics["alpha_interval"]
+    assert art.metrics["alpha_flags"] == estimate.metrics["flags"]
     copy = Store(tmp_path / "copy")
     shutil.copytree(store.root, copy.root)
     (copy.resolve(f"annotation/{annotation.ref}").path / annotate.TRUTH).unlink()

@@ -12,7 +12,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from vpil_data.artifacts.store import Artifact, Store, slug
-from vpil_data.mpe.classifier import ClassifierConfig
 from vpil_data.report.inspect import annotation_table, policy_table, pool_returns_table
 from vpil_data.report.tables import RowTable, demonstrators_table
 from vpil_data.stages import annotate, collect, demonstrators, estimate_alpha, occupancy, train
@@ -57,9 +56,9 @@ def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> D
     annotated = annotate.run(annotate.AnnotateConfig(pool.artifact.ref, DEMO_ALPHA, 100, seed=config.seed),
                              store, progress)
     occupied = occupancy.run(occupancy.OccupancyConfig(annotated.artifact.ref), store, progress)
-    estimated = estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(
-        annotated.artifact.ref, directions=estimate_alpha.DIRECTIONS, seed=config.seed,
-        classifier=ClassifierConfig(max_train_per_side=2_000)), store, progress)  # the paper's network, less data
+    estimated = estimate_alpha.run(estimate_alpha.protocol_config(
+        "measured", annotated.artifact.ref, seed=config.seed, directions=estimate_alpha.DIRECTIONS,
+        max_train_per_side=2_000), store, progress)  # the paper's network, less data
     policies = [train.run(train.TrainConfig(annotated.artifact.ref, method, steps=imitation_steps,
                                             eval_every=max(1, imitation_steps // 10), seed=config.seed,
                                             alpha_estimate=estimated.artifact.ref if method == "compiler-e" else None),

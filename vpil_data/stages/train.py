@@ -4,7 +4,9 @@ Methods:
 
 - ``compiler``: α given (default: the α the annotation was simulated with); eq. 8.
 - ``compiler-e``: α from an ``alpha-estimate`` artifact of the same annotation, or
-  estimated here with ``estimate-alpha``'s defaults (and written as its own artifact).
+  estimated here with ``estimate-alpha``'s protocol ``alpha_protocol`` (``measured``, the
+  measured-best default, or ``paper``, Algorithm 1 as printed), written as its own
+  artifact; the policy records which protocol made α̂ and its interval.
 - ``gail``: GAIL with Γ+ as the demonstrations (the paper's main baseline).
 - ``gail-expert``: GAIL on expert-level demonstrations (the skyline, the paper's
   GAIL_expert): as many episodes of the pool's expert tier as Γ+ has trajectories, drawn
@@ -76,6 +78,8 @@ class TrainConfig:
         env_id: when given, must be the annotation's env (a guard against mix-ups).
         alpha: α for ``compiler`` (default: the annotation's configured α).
         alpha_estimate: ref of an ``alpha-estimate`` for ``compiler-e`` (default: estimate now).
+        alpha_protocol: the ``estimate-alpha`` protocol that estimates α now for
+            ``compiler-e`` (:data:`estimate_alpha.PROTOCOLS`); ignored with ``alpha_estimate``.
         objective: ``paper`` (eq. 8) or ``reference`` (the authors' coded loss).
         steps: env-step budget (not used by ``bc``, which takes no env steps).
         eval_every, eval_episodes: deterministic evaluation schedule.
@@ -91,6 +95,7 @@ class TrainConfig:
     env_id: str | None = None
     alpha: float | None = None
     alpha_estimate: str | None = None
+    alpha_protocol: str = "measured"
     objective: str = "paper"
     steps: int = 1_000_000
     eval_every: int = 50_000
@@ -114,6 +119,9 @@ class TrainConfig:
             raise InputError(f"--alpha must be in (0, 1], got {self.alpha}")
         if self.alpha_estimate is not None and self.method != "compiler-e":
             raise InputError("--alpha-estimate applies to --method compiler-e only")
+        if self.alpha_protocol not in estimate_alpha.PROTOCOLS:
+            raise InputError(f"unknown --alpha-protocol {self.alpha_protocol!r}: "
+                             f"choose from {', '.join(estimate_alpha.PROTOCOLS)}")
         if min(self.steps, self.eval_every, self.eval_episodes, self.checkpoint_every) < 1:
             raise InputError("steps, eval-every, eval-episodes and checkpoint-every must be positive")
         if self.seed < 0:
@@ -200,8 +208,8 @@ def resolve_alpha(config: TrainConfig, annotation: Artifact, store: Store,
     if config.method != "compiler-e":
         return None, None
     if config.alpha_estimate is None:
-        estimated = estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(annotation.ref, seed=config.seed),
-                                       store, progress).artifact
+        estimated = estimate_alpha.run(estimate_alpha.protocol_config(config.alpha_protocol, annotation.ref,
+                                                                      seed=config.seed), store, progress).artifact
     else:
         estimated = store.resolve(config.alpha_estimate, estimate_alpha.KIND)
         made_from = estimated.manifest["inputs"][0]["ref"]
@@ -209,6 +217,15 @@ def resolve_alpha(config: TrainConfig, annotation: Artifact, store: Store,
             raise InputError(f"alpha-estimate {estimated.ref} was made from annotation {made_from}, "
                              f"not from {annotation.ref}")
     return float(estimated.metrics["alpha"]), estimated
+
+
+def _alpha_provenance(estimate: Artifact | None) -> dict[str, Any]:
+    """Which estimate-alpha setting made COMPILER-E's α̂, its interval and its warnings."""
+    if estimate is None:
+        return {}
+    m = estimate.metrics
+    return {"alpha_protocol": estimate.config.get("protocol", "measured"), "alpha_interval": m.get("alpha_interval"),
+            "alpha_flags": m.get("flags", [])}
 
 
 def make_objective(method: str, objective: str, alpha: float | None) -> objectives.Objective:
@@ -304,7 +321,8 @@ def run(config: TrainConfig, store: Store, progress: Progress = no_progress, for
         final = curve[-1]
         draft.metrics.update({
             "method": config.method, "objective": objective.name if config.method != "bc" else None,
-            "alpha": alpha, "final_return_mean": final["eval_return_mean"], "final_return_std": final["eval_return_std"],
+            "alpha": alpha, **_alpha_provenance(estimate),
+            "final_return_mean": final["eval_return_mean"], "final_return_std": final["eval_return_std"],
             "final_normalised_return": final["eval_normalised_return"],
             "final_stochastic_return_mean": stochastic_mean, "final_stochastic_return_std": stochastic_std,
             "final_stochastic_normalised_return": reference.normalise(stochastic_mean, False),
