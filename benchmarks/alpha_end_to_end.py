@@ -10,8 +10,10 @@ For each α and seed: annotate N trajectories (default 100) drawn from one `vpil
 pool (the seed draws the trajectories and, in pairwise mode, the pairs), then run
 `estimate-alpha` with each estimator in both directions, with the stage's defaults unless
 --score-level or --iterations say otherwise. `--mode expected` is the paper's protocol
-(section 6, "dataset generation process": Γ± hold the expected composition); `pairwise`
-simulates the annotator pair by pair. Reports |α̂ − α| per run and its mean per
+as printed (section 6, "dataset generation process": N per side with the expected
+composition, drawn with replacement); `expected-split` the N/2-per-side variant; `pairwise`
+simulates the annotator pair by pair. Each run also records α̂'s bootstrap interval (of the
+first direction), the held-out AUC and the estimate's flags. Reports |α̂ − α| per run and its mean per
 (estimator, direction, α), the time of each estimate, and, for comparison, the α that the
 annotation's realised Γ± composition implies (what a perfect estimator of the under
 direction would return; in pairwise mode it differs from α because the pairs are random).
@@ -101,6 +103,8 @@ def main() -> None:
                 run = {"alpha": alpha, "seed": seed, "estimator": estimator, "annotation": annotation.ref,
                        "implied_alpha": implied_alpha(truth),
                        **{f"alpha_{d}": m[f"alpha_{d}"] for d in args.directions}, "seconds": m["wall_time_s"],
+                       "alpha_interval": m.get("alpha_interval"), "held_out_auc": m.get("held_out_auc"),
+                       "flags": m.get("flags", []),
                        "reused": result.reused, "wall_s": round(seconds, 1)}
                 runs.append(run)
                 print(json.dumps(run), flush=True)

@@ -276,6 +276,30 @@ def test_copies_of_an_episode_share_a_fold():
     assert folds[0] == folds[4]
 
 
+def test_an_episode_on_both_sides_is_never_scored_by_a_classifier_that_saw_it():
+    """The paper's expected protocol draws Γ+ and Γ− with replacement from the same
+    trajectories. Here both sides are draws from one set of 40 episodes, each with a
+    memorisable signature: no classifier can tell the sides apart (AUC 1/2), unless it
+    scores an episode it was trained on from the other side (then the AUC falls far below)."""
+    rng = np.random.default_rng(0)
+    signature = rng.normal(0.0, 3.0, (40, 2))
+
+    def side(ids):
+        obs = np.concatenate([signature[i] + rng.normal(0, 0.1, (30, 2)) for i in ids])
+        episode_ids = np.repeat(ids, 30)
+        return annotate.Transitions(obs, np.zeros((len(obs), 1), np.float32), episode_ids,
+                                    np.tile(np.arange(30), len(ids)), np.repeat(np.arange(len(ids)), 30))
+
+    plus_ids, minus_ids = rng.choice(40, 40), rng.choice(40, 40)
+    gamma = annotate.Gamma(side(plus_ids), side(minus_ids), plus_ids.tolist(), minus_ids.tolist())
+    config = estimate_alpha.EstimateAlphaConfig("unused", per_episode=30, bootstrap_resamples=0,
+                                                classifier=ClassifierConfig(hidden=(256, 256), max_epochs=60, patience=5))
+    auc = estimate_alpha.estimate(gamma, config)[0]["trace"][0]["held_out_auc"]
+    assert abs(auc - 0.5) < 0.1, auc  # folded per side, it is 0.33
+    folds = estimate_alpha.shared_folds(np.array([1, 2, 3]), np.array([0, 1, 0]), np.array([3, 4, 2]), np.array([1, 1, 0]))
+    assert folds.tolist() == [0, 1, 1]  # 3 and 2 take their Γ+ folds, 4 (Γ− only) keeps its own
+
+
 def test_protocols_name_their_settings_and_flags_override_them():
     measured = estimate_alpha.protocol_config("measured", "ann", seed=3)
     assert measured == estimate_alpha.EstimateAlphaConfig("ann", seed=3)

@@ -225,6 +225,19 @@ def episode_folds(ids: np.ndarray, folds: int, rng: np.random.Generator) -> np.n
     return np.array([fold_of[i] for i in ids.tolist()], dtype=np.int64)
 
 
+def shared_folds(plus_ids: np.ndarray, plus_fold: np.ndarray, minus_ids: np.ndarray,
+                 minus_fold: np.ndarray) -> np.ndarray:
+    """Γ−'s folds with every episode that Γ+ holds too moved to its fold in Γ+.
+
+    The paper's expected protocol draws both sides with replacement from the same
+    trajectories, so most non-expert episodes sit on both sides; folded apart, a classifier
+    would score in Γ− an episode it was trained on as Γ+ (and the other way round), which
+    drives the held-out AUC below 0.5. Where the sides share nothing this changes nothing.
+    """
+    fold_in_plus = dict(zip(plus_ids.tolist(), plus_fold.tolist()))
+    return np.array([fold_in_plus.get(i, f) for i, f in zip(minus_ids.tolist(), minus_fold.tolist())], dtype=np.int64)
+
+
 def trajectory_units(episode_ids: np.ndarray, trajectories: np.ndarray) -> np.ndarray:
     """Per row, its trajectory's number: the rank of (episode id, trajectory).
 
@@ -300,9 +313,10 @@ def estimate(gamma: annotate.Gamma, config: EstimateAlphaConfig, progress: Progr
     drawn = [_draw_rows(transitions, name, config.per_episode, rng)
              for transitions, name in ((gamma.plus, "Γ+"), (gamma.minus, "Γ−"))]
     # Folds only after both sides' rows: the order of draws that keeps earlier artifacts reproducible.
-    plus, minus = (_Side(x, episodes, trajectories, episode_folds(episodes, config.folds, rng),
-                         config.score_level == "episode")
-                   for x, episodes, trajectories in drawn)
+    plus_fold, minus_fold = (episode_folds(episodes, config.folds, rng) for _, episodes, _ in drawn)
+    minus_fold = shared_folds(drawn[0][1], plus_fold, drawn[1][1], minus_fold)
+    plus, minus = (_Side(x, episodes, trajectories, fold, config.score_level == "episode")
+                   for (x, episodes, trajectories), fold in zip(drawn, (plus_fold, minus_fold)))
     first = _cross_fit(plus, minus, _full_sets(plus, minus), config, rng)
     return [_run_direction(plus, minus, config, direction, first, copy.deepcopy(rng), progress)
             for direction in config.directions]
