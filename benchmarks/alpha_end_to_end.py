@@ -59,9 +59,10 @@ def main() -> None:
     parser.add_argument("--directions", nargs="+", choices=estimate_alpha.DIRECTIONS,
                         default=list(estimate_alpha.DIRECTIONS))
     parser.add_argument("--mode", choices=annotate.MODES, default="pairwise", help="annotation mode")
-    parser.add_argument("--score-level", choices=estimate_alpha.SCORE_LEVELS,
-                        default=estimate_alpha.EstimateAlphaConfig.score_level)
-    parser.add_argument("--iterations", type=int, default=estimate_alpha.EstimateAlphaConfig.iterations)
+    parser.add_argument("--protocol", choices=list(estimate_alpha.PROTOCOLS), default="measured",
+                        help="estimate-alpha's named setting; --score-level and --iterations override it")
+    parser.add_argument("--score-level", choices=estimate_alpha.SCORE_LEVELS, default=None)
+    parser.add_argument("--iterations", type=int, default=None)
     parser.add_argument("--out", help="results file (default: results/alpha_end_to_end[_MODE][_episode][_iI][_nN]"
                                       ".json: MODE unless pairwise, I unless 1 per episode or 3 per transition, "
                                       "N unless 100)")
@@ -74,11 +75,15 @@ def main() -> None:
         return
     if args.demonstrators is None:
         parser.error("--demonstrators is required to estimate")
+    protocol = estimate_alpha.protocol_config(args.protocol, "-", score_level=args.score_level,
+                                              iterations=args.iterations)
+    args.score_level, args.iterations = protocol.score_level, protocol.iterations
     if args.out is None:
         # the names of the committed results: the two settings measured, other iteration counts marked
         usual = {"episode": 1, "transition": 3}[args.score_level] == args.iterations
         suffix = ("" if args.mode == "pairwise" else f"_{args.mode}") + ("_episode" if args.score_level == "episode" else "") \
-            + ("" if usual else f"_i{args.iterations}") + ("" if args.trajectories == 100 else f"_n{args.trajectories}")
+            + ("" if usual else f"_i{args.iterations}") + ("" if args.trajectories == 100 else f"_n{args.trajectories}") \
+            + ("" if args.protocol == "measured" else f"_{args.protocol}")
         args.out = str(RESULTS / f"alpha_end_to_end{suffix}.json")
 
     store = Store(args.store)
@@ -86,16 +91,17 @@ def main() -> None:
     runs = []
     prefix = ("bench" if args.mode == "pairwise" else f"bench-{args.mode}") + \
         ("" if args.trajectories == 100 else f"-n{args.trajectories}")
-    variant = f"-{args.score_level}-i{args.iterations}"
+    variant = f"-{args.score_level}-i{args.iterations}" + ("" if args.protocol == "measured" else f"-{args.protocol}")
     for alpha in args.alphas:
         for seed in args.seeds:
             annotation = annotate.run(annotate.AnnotateConfig(pool.ref, alpha, args.trajectories, mode=args.mode, seed=seed,
                                                               name=f"{prefix}-a{alpha}-s{seed}"), store).artifact
             truth = annotate.load_truth(annotation)  # evaluation only: the estimator never reads it
             for estimator in args.estimators:
-                config = estimate_alpha.EstimateAlphaConfig(
-                    annotation.ref, estimator, tuple(args.directions), iterations=args.iterations,
-                    score_level=args.score_level, seed=seed, name=f"{prefix}-a{alpha}-s{seed}-{estimator}{variant}")
+                config = estimate_alpha.protocol_config(
+                    args.protocol, annotation.ref, seed=seed, estimator=estimator, directions=tuple(args.directions),
+                    iterations=args.iterations, score_level=args.score_level,
+                    name=f"{prefix}-a{alpha}-s{seed}-{estimator}{variant}")
                 start = time.perf_counter()
                 result = estimate_alpha.run(config, store, force=args.force)
                 seconds = time.perf_counter() - start
@@ -115,9 +121,9 @@ def main() -> None:
            "trajectories": args.trajectories,
            "machine": {"platform": platform.platform(), "python": platform.python_version()},
            "estimators": args.estimators,  # the settings shared by all estimates, the estimator aside:
-           "estimate_alpha_config": {k: v for k, v in config_dict(estimate_alpha.EstimateAlphaConfig(
-               "-", directions=tuple(args.directions), iterations=args.iterations, score_level=args.score_level
-           )).items() if k != "estimator"},
+           "estimate_alpha_config": {k: v for k, v in config_dict(estimate_alpha.protocol_config(
+               args.protocol, "-", directions=tuple(args.directions), iterations=args.iterations,
+               score_level=args.score_level)).items() if k != "estimator"},
            "mean_abs_error_of_implied_alpha": float(np.mean(implied)), "summary": summary, "runs": runs}
     Path(args.out).write_text(json.dumps(out, indent=1, default=str) + "\n")
     for row in summary:
@@ -165,7 +171,17 @@ def markdown(results: dict) -> str:
     lines.append(f"| all: mean \\|α̂ − α\\| [against the implied α] | ({floor:.3f}) | " + " | ".join(
         f"**{c['mean_abs_error']:.3f}** [{c['mean_abs_error_vs_implied_alpha']:.3f}]" for c in cells) + " |")
     seconds = [r["seconds"] for r in runs]
-    return "\n".join(lines) + f"\n\nseconds per estimate: {min(seconds):.0f}–{max(seconds):.0f} (median {np.median(seconds):.0f})"
+    text = "\n".join(lines) + f"\n\nseconds per estimate: {min(seconds):.0f}–{max(seconds):.0f} (median {np.median(seconds):.0f})"
+    for estimator in dict.fromkeys(r["estimator"] for r in runs):
+        mine = [r for r in runs if r["estimator"] == estimator and r.get("alpha_interval")]
+        if mine:  # the 95 % bootstrap interval of the first direction: how often it holds α, how wide it is
+            held = np.mean([lo <= r["alpha"] <= hi for r in mine for lo, hi in [r["alpha_interval"]]])
+            held_implied = np.mean([lo <= r["implied_alpha"] <= hi for r in mine for lo, hi in [r["alpha_interval"]]])
+            width = np.mean([hi - lo for r in mine for lo, hi in [r["alpha_interval"]]])
+            flagged = np.mean([bool(r["flags"]) for r in mine])
+            text += (f"\n{estimator}: the 95 % interval holds α in {held:.0%} of {len(mine)} runs (the implied α in "
+                     f"{held_implied:.0%}), mean width {width:.3f}; {flagged:.0%} of runs flagged")
+    return text
 
 
 def plot(runs: list[dict], args, path: Path) -> None:
