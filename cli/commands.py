@@ -176,7 +176,7 @@ def export_pairs_command(store: Store, pool_ref: str, n_pairs: int, alpha: float
 
 @cli.command("occupancy")
 @click.option("--annotation", "annotation_ref", required=True, help="annotation ref")
-@click.option("--gamma", type=float, default=0.99, show_default=True, help="discount; 1 = uniform over transitions")
+@click.option("--gamma", type=float, default=0.99, show_default=True, help="discount; 1 = every step of a trajectory the same (trajectories always weigh the same)")
 @click.option("--alpha", type=float, default=None, help="α for the recovery plot (default: the annotation's)")
 @click.option("--name", default=None, help="artifact name (default: the annotation's name)")
 @click.option("--force", is_flag=True, help="make a new version even if this config was run before")

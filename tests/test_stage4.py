@@ -25,12 +25,26 @@ def test_alpha_from_beta_inverts_both_directions(alpha):
 def test_transition_weights():
     ids = np.array([1, 1, 1, 2, 2])
     steps = np.array([0, 1, 2, 0, 1])
-    uniform = occupancy.transition_weights(ids, steps, 1.0)
-    assert np.allclose(uniform, 0.2)
+    uniform = occupancy.transition_weights(ids, steps, 1.0)  # every trajectory weighs 1/2, whatever its length
+    assert np.allclose(uniform, [1 / 6, 1 / 6, 1 / 6, 1 / 4, 1 / 4])
     discounted = occupancy.transition_weights(ids, steps, 0.5)
     assert discounted.sum() == pytest.approx(1.0)
     assert discounted[:3].sum() == pytest.approx(0.5) and discounted[3:].sum() == pytest.approx(0.5)
     assert discounted[0] / discounted[1] == pytest.approx(2.0)
+
+
+def test_occupancy_counts_every_copy_of_a_trajectory(pipeline):
+    """In the paper's expected mode an episode can be drawn twice: each copy weighs 1/n."""
+    store, _, pool = pipeline
+    drawn = annotate.run(annotate.AnnotateConfig(pool.ref, 1 / 3, 6, mode="expected", seed=4, name="copies"),
+                         store).artifact
+    art = occupancy.run(occupancy.OccupancyConfig(drawn.ref, bins=10), store).artifact
+    from vpil_data.formats.tables import read_table, rows
+    weights = rows(read_table(art.file("weights.parquet"), "occupancy-weights"))
+    plus_ids, _ = annotate.gamma_episodes(drawn)
+    repeated = next(i for i in plus_ids if plus_ids.count(i) > 1)
+    mass = sum(w["weight"] for w in weights if w["side"] == "plus" and w["episode_id"] == repeated)
+    assert mass == pytest.approx(plus_ids.count(repeated) / len(plus_ids))
 
 
 def test_recover_expert_inverts_theorem_2():
@@ -53,7 +67,13 @@ def test_occupancy_artifact(pipeline, annotation):
     art = occupancy.run(occupancy.OccupancyConfig(annotation.ref, gamma=0.99, bins=10), store).artifact
     assert {"weights.parquet", "normalisation.json", "recovery.png"} <= set(art.manifest["files"])
     m = art.metrics
-    assert 0 <= m["tv_recovered_vs_true_expert"] <= 1 and m["alpha"] == pytest.approx(1 / 3)
+    assert m["alpha"] == pytest.approx(1 / 3)
+    assert m["tv_recovered_vs_true_expert"] != pytest.approx(m["tv_gamma_plus_vs_true_expert"])
+    # at α = 1 Theorem 2's recovery is p+ itself: the two distances must then agree exactly
+    whole = occupancy.run(occupancy.OccupancyConfig(annotation.ref, gamma=0.99, alpha=1.0, bins=10), store).artifact
+    assert whole.metrics["tv_recovered_vs_true_expert"] == pytest.approx(whole.metrics["tv_gamma_plus_vs_true_expert"],
+                                                                         abs=1e-12)
+    assert whole.metrics["recovered_negative_mass"] == 0.0
     with pytest.raises(InputError, match="--gamma"):
         occupancy.run(occupancy.OccupancyConfig(annotation.ref, gamma=0), store)
 

@@ -3,8 +3,10 @@
 Per-transition weights of the discounted empirical occupancy (paper, section 3.1):
 transition t of a trajectory gets (1 − γ)γ^t, normalised so every trajectory sums to one
 (truncated trajectories are not under-weighted), and each side's trajectories share its
-mass equally. γ = 1 means uniform over transitions, which is what the paper's practice
-(and the reference code) uses.
+mass equally (an episode drawn twice counts twice). γ = 1 weighs every step of a
+trajectory the same, still with every trajectory weighing the same: the unit Theorem 2
+counts (the reference code pools transitions instead, so long episodes weigh more; see
+:mod:`vpil_data.imitation.sampling`).
 
 Theorem 2 gives p_E = (1 + α)/(2α) p+ − (1 − α)/(2α) p−. On a 2-D PCA projection of
 (s, a) the stage histograms p+, p−, the recovered p_E and, for diagnostics only, the true
@@ -35,7 +37,7 @@ class OccupancyConfig:
 
     Attributes:
         annotation: ref of the annotation artifact.
-        gamma: discount of the occupancy measure; 1 = uniform over transitions.
+        gamma: discount of the occupancy measure; 1 = every step of a trajectory the same.
         alpha: α for the recovery plot (default: the annotation's configured α).
         bins: histogram bins per axis of the 2-D projection.
         name: the artifact's name (default: the annotation's name).
@@ -56,14 +58,17 @@ class OccupancyConfig:
             raise InputError(f"bins must be at least 2, got {self.bins}")
 
 
-def transition_weights(episode_ids: np.ndarray, steps: np.ndarray, gamma: float) -> np.ndarray:
-    """Occupancy weight of every transition; they sum to one over the set."""
-    if gamma == 1.0:
-        return np.full(len(steps), 1.0 / len(steps))
-    raw = (1 - gamma) * gamma ** steps.astype(np.float64)
-    _, inverse = np.unique(episode_ids, return_inverse=True)
-    per_episode = np.bincount(inverse, weights=raw)
-    return raw / per_episode[inverse] / len(per_episode)
+def transition_weights(trajectories: np.ndarray, steps: np.ndarray, gamma: float) -> np.ndarray:
+    """Occupancy weight of every transition; they sum to one over the set.
+
+    Step t of a trajectory weighs (1 − γ)γ^t, normalised within its trajectory (γ = 1: every
+    step the same), and every trajectory weighs the same: the trajectory-counting mixture of
+    Theorem 2. ``trajectories`` is each row's trajectory (an episode drawn twice is two).
+    """
+    raw = np.ones(len(steps)) if gamma == 1.0 else (1 - gamma) * gamma ** steps.astype(np.float64)
+    _, inverse = np.unique(trajectories, return_inverse=True)
+    per_trajectory = np.bincount(inverse, weights=raw)
+    return raw / per_trajectory[inverse] / len(per_trajectory)
 
 
 def recover_expert(p_plus: np.ndarray, p_minus: np.ndarray, alpha: float) -> np.ndarray:
@@ -88,7 +93,7 @@ def run(config: OccupancyConfig, store: Store, progress: Progress = no_progress,
     def write(draft: Draft) -> None:
         gamma = annotate.load_gamma(annotation, store)
         sides = {"plus": gamma.plus, "minus": gamma.minus}
-        weights = {side: transition_weights(t.episode_ids, t.steps, config.gamma) for side, t in sides.items()}
+        weights = {side: transition_weights(t.trajectories, t.steps, config.gamma) for side, t in sides.items()}
         write_table(draft.path / "weights.parquet", "occupancy-weights", {
             "side": [side for side, t in sides.items() for _ in range(len(t.steps))],
             "episode_id": np.concatenate([t.episode_ids for t in sides.values()]).tolist(),
@@ -121,9 +126,11 @@ def run(config: OccupancyConfig, store: Store, progress: Progress = no_progress,
         experts = {e["episode_id"] for e in truth["episodes"] if e["expert"]}
         ids = np.concatenate([gamma.plus.episode_ids, gamma.minus.episode_ids])
         steps = np.concatenate([gamma.plus.steps, gamma.minus.steps])
+        # Γ−'s trajectory numbers after Γ+'s, so that no two trajectories of Γ+ ∪ Γ− share one
+        units = np.concatenate([gamma.plus.trajectories, gamma.minus.trajectories + gamma.plus.trajectories.max() + 1])
         is_expert = np.isin(ids, list(experts))
-        p_true = histogram(is_expert, transition_weights(ids[is_expert], steps[is_expert], config.gamma))
-        p_non_expert = histogram(~is_expert, transition_weights(ids[~is_expert], steps[~is_expert], config.gamma))
+        p_true = histogram(is_expert, transition_weights(units[is_expert], steps[is_expert], config.gamma))
+        p_non_expert = histogram(~is_expert, transition_weights(units[~is_expert], steps[~is_expert], config.gamma))
         # The histograms miss the mass outside the plotted range; compare shapes on it.
         normalise = lambda h: h / h.sum() if h.sum() > 0 else h  # noqa: E731
         recovered_shape = normalise(np.clip(recovered, 0, None))
