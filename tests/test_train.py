@@ -287,3 +287,51 @@ def test_d_sampling_overrides_the_methods_own(pipeline, annotation):
     assert uniform.manifest["files"]["policy.pt"]["sha256"] != balanced.manifest["files"]["policy.pt"]["sha256"]
     result = vpil(store.root, "train", "--annotation", annotation.ref, "--method", "gail", "--d-sampling", "nope")
     assert result.returncode == 2 and "nope" in result.stderr
+
+
+def test_policy_weights_decide_which_policy_rows_the_discriminator_sees():
+    from vpil_data.imitation.discriminator import DiscriminatorConfig, DiscriminatorTrainer
+
+    rng = np.random.default_rng(2)
+    demonstrations = rng.normal(-1.0, 0.3, (1000, 2))
+    # the policy's second half looks exactly like the demonstrations but weighs nothing
+    policy = np.concatenate([rng.normal(1.0, 0.3, (500, 2)), demonstrations[:500]])
+    weights = np.r_[np.ones(500), np.zeros(500)]
+    trainer = DiscriminatorTrainer({objectives.GAMMA_PLUS: demonstrations},
+                                   {objectives.GAMMA_PLUS: np.arange(1000) // 50}, objectives.gail(),
+                                   DiscriminatorConfig(hidden=(16,), updates=200, learning_rate=3e-3), seed=0)
+    stats = trainer.update(policy, weights)
+    assert stats["discriminator_accuracy"] > 0.95  # with the zero-weight rows drawn it could not pass 0.75
+
+
+def test_an_adversarial_round_weights_the_policys_episodes(pipeline, annotation, monkeypatch):
+    """In a real round, the discriminator gets the rollout's rows weighted 1/T per episode."""
+    from vpil_data.imitation import adversarial, sampling
+    from vpil_data.rl.vec_env import VecEnv
+    from vpil_data.stages import collect
+
+    store, _, pool = pipeline
+    spec = collect.pool_env(pool)
+    gamma = annotate.load_gamma(annotation, store)
+    pairs = {objectives.GAMMA_PLUS: train._pairs(gamma.plus), objectives.GAMMA_MINUS: train._pairs(gamma.minus)}
+    trajectories = {objectives.GAMMA_PLUS: gamma.plus.trajectories, objectives.GAMMA_MINUS: gamma.minus.trajectories}
+    trainer = adversarial.AdversarialTrainer(spec.describe(), pairs, trajectories, objectives.compiler(0.5), TINY,
+                                             total_steps=2048, seed=0)
+    seen = {}
+    update = trainer.discriminator.update
+    monkeypatch.setattr(trainer.discriminator, "update",
+                        lambda samples, weights=None: seen.setdefault("weights", weights) is None or update(samples, weights))
+    collect_rollout = trainer.learner.collect
+    monkeypatch.setattr(trainer.learner, "collect", lambda envs: seen.setdefault("rollout", collect_rollout(envs)))
+    with VecEnv(spec, TINY.ppo.n_envs, 1) as envs:
+        trainer.learner.start(envs)
+        trainer.round(envs)
+    dones = seen["rollout"].dones
+    assert dones.any()  # InvertedPendulum's random start policy falls within the rollout
+    typical = np.mean([length for _, _, length in trainer.learner.episodes])  # the episodes it finished
+    expected = sampling.rollout_weights(dones, np.zeros(TINY.ppo.n_envs), typical, "episode")
+    np.testing.assert_allclose(seen["weights"], expected)
+    # a finished episode of T steps: its rows weigh 1/T each, one episode's worth in all
+    column = dones[:, 0]
+    end = int(np.flatnonzero(column)[0])
+    np.testing.assert_allclose(seen["weights"].reshape(dones.shape)[: end + 1, 0], 1 / (end + 1))

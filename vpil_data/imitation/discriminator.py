@@ -47,6 +47,10 @@ class DiscriminatorConfig:
     entropy_coef: float = 1e-3
     sampling: str | None = None
 
+    def sampling_for(self, objective: Objective) -> str:
+        """The sampling this config gives ``objective``: its own, or the objective's default."""
+        return self.sampling or DEFAULT_SAMPLING[objective.name]
+
     def validate(self) -> None:
         if self.sampling is not None:
             check_sampling(self.sampling)
@@ -93,7 +97,7 @@ class DiscriminatorTrainer:
         if missing:
             raise InputError(f"objective {objective.name} needs data for {', '.join(missing)}")
         self.config, self.objective = config, objective
-        self.sampling = config.sampling or DEFAULT_SAMPLING[objective.name]
+        self.sampling = config.sampling_for(objective)
         self.sources = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in sources.items()}
         self.samplers = {k: SourceSampler(trajectories[k], self.sampling) for k in sources}
         data = np.concatenate([v for v in sources.values()])

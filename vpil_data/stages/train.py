@@ -55,7 +55,6 @@ from vpil_data.formats.tables import read_table, rows, write_table
 from vpil_data.imitation import objectives
 from vpil_data.imitation.adversarial import AdversarialConfig, AdversarialTrainer
 from vpil_data.imitation.bc import BCConfig, train_bc
-from vpil_data.imitation.sampling import DEFAULT_SAMPLING
 from vpil_data.rl.policy import ActorCritic
 from vpil_data.rl.rollout import evaluate
 from vpil_data.rl.vec_env import VecEnv
@@ -307,7 +306,7 @@ def run(config: TrainConfig, store: Store, progress: Progress = no_progress, for
                 policy, curve, episodes, env_steps, earlier_wall = _train_adversarial(
                     config, info, spec, demonstrations, objective, seeds, eval_envs, reference, state,
                     checkpoint, fingerprint, plain, progress)
-                extra = {"discriminator_sampling": _sampling(config, objective),
+                extra = {"discriminator_sampling": config.adversarial.discriminator.sampling_for(objective),
                          "demonstration_trajectories": {k: int(len(np.unique(v.trajectories)))
                                                         for k, v in demonstrations.items()}}
                 start -= earlier_wall  # the wall time of the run before a resume counts too
@@ -341,10 +340,6 @@ def run(config: TrainConfig, store: Store, progress: Progress = no_progress, for
     if checkpoint.is_file() and not result.reused:
         checkpoint.unlink()  # the artifact holds the result now
     return result
-
-
-def _sampling(config: TrainConfig, objective: objectives.Objective) -> str:
-    return config.adversarial.discriminator.sampling or DEFAULT_SAMPLING[objective.name]
 
 
 def _train_adversarial(config: TrainConfig, info: EnvInfo, spec: EnvSpec,
