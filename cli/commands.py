@@ -247,7 +247,7 @@ def estimate_alpha_command(store: Store, annotation_ref, protocol, estimator, di
     result = run_stage(estimate_alpha.run, config, store, force)
     render(inspect_report.alpha_table(result.artifact))
     for flag in result.artifact.metrics["flags"]:
-        err.print(f"warning: {flag}")
+        err.print(f"warning: {flag}", soft_wrap=True)  # one line each, for grep
     print_ref(result.artifact)
 
 
@@ -319,7 +319,7 @@ def train_command(store: Store, annotation_ref, method, env_id, alpha, alpha_est
         shown = f" (95 % interval {interval[0]:.3f}–{interval[1]:.3f})" if interval else ""
         err.print(f"α̂ = {m['alpha']:.3f}{shown}, estimated with estimate-alpha's {m['alpha_protocol']} protocol")
         for flag in m.get("alpha_flags", []):
-            err.print(f"warning: {flag}")
+            err.print(f"warning: {flag}", soft_wrap=True)  # one line each, for grep
     render(inspect_report.policy_table([result.artifact]))
     print_ref(result.artifact)
 

@@ -408,6 +408,7 @@ def test_cli_protocol_with_a_flag_over_it_and_warnings_on_stderr(pipeline, annot
     small_paper = {**estimate_alpha.PROTOCOLS["paper"],
                    "classifier": dataclasses.replace(estimate_alpha.PAPER_CLASSIFIER, hidden=(32, 16), max_epochs=3)}
     monkeypatch.setitem(estimate_alpha.PROTOCOLS, "paper", small_paper)
+    monkeypatch.setattr(estimate_alpha, "MIN_SEPARATING_AUC", 1.01)  # so that a flag is raised whatever the scores
     result = CliRunner().invoke(cli, ["--store", str(store.root), "estimate-alpha", "--annotation", annotation.ref,
                                       "--protocol", "paper", "--iterations", "1", "--name", "cli-paper"])
     assert result.exit_code == 0, result.output
@@ -416,5 +417,16 @@ def test_cli_protocol_with_a_flag_over_it_and_warnings_on_stderr(pipeline, annot
     assert (config["protocol"], config["iterations"], config["score_level"]) == ("paper", 1, "transition")
     assert config["classifier"]["optimizer"] == "sgd-paper" and art.metrics["protocol"] == "paper"
     warnings = [line[len("warning: "):] for line in result.stderr.splitlines() if line.startswith("warning: ")]
-    assert art.metrics["flags"] and len(warnings) == len(art.metrics["flags"])  # six trajectories: a wide interval
+    assert art.metrics["flags"] and warnings == art.metrics["flags"]
     assert "interval" in result.stderr and "protocol paper" in result.stderr
+
+
+def test_an_interval_is_flagged_only_when_wide_absolutely_and_relative_to_alpha():
+    def result(alpha, low, high):
+        return {"direction": "under", "alpha": alpha, "clipped": False, "alpha_interval": [low, high],
+                "interval_level": 0.95, "trace": [{"held_out_auc": 0.8}]}
+
+    assert estimate_alpha.alpha_flags([result(0.5, 0.37, 0.67)]) == []  # ±30 % at α = 0.5: known well enough
+    assert estimate_alpha.alpha_flags([result(0.1, 0.05, 0.2)]) == []  # narrower than 0.2
+    flags = estimate_alpha.alpha_flags([result(0.046, 0.0, 0.429)])  # the overlapping InvertedPendulum tiers
+    assert len(flags) == 1 and "[0.000, 0.429]" in flags[0] and "more trajectories" in flags[0]

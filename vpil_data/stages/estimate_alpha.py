@@ -102,7 +102,10 @@ MIN_SEPARATING_AUC = 0.55
 purpose: both sides are mixtures, so even a perfect expert detector reaches only
 0.5 + α(1 − α) in the paper's model (0.59 at α = 0.1)."""
 MAX_INTERVAL_WIDTH = 0.2
-"""Above this width of the α̂ interval, the flags say the estimate is loose."""
+"""An α̂ interval wider than this *and* wider than α̂ itself is flagged as loose. The
+relative part keeps the flag meaningful: on Hopper's 100-trajectory annotations every
+interval at α ≥ 0.3 is 0.22–0.34 wide (and holds α), which says α̂ is known to about ±30 %,
+while at α = 0.1 an interval as wide as 0.4 says nothing useful about α."""
 
 
 @dataclass(frozen=True)
@@ -470,10 +473,13 @@ def alpha_flags(results: list[dict]) -> list[str]:
         flags.append(f"Γ+ and Γ− barely separate (held-out AUC {auc:.2f} < {MIN_SEPARATING_AUC}), so α̂ is "
                      "close to a guess: annotate more trajectories, or draw the pool from more distinct tiers")
     for r in results:
-        if r["alpha_interval"] is not None and r["alpha_interval"][1] - r["alpha_interval"][0] > MAX_INTERVAL_WIDTH:
-            low, high = r["alpha_interval"]
-            flags.append(f"{r['direction']}: the {r['interval_level']:.0%} interval of α̂, [{low:.3f}, {high:.3f}], "
-                         f"is wider than {MAX_INTERVAL_WIDTH}: annotate more trajectories, or use more distinct tiers")
+        if r["alpha_interval"] is None:
+            continue
+        low, high = r["alpha_interval"]
+        if high - low > max(MAX_INTERVAL_WIDTH, r["alpha"]):
+            flags.append(f"{r['direction']}: the {r['interval_level']:.0%} interval of α̂ = {r['alpha']:.3f}, "
+                         f"[{low:.3f}, {high:.3f}], is wider than {MAX_INTERVAL_WIDTH} and than α̂ itself: "
+                         "annotate more trajectories, or use more distinct tiers")
     return flags
 
 
