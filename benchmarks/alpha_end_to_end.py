@@ -172,13 +172,18 @@ def markdown(results: dict) -> str:
         f"**{c['mean_abs_error']:.3f}** [{c['mean_abs_error_vs_implied_alpha']:.3f}]" for c in cells) + " |")
     seconds = [r["seconds"] for r in runs]
     text = "\n".join(lines) + f"\n\nseconds per estimate: {min(seconds):.0f}–{max(seconds):.0f} (median {np.median(seconds):.0f})"
+    first_direction = results["estimate_alpha_config"]["directions"][0]  # the one whose interval is recorded
     for estimator in dict.fromkeys(r["estimator"] for r in runs):
         mine = [r for r in runs if r["estimator"] == estimator and r.get("alpha_interval")]
         if mine:  # the 95 % bootstrap interval of the first direction: how often it holds α, how wide it is
             held = np.mean([lo <= r["alpha"] <= hi for r in mine for lo, hi in [r["alpha_interval"]]])
             held_implied = np.mean([lo <= r["implied_alpha"] <= hi for r in mine for lo, hi in [r["alpha_interval"]]])
             width = np.mean([hi - lo for r in mine for lo, hi in [r["alpha_interval"]]])
-            flagged = np.mean([bool(r["flags"]) for r in mine])
+            # the flags of today's rule on the first direction (the stored ones may be of an earlier rule)
+            flagged = np.mean([bool(estimate_alpha.alpha_flags([{
+                "direction": first_direction, "alpha": r[f"alpha_{first_direction}"],
+                "clipped": False, "alpha_interval": r["alpha_interval"], "interval_level": 0.95,
+                "trace": [{"held_out_auc": r["held_out_auc"]}]}])) for r in mine])
             text += (f"\n{estimator}: the 95 % interval holds α in {held:.0%} of {len(mine)} runs (the implied α in "
                      f"{held_implied:.0%}), mean width {width:.3f}; {flagged:.0%} of runs flagged")
     return text
