@@ -68,9 +68,14 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=1_000_000)
     parser.add_argument("--out", default=str(RESULTS / "train_quality.json"))
     parser.add_argument("--report", action="store_true", help="print --out's results as Markdown tables")
+    parser.add_argument("--reference-from", nargs="+", default=[], metavar="FILE",
+                        help="with --report: normalise runs made before the per-mode reference by the expert returns "
+                             "of these results' runs with the same seed (the same evaluation seeds)")
     args = parser.parse_args()
     if args.report:
-        print(markdown(json.loads(Path(args.out).read_text())["runs"]))
+        runs = json.loads(Path(args.out).read_text())["runs"]
+        references = [r for f in args.reference_from for r in json.loads(Path(f).read_text())["runs"]]
+        print(markdown(with_reference(runs, references) if references else runs))
         return
     if args.pool is None:
         parser.error("--pool is required to train")
@@ -152,6 +157,25 @@ def last3_eval(run: dict) -> float:
     return float(np.mean([c[1] for c in run["curve"][-3:]]))
 
 
+def with_reference(runs: list[dict], references: list[dict]) -> list[dict]:
+    """Runs without the per-mode reference, normalised by the expert returns that a run with
+    the same seed measured on the same evaluation seeds (raw returns unchanged)."""
+    by_seed = {r["seed"]: r for r in references}
+    out = []
+    for r in runs:
+        if "expert_return_deterministic" not in r:
+            ref = by_seed[r["seed"]]
+            assert abs(ref["random_return"] - r["random_return"]) < 1e-6, "not the same evaluation seeds"
+            scale = lambda value, expert: None if value is None else (value - r["random_return"]) / (expert - r["random_return"])  # noqa: E731
+            r = {**r, "expert_return_deterministic": ref["expert_return_deterministic"],
+                 "expert_return_stochastic": ref["expert_return_stochastic"], "final_stochastic_return": None,
+                 "final_stochastic_normalised": None,
+                 "final_normalised": scale(r["final_return"], ref["expert_return_deterministic"]),
+                 "last100_normalised": scale(r["last100"], ref["expert_return_stochastic"])}
+        out.append(r)
+    return out
+
+
 def markdown(runs: list[dict]) -> str:
     """One table per α: per method, each seed's value and their mean. Runs with the per-mode
     reference get raw returns with the normalised ones in brackets, in both action modes."""
@@ -167,7 +191,7 @@ def markdown(runs: list[dict]) -> str:
             return "—"
         return f"{cell([r[raw] for r in mine], 0)} [{cell([r[normalised] for r in mine])}]"
 
-    both_modes = all("final_stochastic_return" in r for r in runs)
+    both_modes = all("expert_return_deterministic" in r for r in runs)
     lines = []
     for alpha in sorted({r["alpha"] for r in runs}):
         if both_modes:
