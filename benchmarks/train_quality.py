@@ -218,11 +218,12 @@ def markdown(runs: list[dict]) -> str:
                      if len(r["curve"]) > 1 else None for r in mine]
             lines.append(head + f"{cell([r['final_normalised'] for r in mine])} | {cell(last3)} | "
                          f"{cell([r['last100_normalised'] for r in mine])} | {wall} |")
-        if both_modes:
-            r = next(r for r in runs if r["alpha"] == alpha)
-            lines += ["", f"The expert tier on the same seeds: {r['expert_return_deterministic']:.0f} with the mean "
-                          f"action, {r['expert_return_stochastic']:.0f} with sampled actions; a uniform random policy "
-                          f"{r['random_return']:.0f}."]
+        if both_modes:  # each seed has its own evaluation seeds, so its own reference
+            by_seed = {r["seed"]: r for r in runs if r["alpha"] == alpha}
+            lines += ["", "The expert tier on each seed's evaluation seeds (seed: mean action / sampled actions / "
+                          "random policy): " + "; ".join(
+                              f"{seed}: {r['expert_return_deterministic']:.0f} / {r['expert_return_stochastic']:.0f} / "
+                              f"{r['random_return']:.0f}" for seed, r in sorted(by_seed.items())) + "."]
         lines.append("")
     return "\n".join(lines)
 
