@@ -4,7 +4,7 @@
     python benchmarks/alpha_end_to_end.py --demonstrators hopper@1 --store /work/bench/store   # pairwise
     python benchmarks/alpha_end_to_end.py --demonstrators hopper@1 --alphas 0.2 --seeds 0   # a quick look
     python benchmarks/alpha_end_to_end.py --demonstrators hopper@1 --score-level transition --iterations 3
-        # Algorithm 1 as printed
+        # per-transition Algorithm 1 with the Adam classifier
 
 For each α and seed: annotate N trajectories (default 100) drawn from one `vpil collect`
 pool (the seed draws the trajectories and, in pairwise mode, the pairs), then run

@@ -89,7 +89,7 @@ def main() -> None:
             for method in args.methods:
                 train_method, objective, sampling = METHODS[method]
                 alpha_estimate = None
-                if method == "compiler-e-transition":  # α̂ from Algorithm 1 as printed: per (s, a), 3 iterations
+                if method == "compiler-e-transition":  # α̂ per (s, a) over 3 iterations, Adam classifier
                     alpha_estimate = estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(
                         annotation.ref, iterations=3, score_level="transition", seed=seed,
                         name=f"quality-a{alpha}-transition-s{seed}"), store).artifact.ref
@@ -142,7 +142,7 @@ def main() -> None:
 LABELS = {"compiler": "COMPILER", "compiler-e": "COMPILER-E", "gail": "GAIL (Γ+ as demonstrations)",
           "gail-expert": "GAIL on the expert episodes (skyline)", "bc": "BC on Γ+",
           "compiler-reference": "COMPILER, `--objective reference`",
-          "compiler-e-transition": "COMPILER-E, α̂ per transition over 3 iterations (Algorithm 1 as printed)",
+          "compiler-e-transition": "COMPILER-E, α̂ per transition over 3 iterations (Adam)",
           "compiler-uniform": "COMPILER, `--d-sampling transition` (every transition weighs the same)"}
 
 
