@@ -212,12 +212,14 @@ def test_demo_outcome_table(pipeline, annotation):
     policies = [train.run(tiny_train(annotation, method), store).artifact for method in ("compiler", "gail", "bc")]
     tiers = demonstrators.load_tiers(trained)
     table = demo.outcome_table(0.5, 0.42, policies, tiers)
-    assert table.columns == ["true α", "α̂", "compiler", "gail", "bc", "expert", "non-expert-2", "non-expert-1"]
+    assert table.columns == ["true α", "α̂", "compiler", "gail", "bc", "expert (mean / sampled)",
+                             "non-expert-2 (mean / sampled)", "non-expert-1 (mean / sampled)"]
     row = table.rows[0]
     assert row[:2] == ["0.50", "0.420"]
     assert row[2].startswith(f"{policies[0].metrics['final_return_mean']:.1f}")
     # the tiers in the learners' action mode (the mean action), not the sampled mode the pool was collected in
-    assert row[5] == f"{next(t for t in tiers if t['tier'] == 'expert')['deterministic_return_mean']:.1f}"
+    expert = next(t for t in tiers if t["tier"] == "expert")
+    assert row[5] == f"{expert['deterministic_return_mean']:.1f} / {expert['stochastic_return_mean']:.1f}"
 
 
 @pytest.mark.parametrize("penalty", [0.0, 10.0])

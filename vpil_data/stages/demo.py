@@ -70,9 +70,12 @@ def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> D
     summary.tables.append(annotation_table(annotated.artifact))
     truth = annotate.load_truth(annotated.artifact)  # evaluation: the estimate never saw this
     m = estimated.artifact.metrics
-    summary.tables.append(RowTable("expert ratio", ["true α", "realised α", "α̂ under (BBE)", "α̂ over (BBE)"],
+    low, high = m["alpha_interval"]
+    summary.tables.append(RowTable("expert ratio", ["true α", "realised α", "α̂ under (BBE)", "95 % interval",
+                                                    "α̂ over (BBE)"],
                                    [[f"{DEMO_ALPHA:.3f}", f"{truth['realised_alpha']:.3f}", f"{m['alpha_under']:.3f}",
-                                     f"{m['alpha_over']:.3f}"]]))
+                                     f"{low:.3f}–{high:.3f}", f"{m['alpha_over']:.3f}"]]))
+    summary.lines += [f"warning: {flag}" for flag in m["flags"]]
     summary.tables.append(policy_table([p.artifact for p in policies]))
     summary.tables.append(outcome_table(DEMO_ALPHA, m["alpha"], [p.artifact for p in policies],
                                         demonstrators.load_tiers(trained.artifact)))
@@ -88,12 +91,13 @@ def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> D
 
 
 def outcome_table(alpha: float, alpha_hat: float, policies: list[Artifact], tiers: list[dict]) -> RowTable:
-    """The demo's last word: α, α̂, each learner's return, and the demonstrator tiers' returns,
-    all with the mean action (the tiers' as the demonstrators stage measured them)."""
+    """The demo's last word: α, α̂, each learner's return with the mean action, and the
+    demonstrator tiers' returns with the mean action and, after the slash, with sampled actions
+    (the mode their pool was collected in; on easy tasks only that mode tells the tiers apart)."""
     learners = [p.metrics["method"] for p in policies]
-    tier_names = [t["tier"] for t in reversed(tiers)]  # expert first
+    tier_names = [f"{t['tier']} (mean / sampled)" for t in reversed(tiers)]  # expert first
     row = [f"{alpha:.2f}", f"{alpha_hat:.3f}"]
     row += [f"{p.metrics['final_return_mean']:.1f} ({p.metrics['final_normalised_return']:.2f})" for p in policies]
-    row += [f"{t['deterministic_return_mean']:.1f}" for t in reversed(tiers)]
+    row += [f"{t['deterministic_return_mean']:.1f} / {t['stochastic_return_mean']:.1f}" for t in reversed(tiers)]
     return RowTable("outcome: returns with the mean action (normalised: random 0, the expert tier on the "
                     "evaluation seeds 1)", ["true α", "α̂", *learners, *tier_names], [row])
