@@ -337,3 +337,10 @@ def test_an_adversarial_round_weights_the_policys_episodes(pipeline, annotation,
     column = dones[:, 0]
     end = int(np.flatnonzero(column)[0])
     np.testing.assert_allclose(seen["weights"].reshape(dones.shape)[: end + 1, 0], 1 / (end + 1))
+
+
+def test_a_reference_stored_before_the_per_mode_one_still_reads():
+    old = train.Reference.from_record({"random_return": 10.0, "expert_return": 110.0})
+    assert old.normalise(60.0, True) == old.normalise(60.0, False) == pytest.approx(0.5)
+    new = train.Reference.from_record({"random_return": 10.0, "expert_deterministic": 210.0, "expert_stochastic": 110.0})
+    assert (new.normalise(110.0, True), new.normalise(110.0, False)) == (pytest.approx(0.5), pytest.approx(1.0))

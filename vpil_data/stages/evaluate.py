@@ -59,7 +59,7 @@ def run(policy_ref: str, store: Store, episodes: int = 10, seed: int | None = No
         mcap_log.write_episodes(Path(mcap), logged, env_id=spec.env_id, dt=spec.describe().dt,
                                 metadata={"policy": artifact.ref, "deterministic": str(deterministic)})
     returns = np.array([r.total_return for r in records])
-    reference = train.Reference(**json.loads(artifact.file("evaluation.json").read_text())["reference"])
+    reference = train.Reference.from_record(json.loads(artifact.file("evaluation.json").read_text())["reference"])
     normalised = reference.normalise(float(returns.mean()), deterministic)
     return Evaluation(artifact.ref, spec.env_id, returns, np.array([r.length for r in records]), float(normalised),
                       Path(mcap) if mcap is not None else None)

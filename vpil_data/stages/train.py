@@ -157,6 +157,15 @@ class Reference:
     expert_deterministic: float
     expert_stochastic: float
 
+    @classmethod
+    def from_record(cls, record: dict) -> "Reference":
+        """The reference as ``evaluation.json`` stores it. Policies trained before the per-mode
+        reference stored one expert return, the pool's sampled expert-tier mean, and were
+        normalised by it in both modes: read so, their normalised returns stay what they were."""
+        if "expert_return" in record:
+            return cls(record["random_return"], record["expert_return"], record["expert_return"])
+        return cls(**record)
+
     def normalise(self, value: float, deterministic: bool) -> float:
         expert = self.expert_deterministic if deterministic else self.expert_stochastic
         return (value - self.random_return) / (expert - self.random_return)
