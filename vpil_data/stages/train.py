@@ -21,8 +21,9 @@ training episodes, whose actions are sampled). Every return is normalised agains
 reference measured the same way: a uniform random policy is 0, and the pool's expert-tier
 policy, run on the same evaluation seeds with the same action mode (mean action for the
 deterministic evaluation, sampled actions for the stochastic one and for the training
-episodes), is 1. A learner that imitates the expert well therefore sits near 1 in every
-column; one far above 1 would mean the scale is wrong.
+episodes), is 1. A learner that imitates the expert well sits near 1; above 1 it is
+steadier (or, with sampled actions, less noisy) than the expert policy on those seeds,
+which docs/benchmarks.md measures on Hopper.
 
 The discriminator draws each source's samples, the policy's included, per trajectory for
 COMPILER and COMPILER-E (every trajectory weighs the same: the occupancy Theorem 2 counts)
