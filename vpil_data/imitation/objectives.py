@@ -9,7 +9,10 @@ other side's probability, D = 1 − σ(z), so its policy reward −log D is soft
   (1+α) p+ = 2α p_E + (1−α) p−.
 - ``reference``: what the authors' code optimises (TF's ``pos_weight`` weights only the
   label-1 term): weights 1 (policy), 1+α (Γ+), 1 (Γ−) and reward σ(z); its fixed point is
-  p_π = 2p+ − p−, not the expert (notes/reference-implementation.md).
+  p_π = 2p+ − p−, not the expert. (The authors' TensorFlow code, github caixq1996/COMPILER,
+  adversary_COMPILER.py, passes the paper's weights as ``pos_weight`` of
+  ``weighted_cross_entropy_with_logits``, which scales label-1 terms only: the policy's 2α
+  and Γ−'s 1 − α, both label 0, have no effect.)
 - GAIL (Ho & Ermon 2016): policy against the demonstrations, equal weights.
 
 A new objective is a new list of :class:`Term`; the adversarial loop never changes.

@@ -103,7 +103,7 @@ class PPOConfig:
 PRESETS: dict[str, PPOConfig] = {
     # CleanRL's ppo_continuous_action defaults, spread over 8 envs.
     "default": PPOConfig(),
-    # The reference COMPILER's PPO2 (notes/reference-implementation.md): 32 x 2048 per
+    # The authors' COMPILER code's PPO2 (github caixq1996/COMPILER, its ppo2.py defaults): 32 x 2048 per
     # rollout, 4 minibatches, 4 epochs, constant lr, shared 64-64 tanh trunk, raw inputs.
     "reference": PPOConfig(
         n_envs=32, n_steps=2048, batch_size=16384, n_epochs=4, lr_schedule="constant",
