@@ -76,6 +76,7 @@ __all__ = [
     "noisy_policy",
     "recover_expert",
     "recover_nonexpert",
+    "total_variation",
     "uniform_policy",
     "vague_mixture_occupancies",
     "vague_pairs",
@@ -202,6 +203,11 @@ def recover_nonexpert(p_plus: np.ndarray, p_minus: np.ndarray, alpha: float) -> 
     p_plus, p_minus = _check_pair(p_plus, p_minus)
     alpha = _check_alpha(alpha, low_open=False, high_open=True)
     return -alpha / (2 * (1 - alpha)) * p_plus + (2 - alpha) / (2 - 2 * alpha) * p_minus
+
+
+def total_variation(p: np.ndarray, q: np.ndarray) -> float:
+    """``½ Σ |p − q|``: 0 for equal distributions, 1 for disjoint ones."""
+    return 0.5 * float(np.abs(np.asarray(p, dtype=np.float64) - np.asarray(q, dtype=np.float64)).sum())
 
 
 def vague_split(is_expert: np.ndarray, rng) -> tuple[np.ndarray, np.ndarray]:

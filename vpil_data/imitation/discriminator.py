@@ -12,7 +12,7 @@ from torch.nn import functional as F
 from vpil_data.errors import InputError
 from vpil_data.imitation import objectives
 from vpil_data.imitation.objectives import Objective
-from vpil_data.imitation.sampling import DEFAULT_SAMPLING, SourceSampler, check_sampling
+from vpil_data.imitation.sampling import SourceSampler, check_sampling
 
 
 @dataclass(frozen=True)
@@ -34,7 +34,7 @@ class DiscriminatorConfig:
         sampling: how each source's samples are drawn, the policy's included: ``episode``
             (every trajectory weighs the same: Theorem 2's occupancy) or ``transition``
             (every transition the same); ``None`` takes the objective's own
-            (:data:`vpil_data.imitation.sampling.DEFAULT_SAMPLING`).
+            (:attr:`Objective.sampling`).
     """
 
     hidden: tuple[int, ...] = (100, 100)
@@ -49,7 +49,7 @@ class DiscriminatorConfig:
 
     def sampling_for(self, objective: Objective) -> str:
         """The sampling this config gives ``objective``: its own, or the objective's default."""
-        return self.sampling or DEFAULT_SAMPLING[objective.name]
+        return self.sampling or objective.sampling
 
     def validate(self) -> None:
         if self.sampling is not None:

@@ -44,6 +44,9 @@ class Objective:
     name: str
     terms: tuple[Term, ...]
     reward: str  # default policy reward, a key of REWARDS
+    # default discriminator sampling (vpil_data.imitation.sampling): "episode" counts trajectories
+    # as Theorem 2 does; "transition" is GAIL's and the reference code's pooled transitions
+    sampling: str = "transition"
 
     @property
     def sources(self) -> tuple[str, ...]:
@@ -54,7 +57,7 @@ def compiler(alpha: float) -> Objective:
     """Eq. 8 with the paper's weights; reward −log D."""
     _check_alpha(alpha)
     return Objective("compiler", (Term(GAMMA_PLUS, 1.0, 1 + alpha), Term(POLICY, 0.0, 2 * alpha),
-                                  Term(GAMMA_MINUS, 0.0, 1 - alpha)), "neg-log-d")
+                                  Term(GAMMA_MINUS, 0.0, 1 - alpha)), "neg-log-d", "episode")
 
 
 def compiler_reference(alpha: float) -> Objective:

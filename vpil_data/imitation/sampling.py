@@ -9,7 +9,7 @@ fixed point with the α that COMPILER is given is no longer p_E. Two samplings:
 - ``episode``: every trajectory of a source weighs the same (pick one uniformly, then one
   of its transitions uniformly): the source's occupancy is the mean of its trajectories'
   own occupancies, the mixture that Theorem 2 speaks of. COMPILER's and COMPILER-E's
-  default, and applied to the policy's own samples too (:func:`rollout_weights`).
+  default (each objective names its own, :attr:`Objective.sampling`), and applied to the policy's own samples too (:func:`rollout_weights`).
 - ``transition``: every transition weighs the same (uniform over rows): the occupancy of
   the pooled transitions, what GAIL implementations and the reference code use. GAIL's
   default: it imitates Γ+ as given, and per transition Γ+ holds more expert data on
@@ -24,10 +24,6 @@ import torch
 from vpil_data.errors import InputError
 
 SAMPLINGS = ("episode", "transition")
-
-DEFAULT_SAMPLING = {"compiler": "episode", "compiler-reference": "transition", "gail": "transition"}
-"""Per objective (:attr:`Objective.name`), the sampling used when none is asked for."""
-
 
 def check_sampling(sampling: str) -> None:
     if sampling not in SAMPLINGS:

@@ -25,17 +25,12 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from vpil_data.envs.gridworld import GridWorld
+from vpil_data.envs.gridworld import GridWorld, total_variation
 from vpil_data.errors import InputError
 from vpil_data.imitation import objectives
 from vpil_data.imitation.objectives import Objective
 
 __all__ = ["imitate", "optimal_reward", "total_variation"]
-
-
-def total_variation(p: np.ndarray, q: np.ndarray) -> float:
-    """``½ Σ |p − q|``: 0 for equal distributions, 1 for disjoint ones."""
-    return 0.5 * float(np.abs(np.asarray(p, dtype=np.float64) - np.asarray(q, dtype=np.float64)).sum())
 
 
 def optimal_reward(objective: Objective, occupancies: dict[str, np.ndarray]) -> np.ndarray:

@@ -23,6 +23,7 @@ import numpy as np
 
 import vpil_schemas
 from vpil_data.artifacts.store import Draft, Store
+from vpil_data.envs.gridworld import recover_expert, total_variation  # Theorem 2 and TV, one copy each
 from vpil_data.errors import InputError
 from vpil_data.formats.tables import write_table
 from vpil_data.stages import annotate
@@ -69,15 +70,6 @@ def transition_weights(trajectories: np.ndarray, steps: np.ndarray, gamma: float
     _, inverse = np.unique(trajectories, return_inverse=True)
     per_trajectory = np.bincount(inverse, weights=raw)
     return raw / per_trajectory[inverse] / len(per_trajectory)
-
-
-def recover_expert(p_plus: np.ndarray, p_minus: np.ndarray, alpha: float) -> np.ndarray:
-    """Theorem 2: p_E = (1 + α)/(2α) p+ − (1 − α)/(2α) p− (may be negative where data is thin)."""
-    return (1 + alpha) / (2 * alpha) * p_plus - (1 - alpha) / (2 * alpha) * p_minus
-
-
-def total_variation(p: np.ndarray, q: np.ndarray) -> float:
-    return float(0.5 * np.abs(p - q).sum())
 
 
 def run(config: OccupancyConfig, store: Store, progress: Progress = no_progress, force: bool = False) -> StageResult:
