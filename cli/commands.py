@@ -19,6 +19,7 @@ from vpil_data.report.tables import RowTable, artifacts_table, demonstrators_tab
 from vpil_data.rl import ppo
 from vpil_data.imitation.adversarial import AdversarialConfig
 from vpil_data.imitation.discriminator import DiscriminatorConfig
+from vpil_data.imitation import objectives
 from vpil_data.imitation.objectives import REWARDS
 from vpil_data.imitation.sampling import SAMPLINGS
 from vpil_data.stages import annotate, collect, demo, demonstrators, estimate_alpha, evaluate, export, occupancy, train
@@ -283,7 +284,9 @@ def estimate_alpha_command(store: Store, annotation_ref, protocol, estimator, di
 @click.option("--d-sampling", type=click.Choice(SAMPLINGS), default=None,
               help="how the discriminator draws every source, the policy's included: episode (each trajectory "
                    "weighs the same, Theorem 2's occupancy) or transition (each transition the same) "
-                   "[default: episode for compiler and compiler-e, transition for gail, gail-expert, --objective reference]")
+                   f"[default: the objective's own: compiler and compiler-e {objectives.compiler(0.5).sampling}, "
+                   f"gail and gail-expert {objectives.gail().sampling}, "
+                   f"--objective reference {objectives.compiler_reference(0.5).sampling}]")
 @click.option("--policy-updates-per-round", type=int, default=1, show_default=True,
               help="PPO updates per discriminator round (the reference runs 3)")
 @click.option("--seed", type=int, default=0, show_default=True)
