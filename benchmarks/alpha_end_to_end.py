@@ -36,6 +36,7 @@ import numpy as np
 from vpil_data.artifacts.store import Store
 from vpil_data.stages import annotate, collect, estimate_alpha
 from vpil_data.stages.base import config_dict
+from vpil_data.kinds import Annotation
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -96,7 +97,7 @@ def main() -> None:
         for seed in args.seeds:
             annotation = annotate.run(annotate.AnnotateConfig(pool.ref, alpha, args.trajectories, mode=args.mode, seed=seed,
                                                               name=f"{prefix}-a{alpha}-s{seed}"), store).artifact
-            truth = annotate.load_truth(annotation)  # evaluation only: the estimator never reads it
+            truth = Annotation.of(annotation).truth()  # evaluation only: the estimator never reads it
             for estimator in args.estimators:
                 config = estimate_alpha.protocol_config(
                     args.protocol, annotation.ref, seed=seed, estimator=estimator, directions=tuple(args.directions),

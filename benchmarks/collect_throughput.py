@@ -28,6 +28,7 @@ import numpy as np
 from vpil_data.artifacts import Store
 from vpil_data.rl import ppo
 from vpil_data.stages import collect, demonstrators
+from vpil_data.kinds import Demonstrators
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -72,7 +73,7 @@ def main() -> None:
         trained = demonstrators.run(demonstrators.DemonstratorsConfig(
             env_id=args.env, steps=args.train_steps, n_checkpoints=5, screen_episodes=2, eval_episodes=2,
             ppo=ppo.preset("default")), store).artifact
-        expert = demonstrators.load_policy(trained, "expert")
+        expert = Demonstrators.of(trained).policy("expert")
         start = time.perf_counter()
         pool = collect.run(collect.CollectConfig(trained.ref, episodes=args.episodes), store).artifact
         stage_wall = time.perf_counter() - start

@@ -19,6 +19,7 @@ import numpy as np
 from vpil_data.artifacts.store import Store
 from vpil_data.formats.tables import read_table, rows
 from vpil_data.stages import annotate
+from vpil_data.kinds import Annotation
 
 
 def main() -> None:
@@ -31,11 +32,11 @@ def main() -> None:
           "mean length: expert / non-expert | eq. 8's fixed point per transition | α that would make it p_E |")
     print("|---|---|---|---|---|---|---|")
     for ref in args.annotations:
-        annotation = store.resolve(ref, annotate.KIND)
+        annotation = Annotation.resolve(store, ref)
         alpha = annotation.config["alpha"]
-        pool = annotate.source_pool(annotation, store)
+        pool = Annotation.of(annotation).pool()
         episodes = {r["id"]: r for r in rows(read_table(pool.file("episodes.parquet"), "episodes"))}
-        sides = [np.array(ids) for ids in annotate.gamma_episodes(annotation)]
+        sides = [np.array(ids) for ids in Annotation.of(annotation).gamma_episodes()]
         expert = [np.array([episodes[i]["tier"] == "expert" for i in ids]) for ids in sides]
         length = [np.array([episodes[i]["length"] for i in ids], dtype=float) for ids in sides]
         (c, d), (ct, dt) = ([e.mean() for e in expert], [(e * n).sum() / n.sum() for e, n in zip(expert, length)])

@@ -17,6 +17,7 @@ from vpil_data.artifacts.store import Store
 from vpil_data.rl.rollout import evaluate
 from vpil_data.rl.vec_env import VecEnv
 from vpil_data.stages import demonstrators
+from vpil_data.kinds import Demonstrators
 
 
 def main() -> None:
@@ -24,7 +25,7 @@ def main() -> None:
     parser.add_argument("--demonstrators", required=True)
     parser.add_argument("--store", default="vpil-store")
     args = parser.parse_args()
-    artifact = Store(args.store).resolve(args.demonstrators, demonstrators.KIND)
+    artifact = Demonstrators.resolve(Store(args.store), args.demonstrators)
     config = artifact.config
     spec = demonstrators.DemonstratorsConfig(env_id=config["env_id"], env_kwargs=tuple(config["env_kwargs"])).env
     eval_seed = int(np.random.SeedSequence(config["seed"]).spawn(3)[2].generate_state(1)[0])  # the stage's stream
@@ -32,8 +33,8 @@ def main() -> None:
     print("| tier | stored (configured mode) | sampled actions | mean action | mean length, sampled | mean length, mean action |")
     print("|---|---|---|---|---|---|")
     with VecEnv(spec, 8) as envs:
-        for k, tier in enumerate(demonstrators.load_tiers(artifact)):
-            policy = demonstrators.load_policy(artifact, tier["tier"])
+        for k, tier in enumerate(Demonstrators.of(artifact).tiers()):
+            policy = Demonstrators.of(artifact).policy(tier["tier"])
             cells = []
             for deterministic in (False, True):
                 returns, lengths = evaluate(policy, spec, seeds, deterministic=deterministic,

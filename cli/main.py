@@ -17,6 +17,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from vpil_data.artifacts.store import Store
+from vpil_data.configs import build, describe
 from vpil_data.errors import InputError
 
 out = Console(highlight=False, soft_wrap=True, width=None if sys.stdout.isatty() else 140)
@@ -92,7 +93,36 @@ def run_stage(stage_run: Callable, config: Any, store: Store, force: bool = Fals
 
 
 def print_ref(artifact) -> None:
-    out.print(artifact.ref)
+    """The last line of a stage: a ref every command accepts as it is (kind-qualified where
+    another kind holds the same name)."""
+    out.print(artifact.store.display_ref(artifact))
+
+
+def config_option(config_class: type, path: str, *declarations: str, **overrides: Any) -> Callable:
+    """A click option for the config field ``path``: its default, help and choices come from
+    the dataclass (:func:`vpil_data.configs.describe`); ``overrides`` add what a field cannot
+    say (a type for an optional number, a conversion)."""
+    info = describe(config_class, path)
+    settings: dict[str, Any] = {"default": info.default, "show_default": info.default is not None, "help": info.help}
+    if info.choices is not None:
+        settings["type"] = click.Choice(info.choices)
+    elif isinstance(info.default, bool):
+        settings["is_flag"] = True
+    elif isinstance(info.default, (int, float)):
+        settings["type"] = type(info.default)
+    settings.update(overrides)
+    return click.option(*declarations, path.replace(".", "__"), **settings)
+
+
+def describe_help(config_class: type, path: str) -> str:
+    """The help text of a config field (its docstring entry)."""
+    return describe(config_class, path).help
+
+
+def config_from(config_class: type, options: dict[str, Any], **fields: Any) -> Any:
+    """The config from a command's options (named after field paths, ``a__b`` for ``a.b``) and ``fields``."""
+    values = {key.replace("__", "."): value for key, value in options.items()}
+    return build(config_class, {**values, **fields})
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})

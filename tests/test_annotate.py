@@ -11,6 +11,9 @@ from hypothesis import strategies as st
 from vpil_data.errors import InputError
 from vpil_data.formats.labels import read_labels
 from vpil_data.stages import annotate
+from vpil_data import feedback
+from vpil_data.kinds.annotation import TRUTH_FILE
+from vpil_data.kinds import Annotation
 
 # A synthetic pool table: 300 expert, 300 + 300 non-expert episodes.
 POOL = [{"id": i, "tier": ("expert", "non-expert-1", "non-expert-2")[i // 300]} for i in range(900)]
@@ -21,11 +24,11 @@ def realised(alpha, n, seed, flip_rate=0.0, mode="pairwise"):
     rng = np.random.default_rng(seed)
     experts, others = annotate.draw_pool(POOL, alpha, n, None, rng)
     if mode == "pairwise":
-        pairs = annotate.simulate_pairs(experts, others, flip_rate, rng)
+        pairs = feedback.simulate_pairs(experts, others, flip_rate, rng)
         plus, minus = [p.plus for p in pairs], [p.minus for p in pairs]
     else:
         pairs = []
-        split = annotate.expected_sample if mode == "expected" else annotate.expected_split
+        split = feedback.expected_sample if mode == "expected" else feedback.expected_split
         plus, minus = split(experts, others, alpha, flip_rate, rng)
     fraction = lambda ids: np.mean([i in EXPERT_IDS for i in ids])  # noqa: E731
     return fraction(plus), fraction(minus), pairs
@@ -61,7 +64,7 @@ def test_expected_mode_is_the_papers_formula(alpha):
     n = 100
     rng = np.random.default_rng(7)
     experts, others = annotate.draw_pool(POOL, alpha, n, None, rng)
-    plus, minus = annotate.expected_sample(experts, others, alpha, 0.0, rng)
+    plus, minus = feedback.expected_sample(experts, others, alpha, 0.0, rng)
     assert len(plus) == len(minus) == n
     assert sum(i in EXPERT_IDS for i in plus) == round((2 * alpha - alpha**2) * n)
     assert sum(i in EXPERT_IDS for i in minus) == round(alpha**2 * n)  # 1 expert in Γ− at α = 0.1, not 0
@@ -83,7 +86,7 @@ def test_flip_rate_matches(flip_rate):
 
 
 def test_expected_fractions_with_flips():
-    plus, minus = annotate.expected_fractions(0.2, 0.25)
+    plus, minus = feedback.expected_fractions(0.2, 0.25)
     assert plus == pytest.approx(0.04 + 0.32 * 0.75) and minus == pytest.approx(0.04 + 0.32 * 0.25)
     assert plus + minus == pytest.approx(2 * 0.2)
 
@@ -98,11 +101,11 @@ def test_pairing_loses_and_duplicates_nothing(n_half, alpha, flip, seed, mode):
     rng = np.random.default_rng(seed)
     experts, others = annotate.draw_pool(POOL, alpha, n, None, rng)
     if mode == "pairwise":
-        pairs = annotate.simulate_pairs(experts, others, flip, rng)
+        pairs = feedback.simulate_pairs(experts, others, flip, rng)
         plus, minus = [p.plus for p in pairs], [p.minus for p in pairs]
         assert all({p.plus, p.minus} == {p.left, p.right} for p in pairs)
     else:
-        plus, minus = annotate.expected_split(experts, others, alpha, flip, rng)
+        plus, minus = feedback.expected_split(experts, others, alpha, flip, rng)
     assert len(plus) == len(minus) == n_half
     assert sorted(plus + minus) == sorted(experts + others)
     assert len(set(plus + minus)) == n
@@ -184,12 +187,12 @@ def test_annotation_artifact_round_trip(pipeline, tmp_path):
     store, _, pool = pipeline
     result = annotate.run(annotate.AnnotateConfig(pool.ref, 1 / 3, 6, seed=2, name="ann"), store)
     art = result.artifact
-    plus, minus = annotate.gamma_episodes(art)
+    plus, minus = Annotation.of(art).gamma_episodes()
     assert len(plus) == len(minus) == 3
-    truth = annotate.load_truth(art)
+    truth = Annotation.of(art).truth()
     assert truth["realised_alpha"] == pytest.approx(1 / 3)
     assert truth["expected_expert_fraction"]["gamma_plus"] == pytest.approx(2 / 3 - 1 / 9)
-    gamma = annotate.load_gamma(art, store)
+    gamma = Annotation.of(art).gamma()
     assert set(gamma.plus.episode_ids.tolist()) == set(plus)
     assert gamma.plus.observations.shape[0] == gamma.plus.actions.shape[0] == len(gamma.plus.steps)
     again = annotate.run(annotate.AnnotateConfig(pool.ref, 1 / 3, 6, seed=2, name="ann"), store, force=True).artifact
@@ -200,11 +203,11 @@ def test_annotation_artifact_round_trip(pipeline, tmp_path):
 def test_expected_mode_artifact_keeps_every_copy(pipeline):
     store, _, pool = pipeline
     art = annotate.run(annotate.AnnotateConfig(pool.ref, 1 / 3, 6, mode="expected", seed=4, name="paper"), store).artifact
-    plus, minus = annotate.gamma_episodes(art)
+    plus, minus = Annotation.of(art).gamma_episodes()
     assert len(plus) == len(minus) == 6
-    truth = annotate.load_truth(art)
+    truth = Annotation.of(art).truth()
     assert truth["realised_expert_fraction"]["gamma_plus"] == pytest.approx(round((2 / 3 - 1 / 9) * 6) / 6)
-    gamma = annotate.load_gamma(art, store)
+    gamma = Annotation.of(art).gamma()
     # every copy is a trajectory of its own, in the order of gamma.parquet
     assert len(np.unique(gamma.plus.trajectories)) == 6
     first_rows = np.unique(gamma.plus.trajectories, return_index=True)[1]
@@ -218,16 +221,16 @@ def test_loader_never_reads_the_truth(pipeline, tmp_path):
 
     store, _, pool = pipeline
     art = annotate.run(annotate.AnnotateConfig(pool.ref, 1 / 3, 6, seed=5, name="blind"), store).artifact
-    before = annotate.load_gamma(art, store)
+    before = Annotation.of(art).gamma()
     copy = Store(tmp_path / "copy")
     shutil.copytree(store.root, copy.root)
     stripped = copy.resolve(f"annotation/{art.ref}")
-    (stripped.path / annotate.TRUTH).unlink()
-    after = annotate.load_gamma(stripped, copy)
+    (stripped.path / TRUTH_FILE).unlink()
+    after = Annotation.of(stripped).gamma()
     assert np.array_equal(before.plus.observations, after.plus.observations)
     assert np.array_equal(before.minus.actions, after.minus.actions)
     with pytest.raises(InputError, match="lost its ground truth"):
-        annotate.load_truth(stripped)
+        Annotation.of(stripped).truth()
 
 
 def test_human_label_round_trip(pipeline, tmp_path):
@@ -238,7 +241,7 @@ def test_human_label_round_trip(pipeline, tmp_path):
     verdicts = ["left", "right", "tie", "left"]
     path.write_text("".join(json.dumps({**p, "verdict": v, "annotator": "me"}) + "\n" for p, v in zip(pairs, verdicts)))
     art = annotate.run(annotate.AnnotateConfig(pool.ref, labels=str(path), seed=0, name="human"), store).artifact
-    plus, minus = annotate.gamma_episodes(art)
+    plus, minus = Annotation.of(art).gamma_episodes()
     assert plus[0] == pairs[0]["left"] and plus[1] == pairs[1]["right"] and minus[3] == pairs[3]["right"]
     assert art.metrics["tied_pairs"] == 1 and art.metrics["source"] == "human"
     path.write_text(path.read_text().replace('"tie"', '"dunno"'))

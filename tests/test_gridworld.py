@@ -16,13 +16,10 @@ from vpil_data.envs.gridworld import (
     default_horizon,
     empirical_occupancy,
     noisy_policy,
-    recover_expert,
-    recover_nonexpert,
     uniform_policy,
-    vague_mixture_occupancies,
     vague_pairs,
-    vague_split,
 )
+from vpil_data.feedback import recover_expert, recover_nonexpert, simulate_pairs, vague_mixture_occupancies
 from vpil_data.errors import InputError
 
 ALPHAS = [round(0.1 * k, 1) for k in range(1, 10)]
@@ -273,7 +270,13 @@ def test_theorem_2_edge_cases(world):
             bad()
 
 
-def test_vague_split_puts_the_theorem_2_expert_fractions_in_gamma_plus():
+def vague_split(is_expert: np.ndarray, rng) -> tuple[np.ndarray, np.ndarray]:
+    """Index arrays (Γ+, Γ−) into a labelled pool, split by the pipeline's annotator."""
+    pairs = simulate_pairs(np.flatnonzero(is_expert).tolist(), np.flatnonzero(~is_expert).tolist(), 0.0, rng)
+    return np.array([p.plus for p in pairs]), np.array([p.minus for p in pairs])
+
+
+def test_the_annotator_puts_the_theorem_2_expert_fractions_in_gamma_plus():
     rng = np.random.default_rng(5)
     alpha, n = 0.3, 200_000
     is_expert = rng.random(n) < alpha

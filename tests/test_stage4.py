@@ -11,6 +11,11 @@ from vpil_data.artifacts import Store
 from vpil_data.errors import InputError
 from vpil_data.mpe.classifier import ClassifierConfig
 from vpil_data.stages import annotate, estimate_alpha, occupancy
+from vpil_data import feedback
+from vpil_data.kinds import Transitions
+from vpil_data.kinds.annotation import TRUTH_FILE
+from vpil_data.kinds import Gamma
+from vpil_data.kinds import Annotation
 
 SMALL_CLASSIFIER = ClassifierConfig(hidden=(32, 16), max_epochs=5, batch_size=256)
 FITTED_CLASSIFIER = dataclasses.replace(SMALL_CLASSIFIER, batch_size=64, max_epochs=20)  # fitted, not just started
@@ -41,7 +46,7 @@ def test_occupancy_counts_every_copy_of_a_trajectory(pipeline):
     art = occupancy.run(occupancy.OccupancyConfig(drawn.ref, bins=10), store).artifact
     from vpil_data.formats.tables import read_table, rows
     weights = rows(read_table(art.file("weights.parquet"), "occupancy-weights"))
-    plus_ids, _ = annotate.gamma_episodes(drawn)
+    plus_ids, _ = Annotation.of(drawn).gamma_episodes()
     repeated = next(i for i in plus_ids if plus_ids.count(i) > 1)
     mass = sum(w["weight"] for w in weights if w["side"] == "plus" and w["episode_id"] == repeated)
     assert mass == pytest.approx(plus_ids.count(repeated) / len(plus_ids))
@@ -53,7 +58,7 @@ def test_recover_expert_inverts_theorem_2():
     for alpha in (0.1, 0.2, 0.5):
         p_plus = (2 * alpha - alpha**2) * p_expert + (1 - alpha) ** 2 * p_non_expert
         p_minus = alpha**2 * p_expert + (1 - alpha**2) * p_non_expert
-        assert np.allclose(occupancy.recover_expert(p_plus, p_minus, alpha), p_expert, atol=1e-12)
+        assert np.allclose(feedback.recover_expert(p_plus, p_minus, alpha), p_expert, atol=1e-12)
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +103,7 @@ def test_estimate_alpha_artifact_and_blindness(pipeline, annotation, tmp_path):
     # The truth file removed, the estimate is the same: the estimator never reads it.
     copy = Store(tmp_path / "copy")
     shutil.copytree(store.root, copy.root)
-    (copy.resolve(f"annotation/{annotation.ref}").path / annotate.TRUTH).unlink()
+    (copy.resolve(f"annotation/{annotation.ref}").path / TRUTH_FILE).unlink()
     blind = estimate_alpha.run(config, copy, force=True).artifact
     assert blind.metrics["alpha_under"] == art.metrics["alpha_under"]
     assert blind.manifest["files"]["estimate.json"]["sha256"] == art.manifest["files"]["estimate.json"]["sha256"]
@@ -140,11 +145,11 @@ def synthetic_gamma(experts_plus=20, experts_minus=4, per_side=40, expert_length
             obs.append(episode)
             ids.append(np.full(length, next(next_id))), steps.append(np.arange(length))
         obs, ids = np.concatenate(obs), np.concatenate(ids)
-        return annotate.Transitions(obs, np.zeros((len(obs), 1), np.float32), ids, np.concatenate(steps),
+        return Transitions(obs, np.zeros((len(obs), 1), np.float32), ids, np.concatenate(steps),
                                     np.unique(ids, return_inverse=True)[1])
 
     plus, minus = side(experts_plus), side(experts_minus)
-    return annotate.Gamma(plus, minus, sorted(set(plus.episode_ids.tolist())), sorted(set(minus.episode_ids.tolist())))
+    return Gamma(plus, minus, sorted(set(plus.episode_ids.tolist())), sorted(set(minus.episode_ids.tolist())))
 
 
 def test_equal_weight_per_episode_recovers_the_trajectory_level_ratio():
@@ -274,9 +279,9 @@ def test_a_trajectory_drawn_twice_weighs_twice():
     twice = np.concatenate([np.flatnonzero(plus.episode_ids == episode) for episode in range(10)])
     rows = np.concatenate([np.arange(len(plus.episode_ids)), twice])
     trajectories = np.concatenate([plus.trajectories, 30 + plus.trajectories[twice]])
-    doubled = annotate.Transitions(plus.observations[rows], plus.actions[rows], plus.episode_ids[rows],
+    doubled = Transitions(plus.observations[rows], plus.actions[rows], plus.episode_ids[rows],
                                    plus.steps[rows], trajectories)
-    gamma = annotate.Gamma(doubled, gamma.minus, gamma.plus_episodes + list(range(10)), gamma.minus_episodes)
+    gamma = Gamma(doubled, gamma.minus, gamma.plus_episodes + list(range(10)), gamma.minus_episodes)
     config = estimate_alpha.EstimateAlphaConfig("unused", per_episode=20, classifier=FITTED_CLASSIFIER,
                                                 bootstrap_resamples=0)
     result = estimate_alpha.estimate(gamma, config)[0]
@@ -307,11 +312,11 @@ def test_an_episode_on_both_sides_is_never_scored_by_a_classifier_that_saw_it():
     def side(ids):
         obs = np.concatenate([signature[i] + rng.normal(0, 0.1, (30, 2)) for i in ids])
         episode_ids = np.repeat(ids, 30)
-        return annotate.Transitions(obs, np.zeros((len(obs), 1), np.float32), episode_ids,
+        return Transitions(obs, np.zeros((len(obs), 1), np.float32), episode_ids,
                                     np.tile(np.arange(30), len(ids)), np.repeat(np.arange(len(ids)), 30))
 
     plus_ids, minus_ids = rng.choice(40, 40), rng.choice(40, 40)
-    gamma = annotate.Gamma(side(plus_ids), side(minus_ids), plus_ids.tolist(), minus_ids.tolist())
+    gamma = Gamma(side(plus_ids), side(minus_ids), plus_ids.tolist(), minus_ids.tolist())
     config = estimate_alpha.EstimateAlphaConfig("unused", per_episode=30, bootstrap_resamples=0,
                                                 classifier=ClassifierConfig(hidden=(256, 256), max_epochs=60, patience=5))
     auc = estimate_alpha.estimate(gamma, config)[0]["trace"][0]["held_out_auc"]
@@ -412,7 +417,7 @@ def test_cli_protocol_with_a_flag_over_it_and_warnings_on_stderr(pipeline, annot
     result = CliRunner().invoke(cli, ["--store", str(store.root), "estimate-alpha", "--annotation", annotation.ref,
                                       "--protocol", "paper", "--iterations", "1", "--name", "cli-paper"])
     assert result.exit_code == 0, result.output
-    art = store.resolve("alpha-estimate/cli-paper", estimate_alpha.KIND)
+    art = store.resolve("alpha-estimate/cli-paper")
     config = art.manifest["config"]
     assert (config["protocol"], config["iterations"], config["score_level"]) == ("paper", 1, "transition")
     assert config["classifier"]["optimizer"] == "sgd-paper" and art.metrics["protocol"] == "paper"

@@ -9,6 +9,7 @@ from vpil_data.errors import InputError
 from vpil_data.formats import mcap_log, pool_hdf5
 from vpil_data.formats.tables import read_table, rows
 from vpil_data.stages import collect, demonstrators, export
+from vpil_data.kinds import Demonstrators
 
 
 def test_select_tiers_picks_best_then_nearest_fractions():
@@ -34,7 +35,7 @@ def test_select_tiers_never_reuses_a_checkpoint():
 
 def test_demonstrators_artifact(pipeline):
     store, trained, _ = pipeline
-    tiers = demonstrators.load_tiers(trained)
+    tiers = Demonstrators.of(trained).tiers()
     assert [t["tier"] for t in tiers] == ["non-expert-1", "non-expert-2", "expert"]
     assert all(t["episodes"] == 3 for t in tiers)
     screened = rows(read_table(trained.file("checkpoints.parquet"), "checkpoints"))
@@ -43,7 +44,7 @@ def test_demonstrators_artifact(pipeline):
     best = max(screened, key=lambda r: (r["return_mean"], r["step"]))
     assert best["step"] == expert_step
     for tier in tiers:
-        policy = demonstrators.load_policy(trained, tier["tier"])
+        policy = Demonstrators.of(trained).policy(tier["tier"])
         assert policy.obs_dim == 4 and policy.act_dim == 1
     assert store.verify(trained) == []
     assert trained.config["ppo"]["n_envs"] == 4  # the full config is in the manifest

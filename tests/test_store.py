@@ -11,6 +11,7 @@ import pytest
 import vpil_schemas
 from vpil_data.artifacts import Store, parse_ref
 from vpil_data.errors import InputError
+from vpil_data.kinds import Pool
 from vpil_data.stages.base import find_or_create
 
 
@@ -74,10 +75,10 @@ def test_killed_process_leaves_no_artifact(tmp_path):
 
 
 def test_find_or_create_reuses_same_config_and_force_makes_new(store):
-    first = find_or_create(store, "pool", "p", {"a": 1}, [], write_file("x"))
-    again = find_or_create(store, "pool", "p", {"a": 1}, [], write_file("x"))
-    other = find_or_create(store, "pool", "p", {"a": 2}, [], write_file("x"))
-    forced = find_or_create(store, "pool", "p", {"a": 1}, [], write_file("x"), force=True)
+    first = find_or_create(store, Pool, "p", {"a": 1}, [], write_file("x"))
+    again = find_or_create(store, Pool, "p", {"a": 1}, [], write_file("x"))
+    other = find_or_create(store, Pool, "p", {"a": 2}, [], write_file("x"))
+    forced = find_or_create(store, Pool, "p", {"a": 1}, [], write_file("x"), force=True)
     assert not first.reused and again.reused and again.artifact.ref == first.artifact.ref
     assert not other.reused and other.artifact.version == 2
     assert not forced.reused and forced.artifact.version == 3

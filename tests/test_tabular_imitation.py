@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from vpil_data.envs.gridworld import GridWorld, Trajectory, vague_mixture_occupancies
+from vpil_data.envs.gridworld import GridWorld, Trajectory
+from vpil_data.feedback import vague_mixture_occupancies
 from vpil_data.imitation import objectives, tabular
 from vpil_data.imitation.objectives import EXPERT, GAMMA_MINUS, GAMMA_PLUS, POLICY
 from vpil_data.imitation.sampling import SourceSampler

@@ -17,6 +17,11 @@ from vpil_data.imitation.adversarial import AdversarialConfig
 from vpil_data.mpe.classifier import ClassifierConfig
 from vpil_data.rl import ppo
 from vpil_data.stages import annotate, estimate_alpha, evaluate, train
+from vpil_data.kinds.annotation import TRUTH_FILE
+from vpil_data.kinds import Reference
+from vpil_data.kinds import Pool
+from vpil_data.kinds import Demonstrators
+from vpil_data.kinds import Annotation
 
 TINY = AdversarialConfig(ppo=ppo.preset("default", **TINY_PPO))
 
@@ -96,7 +101,7 @@ def test_compiler_e_never_reads_the_truth(pipeline, annotation, tmp_path):
     assert art.metrics["alpha_flags"] == estimate.metrics["flags"]
     copy = Store(tmp_path / "copy")
     shutil.copytree(store.root, copy.root)
-    (copy.resolve(f"annotation/{annotation.ref}").path / annotate.TRUTH).unlink()
+    (copy.resolve(f"annotation/{annotation.ref}").path / TRUTH_FILE).unlink()
     blind = train.run(config, copy, force=True).artifact
     assert blind.manifest["files"]["policy.pt"]["sha256"] == art.manifest["files"]["policy.pt"]["sha256"]
 
@@ -105,7 +110,7 @@ def test_gail_expert_learns_from_the_pools_expert_tier(pipeline, annotation):
     """The skyline's demonstrations: as many expert-tier episodes of the pool as Γ+ has
     trajectories (not only the experts inside Γ±), drawn by the seed."""
     store, _, pool = pipeline
-    n_plus = len(annotate.gamma_episodes(annotation)[0])
+    n_plus = len(Annotation.of(annotation).gamma_episodes()[0])
     tiers = {e["id"]: e["tier"] for e in rows(read_table(pool.file("episodes.parquet"), "episodes"))}
     drawn = train.expert_transitions(pool, n_plus, seed=0)
     assert len(np.unique(drawn.trajectories)) == n_plus
@@ -156,7 +161,7 @@ def test_resume_from_a_checkpoint_of_another_config(pipeline, annotation):
         train.run(config, store, progress=kill_at(1536))
     plain = train.config_dict(config) | {"annotation": annotation.ref, "name": "other-config",
                                          "alpha_used": 0.5, "alpha_estimate": None}
-    path = train.checkpoint_path(store, Store.fingerprint(train.KIND, plain, [annotation]))
+    path = train.checkpoint_path(store, Store.fingerprint("policy", plain, [annotation]))
     assert path.is_file()
     with pytest.raises(InputError, match="another config"):
         train.run(tiny_train(annotation, "compiler", steps=4096, name="other-config"), store, resume_from=path)
@@ -206,11 +211,11 @@ def test_cli_train_evaluate_and_bad_input(pipeline, annotation, tmp_path):
 
 
 def test_demo_outcome_table(pipeline, annotation):
-    from vpil_data.stages import demo, demonstrators
+    from vpil_data import demo
 
     store, trained, _ = pipeline
     policies = [train.run(tiny_train(annotation, method), store).artifact for method in ("compiler", "gail", "bc")]
-    tiers = demonstrators.load_tiers(trained)
+    tiers = Demonstrators.of(trained).tiers()
     table = demo.outcome_table(0.5, 0.42, policies, tiers)
     assert table.columns == ["true α", "α̂", "compiler", "gail", "bc", "expert (mean / sampled)",
                              "non-expert-2 (mean / sampled)", "non-expert-1 (mean / sampled)"]
@@ -313,9 +318,9 @@ def test_an_adversarial_round_weights_the_policys_episodes(pipeline, annotation,
     from vpil_data.stages import collect
 
     store, _, pool = pipeline
-    spec = collect.pool_env(pool)
-    gamma = annotate.load_gamma(annotation, store)
-    pairs = {objectives.GAMMA_PLUS: train._pairs(gamma.plus), objectives.GAMMA_MINUS: train._pairs(gamma.minus)}
+    spec = Pool.of(pool).env
+    gamma = Annotation.of(annotation).gamma()
+    pairs = {objectives.GAMMA_PLUS: gamma.plus.features(), objectives.GAMMA_MINUS: gamma.minus.features()}
     trajectories = {objectives.GAMMA_PLUS: gamma.plus.trajectories, objectives.GAMMA_MINUS: gamma.minus.trajectories}
     trainer = adversarial.AdversarialTrainer(spec.describe(), pairs, trajectories, objectives.compiler(0.5), TINY,
                                              total_steps=2048, seed=0)
@@ -340,7 +345,7 @@ def test_an_adversarial_round_weights_the_policys_episodes(pipeline, annotation,
 
 
 def test_a_reference_stored_before_the_per_mode_one_still_reads():
-    old = train.Reference.from_record({"random_return": 10.0, "expert_return": 110.0})
+    old = Reference.from_record({"random_return": 10.0, "expert_return": 110.0})
     assert old.normalise(60.0, True) == old.normalise(60.0, False) == pytest.approx(0.5)
-    new = train.Reference.from_record({"random_return": 10.0, "expert_deterministic": 210.0, "expert_stochastic": 110.0})
+    new = Reference.from_record({"random_return": 10.0, "expert_deterministic": 210.0, "expert_stochastic": 110.0})
     assert (new.normalise(110.0, True), new.normalise(110.0, False)) == (pytest.approx(0.5), pytest.approx(1.0))

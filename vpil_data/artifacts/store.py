@@ -138,6 +138,12 @@ class Store:
             raise InputError(f"unknown {wanted} {name}@{version}: versions are {available}")
         return self._load(found_kind, name, version)
 
+    def display_ref(self, artifact: Artifact) -> str:
+        """The shortest ref every command accepts as it is: ``name@version``, or
+        ``kind/name@version`` where another kind holds the same name."""
+        shared = any(self.versions(k, artifact.name) for k in KINDS if k != artifact.kind)
+        return f"{artifact.kind}/{artifact.ref}" if shared else artifact.ref
+
     def list(self, kind: str | None = None) -> list[Artifact]:
         result = []
         for k in [kind] if kind else KINDS:

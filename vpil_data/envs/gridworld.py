@@ -47,10 +47,11 @@ estimate a distribution, as the paper's estimator is.)
 ratio α and non-expert ones; random pairs are formed; a mixed pair sends the expert to Γ+
 and the non-expert to Γ−, a pair from the same source is split at random. Then
 ``p+ = (2α − α²) p_E + (1 − α)² p_NE`` and ``p− = α² p_E + (1 − α²) p_NE``
-(:func:`vague_mixture_occupancies`), inverted by :func:`recover_expert` and
-:func:`recover_nonexpert`. :meth:`GridWorld.sample_pool` and :func:`vague_pairs` simulate
-the process for this tabular check only; the project's annotator is
-:mod:`vpil_data.stages.annotate`.
+(:func:`vpil_data.feedback.vague_mixture_occupancies`), inverted by
+:func:`vpil_data.feedback.recover_expert`. :meth:`GridWorld.sample_pool` draws a labelled
+pool and :func:`vague_pairs` splits it with the pipeline's own annotator
+(:func:`vpil_data.feedback.simulate_pairs`), so the exact checks test the functions the
+stages run.
 """
 
 from __future__ import annotations
@@ -63,6 +64,7 @@ from typing import Sequence
 import numpy as np
 
 from vpil_data.errors import InputError
+from vpil_data.feedback import check_alpha, simulate_pairs
 
 ACTION_NAMES = ("up", "right", "down", "left", "stay")
 _MOVES = ((-1, 0), (0, 1), (1, 0), (0, -1), (0, 0))
@@ -74,13 +76,8 @@ __all__ = [
     "default_horizon",
     "empirical_occupancy",
     "noisy_policy",
-    "recover_expert",
-    "recover_nonexpert",
-    "total_variation",
     "uniform_policy",
-    "vague_mixture_occupancies",
     "vague_pairs",
-    "vague_split",
 ]
 
 
@@ -108,23 +105,6 @@ def _rng(rng) -> np.random.Generator:
     if rng is None:
         raise InputError("pass a seeded numpy Generator (or an int seed) as rng")
     return np.random.default_rng(rng)
-
-
-def _check_alpha(alpha: float, low_open: bool, high_open: bool) -> float:
-    alpha = float(alpha)
-    ok_low = alpha > 0 if low_open else alpha >= 0
-    ok_high = alpha < 1 if high_open else alpha <= 1
-    if not (ok_low and ok_high):
-        interval = ("(" if low_open else "[") + "0, 1" + (")" if high_open else "]")
-        raise InputError(f"alpha must be in {interval}, got {alpha}")
-    return alpha
-
-
-def _check_pair(p_a: np.ndarray, p_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    p_a, p_b = np.asarray(p_a, dtype=np.float64), np.asarray(p_b, dtype=np.float64)
-    if p_a.shape != p_b.shape:
-        raise InputError(f"occupancy shapes differ: {p_a.shape} vs {p_b.shape}")
-    return p_a, p_b
 
 
 def uniform_policy(n_states: int, n_actions: int) -> np.ndarray:
@@ -175,70 +155,16 @@ def empirical_occupancy(trajectories: Sequence[Trajectory], gamma: float, n_stat
     return total.reshape(n_states, n_actions) / len(trajectories)
 
 
-def vague_mixture_occupancies(p_expert: np.ndarray, p_nonexpert: np.ndarray,
-                              alpha: float) -> tuple[np.ndarray, np.ndarray]:
-    """Theorem 2, eq. (2): ``(p+, p−)`` of Γ+ and Γ− for expert ratio ``alpha`` in [0, 1].
-
-    ``p+ = (2α − α²) p_E + (1 − α)² p_NE``, ``p− = α² p_E + (1 − α²) p_NE``.
-    """
-    p_expert, p_nonexpert = _check_pair(p_expert, p_nonexpert)
-    alpha = _check_alpha(alpha, low_open=False, high_open=False)
-    p_plus = (2 * alpha - alpha**2) * p_expert + (1 - alpha) ** 2 * p_nonexpert
-    p_minus = alpha**2 * p_expert + (1 - alpha**2) * p_nonexpert
-    return p_plus, p_minus
-
-
-def recover_expert(p_plus: np.ndarray, p_minus: np.ndarray, alpha: float) -> np.ndarray:
-    """Theorem 2, eq. (3): ``p_E = (1 + α)/(2α) p+ − (1 − α)/(2α) p−``, ``alpha`` in (0, 1].
-
-    Applied to empirical ``p̂±`` the result sums to 1 but may have negative entries.
-    """
-    p_plus, p_minus = _check_pair(p_plus, p_minus)
-    alpha = _check_alpha(alpha, low_open=True, high_open=False)
-    return (1 + alpha) / (2 * alpha) * p_plus - (1 - alpha) / (2 * alpha) * p_minus
-
-
-def recover_nonexpert(p_plus: np.ndarray, p_minus: np.ndarray, alpha: float) -> np.ndarray:
-    """Theorem 2, eq. (3): ``p_NE = −α/(2(1 − α)) p+ + (2 − α)/(2 − 2α) p−``, ``alpha`` in [0, 1)."""
-    p_plus, p_minus = _check_pair(p_plus, p_minus)
-    alpha = _check_alpha(alpha, low_open=False, high_open=True)
-    return -alpha / (2 * (1 - alpha)) * p_plus + (2 - alpha) / (2 - 2 * alpha) * p_minus
-
-
-def total_variation(p: np.ndarray, q: np.ndarray) -> float:
-    """``½ Σ |p − q|``: 0 for equal distributions, 1 for disjoint ones."""
-    return 0.5 * float(np.abs(np.asarray(p, dtype=np.float64) - np.asarray(q, dtype=np.float64)).sum())
-
-
-def vague_split(is_expert: np.ndarray, rng) -> tuple[np.ndarray, np.ndarray]:
-    """The vague annotator on pool labels: index arrays ``(plus, minus)`` into the pool.
-
-    The pool is shuffled and cut into disjoint consecutive pairs (an odd one out is
-    dropped). A mixed pair sends its expert to Γ+ and its non-expert to Γ−; a pair from the
-    same source is split by a fair coin. When the labels are i.i.d. Bernoulli(α) each pair
-    is two independent draws from the mixture, exactly the model of Theorem 2.
-    """
-    rng = _rng(rng)
-    is_expert = np.asarray(is_expert, dtype=bool)
-    order = rng.permutation(is_expert.shape[0])
-    n_pairs = order.shape[0] // 2
-    first, second = order[0:2 * n_pairs:2], order[1:2 * n_pairs:2]
-    coin = rng.random(n_pairs) < 0.5
-    mixed = is_expert[first] != is_expert[second]
-    first_wins = np.where(mixed, is_expert[first], coin)
-    plus = np.where(first_wins, first, second)
-    minus = np.where(first_wins, second, first)
-    return plus, minus
-
-
 def vague_pairs(trajectories: Sequence[Trajectory], is_expert: np.ndarray,
                 rng) -> tuple[list[Trajectory], list[Trajectory]]:
-    """Γ+ and Γ− as trajectory lists from a labelled pool (see :func:`vague_split`)."""
+    """Γ+ and Γ− as trajectory lists from a labelled pool, split by the pipeline's own
+    annotator (:func:`vpil_data.feedback.simulate_pairs`, no flips)."""
     is_expert = np.asarray(is_expert, dtype=bool)
     if is_expert.shape != (len(trajectories),):
         raise InputError(f"{len(trajectories)} trajectories but {is_expert.shape} labels")
-    plus, minus = vague_split(is_expert, rng)
-    return [trajectories[i] for i in plus], [trajectories[i] for i in minus]
+    experts, others = np.flatnonzero(is_expert).tolist(), np.flatnonzero(~is_expert).tolist()
+    pairs = simulate_pairs(experts, others, 0.0, _rng(rng))
+    return [trajectories[p.plus] for p in pairs], [trajectories[p.minus] for p in pairs]
 
 
 @dataclass(frozen=True)
@@ -509,7 +435,7 @@ class GridWorld:
         Γ+, off Theorem 2 by O(1/n).
         """
         rng = _rng(rng)
-        alpha = _check_alpha(alpha, low_open=False, high_open=False)
+        alpha = check_alpha(alpha, low_open=False, high_open=False)
         if not nonexpert_policies and alpha < 1:
             raise InputError("alpha < 1 needs at least one non-expert policy")
         k = len(nonexpert_policies)

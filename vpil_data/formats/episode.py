@@ -43,3 +43,15 @@ class Episode:
     @property
     def total_return(self) -> float:
         return float(self.rewards.sum())
+
+
+def state_action(observations: np.ndarray, actions: np.ndarray, action_low: np.ndarray | None = None,
+                 action_high: np.ndarray | None = None) -> np.ndarray:
+    """The (s, a) feature rows of the occupancy measure: concat(s, a) as float64.
+
+    Pools hold actions as the env executed them (clipped to its bounds); a policy's sampled
+    actions are not, so pass the env's bounds for those and they are clipped the same way.
+    """
+    if action_low is not None:
+        actions = np.clip(actions, action_low, action_high)
+    return np.concatenate([observations, actions.astype(np.float64)], axis=1)

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vpil_data.envs.spec import EnvInfo
+from vpil_data.formats.episode import state_action
 from vpil_data.errors import InputError
 from vpil_data.imitation.discriminator import DiscriminatorConfig, DiscriminatorTrainer
 from vpil_data.imitation.objectives import Objective, REWARDS
@@ -37,7 +38,7 @@ class AdversarialConfig:
 
     ppo: PPOConfig = field(default_factory=lambda: preset("default"))
     discriminator: DiscriminatorConfig = field(default_factory=DiscriminatorConfig)
-    reward: str | None = None
+    reward: str | None = field(default=None, metadata={"choices": tuple(sorted(REWARDS))})
     policy_updates_per_round: int = 1
 
     def validate(self) -> None:
@@ -65,8 +66,7 @@ class AdversarialTrainer:
         start_lengths = self.learner.episode_length.copy()
         rollout = self.learner.collect(envs)
         observations, actions = rollout.transitions()
-        # The pools hold actions as the env executed them (clipped); so must the policy's.
-        samples = np.concatenate([observations, np.clip(actions, self.info.action_low, self.info.action_high)], axis=1)
+        samples = state_action(observations, actions, self.info.action_low, self.info.action_high)
         if self.learner.rollouts_done % self.config.policy_updates_per_round == 0:
             recent = [length for _, _, length in self.learner.episodes[-100:]]
             weights = rollout_weights(rollout.dones, start_lengths, float(np.mean(recent)) if recent else None,

@@ -25,7 +25,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from vpil_data.envs.gridworld import GridWorld, total_variation
+from vpil_data.envs.gridworld import GridWorld
+from vpil_data.feedback import total_variation
 from vpil_data.errors import InputError
 from vpil_data.imitation import objectives
 from vpil_data.imitation.objectives import Objective

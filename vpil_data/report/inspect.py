@@ -15,6 +15,7 @@ from vpil_data.artifacts.store import Artifact, Store
 from vpil_data.errors import InputError
 from vpil_data.formats import mcap_log, pool_hdf5
 from vpil_data.formats.episode import Episode
+from vpil_data.kinds import AlphaEstimate, Annotation, Pool
 from vpil_data.report.tables import RowTable, mean_std
 
 Block = Union[str, RowTable]
@@ -52,7 +53,7 @@ def _artifact_at(folder: Path) -> Artifact:
 def _artifact_blocks(artifact: Artifact, episode: int | None, max_steps: int) -> list[Block]:
     blocks = manifest_blocks(artifact)
     if artifact.kind == "pool":
-        blocks += pool_blocks(artifact.file("trajectories.h5"), episode, max_steps)
+        blocks += pool_blocks(Pool.of(artifact).trajectories_file, episode, max_steps)
     elif episode is not None:
         raise InputError(f"--episode needs a pool or a trajectory file, not a {artifact.kind}")
     return blocks
@@ -78,9 +79,7 @@ def manifest_blocks(artifact: Artifact) -> list[Block]:
 
 def annotation_table(annotation: Artifact) -> RowTable:
     """Γ± sizes and their realised expert fractions next to the expected ones (reads the truth)."""
-    from vpil_data.stages.annotate import load_truth
-
-    truth = load_truth(annotation)
+    truth = Annotation.of(annotation).truth()
     expected = truth.get("expected_expert_fraction", {})
     m = annotation.metrics
     table = RowTable(f"annotation {annotation.ref}: {m['source']}, {m['pairs']} pairs "
@@ -138,8 +137,8 @@ def pool_returns_table(pool: Artifact) -> RowTable:
 def alpha_table(estimate: Artifact) -> RowTable:
     """α̂ per direction and iteration, the final one with its bootstrap interval (the estimate
     never saw the truth; this table does not either)."""
-    results = json.loads(estimate.file("estimate.json").read_text())
-    protocol = estimate.config.get("protocol", "measured")  # artifacts from before protocols: today's defaults
+    estimate = AlphaEstimate.of(estimate)
+    results, protocol = estimate.results(), estimate.protocol
     table = RowTable(f"alpha-estimate {estimate.ref} ({estimate.config['estimator']}, protocol {protocol})",
                      ["direction", "iteration", "β̂", "α̂", "α̂ interval", "|D+|", "|D−|", "held-out AUC",
                       "classifier epochs"])

@@ -21,29 +21,29 @@ the simulated verdicts: a decided pair sends the better episode to Γ+, a tie is
 random.
 
 The artifact keeps Γ± and the pair records in ``gamma.parquet`` and ``pairs.parquet``, and
-the ground truth apart in ``truth.json``; :func:`load_gamma` never opens it.
+the ground truth apart in ``truth.json``; :meth:`vpil_data.kinds.Annotation.gamma`, what
+estimators and learners read, never opens it.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 import vpil_schemas
-from vpil_data.artifacts.store import Artifact, Draft, Store
+from vpil_data.artifacts.store import Draft, Store
 from vpil_data.errors import InputError
-from vpil_data.formats import pool_hdf5
+from vpil_data.feedback import Pair, expected_fractions, expected_sample, expected_split, simulate_pairs
 from vpil_data.formats.labels import read_labels
-from vpil_data.formats.tables import read_table, rows, write_table
+from vpil_data.formats.tables import write_table
+from vpil_data.kinds import EXPERT, Annotation, Pool
+from vpil_data.kinds.annotation import GAMMA_FILE, PAIRS_FILE, TRUTH_FILE
 from vpil_data.stages.base import Progress, StageResult, config_dict, find_or_create, no_progress
-from vpil_data.stages.demonstrators import EXPERT
 
-KIND = "annotation"
-TRUTH = "truth.json"
 MODES = ("pairwise", "expected", "expected-split")
 
 
@@ -65,13 +65,13 @@ class AnnotateConfig:
         labels_sha256: content hash of ``labels`` (set by :func:`run`, so a changed file
             is a new artifact).
         seed: seeds the draw, the pairing, the flips and the random split of ties.
-        name: the artifact's name (default: the pool's name).
+        name: the artifact's name (default: the pool's name ending in ``-annotation``).
     """
 
     pool: str
     alpha: float | None = None
     n_trajectories: int = 100
-    mode: str = "pairwise"
+    mode: str = field(default="pairwise", metadata={"choices": MODES})
     flip_rate: float = 0.0
     non_expert_mix: tuple[float, ...] | None = None
     labels: str | None = None
@@ -99,16 +99,6 @@ class AnnotateConfig:
             raise InputError(f"--flip-rate must be in [0, 1], got {self.flip_rate}")
         if self.non_expert_mix is not None and (any(w < 0 for w in self.non_expert_mix) or sum(self.non_expert_mix) <= 0):
             raise InputError("--non-expert-mix weights must be non-negative and not all zero")
-
-
-def expected_fractions(alpha: float, flip_rate: float = 0.0) -> tuple[float, float]:
-    """Expected expert fractions of (Γ+, Γ−) in the i.i.d.-pairs model (Theorem 2).
-
-    A pair is expert-expert with probability α² (one expert to each side) and mixed with
-    probability 2α(1 − α) (the expert to Γ+ unless flipped).
-    """
-    both, mixed = alpha**2, 2 * alpha * (1 - alpha)
-    return both + mixed * (1 - flip_rate), both + mixed * flip_rate
 
 
 def _largest_remainder(total: int, weights: list[float]) -> list[int]:
@@ -145,63 +135,6 @@ def draw_pool(episodes: list[dict], alpha: float, n: int, mix: tuple[float, ...]
     return experts, others
 
 
-@dataclass
-class Pair:
-    left: int
-    right: int
-    verdict: str  # what the annotator said: left, right or tie
-    plus: int
-    annotator: str
-    flipped: bool = False  # simulated only; part of the truth
-
-    @property
-    def minus(self) -> int:
-        return self.right if self.plus == self.left else self.left
-
-
-def simulate_pairs(experts: list[int], others: list[int], flip_rate: float, rng: np.random.Generator) -> list[Pair]:
-    """The paper's vague annotator over random pairs of the drawn pool."""
-    expert_set = set(experts)
-    order = rng.permutation(np.asarray(experts + others))
-    pairs = []
-    for left, right in zip(order[0::2].tolist(), order[1::2].tolist()):
-        if (left in expert_set) != (right in expert_set):
-            better = left if left in expert_set else right
-            flipped = bool(rng.random() < flip_rate)
-            plus = (right if better == left else left) if flipped else better
-            pairs.append(Pair(left, right, "left" if plus == left else "right", plus, "simulated", flipped))
-        else:
-            plus = left if rng.random() < 0.5 else right
-            pairs.append(Pair(left, right, "tie", plus, "simulated"))
-    return pairs
-
-
-def expected_sample(experts: list[int], others: list[int], alpha: float, flip_rate: float,
-                    rng: np.random.Generator) -> tuple[list[int], list[int]]:
-    """The paper's section 6.1: N trajectories per side, the expected expert counts rounded,
-    each side drawn with replacement from D+ (``experts``) and D− (``others``)."""
-    n = len(experts) + len(others)
-    plus_fraction, minus_fraction = expected_fractions(alpha, flip_rate)
-
-    def side(expert_fraction: float) -> list[int]:
-        k = int(round(expert_fraction * n))  # (2α − α²)N for Γ+, α²N for Γ−
-        return rng.choice(experts, k, replace=True).tolist() + rng.choice(others, n - k, replace=True).tolist()
-
-    return side(plus_fraction), side(minus_fraction)
-
-
-def expected_split(experts: list[int], others: list[int], alpha: float, flip_rate: float,
-                   rng: np.random.Generator) -> tuple[list[int], list[int]]:
-    """Γ+ and Γ− (N/2 each) with the expected expert counts, rounded: ``expected-split``."""
-    half = (len(experts) + len(others)) // 2
-    plus_fraction, _ = expected_fractions(alpha, flip_rate)
-    plus_experts = min(len(experts), half, max(0, len(experts) - half, int(round(plus_fraction * half))))
-    experts, others = rng.permutation(experts).tolist(), rng.permutation(others).tolist()
-    plus = experts[:plus_experts] + others[: half - plus_experts]
-    minus = experts[plus_experts:] + others[half - plus_experts:]
-    return plus, minus
-
-
 def label_pairs(labels, rng: np.random.Generator) -> list[Pair]:
     pairs = []
     for label in labels:
@@ -226,8 +159,8 @@ def run(config: AnnotateConfig, store: Store, progress: Progress = no_progress, 
         config = replace(config, labels=str(Path(config.labels).resolve()),
                          labels_sha256=_file_sha256(Path(config.labels)))
     config.validate()
-    pool = store.resolve(config.pool, "pool")
-    episodes = rows(read_table(pool.file("episodes.parquet"), "episodes"))
+    pool = Pool.resolve(store, config.pool)
+    episodes = pool.episodes()
     tier_of = {row["id"]: row["tier"] for row in episodes}
     rng = np.random.default_rng(config.seed)
     if config.labels is not None:
@@ -242,27 +175,28 @@ def run(config: AnnotateConfig, store: Store, progress: Progress = no_progress, 
             pairs = []
             split = expected_sample if config.mode == "expected" else expected_split
             plus, minus = split(experts, others, config.alpha, config.flip_rate, rng)
-    plain = config_dict(config) | {"pool": pool.ref, "name": config.name or pool.name}
+    name = config.name or pool.child_name(Annotation.SUFFIX)
+    plain = config_dict(config) | {"pool": pool.ref, "name": name}
 
     def write(draft: Draft) -> None:
-        write_table(draft.path / "gamma.parquet", "gamma", {
+        write_table(draft.path / GAMMA_FILE, "gamma", {
             "episode_id": plus + minus, "side": ["plus"] * len(plus) + ["minus"] * len(minus),
         })
-        write_table(draft.path / "pairs.parquet", "pairs", {
+        write_table(draft.path / PAIRS_FILE, "pairs", {
             "pair_id": list(range(len(pairs))), "left": [p.left for p in pairs], "right": [p.right for p in pairs],
             "verdict": [p.verdict for p in pairs], "plus_id": [p.plus for p in pairs],
             "minus_id": [p.minus for p in pairs], "annotator": [p.annotator for p in pairs],
         })
         truth = _truth(plus, minus, pairs, tier_of, config)
         vpil_schemas.validate("annotation-truth", truth)
-        (draft.path / TRUTH).write_text(json.dumps(truth, indent=1, sort_keys=True) + "\n")
+        (draft.path / TRUTH_FILE).write_text(json.dumps(truth, indent=1, sort_keys=True) + "\n")
         decided = sum(p.verdict != "tie" for p in pairs)
         draft.metrics.update({"gamma_plus": len(plus), "gamma_minus": len(minus), "pairs": len(pairs),
                               "decided_pairs": decided, "tied_pairs": len(pairs) - decided,
                               "source": "human" if config.labels else f"simulated ({config.mode})"})
         progress("annotate", 1, 1)
 
-    return find_or_create(store, KIND, config.name or pool.name, plain, [pool], write, force)
+    return find_or_create(store, Annotation, name, plain, [pool], write, force)
 
 
 def _truth(plus, minus, pairs, tier_of, config: AnnotateConfig) -> dict:
@@ -283,63 +217,11 @@ def _truth(plus, minus, pairs, tier_of, config: AnnotateConfig) -> dict:
     return truth
 
 
-# -- loaders for later stages ------------------------------------------------------------------
-
-
-@dataclass
-class Transitions:
-    """Aligned state-action pairs of a set of episodes."""
-
-    observations: np.ndarray  # (n, obs_dim) float64
-    actions: np.ndarray  # (n, act_dim) float32
-    episode_ids: np.ndarray  # (n,) int64: the pool episode of each row
-    steps: np.ndarray  # (n,) int64: t within the episode
-    trajectories: np.ndarray  # (n,) int64: which of the set's trajectories; an episode drawn twice is two
-
-
-@dataclass
-class Gamma:
-    """What an estimator or learner may see: Γ+ and Γ− transitions, nothing else."""
-
-    plus: Transitions
-    minus: Transitions
-    plus_episodes: list[int]
-    minus_episodes: list[int]
-
-
-def gamma_episodes(annotation: Artifact) -> tuple[list[int], list[int]]:
-    table = rows(read_table(annotation.file("gamma.parquet"), "gamma"))
-    return ([r["episode_id"] for r in table if r["side"] == "plus"],
-            [r["episode_id"] for r in table if r["side"] == "minus"])
-
-
-def source_pool(annotation: Artifact, store: Store) -> Artifact:
-    """The pool an annotation was drawn from."""
-    return store.resolve(annotation.manifest["inputs"][0]["ref"], "pool")
-
-
-def load_gamma(annotation: Artifact, store: Store) -> Gamma:
-    """Γ+ and Γ− transitions from the pool; never reads the ground truth."""
-    pool = source_pool(annotation, store)
-    plus_ids, minus_ids = gamma_episodes(annotation)
-    trajectories = pool.file("trajectories.h5")
-    load = lambda ids: Transitions(**pool_hdf5.read_transitions(trajectories, ids))  # noqa: E731
-    return Gamma(load(plus_ids), load(minus_ids), plus_ids, minus_ids)
-
-
-def load_truth(annotation: Artifact) -> dict:
-    """The ground truth: for evaluation and the expert skyline only."""
-    path = annotation.file(TRUTH)
-    if not path.is_file():
-        raise InputError(f"annotation {annotation.ref} has lost its ground truth file {TRUTH}")
-    return json.loads(path.read_text())
-
-
-def export_pairs(pool: Artifact, n_pairs: int, seed: int, alpha: float | None = None) -> list[dict]:
+def export_pairs(pool: Pool, n_pairs: int, seed: int, alpha: float | None = None) -> list[dict]:
     """Pairs of pool episode ids for a human to label (``{"left", "right"}``, no verdict)."""
     if n_pairs < 1:
         raise InputError(f"--n must be positive, got {n_pairs}")
-    episodes = rows(read_table(pool.file("episodes.parquet"), "episodes"))
+    episodes = pool.episodes()
     rng = np.random.default_rng(seed)
     if alpha is not None:
         AnnotateConfig(pool.ref, alpha, 2 * n_pairs).validate()

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, Generic, Protocol, TypeVar
 
 from vpil_data.artifacts.hashing import plain
 from vpil_data.artifacts.store import Artifact, Draft, Store
 from vpil_data.envs.spec import environment_versions
+from vpil_data.kinds import Kind
+
+K = TypeVar("K", bound=Kind)
 
 
 class Progress(Protocol):
@@ -21,8 +24,8 @@ def no_progress(task: str, completed: float, total: float | None, **fields: Any)
 
 
 @dataclass(frozen=True)
-class StageResult:
-    artifact: Artifact
+class StageResult(Generic[K]):
+    artifact: K  # the typed artifact (a Pool, an Annotation, ...)
     reused: bool  # True when an artifact with the same config and inputs already existed
 
 
@@ -33,17 +36,17 @@ def config_dict(config: Any) -> dict[str, Any]:
 
 def find_or_create(
     store: Store,
-    kind: str,
+    kind: type[K],
     name: str,
     config: dict[str, Any],
     inputs: list[Artifact],
     write: Callable[[Draft], None],
     force: bool = False,
-) -> StageResult:
-    """Return the artifact this config and these inputs made before, or make it now."""
+) -> StageResult[K]:
+    """Return the artifact of ``kind`` this config and these inputs made before, or make it now."""
     if not force:
-        existing = store.find_fingerprint(kind, name, Store.fingerprint(kind, config, inputs))
+        existing = store.find_fingerprint(kind.KIND, name, Store.fingerprint(kind.KIND, config, inputs))
         if existing is not None:
-            return StageResult(existing, reused=True)
-    artifact = store.create(kind, name, config, inputs, write, environment_versions())
-    return StageResult(artifact, reused=False)
+            return StageResult(kind.of(existing), reused=True)
+    artifact = store.create(kind.KIND, name, config, inputs, write, environment_versions())
+    return StageResult(kind.of(artifact), reused=False)

@@ -12,19 +12,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vpil_data.artifacts.store import Artifact, Draft, Store
-from vpil_data.envs.spec import EnvSpec
+from vpil_data.artifacts.store import Draft, Store
 from vpil_data.errors import InputError
 from vpil_data.formats import mcap_log, pool_hdf5
 from vpil_data.formats.episode import Episode
 from vpil_data.formats.tables import write_table
 from vpil_data.rl.rollout import run_episodes
 from vpil_data.rl.vec_env import VecEnv
-from vpil_data.stages import demonstrators
+from vpil_data.kinds import Demonstrators, Pool
+from vpil_data.kinds.pool import EPISODES_FILE, MCAP_FILE, TRAJECTORIES_FILE
 from vpil_data.stages.base import Progress, StageResult, config_dict, find_or_create, no_progress
-
-KIND = "pool"
-
 
 @dataclass(frozen=True)
 class CollectConfig:
@@ -37,7 +34,7 @@ class CollectConfig:
         deterministic: act with the mean action instead of sampling (the paper samples).
         mcap: also write ``trajectories.mcap`` for Foxglove.
         n_envs: envs stepped in parallel per tier.
-        name: the artifact's name (default: the demonstrators' name).
+        name: the artifact's name (default: the demonstrators' name ending in ``-pool``).
     """
 
     demonstrators: str
@@ -70,10 +67,10 @@ def action_seed(seed: int, tier_index: int) -> int:
 def run(config: CollectConfig, store: Store, progress: Progress = no_progress, force: bool = False) -> StageResult:
     """Collect the pool; write a ``pool`` artifact (trajectories.h5, episodes.parquet)."""
     config.validate()
-    source = store.resolve(config.demonstrators, demonstrators.KIND)
-    env = EnvSpec.from_config(source.config)
-    tiers = demonstrators.load_tiers(source)
-    name = config.name or source.name
+    source = Demonstrators.resolve(store, config.demonstrators)
+    env = source.env
+    tiers = source.tiers()
+    name = config.name or source.child_name(Pool.SUFFIX)
     plain = config_dict(config) | {"demonstrators": source.ref, "name": name, "env_id": env.env_id,
                                    "env_kwargs": dict(env.kwargs)}
     total = config.episodes * len(tiers)
@@ -82,9 +79,9 @@ def run(config: CollectConfig, store: Store, progress: Progress = no_progress, f
         table = {column: [] for column in ("id", "tier", "demonstrator", "return", "length", "seed", "terminated")}
         steps_done = 0
         start = time.perf_counter()
-        with pool_hdf5.PoolWriter(draft.path / "trajectories.h5") as writer, VecEnv(env, config.n_envs) as envs:
+        with pool_hdf5.PoolWriter(draft.path / TRAJECTORIES_FILE) as writer, VecEnv(env, config.n_envs) as envs:
             for k, tier in enumerate(tiers):
-                policy = demonstrators.load_policy(source, tier["tier"])
+                policy = source.policy(tier["tier"])
                 ids = range(k * config.episodes, (k + 1) * config.episodes)
                 seeds = [episode_seed(config.seed, i) for i in ids]
                 records = sorted(
@@ -104,9 +101,9 @@ def run(config: CollectConfig, store: Store, progress: Progress = no_progress, f
                     steps_done += episode.length
                     progress("collect", len(table["id"]), total, tier=tier["tier"], steps=steps_done)
         wall = time.perf_counter() - start
-        write_table(draft.path / "episodes.parquet", "episodes", table)
+        write_table(draft.path / EPISODES_FILE, "episodes", table)
         if config.mcap:
-            mcap_log.write_episodes(draft.path / "trajectories.mcap", pool_hdf5.iter_episodes(draft.path / "trajectories.h5"),
+            mcap_log.write_episodes(draft.path / MCAP_FILE, pool_hdf5.iter_episodes(draft.path / TRAJECTORIES_FILE),
                                     env_id=env.env_id, dt=env.describe().dt, metadata={"pool": name})
         returns = np.asarray(table["return"])
         tier_column = np.asarray(table["tier"])
@@ -120,8 +117,4 @@ def run(config: CollectConfig, store: Store, progress: Progress = no_progress, f
                                   "return_std": float(returns[tier_column == t["tier"]].std())} for t in tiers},
         })
 
-    return find_or_create(store, KIND, name, plain, [source], write, force)
-
-
-def pool_env(artifact: Artifact) -> EnvSpec:
-    return EnvSpec.from_config(artifact.config)
+    return find_or_create(store, Pool, name, plain, [source], write, force)

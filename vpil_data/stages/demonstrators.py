@@ -15,19 +15,17 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from vpil_data.artifacts.store import Artifact, Draft, Store, slug
+from vpil_data.artifacts.store import Draft, Store, slug
 from vpil_data.envs.spec import EnvSpec
 from vpil_data.errors import InputError
-from vpil_data.formats.tables import read_table, rows, write_table
+from vpil_data.formats.tables import write_table
+from vpil_data.kinds import EXPERT, Demonstrators
+from vpil_data.kinds.demonstrators import CHECKPOINTS_FILE, MODE_COLUMNS, TIERS_FILE, tier_names
 from vpil_data.rl import ppo
 from vpil_data.rl.policy import ActorCritic
 from vpil_data.rl.rollout import evaluate
 from vpil_data.rl.vec_env import VecEnv
 from vpil_data.stages.base import Progress, StageResult, config_dict, find_or_create, no_progress
-
-KIND = "demonstrators"
-EXPERT = "expert"
-
 
 @dataclass(frozen=True)
 class DemonstratorsConfig:
@@ -53,7 +51,7 @@ class DemonstratorsConfig:
     env_kwargs: tuple[tuple[str, object], ...] = ()
     steps: int = 1_000_000
     seed: int = 0
-    algo: str = "ppo"
+    algo: str = field(default="ppo", metadata={"choices": ("ppo",)})
     ppo: ppo.PPOConfig = field(default_factory=ppo.PPOConfig)
     n_checkpoints: int = 20
     tier_fractions: tuple[float, ...] = (0.3, 0.5)
@@ -85,14 +83,6 @@ class DemonstratorsConfig:
         if self.screen_episodes < 1 or self.eval_episodes < 2:
             raise InputError("screen_episodes must be >= 1 and eval_episodes >= 2 (for a std)")
         self.ppo.validate()
-
-
-MODE_COLUMNS = ("deterministic_return_mean", "deterministic_return_std", "stochastic_return_mean", "stochastic_return_std")
-"""Tier returns in each action mode (mean action, sampled actions); ``return_mean`` is the configured one's."""
-
-
-def tier_names(n_non_experts: int) -> list[str]:
-    return [f"non-expert-{k + 1}" for k in range(n_non_experts)] + [EXPERT]
 
 
 def select_tiers(steps: list[int], screen_means: list[float], fractions: tuple[float, ...]) -> dict[str, tuple[int, float]]:
@@ -149,7 +139,7 @@ def run(config: DemonstratorsConfig, store: Store, progress: Progress = no_progr
                                       action_seed=screen_seed + k, envs=envs)
                 screened.append(returns)
                 progress("screen", k + 1, len(policies), step=steps[k], ret=float(returns.mean()))
-            write_table(draft.path / "checkpoints.parquet", "checkpoints", {
+            write_table(draft.path / CHECKPOINTS_FILE, "checkpoints", {
                 "step": steps, "return_mean": [r.mean() for r in screened],
                 "return_std": [r.std() for r in screened], "episodes": [len(r) for r in screened],
             })
@@ -175,7 +165,7 @@ def run(config: DemonstratorsConfig, store: Store, progress: Progress = no_progr
                                                  by_mode[True][0].mean(), by_mode[True][0].std(),
                                                  by_mode[False][0].mean(), by_mode[False][0].std())):
                     table[column].append(value)
-        write_table(draft.path / "tiers.parquet", "tiers", table)
+        write_table(draft.path / TIERS_FILE, "tiers", table)
         write_table(draft.path / "training_episodes.parquet", "training-episodes", {
             "step": [e[0] for e in result.episodes], "return": [e[1] for e in result.episodes],
             "length": [e[2] for e in result.episodes],
@@ -190,19 +180,7 @@ def run(config: DemonstratorsConfig, store: Store, progress: Progress = no_progr
                       for t, s, m, d in zip(table["tier"], table["checkpoint_step"], table["return_mean"], table["return_std"])},
         })
 
-    return find_or_create(store, KIND, config.artifact_name, plain, [], write, force)
-
-
-def load_tiers(artifact: Artifact) -> list[dict]:
-    """The tier table of a demonstrators artifact, one dict per tier (non-experts first)."""
-    return rows(read_table(artifact.file("tiers.parquet"), "tiers"))
-
-
-def load_policy(artifact: Artifact, tier: str) -> ActorCritic:
-    for row in load_tiers(artifact):
-        if row["tier"] == tier:
-            return ActorCritic.load(artifact.file(row["policy_file"]))
-    raise InputError(f"demonstrators {artifact.ref} has no tier {tier!r}")
+    return find_or_create(store, Demonstrators, config.artifact_name, plain, [], write, force)
 
 
 def parse_fractions(text: str) -> tuple[float, ...]:

@@ -48,8 +48,8 @@ Every α̂ comes with a percentile bootstrap interval over trajectories
 (:func:`bootstrap_interval`), and the artifact's ``flags`` warn when Γ+ and Γ− barely
 separate or the interval is wide (:func:`alpha_flags`).
 
-Only :func:`vpil_data.stages.annotate.load_gamma` feeds this stage: it never reads the
-ground truth.
+Only :meth:`vpil_data.kinds.Annotation.gamma` feeds this stage: it never reads the ground
+truth.
 """
 
 from __future__ import annotations
@@ -67,12 +67,13 @@ import numpy as np
 from vpil_data.artifacts.store import Draft, Store
 from vpil_data.errors import InputError
 from vpil_data.formats.tables import write_table
+from vpil_data.kinds import AlphaEstimate, Annotation, Gamma, Transitions
+from vpil_data.kinds.alpha_estimate import ALPHA_PLOT, ESTIMATE_FILE, TRACE_FILE
 from vpil_data.mpe import ESTIMATORS, MPEResult
 from vpil_data.mpe.classifier import ClassifierConfig, train_classifier
-from vpil_data.stages import annotate
+from vpil_data.report import plots
 from vpil_data.stages.base import Progress, StageResult, config_dict, find_or_create, no_progress
 
-KIND = "alpha-estimate"
 DIRECTIONS = ("under", "over")
 SELECTIONS = ("paper", "reference")
 SCORE_LEVELS = ("transition", "episode")
@@ -136,20 +137,20 @@ class EstimateAlphaConfig:
             the manifest says which made α̂; the fields are what ran (see
             :func:`protocol_config`).
         seed: seeds the split, the subsets, the classifier and the bootstrap.
-        name: the artifact's name (default: the annotation's name).
+        name: the artifact's name (default: the annotation's name ending in ``-alpha``).
     """
 
     annotation: str
-    estimator: str = "bbe"
+    estimator: str = field(default="bbe", metadata={"choices": tuple(ESTIMATORS)})
     directions: tuple[str, ...] = ("under",)
     iterations: int = 1
     folds: int = 2
-    selection: str = "paper"
+    selection: str = field(default="paper", metadata={"choices": SELECTIONS})
     per_episode: int = 200
-    score_level: str = "episode"
+    score_level: str = field(default="episode", metadata={"choices": SCORE_LEVELS})
     classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
     bootstrap_resamples: int = 200
-    protocol: str = "measured"
+    protocol: str = field(default="measured", metadata={"choices": tuple(PROTOCOLS)})
     seed: int = 0
     name: str | None = None
 
@@ -303,7 +304,7 @@ class _Side:
                 "drawn_rows": self.rows_per_trajectory(np.ones(len(self.x)))}
 
 
-def estimate(gamma: annotate.Gamma, config: EstimateAlphaConfig, progress: Progress = no_progress) -> list[dict]:
+def estimate(gamma: Gamma, config: EstimateAlphaConfig, progress: Progress = no_progress) -> list[dict]:
     """Run Algorithm 1 in each of ``config.directions``; per direction α̂, β̂, its interval and the trace.
 
     Iteration 1 fits Γ+ against Γ− whatever the direction, so its classifiers and scores are
@@ -325,10 +326,10 @@ def estimate(gamma: annotate.Gamma, config: EstimateAlphaConfig, progress: Progr
             for direction in config.directions]
 
 
-def _draw_rows(transitions: annotate.Transitions, name: str, per_episode: int,
+def _draw_rows(transitions: Transitions, name: str, per_episode: int,
                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """concat(s, a), episode ids and trajectory numbers of ``per_episode`` rows drawn from every trajectory."""
-    x = np.concatenate([transitions.observations, transitions.actions.astype(np.float64)], axis=1)
+    x = transitions.features()
     if not np.isfinite(x).all():
         raise InputError(f"{name} holds non-finite observations or actions")
     trajectories = trajectory_units(transitions.episode_ids, transitions.trajectories)
@@ -517,23 +518,24 @@ def _auc(positive: np.ndarray, negative: np.ndarray) -> float:
 def run(config: EstimateAlphaConfig, store: Store, progress: Progress = no_progress, force: bool = False) -> StageResult:
     """Estimate α; write an ``alpha-estimate`` artifact with the per-iteration trace and a plot."""
     config.validate()
-    annotation = store.resolve(config.annotation, annotate.KIND)
-    plain = config_dict(config) | {"annotation": annotation.ref, "name": config.name or annotation.name}
+    annotation = Annotation.resolve(store, config.annotation)
+    name = config.name or annotation.child_name(AlphaEstimate.SUFFIX)
+    plain = config_dict(config) | {"annotation": annotation.ref, "name": name}
 
     def write(draft: Draft) -> None:
         start = time.perf_counter()
-        gamma = annotate.load_gamma(annotation, store)
+        gamma = annotation.gamma()
         results = estimate(gamma, config, progress)
         seconds = time.perf_counter() - start  # in the manifest only: data files stay byte-reproducible
-        (draft.path / "estimate.json").write_text(json.dumps(results, indent=1, sort_keys=True, default=float) + "\n")
-        write_table(draft.path / "trace.parquet", "alpha-trace", {
+        (draft.path / ESTIMATE_FILE).write_text(json.dumps(results, indent=1, sort_keys=True, default=float) + "\n")
+        write_table(draft.path / TRACE_FILE, "alpha-trace", {
             column: [step[key] for r in results for step in r["trace"]] if key else
             [r["direction"] for r in results for _ in r["trace"]]
             for column, key in (("direction", None), ("iteration", "iteration"), ("alpha", "alpha"), ("beta", "beta"),
                                 ("train_plus", "train_plus"), ("train_minus", "train_minus"),
                                 ("validation_accuracy", "validation_accuracy"), ("held_out_auc", "held_out_auc"))
         })
-        _plot(results, draft.path / "alpha.png", config.estimator)
+        plots.alpha_trace(draft.path / ALPHA_PLOT, results, config.estimator)
         draft.metrics.update({
             "alpha": results[0]["alpha"], "beta": results[0]["beta"], "direction": results[0]["direction"],
             "clipped": results[0]["clipped"], "alpha_interval": results[0]["alpha_interval"],
@@ -544,22 +546,4 @@ def run(config: EstimateAlphaConfig, store: Store, progress: Progress = no_progr
             "wall_time_s": round(seconds, 2),
         })
 
-    return find_or_create(store, KIND, config.name or annotation.name, plain, [annotation], write, force)
-
-
-def _plot(results: list[dict], path, estimator: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 3.2))
-    for r in results:
-        steps = [t["iteration"] for t in r["trace"]]
-        ax.plot(steps, [t["alpha"] for t in r["trace"]], marker="o", label=f"α̂ ({r['direction']})")
-    ax.set_xlabel("iteration"), ax.set_ylabel("α̂"), ax.set_title(f"expert ratio estimate ({estimator})")
-    ax.set_ylim(0, 1)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=100, metadata={"Software": None})
-    plt.close(fig)
+    return find_or_create(store, AlphaEstimate, name, plain, [annotation], write, force)

@@ -4,16 +4,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from vpil_data.artifacts.store import Artifact
 from vpil_data.errors import InputError
 from vpil_data.formats import mcap_log, minari_export, pool_hdf5
-from vpil_data.stages.collect import pool_env
+from vpil_data.kinds import Pool
 
 
-def export(pool: Artifact, format_name: str, directory: Path) -> Path:
+def export(pool: Pool, format_name: str, directory: Path) -> Path:
     """Write the pool into ``directory``; return what was written (never overwrites)."""
-    trajectories = pool.file("trajectories.h5")
-    env = pool_env(pool)
+    trajectories = pool.trajectories_file
+    env = pool.env
     if format_name == "minari":
         made = env.make()
         try:

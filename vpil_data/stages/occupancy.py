@@ -23,14 +23,13 @@ import numpy as np
 
 import vpil_schemas
 from vpil_data.artifacts.store import Draft, Store
-from vpil_data.envs.gridworld import recover_expert, total_variation  # Theorem 2 and TV, one copy each
 from vpil_data.errors import InputError
+from vpil_data.feedback import recover_expert, total_variation
 from vpil_data.formats.tables import write_table
-from vpil_data.stages import annotate
+from vpil_data.kinds import Annotation, Occupancy
+from vpil_data.kinds.occupancy import NORMALISATION_FILE, RECOVERY_PLOT, WEIGHTS_FILE
+from vpil_data.report import plots
 from vpil_data.stages.base import Progress, StageResult, config_dict, find_or_create, no_progress
-
-KIND = "occupancy"
-
 
 @dataclass(frozen=True)
 class OccupancyConfig:
@@ -41,7 +40,7 @@ class OccupancyConfig:
         gamma: discount of the occupancy measure; 1 = every step of a trajectory the same.
         alpha: α for the recovery plot (default: the annotation's configured α).
         bins: histogram bins per axis of the 2-D projection.
-        name: the artifact's name (default: the annotation's name).
+        name: the artifact's name (default: the annotation's name ending in ``-occupancy``).
     """
 
     annotation: str
@@ -75,18 +74,18 @@ def transition_weights(trajectories: np.ndarray, steps: np.ndarray, gamma: float
 def run(config: OccupancyConfig, store: Store, progress: Progress = no_progress, force: bool = False) -> StageResult:
     """Compute occupancy weights and statistics; write an ``occupancy`` artifact with the recovery plot."""
     config.validate()
-    annotation = store.resolve(config.annotation, annotate.KIND)
-    alpha = config.alpha if config.alpha is not None else annotation.config.get("alpha")
+    annotation = Annotation.resolve(store, config.annotation)
+    alpha = config.alpha if config.alpha is not None else annotation.alpha
     if alpha is None:
         raise InputError(f"annotation {annotation.ref} has no configured α (human labels): pass --alpha")
-    plain = config_dict(config) | {"annotation": annotation.ref, "alpha": alpha,
-                                   "name": config.name or annotation.name}
+    name = config.name or annotation.child_name(Occupancy.SUFFIX)
+    plain = config_dict(config) | {"annotation": annotation.ref, "alpha": alpha, "name": name}
 
     def write(draft: Draft) -> None:
-        gamma = annotate.load_gamma(annotation, store)
+        gamma = annotation.gamma()
         sides = {"plus": gamma.plus, "minus": gamma.minus}
         weights = {side: transition_weights(t.trajectories, t.steps, config.gamma) for side, t in sides.items()}
-        write_table(draft.path / "weights.parquet", "occupancy-weights", {
+        write_table(draft.path / WEIGHTS_FILE, "occupancy-weights", {
             "side": [side for side, t in sides.items() for _ in range(len(t.steps))],
             "episode_id": np.concatenate([t.episode_ids for t in sides.values()]).tolist(),
             "step": np.concatenate([t.steps for t in sides.values()]).tolist(),
@@ -98,11 +97,11 @@ def run(config: OccupancyConfig, store: Store, progress: Progress = no_progress,
                       "action_mean": actions.mean(0).tolist(), "action_std": actions.std(0).tolist(),
                       "transitions": int(len(observations))}
         vpil_schemas.validate("occupancy-normalisation", statistics)
-        (draft.path / "normalisation.json").write_text(json.dumps(statistics, indent=1) + "\n")
+        (draft.path / NORMALISATION_FILE).write_text(json.dumps(statistics, indent=1) + "\n")
         progress("occupancy", 1, 2)
 
         # Diagnostics: project (s, a) to 2-D and compare the recovered expert with the true one.
-        features = np.concatenate([observations, actions], axis=1)
+        features = np.concatenate([gamma.plus.features(), gamma.minus.features()])
         centred = (features - features.mean(0)) / (features.std(0) + 1e-8)
         _, _, components = np.linalg.svd(centred[:: max(1, len(centred) // 20_000)], full_matrices=False)
         projected = centred @ components[:2].T
@@ -114,7 +113,7 @@ def run(config: OccupancyConfig, store: Store, progress: Progress = no_progress,
         p_minus = histogram(slice(n_plus, None), weights["minus"])
         recovered = recover_expert(p_plus, p_minus, alpha)
 
-        truth = annotate.load_truth(annotation)  # diagnostics only: never fed to a learner
+        truth = annotation.truth()  # diagnostics only: never fed to a learner
         experts = {e["episode_id"] for e in truth["episodes"] if e["expert"]}
         ids = np.concatenate([gamma.plus.episode_ids, gamma.minus.episode_ids])
         steps = np.concatenate([gamma.plus.steps, gamma.minus.steps])
@@ -136,30 +135,9 @@ def run(config: OccupancyConfig, store: Store, progress: Progress = no_progress,
             "pca_explained_variance": float((components[:2] @ centred.T).var(axis=1).sum() / centred.var(axis=0).sum()),
         }
         draft.metrics.update(metrics)
-        _plot(draft.path / "recovery.png", edges, [p_plus, p_minus, recovered, p_true, p_non_expert], metrics)
+        plots.occupancy_recovery(draft.path / RECOVERY_PLOT, edges, [p_plus, p_minus, recovered, p_true, p_non_expert],
+                                 metrics)
         progress("occupancy", 2, 2)
 
-    return find_or_create(store, KIND, config.name or annotation.name, plain, [annotation], write, force)
+    return find_or_create(store, Occupancy, name, plain, [annotation], write, force)
 
-
-def _plot(path, edges, maps, metrics) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    titles = ["p+ (Γ+)", "p− (Γ−)", f"recovered p_E (α = {metrics['alpha']:g})", "true expert", "true non-expert"]
-    fig, axes = plt.subplots(1, 5, figsize=(17, 3.6))
-    top = max(float(np.abs(m).max()) for m in maps) or 1.0
-    for ax, title, data in zip(axes, titles, maps):
-        image = ax.imshow(data.T, origin="lower", aspect="auto", cmap="RdBu_r", vmin=-top, vmax=top,
-                          extent=(edges[0][0], edges[0][-1], edges[1][0], edges[1][-1]))
-        ax.set_title(title, fontsize=10)
-        ax.set_xlabel("PC 1")
-    axes[0].set_ylabel("PC 2")
-    fig.colorbar(image, ax=axes, shrink=0.85)
-    fig.suptitle(f"Theorem 2 on a PCA projection of (s, a): TV(recovered, true expert) = "
-                 f"{metrics['tv_recovered_vs_true_expert']:.3f}, TV(p+, true expert) = "
-                 f"{metrics['tv_gamma_plus_vs_true_expert']:.3f}", fontsize=10)
-    fig.savefig(path, dpi=90, metadata={"Software": None})
-    plt.close(fig)

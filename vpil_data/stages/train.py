@@ -3,10 +3,10 @@
 Methods:
 
 - ``compiler``: α given (default: the α the annotation was simulated with); eq. 8.
-- ``compiler-e``: α from an ``alpha-estimate`` artifact of the same annotation, or
-  estimated here with ``estimate-alpha``'s protocol ``alpha_protocol`` (``measured``, the
-  measured-best default, or ``paper``, Algorithm 1 as printed), written as its own
-  artifact; the policy records which protocol made α̂ and its interval.
+- ``compiler-e``: α from an ``alpha-estimate`` artifact of the same annotation (the
+  public API's :func:`vpil_data.api.train`, which the CLI calls, makes one first with
+  ``estimate-alpha``'s protocol ``alpha_protocol`` when none is given); the policy records
+  which protocol made α̂ and its interval.
 - ``gail``: GAIL with Γ+ as the demonstrations (the paper's main baseline).
 - ``gail-expert``: GAIL on expert-level demonstrations (the skyline, the paper's
   GAIL_expert): as many episodes of the pool's expert tier as Γ+ has trajectories, drawn
@@ -48,21 +48,21 @@ from typing import Any
 import numpy as np
 import torch
 
-from vpil_data.artifacts.store import Artifact, Draft, Store
+from vpil_data.artifacts.store import Draft, Store
 from vpil_data.envs.spec import EnvInfo, EnvSpec
 from vpil_data.errors import InputError
-from vpil_data.formats import pool_hdf5
-from vpil_data.formats.tables import read_table, rows, write_table
+from vpil_data.formats.tables import write_table
 from vpil_data.imitation import objectives
 from vpil_data.imitation.adversarial import AdversarialConfig, AdversarialTrainer
 from vpil_data.imitation.bc import BCConfig, train_bc
-from vpil_data.rl.policy import ActorCritic
+from vpil_data.kinds import EXPERT, AlphaEstimate, Annotation, Policy, Pool, Reference, Transitions
+from vpil_data.kinds.policy import (CURVE_FILE, CURVE_PLOT, EVALUATION_FILE, POLICY_FILE, TRAINING_EPISODES_FILE,
+                                    evaluation_seeds)
+from vpil_data.report import plots
 from vpil_data.rl.rollout import evaluate
 from vpil_data.rl.vec_env import VecEnv
-from vpil_data.stages import annotate, collect, demonstrators, estimate_alpha
 from vpil_data.stages.base import Progress, StageResult, config_dict, find_or_create, no_progress
 
-KIND = "policy"
 METHODS = ("compiler", "compiler-e", "gail", "gail-expert", "bc")
 OBJECTIVES = ("paper", "reference")
 CHECKPOINT_FORMAT = "vpil-train-checkpoint/1"
@@ -77,9 +77,10 @@ class TrainConfig:
         method: one of :data:`METHODS`.
         env_id: when given, must be the annotation's env (a guard against mix-ups).
         alpha: α for ``compiler`` (default: the annotation's configured α).
-        alpha_estimate: ref of an ``alpha-estimate`` for ``compiler-e`` (default: estimate now).
-        alpha_protocol: the ``estimate-alpha`` protocol that estimates α now for
-            ``compiler-e`` (:data:`estimate_alpha.PROTOCOLS`); ignored with ``alpha_estimate``.
+        alpha_estimate: ref of an ``alpha-estimate`` of the annotation, for ``compiler-e``.
+        alpha_protocol: the ``estimate-alpha`` protocol (``measured`` or ``paper``) that
+            :func:`vpil_data.api.train` estimates α with when ``alpha_estimate`` is not
+            given; ignored with ``alpha_estimate``.
         objective: ``paper`` (eq. 8) or ``reference`` (the authors' coded loss).
         steps: env-step budget (not used by ``bc``, which takes no env steps).
         eval_every, eval_episodes: deterministic evaluation schedule.
@@ -87,16 +88,16 @@ class TrainConfig:
         adversarial: the PPO learner and discriminator of the adversarial methods.
         bc: behaviour cloning settings.
         seed: seeds the learner, the discriminator and the evaluation seeds.
-        name: the artifact's name (default: ``<annotation name>-<method>``).
+        name: the artifact's name (default: the annotation's name ending in ``-<method>``).
     """
 
     annotation: str
-    method: str = "compiler-e"
+    method: str = field(default="compiler-e", metadata={"choices": METHODS})
     env_id: str | None = None
     alpha: float | None = None
     alpha_estimate: str | None = None
     alpha_protocol: str = "measured"
-    objective: str = "paper"
+    objective: str = field(default="paper", metadata={"choices": OBJECTIVES})
     steps: int = 1_000_000
     eval_every: int = 50_000
     eval_episodes: int = 10
@@ -119,9 +120,6 @@ class TrainConfig:
             raise InputError(f"--alpha must be in (0, 1], got {self.alpha}")
         if self.alpha_estimate is not None and self.method != "compiler-e":
             raise InputError("--alpha-estimate applies to --method compiler-e only")
-        if self.alpha_protocol not in estimate_alpha.PROTOCOLS:
-            raise InputError(f"unknown --alpha-protocol {self.alpha_protocol!r}: "
-                             f"choose from {', '.join(estimate_alpha.PROTOCOLS)}")
         if min(self.steps, self.eval_every, self.eval_episodes, self.checkpoint_every) < 1:
             raise InputError("steps, eval-every, eval-episodes and checkpoint-every must be positive")
         if self.seed < 0:
@@ -131,11 +129,6 @@ class TrainConfig:
 
 
 # -- evaluation ------------------------------------------------------------------------------
-
-
-def evaluation_seeds(seed: int, count: int) -> list[int]:
-    """Env seeds of the deterministic evaluation: one stream apart from training's."""
-    return np.random.SeedSequence([seed, 0xE7A1]).generate_state(count).tolist()
 
 
 class RandomPolicy:
@@ -149,35 +142,10 @@ class RandomPolicy:
         return self.low + u * (self.high - self.low)
 
 
-@dataclass(frozen=True)
-class Reference:
-    """The two ends of the normalised return, per action mode: 0 is a uniform random policy,
-    1 the pool's expert-tier policy run on the same seeds in the same mode."""
-
-    random_return: float
-    expert_deterministic: float
-    expert_stochastic: float
-
-    @classmethod
-    def from_record(cls, record: dict) -> "Reference":
-        """The reference as ``evaluation.json`` stores it. Policies trained before the per-mode
-        reference stored one expert return, the pool's sampled expert-tier mean, and were
-        normalised by it in both modes: read so, their normalised returns stay what they were."""
-        if "expert_return" in record:
-            return cls(record["random_return"], record["expert_return"], record["expert_return"])
-        return cls(**record)
-
-    def normalise(self, value: float, deterministic: bool) -> float:
-        expert = self.expert_deterministic if deterministic else self.expert_stochastic
-        return (value - self.random_return) / (expert - self.random_return)
-
-
-def reference_returns(pool: Artifact, store: Store, spec: EnvSpec, info: EnvInfo, seeds: list[int],
-                      envs: VecEnv) -> Reference:
+def reference_returns(pool: Pool, spec: EnvSpec, info: EnvInfo, seeds: list[int], envs: VecEnv) -> Reference:
     """The random policy's and the expert tier's mean returns on the evaluation seeds, both modes."""
     random_returns, _ = evaluate(RandomPolicy(info), spec, seeds, envs=envs)
-    made_by = store.resolve(pool.manifest["inputs"][0]["ref"], demonstrators.KIND)
-    expert = demonstrators.load_policy(made_by, annotate.EXPERT)
+    expert = pool.demonstrators().policy(EXPERT)
     return Reference(float(random_returns.mean()), evaluate_policy(expert, spec, seeds, envs, True)[0],
                      evaluate_policy(expert, spec, seeds, envs, False)[0])
 
@@ -190,51 +158,42 @@ def evaluate_policy(policy, spec: EnvSpec, seeds: list[int], envs: VecEnv, deter
 # -- data --------------------------------------------------------------------------------------
 
 
-def _pairs(transitions: annotate.Transitions) -> np.ndarray:
-    return np.concatenate([transitions.observations, transitions.actions.astype(np.float64)], axis=1)
-
-
-def expert_transitions(pool: Artifact, count: int, seed: int) -> annotate.Transitions:
+def expert_transitions(pool: Pool, count: int, seed: int) -> Transitions:
     """``count`` episodes of the pool's expert tier (all of them if it has fewer), drawn by
     ``seed``: the ``gail-expert`` skyline's demonstrations, ground truth that no other
     method reads."""
-    episodes = rows(read_table(pool.file("episodes.parquet"), "episodes"))
-    ids = [e["id"] for e in episodes if e["tier"] == annotate.EXPERT]
+    ids = pool.expert_ids()
     if not ids:
         raise InputError(f"pool {pool.ref} has no expert tier for gail-expert")
     drawn = np.random.default_rng([seed, 0x5C1]).choice(ids, min(count, len(ids)), replace=False)
-    return annotate.Transitions(**pool_hdf5.read_transitions(pool.file("trajectories.h5"), sorted(drawn.tolist())))
+    return pool.transitions(sorted(drawn.tolist()))
 
 
-def resolve_alpha(config: TrainConfig, annotation: Artifact, store: Store,
-                  progress: Progress) -> tuple[float | None, Artifact | None]:
+def resolve_alpha(config: TrainConfig, annotation: Annotation, store: Store) -> tuple[float | None, AlphaEstimate | None]:
     """α and the alpha-estimate artifact it came from (if any), per method."""
     if config.method == "compiler":
-        alpha = config.alpha if config.alpha is not None else annotation.config.get("alpha")
+        alpha = config.alpha if config.alpha is not None else annotation.alpha
         if alpha is None:
             raise InputError(f"annotation {annotation.ref} was not simulated with an α: give --alpha")
         return float(alpha), None
     if config.method != "compiler-e":
         return None, None
     if config.alpha_estimate is None:
-        estimated = estimate_alpha.run(estimate_alpha.protocol_config(config.alpha_protocol, annotation.ref,
-                                                                      seed=config.seed), store, progress).artifact
-    else:
-        estimated = store.resolve(config.alpha_estimate, estimate_alpha.KIND)
-        made_from = estimated.manifest["inputs"][0]["ref"]
-        if made_from != annotation.ref:
-            raise InputError(f"alpha-estimate {estimated.ref} was made from annotation {made_from}, "
-                             f"not from {annotation.ref}")
-    return float(estimated.metrics["alpha"]), estimated
+        raise InputError("compiler-e needs an alpha-estimate of the annotation: give --alpha-estimate, or train "
+                         "through vpil train / vpil_data.api.train, which estimates α first")
+    estimated = AlphaEstimate.resolve(store, config.alpha_estimate)
+    made_from = estimated.annotation()
+    if (made_from.name, made_from.version) != (annotation.name, annotation.version):
+        raise InputError(f"alpha-estimate {estimated.ref} was made from annotation {made_from.ref}, "
+                         f"not from {annotation.ref}")
+    return estimated.alpha, estimated
 
 
-def _alpha_provenance(estimate: Artifact | None) -> dict[str, Any]:
+def _alpha_provenance(estimate: AlphaEstimate | None) -> dict[str, Any]:
     """Which estimate-alpha setting made COMPILER-E's α̂, its interval and its warnings."""
     if estimate is None:
         return {}
-    m = estimate.metrics
-    return {"alpha_protocol": estimate.config.get("protocol", "measured"), "alpha_interval": m.get("alpha_interval"),
-            "alpha_flags": m.get("flags", [])}
+    return {"alpha_protocol": estimate.protocol, "alpha_interval": estimate.interval, "alpha_flags": estimate.flags}
 
 
 def make_objective(method: str, objective: str, alpha: float | None) -> objectives.Objective:
@@ -280,28 +239,28 @@ def run(config: TrainConfig, store: Store, progress: Progress = no_progress, for
         resume: bool = False, resume_from: Path | None = None) -> StageResult:
     """Train a policy; write a ``policy`` artifact with its learning curve and final evaluation."""
     config.validate()
-    annotation = store.resolve(config.annotation, annotate.KIND)
-    pool = annotate.source_pool(annotation, store)
-    spec = collect.pool_env(pool)
+    annotation = Annotation.resolve(store, config.annotation)
+    pool = annotation.pool()
+    spec = pool.env
     if config.env_id is not None and config.env_id != spec.env_id:
         raise InputError(f"annotation {annotation.ref} is of {spec.env_id}, not of --env {config.env_id}")
-    alpha, estimate = resolve_alpha(config, annotation, store, progress)
+    alpha, estimate = resolve_alpha(config, annotation, store)
     objective = make_objective(config.method, config.objective, alpha)
     inputs = [annotation] + ([estimate] if estimate else [])
-    name = config.name or f"{annotation.name}-{config.method}"
+    name = config.name or annotation.child_name(f"-{config.method}")
     plain = config_dict(config) | {"annotation": annotation.ref, "name": name, "alpha_used": alpha,
                                    "alpha_estimate": estimate.ref if estimate else None}
-    fingerprint = Store.fingerprint(KIND, plain, inputs)
+    fingerprint = Store.fingerprint(Policy.KIND, plain, inputs)
     checkpoint = checkpoint_path(store, fingerprint)
     state = load_checkpoint(resume_from or checkpoint, fingerprint, plain) if (resume or resume_from) else None
 
     def write(draft: Draft) -> None:
         info = spec.describe()
-        gamma = annotate.load_gamma(annotation, store)
+        gamma = annotation.gamma()
         seeds = evaluation_seeds(config.seed, config.eval_episodes)
         start = time.perf_counter()
         with VecEnv(spec, min(8, config.eval_episodes), n_workers=1) as eval_envs:
-            reference = reference_returns(pool, store, spec, info, seeds, eval_envs)
+            reference = reference_returns(pool, spec, info, seeds, eval_envs)
             if config.method == "bc":
                 policy, fit = train_bc(info, gamma.plus.observations, gamma.plus.actions, config.bc, config.seed)
                 mean, std = evaluate_policy(policy, spec, seeds, eval_envs)
@@ -321,11 +280,11 @@ def run(config: TrainConfig, store: Store, progress: Progress = no_progress, for
                                                         for k, v in demonstrations.items()}}
                 start -= earlier_wall  # the wall time of the run before a resume counts too
             stochastic_mean, stochastic_std = evaluate_policy(policy, spec, seeds, eval_envs, deterministic=False)
-        policy.save(draft.path / "policy.pt")
-        write_table(draft.path / "curve.parquet", "learning-curve", {k: [row[k] for row in curve] for k in curve[0]})
-        write_table(draft.path / "training_episodes.parquet", "training-episodes", {
+        policy.save(draft.path / POLICY_FILE)
+        write_table(draft.path / CURVE_FILE, "learning-curve", {k: [row[k] for row in curve] for k in curve[0]})
+        write_table(draft.path / TRAINING_EPISODES_FILE, "training-episodes", {
             "step": [e[0] for e in episodes], "return": [e[1] for e in episodes], "length": [e[2] for e in episodes]})
-        _plot(curve, draft.path / "learning_curve.png", f"{config.method} on {spec.env_id}")
+        plots.learning_curve(draft.path / CURVE_PLOT, curve, f"{config.method} on {spec.env_id}")
         last100 = [e[1] for e in episodes[-100:]]
         final = curve[-1]
         draft.metrics.update({
@@ -341,22 +300,22 @@ def run(config: TrainConfig, store: Store, progress: Progress = no_progress, for
             "expert_return_stochastic": reference.expert_stochastic,
             "env_steps": env_steps, "wall_time_s": round(time.perf_counter() - start, 1), **extra,
         })
-        (draft.path / "evaluation.json").write_text(json.dumps(
+        (draft.path / EVALUATION_FILE).write_text(json.dumps(
             {"seeds": seeds, "reference": reference.__dict__, "final": final,
              "final_stochastic": {"return_mean": stochastic_mean, "return_std": stochastic_std}},
             indent=1, sort_keys=True) + "\n")
 
-    result = find_or_create(store, KIND, name, plain, inputs, write, force or state is not None)
+    result = find_or_create(store, Policy, name, plain, inputs, write, force or state is not None)
     if checkpoint.is_file() and not result.reused:
         checkpoint.unlink()  # the artifact holds the result now
     return result
 
 
 def _train_adversarial(config: TrainConfig, info: EnvInfo, spec: EnvSpec,
-                       demonstrations: dict[str, annotate.Transitions], objective, seeds: list[int],
+                       demonstrations: dict[str, Transitions], objective, seeds: list[int],
                        eval_envs: VecEnv, reference: Reference, state: dict | None,
                        checkpoint: Path, fingerprint: str, plain: dict, progress: Progress):
-    trainer = AdversarialTrainer(info, {k: _pairs(v) for k, v in demonstrations.items()},
+    trainer = AdversarialTrainer(info, {k: v.features() for k, v in demonstrations.items()},
                                  {k: v.trajectories for k, v in demonstrations.items()}, objective,
                                  config.adversarial, config.steps, config.seed)
     curve: list[dict[str, Any]] = []
@@ -397,23 +356,3 @@ def _train_adversarial(config: TrainConfig, info: EnvInfo, spec: EnvSpec,
         curve.append(evaluation_row())
     return learner.policy, curve, learner.episodes, learner.steps, wall_before
 
-
-def load_policy(artifact: Artifact) -> ActorCritic:
-    return ActorCritic.load(artifact.file("policy.pt"))
-
-
-def _plot(curve: list[dict], path: Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 3.2))
-    steps = [row["step"] for row in curve]
-    ax.plot(steps, [row["eval_return_mean"] for row in curve], marker="o", label="deterministic evaluation")
-    ax.plot(steps, [row["train_return_last100"] for row in curve], label="last 100 training episodes")
-    ax.set_xlabel("env steps"), ax.set_ylabel("return"), ax.set_title(title)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100, metadata={"Software": None})
-    plt.close(fig)

@@ -11,11 +11,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from vpil_data import api
 from vpil_data.artifacts.store import Artifact, Store, slug
 from vpil_data.report.inspect import annotation_table, policy_table, pool_returns_table
 from vpil_data.report.tables import RowTable, demonstrators_table
-from vpil_data.stages import annotate, collect, demonstrators, estimate_alpha, occupancy, train
 from vpil_data.stages.base import Progress, no_progress
+from vpil_data.stages.estimate_alpha import DIRECTIONS, protocol_config
 
 DEFAULT_ENV = "InvertedPendulum-v5"
 # (demonstrator training steps, pool episodes per tier, imitation steps) for a small but real run
@@ -27,6 +28,15 @@ DEMO_ALPHA = 0.2  # the expert ratio the demo annotates with (N = 100, as in the
 
 @dataclass(frozen=True)
 class DemoConfig:
+    """Settings of ``vpil demo``.
+
+    Attributes:
+        env_id: gymnasium env id.
+        steps: demonstrator training steps (default: per env, :data:`BUDGETS`).
+        episodes: pool episodes per tier (default: per env).
+        seed: seeds every stage.
+    """
+
     env_id: str = DEFAULT_ENV
     steps: int | None = None
     episodes: int | None = None
@@ -46,46 +56,43 @@ class DemoSummary:
 
 def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> DemoSummary:
     default_steps, default_episodes, imitation_steps = BUDGETS.get(config.env_id, FALLBACK_BUDGET)
-    trained = demonstrators.run(
-        demonstrators.DemonstratorsConfig(env_id=config.env_id, steps=config.steps or default_steps,
-                                          seed=config.seed, n_checkpoints=30, screen_episodes=8, eval_episodes=10,
-                                          name=f"demo-{slug(config.env_id)}"),
-        store, progress)
-    pool = collect.run(collect.CollectConfig(trained.artifact.ref, config.episodes or default_episodes,
-                                             seed=config.seed, mcap=True), store, progress)
-    annotated = annotate.run(annotate.AnnotateConfig(pool.artifact.ref, DEMO_ALPHA, 100, seed=config.seed),
-                             store, progress)
-    occupied = occupancy.run(occupancy.OccupancyConfig(annotated.artifact.ref), store, progress)
-    estimated = estimate_alpha.run(estimate_alpha.protocol_config(
-        "measured", annotated.artifact.ref, seed=config.seed, directions=estimate_alpha.DIRECTIONS,
-        max_train_per_side=2_000), store, progress)  # the paper's network, less data
-    policies = [train.run(train.TrainConfig(annotated.artifact.ref, method, steps=imitation_steps,
-                                            eval_every=max(1, imitation_steps // 10), seed=config.seed,
-                                            alpha_estimate=estimated.artifact.ref if method == "compiler-e" else None),
-                          store, progress) for method in DEMO_METHODS]
+    trained = api.run(api.DemonstratorsConfig(env_id=config.env_id, steps=config.steps or default_steps,
+                                              seed=config.seed, n_checkpoints=30, screen_episodes=8, eval_episodes=10,
+                                              name=f"demo-{slug(config.env_id)}"), store, progress)
+    pool = api.run(api.CollectConfig(trained.artifact.ref, config.episodes or default_episodes, seed=config.seed,
+                                     mcap=True), store, progress)
+    annotated = api.run(api.AnnotateConfig(pool.artifact.ref, DEMO_ALPHA, 100, seed=config.seed), store, progress)
+    occupied = api.run(api.OccupancyConfig(annotated.artifact.ref), store, progress)
+    estimated = api.run(protocol_config("measured", annotated.artifact.ref, seed=config.seed, directions=DIRECTIONS,
+                                        max_train_per_side=2_000), store, progress)  # the paper's network, less data
+    policies = [api.run(api.TrainConfig(annotated.artifact.ref, method, steps=imitation_steps,
+                                        eval_every=max(1, imitation_steps // 10), seed=config.seed,
+                                        alpha_estimate=estimated.artifact.ref if method == "compiler-e" else None),
+                        store, progress) for method in DEMO_METHODS]
     results = (trained, pool, annotated, occupied, estimated, *policies)
     summary = DemoSummary([r.artifact for r in results])
-    summary.tables.append(demonstrators_table(trained.artifact, demonstrators.load_tiers(trained.artifact)))
+    summary.tables.append(demonstrators_table(trained.artifact, trained.artifact.tiers()))
     summary.tables.append(pool_returns_table(pool.artifact))
     summary.tables.append(annotation_table(annotated.artifact))
-    truth = annotate.load_truth(annotated.artifact)  # evaluation: the estimate never saw this
+    truth = annotated.artifact.truth()  # evaluation: the estimate never saw this
     m = estimated.artifact.metrics
-    low, high = m["alpha_interval"]
+    low, high = estimated.artifact.interval
     summary.tables.append(RowTable("expert ratio", ["true α", "realised α", "α̂ under (BBE)", "95 % interval",
                                                     "α̂ over (BBE)"],
                                    [[f"{DEMO_ALPHA:.3f}", f"{truth['realised_alpha']:.3f}", f"{m['alpha_under']:.3f}",
                                      f"{low:.3f}–{high:.3f}", f"{m['alpha_over']:.3f}"]]))
-    summary.lines += [f"warning: {flag}" for flag in m["flags"]]
+    summary.lines += [f"warning: {flag}" for flag in estimated.artifact.flags]
     summary.tables.append(policy_table([p.artifact for p in policies]))
-    summary.tables.append(outcome_table(DEMO_ALPHA, m["alpha"], [p.artifact for p in policies],
-                                        demonstrators.load_tiers(trained.artifact)))
+    summary.tables.append(outcome_table(DEMO_ALPHA, estimated.artifact.alpha, [p.artifact for p in policies],
+                                        trained.artifact.tiers()))
     o = occupied.artifact.metrics
     summary.lines.append(f"Theorem 2 on a 2-D projection: TV(recovered p_E, true expert) = "
                          f"{o['tv_recovered_vs_true_expert']:.3f} vs TV(p+, true expert) = {o['tv_gamma_plus_vs_true_expert']:.3f}"
                          f"  ({occupied.artifact.path / 'recovery.png'})")
     for result in results:
         verb = "reused" if result.reused else "wrote"
-        summary.lines.append(f"{verb} {result.artifact.kind:<14} {result.artifact.ref:<28} {result.artifact.path}")
+        summary.lines.append(f"{verb} {result.artifact.kind:<14} {store.display_ref(result.artifact):<36} "
+                             f"{result.artifact.path}")
     summary.lines.append(f"inspect the log:  vpil --store {store.root} inspect {pool.artifact.path / 'trajectories.mcap'}")
     return summary
 

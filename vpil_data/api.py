@@ -1,0 +1,182 @@
+"""vpil's public Python API: each stage as a function of keyword arguments, returning its typed artifact.
+
+The command line is a thin layer over this module. A whole chain, as ``vpil demo`` runs it::
+
+    from vpil_data import api as vpil
+
+    store = vpil.Store("vpil-store")
+    demonstrators = vpil.train_demonstrators(store, env_id="InvertedPendulum-v5", steps=60_000)
+    pool = vpil.collect(store, demonstrators=demonstrators, episodes=50)
+    annotation = vpil.annotate(store, pool=pool, alpha=0.2)
+    estimate = vpil.estimate_alpha(store, annotation=annotation)
+    policy = vpil.train(store, annotation=annotation, method="compiler-e", alpha_estimate=estimate)
+    print(estimate.alpha, policy.metrics["final_normalised_return"])
+
+Every keyword beyond ``store``, ``progress`` and ``force`` is a field of the stage's config
+dataclass (:class:`CollectConfig`, :class:`AnnotateConfig`, …), with the default and the
+meaning documented there; an input may be given as a ref (``"hopper-pool@1"``) or as the
+artifact itself. A stage whose config and inputs made an artifact before returns that
+artifact (``force=True`` makes a new version). Bad input raises
+:class:`~vpil_data.errors.InputError` with a one-line message.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+from typing import Any, Callable
+
+from vpil_data.artifacts.store import KINDS, Artifact, Store
+from vpil_data.imitation import objectives as _objectives
+from vpil_data.imitation.sampling import SAMPLINGS
+from vpil_data.mpe.classifier import OPTIMIZERS
+from vpil_data.kinds import AlphaEstimate, Annotation, Demonstrators, Occupancy, Policy, Pool
+from vpil_data.stages import annotate as _annotate
+from vpil_data.stages import collect as _collect
+from vpil_data.stages import demonstrators as _demonstrators
+from vpil_data.stages import estimate_alpha as _estimate_alpha
+from vpil_data.stages import evaluate as _evaluate
+from vpil_data.stages import export as _export
+from vpil_data.stages import occupancy as _occupancy
+from vpil_data.stages import train as _train
+from vpil_data.rl.ppo import PRESETS as _PRESETS
+from vpil_data.rl.ppo import preset as ppo_preset
+from vpil_data.stages.annotate import AnnotateConfig
+from vpil_data.stages.base import Progress, StageResult, no_progress
+from vpil_data.stages.collect import CollectConfig
+from vpil_data.stages.demonstrators import DemonstratorsConfig
+from vpil_data.stages.demonstrators import parse_fractions
+from vpil_data.stages.estimate_alpha import DIRECTIONS, PROTOCOLS, EstimateAlphaConfig, protocol_value
+from vpil_data.stages.estimate_alpha import protocol_config as estimate_alpha_config
+from vpil_data.stages.occupancy import OccupancyConfig
+from vpil_data.stages.train import TrainConfig
+
+__all__ = [
+    "AlphaEstimate", "AnnotateConfig", "Annotation", "CollectConfig", "Demonstrators", "DemonstratorsConfig",
+    "EstimateAlphaConfig", "Occupancy", "OccupancyConfig", "Policy", "Pool", "Store", "TrainConfig", "annotate",
+    "collect", "estimate_alpha", "evaluate", "export", "occupancy", "run", "train", "train_demonstrators",
+    "DIRECTIONS", "KINDS", "OPTIMIZERS", "estimate_alpha_config", "PPO_PRESETS", "PROTOCOLS", "SAMPLINGS", "default_samplings", "parse_fractions",
+    "ppo_preset", "protocol_value",
+]
+
+PROTOCOLS = tuple(PROTOCOLS)
+PPO_PRESETS = tuple(sorted(_PRESETS))
+"""Named PPO settings (:func:`ppo_preset`): ``default`` (CleanRL's), ``reference`` (the COMPILER code's PPO2),
+``rl-zoo-hopper``."""
+
+
+def default_samplings() -> dict[str, str]:
+    """How the discriminator draws its samples by default, per method (each objective names its own)."""
+    return {"compiler and compiler-e": _objectives.compiler(0.5).sampling, "gail and gail-expert": _objectives.gail().sampling,
+            "--objective reference": _objectives.compiler_reference(0.5).sampling}
+
+
+StoreLike = Store | str | os.PathLike
+Input = str | Artifact
+
+
+def _store(store: StoreLike) -> Store:
+    return store if isinstance(store, Store) else Store(store)
+
+
+def _ref(value: Input) -> str:
+    """An input as the ref string a config holds (an artifact's ``name@version``)."""
+    return value.ref if isinstance(value, Artifact) else value
+
+
+def _train_stage(config: TrainConfig, store: Store, progress: Progress = no_progress, force: bool = False,
+                 resume: bool = False, resume_from: Path | None = None) -> StageResult[Policy]:
+    """The train stage, estimating α first (with ``config.alpha_protocol``) for a compiler-e
+    run given no estimate: composition lives here, above the stages."""
+    if config.method == "compiler-e" and config.alpha_estimate is None:
+        annotation = Annotation.resolve(store, config.annotation)
+        estimate_config = _estimate_alpha.protocol_config(config.alpha_protocol, annotation.ref, seed=config.seed)
+        estimate = _estimate_alpha.run(estimate_config, store, progress).artifact
+        config = dataclasses.replace(config, alpha_estimate=estimate.ref)
+    return _train.run(config, store, progress, force, resume=resume, resume_from=resume_from)
+
+
+_STAGES: dict[type, Callable[..., StageResult]] = {
+    DemonstratorsConfig: _demonstrators.run, CollectConfig: _collect.run, AnnotateConfig: _annotate.run,
+    OccupancyConfig: _occupancy.run, EstimateAlphaConfig: _estimate_alpha.run, TrainConfig: _train_stage,
+}
+
+
+def run(config: Any, store: StoreLike, progress: Progress | None = None, force: bool = False,
+        **options: Any) -> StageResult:
+    """Run the stage a config belongs to; the result says whether the artifact was reused.
+
+    Args:
+        config: a stage config (:class:`TrainConfig`, …).
+        store: the store, or its folder.
+        progress: called with ``(task, completed, total, **fields)`` as the stage goes.
+        force: make a new version even if this config and these inputs made one before.
+        options: stage options that are not part of the artifact (``resume``, ``resume_from``
+            for :class:`TrainConfig`).
+    """
+    return _STAGES[type(config)](config, _store(store), progress or no_progress, force, **options)
+
+
+def _artifact(config: Any, store: StoreLike, progress: Progress | None, force: bool, **options: Any):
+    return run(config, store, progress, force, **options).artifact
+
+
+def train_demonstrators(store: StoreLike, *, env_id: str, progress: Progress | None = None, force: bool = False,
+                        **settings: Any) -> Demonstrators:
+    """Train an RL agent and keep an expert and non-expert tiers (settings: :class:`DemonstratorsConfig`)."""
+    return _artifact(DemonstratorsConfig(env_id=env_id, **settings), store, progress, force)
+
+
+def collect(store: StoreLike, *, demonstrators: Input, progress: Progress | None = None, force: bool = False,
+            **settings: Any) -> Pool:
+    """Roll out a pool from every tier (settings: :class:`CollectConfig`)."""
+    return _artifact(CollectConfig(demonstrators=_ref(demonstrators), **settings), store, progress, force)
+
+
+def annotate(store: StoreLike, *, pool: Input, progress: Progress | None = None, force: bool = False,
+             **settings: Any) -> Annotation:
+    """Split a pool into Γ+ and Γ− by vague pairwise comparisons (settings: :class:`AnnotateConfig`)."""
+    return _artifact(AnnotateConfig(pool=_ref(pool), **settings), store, progress, force)
+
+
+def occupancy(store: StoreLike, *, annotation: Input, progress: Progress | None = None, force: bool = False,
+              **settings: Any) -> Occupancy:
+    """Occupancy weights of Γ±, their statistics and Theorem 2's recovery plot (settings: :class:`OccupancyConfig`)."""
+    return _artifact(OccupancyConfig(annotation=_ref(annotation), **settings), store, progress, force)
+
+
+def estimate_alpha(store: StoreLike, *, annotation: Input, protocol: str = "measured", seed: int = 0,
+                   progress: Progress | None = None, force: bool = False, **settings: Any) -> AlphaEstimate:
+    """Estimate α from Γ± alone (Algorithm 1).
+
+    ``protocol`` names a setting (``measured`` or ``paper``, see
+    :data:`vpil_data.stages.estimate_alpha.PROTOCOLS`); ``settings`` are fields of
+    :class:`EstimateAlphaConfig` or of its classifier config, set over the protocol's values.
+    """
+    config = estimate_alpha_config(protocol, _ref(annotation), seed=seed, **settings)
+    return _artifact(config, store, progress, force)
+
+
+def train(store: StoreLike, *, annotation: Input, progress: Progress | None = None, force: bool = False,
+          resume: bool = False, **settings: Any) -> Policy:
+    """Learn a policy from an annotation: COMPILER, COMPILER-E or a baseline (settings: :class:`TrainConfig`).
+
+    ``compiler-e`` without ``alpha_estimate`` estimates α first with ``alpha_protocol`` (an
+    ``alpha-estimate`` artifact of its own, reused when it exists); ``resume`` continues this
+    config's killed run from its last checkpoint.
+    """
+    if isinstance(settings.get("alpha_estimate"), Artifact):
+        settings["alpha_estimate"] = settings["alpha_estimate"].ref
+    return _artifact(TrainConfig(annotation=_ref(annotation), **settings), store, progress, force, resume=resume)
+
+
+def evaluate(store: StoreLike, policy: Input, **options: Any) -> _evaluate.Evaluation:
+    """Re-run a policy's evaluation (options: ``episodes``, ``seed``, ``deterministic``, ``mcap``)."""
+    return _evaluate.run(_ref(policy) if isinstance(policy, str) else f"policy/{policy.ref}", _store(store), **options)
+
+
+def export(store: StoreLike, pool: Input, format_name: str, directory: str | os.PathLike) -> Path:
+    """Write a pool outside the store as a Minari dataset (``minari``) or an MCAP log (``mcap``)."""
+    chosen = Pool.resolve(_store(store), pool) if isinstance(pool, str) else Pool.of(pool)
+    return _export.export(chosen, format_name, Path(directory))

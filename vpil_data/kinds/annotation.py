@@ -1,0 +1,59 @@
+"""The ``annotation`` kind: Γ+ and Γ− of a pool, the pair records, and the ground truth kept apart."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+from vpil_data.errors import InputError
+from vpil_data.formats.tables import read_table, rows
+from vpil_data.kinds.base import Kind
+from vpil_data.kinds.pool import Pool, Transitions
+
+GAMMA_FILE = "gamma.parquet"
+PAIRS_FILE = "pairs.parquet"
+TRUTH_FILE = "truth.json"
+
+
+@dataclass
+class Gamma:
+    """What an estimator or learner may see: Γ+ and Γ− transitions, nothing else."""
+
+    plus: Transitions
+    minus: Transitions
+    plus_episodes: list[int]
+    minus_episodes: list[int]
+
+
+@dataclass(frozen=True)
+class Annotation(Kind):
+    KIND = "annotation"
+    SUFFIX = "-annotation"
+
+    @property
+    def alpha(self) -> float | None:
+        """The α the annotation was simulated with (None for human labels)."""
+        return self.config.get("alpha")
+
+    def pool(self) -> Pool:
+        """The pool the annotation was drawn from."""
+        return self.input(Pool)
+
+    def gamma_episodes(self) -> tuple[list[int], list[int]]:
+        """The pool episode ids of Γ+ and of Γ− (an id may repeat: each copy is a trajectory)."""
+        table = rows(read_table(self.file(GAMMA_FILE), "gamma"))
+        return ([r["episode_id"] for r in table if r["side"] == "plus"],
+                [r["episode_id"] for r in table if r["side"] == "minus"])
+
+    def gamma(self) -> Gamma:
+        """Γ+ and Γ− transitions from the pool; never reads the ground truth."""
+        pool = self.pool()
+        plus_ids, minus_ids = self.gamma_episodes()
+        return Gamma(pool.transitions(plus_ids), pool.transitions(minus_ids), plus_ids, minus_ids)
+
+    def truth(self) -> dict:
+        """The ground truth: for evaluation and the expert skyline only."""
+        path = self.file(TRUTH_FILE)
+        if not path.is_file():
+            raise InputError(f"annotation {self.ref} has lost its ground truth file {TRUTH_FILE}")
+        return json.loads(path.read_text())

@@ -1,0 +1,44 @@
+"""The ``demonstrators`` kind: an expert tier and non-expert tiers of one env, as policies."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from vpil_data.envs.spec import EnvSpec
+from vpil_data.errors import InputError
+from vpil_data.formats.tables import read_table, rows
+from vpil_data.kinds.base import Kind
+from vpil_data.rl.policy import ActorCritic
+
+EXPERT = "expert"
+"""The name of the best tier; the non-experts are ``non-expert-1``, ``non-expert-2``, … (worst first)."""
+TIERS_FILE = "tiers.parquet"
+CHECKPOINTS_FILE = "checkpoints.parquet"
+MODE_COLUMNS = ("deterministic_return_mean", "deterministic_return_std", "stochastic_return_mean", "stochastic_return_std")
+"""Tier returns in each action mode (mean action, sampled actions); ``return_mean`` is the configured one's."""
+
+
+def tier_names(n_non_experts: int) -> list[str]:
+    """The tiers of a demonstrators artifact with ``n_non_experts`` non-experts, worst first."""
+    return [f"non-expert-{k + 1}" for k in range(n_non_experts)] + [EXPERT]
+
+
+@dataclass(frozen=True)
+class Demonstrators(Kind):
+    KIND = "demonstrators"
+
+    @property
+    def env(self) -> EnvSpec:
+        """The env the demonstrators act in."""
+        return EnvSpec.from_config(self.config)
+
+    def tiers(self) -> list[dict]:
+        """The tier table, one dict per tier (non-experts first, the expert last)."""
+        return rows(read_table(self.file(TIERS_FILE), "tiers"))
+
+    def policy(self, tier: str) -> ActorCritic:
+        """The policy of one tier."""
+        for row in self.tiers():
+            if row["tier"] == tier:
+                return ActorCritic.load(self.file(row["policy_file"]))
+        raise InputError(f"demonstrators {self.ref} has no tier {tier!r}")

@@ -1,0 +1,74 @@
+"""The ``policy`` kind: a trained learner, its learning curve and its normalised evaluation."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+
+from vpil_data.envs.spec import EnvSpec
+from vpil_data.kinds.annotation import Annotation
+from vpil_data.kinds.base import Kind
+from vpil_data.rl.policy import ActorCritic
+
+POLICY_FILE = "policy.pt"
+EVALUATION_FILE = "evaluation.json"
+CURVE_FILE = "curve.parquet"
+TRAINING_EPISODES_FILE = "training_episodes.parquet"
+CURVE_PLOT = "learning_curve.png"
+
+
+def evaluation_seeds(seed: int, count: int) -> list[int]:
+    """Env seeds of a policy's deterministic evaluation: one stream apart from training's."""
+    return np.random.SeedSequence([seed, 0xE7A1]).generate_state(count).tolist()
+
+
+@dataclass(frozen=True)
+class Reference:
+    """The two ends of the normalised return, per action mode: 0 is a uniform random policy,
+    1 the pool's expert-tier policy run on the same seeds in the same mode."""
+
+    random_return: float
+    expert_deterministic: float
+    expert_stochastic: float
+
+    @classmethod
+    def from_record(cls, record: dict) -> "Reference":
+        """The reference as ``evaluation.json`` stores it. Policies trained before the per-mode
+        reference stored one expert return, the pool's sampled expert-tier mean, and were
+        normalised by it in both modes: read so, their normalised returns stay what they were."""
+        if "expert_return" in record:
+            return cls(record["random_return"], record["expert_return"], record["expert_return"])
+        return cls(**record)
+
+    def normalise(self, value: float, deterministic: bool) -> float:
+        expert = self.expert_deterministic if deterministic else self.expert_stochastic
+        return (value - self.random_return) / (expert - self.random_return)
+
+
+@dataclass(frozen=True)
+class Policy(Kind):
+    KIND = "policy"
+
+    @property
+    def seed(self) -> int:
+        return int(self.config["seed"])
+
+    def annotation(self) -> Annotation:
+        return self.input(Annotation)
+
+    @property
+    def env(self) -> EnvSpec:
+        """The env of the pool the policy learned from."""
+        return self.annotation().pool().env
+
+    def load(self) -> ActorCritic:
+        return ActorCritic.load(self.file(POLICY_FILE))
+
+    def evaluation(self) -> dict:
+        """The final evaluation record: seeds, reference, final returns."""
+        return json.loads(self.file(EVALUATION_FILE).read_text())
+
+    def reference(self) -> Reference:
+        return Reference.from_record(self.evaluation()["reference"])
