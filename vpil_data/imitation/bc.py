@@ -9,6 +9,7 @@ import torch
 
 from vpil_data.envs.spec import EnvInfo
 from vpil_data.errors import InputError
+from vpil_data.nn import fit_keeping_best
 from vpil_data.rl.policy import ActorCritic, PolicyConfig, RunningMeanStd
 
 
@@ -36,11 +37,18 @@ class BCConfig:
 
 def train_bc(info: EnvInfo, observations: np.ndarray, actions: np.ndarray, config: BCConfig,
              seed: int) -> tuple[ActorCritic, dict[str, float]]:
-    """Fit the policy's mean and log std to (s, a) pairs; returns the policy and its metrics."""
+    """Fit the policy's mean and log std to (s, a) pairs; returns the policy and its metrics.
+
+    Every epoch of the configured number runs; the one with the best held-out NLL is kept.
+    ``seed`` drives both the initial parameters (a private torch generator) and the split
+    and minibatch order (a numpy one); torch's global generator is neither seeded nor drawn.
+
+    Raises:
+        InputError: the held-out NLL was never finite (training diverged).
+    """
     config.validate()
     rng = np.random.default_rng(seed)
-    torch.manual_seed(seed)
-    policy = ActorCritic(info.obs_dim, info.act_dim, config.policy)
+    policy = ActorCritic(info.obs_dim, info.act_dim, config.policy, generator=torch.Generator().manual_seed(seed))
     rms = RunningMeanStd(info.obs_dim)
     rms.update(observations)
     policy.set_normaliser(rms)  # the saved policy normalises raw observations itself
@@ -52,17 +60,10 @@ def train_bc(info: EnvInfo, observations: np.ndarray, actions: np.ndarray, confi
     parameters = [*policy.pi_body.parameters(), *policy.mean_head.parameters(), policy.log_std]
     optimiser = torch.optim.Adam(parameters, lr=config.learning_rate)
     nll = lambda idx: -policy.log_prob(policy.mean_head(policy.pi_body(x[idx])), y[idx]).mean()  # noqa: E731
-    best, best_state = float("inf"), None
-    for _ in range(config.epochs):
-        permutation = train[rng.permutation(len(train))]
-        for begin in range(0, len(permutation), config.batch_size):
-            loss = nll(permutation[begin:begin + config.batch_size])
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            optimiser.step()
-        with torch.no_grad():
-            held_out = float(nll(val))
-        if held_out < best:
-            best, best_state = held_out, {k: v.clone() for k, v in policy.state_dict().items()}
-    policy.load_state_dict(best_state)
-    return policy, {"validation_nll": best, "transitions": len(x)}
+    # No patience: a fixed number of epochs, the best of all kept.
+    fit = fit_keeping_best(policy, optimiser, lambda batch: nll(train[batch]), lambda: nll(val), len(train),
+                           config.batch_size, config.epochs, rng)
+    if fit.best_epoch == 0:
+        raise InputError(f"behaviour cloning diverged: the held-out NLL was never finite "
+                         f"(learning rate {config.learning_rate})")
+    return policy, {"validation_nll": fit.best_loss, "transitions": len(x)}

@@ -6,13 +6,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from torch import nn
 from torch.nn import functional as F
 
 from vpil_data.errors import InputError
 from vpil_data.imitation import objectives
 from vpil_data.imitation.objectives import Objective
 from vpil_data.imitation.sampling import SourceSampler, check_sampling
+from vpil_data.nn import ACTIVATIONS, NormalisedMLP
 
 
 @dataclass(frozen=True)
@@ -62,21 +62,22 @@ class DiscriminatorConfig:
             raise InputError("discriminator learning rate must be positive, penalty and entropy weights non-negative")
 
 
-class Discriminator(nn.Module):
-    """z(s, a): the logit that (s, a) comes from the demonstration side."""
+class Discriminator(NormalisedMLP):
+    """z(s, a): the logit that (s, a) comes from the demonstration side.
 
-    def __init__(self, in_dim: int, config: DiscriminatorConfig, mean: np.ndarray, std: np.ndarray) -> None:
-        super().__init__()
-        activation = {"tanh": nn.Tanh, "relu": nn.ReLU}[config.activation]
-        layers: list[nn.Module] = []
-        for a, b in zip((in_dim, *config.hidden[:-1]), config.hidden):
-            layers += [nn.Linear(a, b), activation()]
-        self.body = nn.Sequential(*layers, nn.Linear(config.hidden[-1], 1))
-        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32))
-        self.register_buffer("std", torch.as_tensor(std, dtype=torch.float32))
+    The shared :class:`~vpil_data.nn.NormalisedMLP` shaped by a :class:`DiscriminatorConfig`;
+    its state_dict keys (``body.N.*``, ``mean``, ``std``) are those of saved checkpoints.
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.body((x - self.mean) / self.std).squeeze(-1)
+    Args:
+        in_dim: width of the concatenated (s, a).
+        config: hidden sizes and activation.
+        mean, std: input statistics.
+        generator: where the initial parameters come from (``None``: torch's global one).
+    """
+
+    def __init__(self, in_dim: int, config: DiscriminatorConfig, mean: np.ndarray, std: np.ndarray,
+                 generator: torch.Generator | None = None) -> None:
+        super().__init__(in_dim, config.hidden, ACTIVATIONS[config.activation], mean, std, generator)
 
 
 class DiscriminatorTrainer:
@@ -103,9 +104,10 @@ class DiscriminatorTrainer:
         data = np.concatenate([v for v in sources.values()])
         in_dim = data.shape[1]
         mean, std = (data.mean(0), data.std(0) + 1e-6) if config.normalize else (np.zeros(in_dim), np.ones(in_dim))
+        # Two private generators from ``seed``, none global: one for the initial parameters
+        # (used only here), one for the minibatches (saved with the state).
         self.generator = torch.Generator().manual_seed(seed)
-        torch.manual_seed(seed)
-        self.network = Discriminator(in_dim, config, mean, std)
+        self.network = Discriminator(in_dim, config, mean, std, torch.Generator().manual_seed(seed))
         self.optimiser = torch.optim.Adam(self.network.parameters(), lr=config.learning_rate)
 
     def update(self, policy_samples: np.ndarray, policy_weights: np.ndarray | None = None) -> dict[str, float]:

@@ -18,6 +18,7 @@ import torch
 from torch import nn
 
 from vpil_data.errors import InputError
+from vpil_data.nn import NormalisedMLP, fit_keeping_best, use_threads
 
 OPTIMIZERS = ("adam", "sgd-reference", "sgd-paper")
 SGD_LEARNING_RATE = 5e-4
@@ -59,18 +60,23 @@ class ClassifierConfig:
             raise InputError("classifier needs positive layer sizes, batch size and epochs")
 
 
-class Classifier(nn.Module):
-    def __init__(self, in_dim: int, hidden: tuple[int, ...], mean: np.ndarray, std: np.ndarray) -> None:
-        super().__init__()
-        layers: list[nn.Module] = []
-        for a, b in zip((in_dim, *hidden[:-1]), hidden):
-            layers += [nn.Linear(a, b), nn.ReLU()]
-        self.body = nn.Sequential(*layers, nn.Linear(hidden[-1], 1))
-        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32))
-        self.register_buffer("std", torch.as_tensor(std, dtype=torch.float32))
+class Classifier(NormalisedMLP):
+    """f(s, a) = P(Γ+ | s, a): the shared :class:`~vpil_data.nn.NormalisedMLP` with ReLU layers.
+
+    Args:
+        in_dim: width of the concatenated (s, a).
+        hidden: hidden layer sizes.
+        mean, std: input statistics of the training data.
+        generator: where the initial parameters come from (``None``: torch's global one).
+    """
+
+    def __init__(self, in_dim: int, hidden: tuple[int, ...], mean: np.ndarray, std: np.ndarray,
+                 generator: torch.Generator | None = None) -> None:
+        super().__init__(in_dim, hidden, nn.ReLU, mean, std, generator)
 
     def logits(self, x: torch.Tensor) -> torch.Tensor:
-        return self.body((x - self.mean) / self.std).squeeze(-1)
+        """(n, in_dim) inputs -> (n,) logits of Γ+."""
+        return self(x)
 
     @torch.no_grad()
     def score(self, x: np.ndarray, batch: int = 8192) -> np.ndarray:
@@ -90,10 +96,14 @@ class TrainReport:
 
 def train_classifier(positive: np.ndarray, negative: np.ndarray, config: ClassifierConfig,
                      rng: np.random.Generator) -> tuple[Classifier, TrainReport]:
-    """Fit f(x) = P(positive | x) on two samples; a tenth of each is kept for early stopping."""
+    """Fit f(x) = P(positive | x) on two samples; a tenth of each is kept for early stopping.
+
+    All randomness comes from ``rng``: its first draw seeds a private torch generator for
+    the initial parameters; torch's global generator is neither seeded nor drawn.
+    """
     config.validate()
-    torch.set_num_threads(config.threads)
-    torch.manual_seed(int(rng.integers(2**31)))
+    use_threads(config.threads)
+    generator = torch.Generator().manual_seed(int(rng.integers(2**31)))
     take = lambda x: x[rng.permutation(len(x))[: config.max_train_per_side]]  # noqa: E731
     positive, negative = take(positive), take(negative)
     x = np.concatenate([positive, negative]).astype(np.float32)
@@ -102,7 +112,7 @@ def train_classifier(positive: np.ndarray, negative: np.ndarray, config: Classif
     n_val = max(1, len(x) // 10)
     val, train = order[:n_val], order[n_val:]
     mean, std = x[train].mean(0), x[train].std(0) + 1e-6
-    model = Classifier(x.shape[1], config.hidden, mean, std)
+    model = Classifier(x.shape[1], config.hidden, mean, std, generator)
     # Balanced loss: Γ+ and Γ− may differ in size after selection; weight each side equally.
     pos_weight = torch.tensor(max(1.0, (y[train] == 0).sum()) / max(1.0, (y[train] == 1).sum()))
     loss_fn = nn.BCEWithLogitsLoss(pos_weight=pos_weight)
@@ -115,32 +125,10 @@ def train_classifier(positive: np.ndarray, negative: np.ndarray, config: Classif
              if config.optimizer == "sgd-paper" else None)
     x_train, y_train = torch.as_tensor(x[train]), torch.as_tensor(y[train])
     x_val, y_val = torch.as_tensor(x[val]), torch.as_tensor(y[val])
-    best, best_state, stale, epoch, train_loss = float("inf"), None, 0, 0, float("nan")
-    for epoch in range(1, config.max_epochs + 1):
-        model.train()
-        permutation = torch.as_tensor(rng.permutation(len(train)))
-        losses = []
-        for begin in range(0, len(train), config.batch_size):
-            idx = permutation[begin:begin + config.batch_size]
-            loss = loss_fn(model.logits(x_train[idx]), y_train[idx])
-            optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            optimiser.step()
-            if decay is not None:
-                decay.step()
-            losses.append(float(loss.detach()))
-        train_loss = float(np.mean(losses))
-        with torch.no_grad():
-            val_loss = float(loss_fn(model.logits(x_val), y_val))
-        if val_loss < best - 1e-4:
-            best, stale = val_loss, 0
-            best_state = {k: v.clone() for k, v in model.state_dict().items()}
-        else:
-            stale += 1
-            if stale >= config.patience:
-                break
-    if best_state is not None:
-        model.load_state_dict(best_state)
+    # Early stopping: an epoch must lower the validation loss by 1e-4 to count as better.
+    fit = fit_keeping_best(model, optimiser, lambda batch: loss_fn(model.logits(x_train[batch]), y_train[batch]),
+                           lambda: loss_fn(model.logits(x_val), y_val), len(train), config.batch_size,
+                           config.max_epochs, rng, patience=config.patience, min_improvement=1e-4, scheduler=decay)
     with torch.no_grad():
         accuracy = float(((model.logits(x_val) > 0).float() == y_val).float().mean())
-    return model, TrainReport(epoch, train_loss, best, accuracy)
+    return model, TrainReport(fit.epochs, fit.train_loss, fit.best_loss, accuracy)

@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from vpil_data.artifacts.hashing import plain
+from vpil_data.nn import ACTIVATIONS, linear, mlp
 
 CHECKPOINT_FORMAT = "vpil-policy/1"
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
@@ -37,13 +38,6 @@ class PolicyConfig:
     shared_trunk: bool = False
     log_std_init: float = 0.0
     ortho_init: bool = True
-
-
-def _mlp(sizes: list[int], activation: type[nn.Module]) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for a, b in zip(sizes[:-1], sizes[1:]):
-        layers += [nn.Linear(a, b), activation()]
-    return nn.Sequential(*layers)
 
 
 class RunningMeanStd:
@@ -79,17 +73,27 @@ class ActorCritic(nn.Module):
 
     Observations are normalised inside :meth:`normalise` with a frozen copy of the
     running statistics, so a saved policy acts on raw env observations.
+
+    Args:
+        obs_dim, act_dim: observation and action widths.
+        config: network shape.
+        clip_obs: normalised observations are clipped to ±this.
+        generator: where the initial parameters come from; ``None`` is torch's global
+            generator. Every layer is first drawn as ``nn.Linear`` draws it and the
+            orthogonal initialisation then redraws the weights, as it always has, so a
+            seed gives the parameters it gave when the learners seeded the global generator.
     """
 
-    def __init__(self, obs_dim: int, act_dim: int, config: PolicyConfig, clip_obs: float = 10.0) -> None:
+    def __init__(self, obs_dim: int, act_dim: int, config: PolicyConfig, clip_obs: float = 10.0,
+                 generator: torch.Generator | None = None) -> None:
         super().__init__()
         self.obs_dim, self.act_dim, self.config, self.clip_obs = obs_dim, act_dim, config, clip_obs
-        activation = {"tanh": nn.Tanh, "relu": nn.ReLU}[config.activation]
-        self.pi_body = _mlp([obs_dim, *config.pi_layers], activation)
-        self.vf_body = None if config.shared_trunk else _mlp([obs_dim, *config.vf_layers], activation)
+        activation = ACTIVATIONS[config.activation]
+        self.pi_body = mlp([obs_dim, *config.pi_layers], activation, generator)
+        self.vf_body = None if config.shared_trunk else mlp([obs_dim, *config.vf_layers], activation, generator)
         vf_width = config.pi_layers[-1] if config.shared_trunk else config.vf_layers[-1]
-        self.mean_head = nn.Linear(config.pi_layers[-1], act_dim)
-        self.value_head = nn.Linear(vf_width, 1)
+        self.mean_head = linear(config.pi_layers[-1], act_dim, generator)
+        self.value_head = linear(vf_width, 1, generator)
         self.log_std = nn.Parameter(torch.full((act_dim,), float(config.log_std_init)))
         self.register_buffer("obs_mean", torch.zeros(obs_dim, dtype=torch.float64))
         self.register_buffer("obs_std", torch.ones(obs_dim, dtype=torch.float64))
@@ -97,10 +101,10 @@ class ActorCritic(nn.Module):
         if config.ortho_init:
             for module in [*self.pi_body, *(self.vf_body or [])]:
                 if isinstance(module, nn.Linear):
-                    nn.init.orthogonal_(module.weight, np.sqrt(2))
+                    nn.init.orthogonal_(module.weight, np.sqrt(2), generator=generator)
                     nn.init.zeros_(module.bias)
             for head, gain in ((self.mean_head, 0.01), (self.value_head, 1.0)):
-                nn.init.orthogonal_(head.weight, gain)
+                nn.init.orthogonal_(head.weight, gain, generator=generator)
                 nn.init.zeros_(head.bias)
 
     def set_normaliser(self, rms: RunningMeanStd | None) -> None:
@@ -162,7 +166,9 @@ class ActorCritic(nn.Module):
             raise ValueError(f"not a {CHECKPOINT_FORMAT} checkpoint")
         raw = data["policy_config"]
         config = PolicyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in raw.items()})
-        policy = cls(data["obs_dim"], data["act_dim"], config, data["clip_obs"])
+        # The loaded state replaces the initial parameters: draw those from a throwaway
+        # generator so loading a policy leaves the global one alone.
+        policy = cls(data["obs_dim"], data["act_dim"], config, data["clip_obs"], generator=torch.Generator())
         policy.load_state_dict(data["state_dict"])
         policy.normalise_obs = data["normalise_obs"]
         return policy

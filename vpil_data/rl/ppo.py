@@ -23,6 +23,7 @@ from torch import nn
 from vpil_data.artifacts.hashing import plain
 from vpil_data.envs.spec import EnvInfo, EnvSpec
 from vpil_data.errors import InputError
+from vpil_data.nn import use_threads
 from vpil_data.rl.policy import ActorCritic, PolicyConfig, RunningMeanStd
 from vpil_data.rl.vec_env import VecEnv
 
@@ -186,12 +187,14 @@ class PPO:
             raise InputError(f"PPO needs a positive step budget, got {total_steps}")
         self.config, self.info = config, info
         self.device = resolve_device(config.device)
-        torch.manual_seed(seed)
-        torch.set_num_threads(config.torch_threads)
+        use_threads(config.torch_threads)
+        # Private generators, none global: the initial parameters come from their own one
+        # (used only here), the action noise from another, both seeded with ``seed``.
         self.rng = np.random.default_rng(seed)
         self.action_generator = torch.Generator().manual_seed(seed)
         self.n_rollouts = -(-total_steps // (config.n_envs * config.n_steps))
-        self.policy = ActorCritic(info.obs_dim, info.act_dim, config.policy, config.clip_obs)
+        self.policy = ActorCritic(info.obs_dim, info.act_dim, config.policy, config.clip_obs,
+                                  generator=torch.Generator().manual_seed(seed))
         self.policy.to(self.device)
         # fused Adam: one kernel for all parameters, a third faster on small CPU networks
         self.optimiser = torch.optim.Adam(self.policy.parameters(), lr=config.learning_rate, eps=1e-5, fused=True)
@@ -303,7 +306,12 @@ class PPO:
     # -- resuming ----------------------------------------------------------------------------
 
     def state(self) -> dict[str, Any]:
-        """Everything :meth:`load_state` needs to continue, as torch-saveable plain types."""
+        """Everything :meth:`load_state` needs to continue, as torch-saveable plain types.
+
+        The learner's randomness is its own: the numpy ``rng`` (minibatch order, env reset
+        seeds) and the action-noise generator; training draws nothing from torch's global
+        generator, so its state is not saved.
+        """
         self.policy.set_normaliser(self.obs_rms)
         return {
             "policy": self.policy.checkpoint(), "optimiser": self.optimiser.state_dict(),
@@ -311,11 +319,16 @@ class PPO:
             "return_rms": {"mean": float(self.return_rms.mean), "var": float(self.return_rms.var),
                            "count": float(self.return_rms.count)} if self.return_rms else None,
             "rng": self.rng.bit_generator.state, "action_generator": self.action_generator.get_state(),
-            "torch_rng": torch.get_rng_state(), "episodes": self.episodes, "steps": self.steps,
+            "episodes": self.episodes, "steps": self.steps,
             "rollouts_done": self.rollouts_done,
         }
 
     def load_state(self, state: dict[str, Any]) -> None:
+        """Continue from :meth:`state`'s dict.
+
+        States saved before the learner stopped seeding torch's global generator also hold
+        a ``torch_rng``; it is ignored, since nothing the learner does draws from it.
+        """
         self.policy.load_state_dict(state["policy"]["state_dict"])
         self.policy.normalise_obs = state["policy"]["normalise_obs"]
         self.optimiser.load_state_dict(state["optimiser"])
@@ -327,7 +340,6 @@ class PPO:
             self.return_rms.count = state["return_rms"]["count"]
         self.rng.bit_generator.state = state["rng"]
         self.action_generator.set_state(state["action_generator"])
-        torch.set_rng_state(state["torch_rng"])
         self.episodes = [tuple(e) for e in state["episodes"]]
         self.steps, self.rollouts_done = state["steps"], state["rollouts_done"]
 

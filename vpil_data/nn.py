@@ -1,0 +1,187 @@
+"""Network building blocks shared by the learners: seeded layers, the normalised-input MLP,
+the keep-the-best-epoch fitting loop, and torch's thread count.
+
+Seeding: nothing here (or in its callers) seeds torch's global generator. Each learner
+makes its own ``torch.Generator`` from the seed it is given and draws its networks'
+initial parameters from it, so building one learner neither depends on nor disturbs what
+another, or the caller, draws. The layers draw exactly what ``nn.Linear``'s own
+constructor draws, in the same order; since a fresh CPU ``torch.Generator().manual_seed(s)``
+yields the same stream as ``torch.manual_seed(s)``, a seed gives the same parameters as it
+did when the learners seeded the global generator.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
+"""The hidden-layer activations a config may name."""
+
+
+def use_threads(n: int) -> None:
+    """Set torch's intra-op thread count for this process (the one place that does).
+
+    Args:
+        n: threads, at least 1.
+    """
+    torch.set_num_threads(n)
+
+
+def linear(in_features: int, out_features: int, generator: torch.Generator | None = None) -> nn.Linear:
+    """An ``nn.Linear`` initialised as its constructor does, drawing from ``generator``.
+
+    ``nn.Linear(a, b)`` draws from the global generator; this builds the layer without
+    that draw and then makes the same two draws (Kaiming-uniform weight with a = √5,
+    uniform bias in ±1/√fan_in) from ``generator``.
+
+    Args:
+        in_features, out_features: the layer's shape.
+        generator: where the initial values come from; ``None`` is torch's global
+            generator, as for torch's own init functions.
+    """
+    layer = nn.utils.skip_init(nn.Linear, in_features, out_features)
+    # Mirrors nn.Linear.reset_parameters call for call, so the stream is consumed identically.
+    nn.init.kaiming_uniform_(layer.weight, a=math.sqrt(5), generator=generator)
+    bound = 1 / math.sqrt(in_features) if in_features > 0 else 0
+    nn.init.uniform_(layer.bias, -bound, bound, generator=generator)
+    return layer
+
+
+def mlp(sizes: Sequence[int], activation: type[nn.Module], generator: torch.Generator | None = None,
+        activate_last: bool = True) -> nn.Sequential:
+    """Linear layers between consecutive ``sizes``, each followed by ``activation``.
+
+    Args:
+        sizes: widths from input to output, e.g. ``(obs_dim, 64, 64)``.
+        activation: the activation module's class (``nn.Tanh``, ``nn.ReLU``).
+        generator: where the initial parameters come from (:func:`linear`), layer by layer
+            from the input side.
+        activate_last: ``False`` leaves the last Linear without an activation (an output
+            layer). Module indices are Linear, activation, Linear, ... either way, which is
+            what saved state_dicts are keyed by.
+    """
+    layers: list[nn.Module] = []
+    pairs = list(zip(sizes[:-1], sizes[1:]))
+    for i, (a, b) in enumerate(pairs):
+        layers.append(linear(a, b, generator))
+        if activate_last or i < len(pairs) - 1:
+            layers.append(activation())
+    return nn.Sequential(*layers)
+
+
+class NormalisedMLP(nn.Module):
+    """x -> one logit: inputs standardised with stored statistics, then an MLP.
+
+    The discriminator of the adversarial loop and the Γ+ vs Γ− classifier are this network.
+    Its state_dict is ``mean``, ``std`` and ``body.N.weight`` / ``body.N.bias``, the keys
+    that saved discriminator states (inside training checkpoints) carry.
+
+    Args:
+        in_dim: input width.
+        hidden: hidden layer sizes (at least one).
+        activation: activation class after every hidden layer.
+        mean, std: per-input statistics; inputs become ``(x - mean) / std``.
+        generator: where the initial parameters come from (``None``: torch's global one).
+    """
+
+    def __init__(self, in_dim: int, hidden: Sequence[int], activation: type[nn.Module], mean: np.ndarray,
+                 std: np.ndarray, generator: torch.Generator | None = None) -> None:
+        super().__init__()
+        self.body = mlp((in_dim, *hidden, 1), activation, generator, activate_last=False)
+        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32))
+        self.register_buffer("std", torch.as_tensor(std, dtype=torch.float32))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(n, in_dim) inputs -> (n,) logits."""
+        return self.body((x - self.mean) / self.std).squeeze(-1)
+
+
+@dataclass(frozen=True)
+class Fit:
+    """What :func:`fit_keeping_best` did.
+
+    Attributes:
+        epochs: epochs run (fewer than asked when patience ran out).
+        train_loss: mean minibatch loss of the last epoch run (NaN with no training rows).
+        best_loss: the best held-out loss, the one of the parameters kept (``inf`` if
+            none was finite).
+        best_epoch: the epoch (from 1) whose parameters were kept; 0 if none was.
+    """
+
+    epochs: int
+    train_loss: float
+    best_loss: float
+    best_epoch: int
+
+
+def fit_keeping_best(
+    model: nn.Module,
+    optimiser: torch.optim.Optimizer,
+    batch_loss: Callable[[np.ndarray], torch.Tensor],
+    held_out_loss: Callable[[], torch.Tensor],
+    n_train: int,
+    batch_size: int,
+    max_epochs: int,
+    rng: np.random.Generator,
+    patience: int | None = None,
+    min_improvement: float = 0.0,
+    scheduler: torch.optim.lr_scheduler.LRScheduler | None = None,
+) -> Fit:
+    """Epochs of minibatch steps, keeping the parameters of the epoch with the best held-out loss.
+
+    Every epoch draws one permutation of the ``n_train`` training rows from ``rng`` and
+    steps ``optimiser`` on consecutive ``batch_size`` slices of it; then the held-out loss
+    is evaluated (without gradients). An epoch counts as better when its held-out loss is
+    below the best so far minus ``min_improvement``; ``patience`` such misses in a row stop
+    the loop. At the end ``model`` holds the best epoch's state (all of its state_dict).
+
+    Args:
+        model: the network whose state is kept and restored.
+        optimiser: steps the parameters ``batch_loss`` depends on.
+        batch_loss: loss of the training rows with these positions (0 .. n_train - 1).
+        held_out_loss: loss on the held-out rows.
+        n_train: number of training rows.
+        batch_size: rows per minibatch (the last one may be smaller).
+        max_epochs: upper bound on epochs.
+        rng: draws each epoch's permutation.
+        patience: stop after this many epochs in a row without a better held-out loss;
+            ``None`` runs every epoch.
+        min_improvement: how much lower than the best a held-out loss must be to count.
+        scheduler: stepped after every optimiser step, if given.
+
+    Returns:
+        :class:`Fit`.
+    """
+    best, best_state, best_epoch, stale = float("inf"), None, 0, 0
+    epoch, train_loss = 0, float("nan")
+    for epoch in range(1, max_epochs + 1):
+        model.train()
+        order = rng.permutation(n_train)
+        losses = []
+        for begin in range(0, n_train, batch_size):
+            loss = batch_loss(order[begin:begin + batch_size])
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            if scheduler is not None:
+                scheduler.step()
+            losses.append(float(loss.detach()))
+        train_loss = float(np.mean(losses)) if losses else float("nan")
+        with torch.no_grad():
+            held_out = float(held_out_loss())
+        if held_out < best - min_improvement:  # a NaN loss never counts as better
+            best, best_epoch, stale = held_out, epoch, 0
+            best_state = {k: v.clone() for k, v in model.state_dict().items()}
+        else:
+            stale += 1
+            if patience is not None and stale >= patience:
+                break
+    if best_state is not None:
+        model.load_state_dict(best_state)
+    return Fit(epoch, train_loss, best, best_epoch)
