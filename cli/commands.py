@@ -223,7 +223,7 @@ def _protocol_option(path: str, *declarations: str, **overrides) -> click.Option
 @_protocol_option("selection", "--selection")
 @_protocol_option("per_episode", "--per-episode")
 @_protocol_option("score_level", "--score-level")
-@_protocol_option("classifier.optimizer", "--optimizer", type=click.Choice(api.OPTIMIZERS))
+@_protocol_option("classifier.optimizer", "--optimizer")
 @_protocol_option("bootstrap_resamples", "--bootstrap")
 @config_option(api.EstimateAlphaConfig, "seed", "--seed")
 @config_option(api.EstimateAlphaConfig, "name", "--name")
@@ -249,12 +249,9 @@ def _sampling_help() -> str:
 
 
 @cli.command("train")
-@config_option(api.TrainConfig, "annotation", "--annotation", required=True, help="annotation ref")
-@config_option(api.TrainConfig, "method", "--method",
-               help="compiler (α known), compiler-e (α estimated), gail (Γ+ as demonstrations), "
-                    "gail-expert (the skyline, the paper's GAIL_expert: as many of the pool's expert-tier episodes "
-                    "as Γ+ has trajectories, the one method that reads which are expert), bc (behaviour cloning on Γ+)")
-@config_option(api.TrainConfig, "env_id", "--env", help="expected env id; an annotation of another env is refused")
+@config_option(api.TrainConfig, "annotation", "--annotation", required=True)
+@config_option(api.TrainConfig, "method", "--method")
+@config_option(api.TrainConfig, "env_id", "--env")
 @config_option(api.TrainConfig, "alpha", "--alpha", type=float)
 @config_option(api.TrainConfig, "alpha_estimate", "--alpha-estimate")
 @config_option(api.TrainConfig, "alpha_protocol", "--alpha-protocol", type=click.Choice(api.PROTOCOLS))
@@ -271,8 +268,7 @@ def _sampling_help() -> str:
 @config_option(api.TrainConfig, "adversarial.discriminator.gradient_penalty", "--gradient-penalty")
 @config_option(api.TrainConfig, "adversarial.discriminator.entropy_coef", "--d-entropy")
 @config_option(api.TrainConfig, "adversarial.discriminator.normalize", "--d-normalize/--no-d-normalize")
-@config_option(api.TrainConfig, "adversarial.discriminator.sampling", "--d-sampling",
-               type=click.Choice(api.SAMPLINGS), help=_sampling_help())
+@config_option(api.TrainConfig, "adversarial.discriminator.sampling", "--d-sampling", help=_sampling_help())
 @config_option(api.TrainConfig, "adversarial.policy_updates_per_round", "--policy-updates-per-round")
 @config_option(api.TrainConfig, "seed", "--seed")
 @config_option(api.TrainConfig, "name", "--name")

@@ -129,3 +129,26 @@ def test_annotate_bad_input(pipeline, args, words):
     before = store.versions("annotation", "bad")
     assert_bad_input(vpil(store.root, "annotate", "--pool", pool.ref, "--name", "bad", *args), *words)
     assert store.versions("annotation", "bad") == before == []
+
+
+def test_every_stage_prints_a_ref_that_show_accepts(pipeline, tmp_path):
+    """Chained with default names, each stage's last line is a ref `vpil show` takes as it is."""
+    store, trained, _ = pipeline
+    copy = tmp_path / "store"
+    shutil.copytree(store.root, copy)
+    last = lambda result: result.stdout.strip().splitlines()[-1]  # noqa: E731
+    pool = vpil(copy, "collect", "--demonstrators", trained.ref, "--episodes", "3")
+    annotation = vpil(copy, "annotate", "--pool", last(pool), "--alpha", "0.3333", "--n-trajectories", "6")
+    occupancy = vpil(copy, "occupancy", "--annotation", last(annotation))
+    estimate = vpil(copy, "estimate-alpha", "--annotation", last(annotation), "--bootstrap", "5")
+    policy = vpil(copy, "train", "--annotation", last(annotation), "--method", "bc", "--eval-episodes", "2")
+    refs = [last(r) for r in (pool, annotation, occupancy, estimate, policy)]
+    assert [ref.split("@")[0] for ref in refs] == ["tiny-pool", "tiny-annotation", "tiny-occupancy", "tiny-alpha",
+                                                   "tiny-bc"]
+    for ref in [trained.ref, *refs]:
+        assert vpil(copy, "show", ref).returncode == 0, ref
+    assert vpil(copy, "verify", refs[-1]).returncode == 0 and vpil(copy, "lineage", refs[-1]).returncode == 0
+    # a name two kinds share is printed kind-qualified, and that is accepted too
+    clash = vpil(copy, "collect", "--demonstrators", trained.ref, "--episodes", "1", "--name", trained.name)
+    assert last(clash) == f"pool/{trained.name}@1"
+    assert vpil(copy, "show", last(clash)).returncode == 0

@@ -29,9 +29,9 @@ from typing import Any, Callable
 
 from vpil_data.artifacts.store import KINDS, Artifact, Store
 from vpil_data.imitation import objectives as _objectives
-from vpil_data.imitation.sampling import SAMPLINGS
-from vpil_data.mpe.classifier import OPTIMIZERS
 from vpil_data.kinds import AlphaEstimate, Annotation, Demonstrators, Occupancy, Policy, Pool
+from vpil_data.rl.ppo import PRESETS as _PRESETS
+from vpil_data.rl.ppo import preset as ppo_preset
 from vpil_data.stages import annotate as _annotate
 from vpil_data.stages import collect as _collect
 from vpil_data.stages import demonstrators as _demonstrators
@@ -40,13 +40,10 @@ from vpil_data.stages import evaluate as _evaluate
 from vpil_data.stages import export as _export
 from vpil_data.stages import occupancy as _occupancy
 from vpil_data.stages import train as _train
-from vpil_data.rl.ppo import PRESETS as _PRESETS
-from vpil_data.rl.ppo import preset as ppo_preset
 from vpil_data.stages.annotate import AnnotateConfig
 from vpil_data.stages.base import Progress, StageResult, no_progress
 from vpil_data.stages.collect import CollectConfig
-from vpil_data.stages.demonstrators import DemonstratorsConfig
-from vpil_data.stages.demonstrators import parse_fractions
+from vpil_data.stages.demonstrators import DemonstratorsConfig, parse_fractions
 from vpil_data.stages.estimate_alpha import DIRECTIONS, PROTOCOLS, EstimateAlphaConfig, protocol_value
 from vpil_data.stages.estimate_alpha import protocol_config as estimate_alpha_config
 from vpil_data.stages.occupancy import OccupancyConfig
@@ -56,8 +53,8 @@ __all__ = [
     "AlphaEstimate", "AnnotateConfig", "Annotation", "CollectConfig", "Demonstrators", "DemonstratorsConfig",
     "EstimateAlphaConfig", "Occupancy", "OccupancyConfig", "Policy", "Pool", "Store", "TrainConfig", "annotate",
     "collect", "estimate_alpha", "evaluate", "export", "occupancy", "run", "train", "train_demonstrators",
-    "DIRECTIONS", "KINDS", "OPTIMIZERS", "estimate_alpha_config", "PPO_PRESETS", "PROTOCOLS", "SAMPLINGS", "default_samplings", "parse_fractions",
-    "ppo_preset", "protocol_value",
+    "DIRECTIONS", "KINDS", "PPO_PRESETS", "PROTOCOLS", "default_samplings", "estimate_alpha_config",
+    "parse_fractions", "ppo_preset", "protocol_value",
 ]
 
 PROTOCOLS = tuple(PROTOCOLS)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -11,7 +11,7 @@ from torch.nn import functional as F
 from vpil_data.errors import InputError
 from vpil_data.imitation import objectives
 from vpil_data.imitation.objectives import Objective
-from vpil_data.imitation.sampling import SourceSampler, check_sampling
+from vpil_data.imitation.sampling import SAMPLINGS, SourceSampler, check_sampling
 from vpil_data.nn import ACTIVATIONS, NormalisedMLP
 
 
@@ -22,7 +22,7 @@ class DiscriminatorConfig:
     Attributes:
         hidden: hidden layer sizes (the reference code uses 500-500 tanh).
         activation: ``tanh`` or ``relu``.
-        learning_rate: its own Adam step size.
+        learning_rate: the discriminator's Adam step size.
         batch_size: samples drawn from *each* source per update.
         updates: minibatch updates per discriminator round.
         normalize: standardise inputs with the demonstration data's mean and std (the
@@ -45,7 +45,7 @@ class DiscriminatorConfig:
     normalize: bool = True
     gradient_penalty: float = 0.0
     entropy_coef: float = 1e-3
-    sampling: str | None = None
+    sampling: str | None = field(default=None, metadata={"choices": SAMPLINGS})
 
     def sampling_for(self, objective: Objective) -> str:
         """The sampling this config gives ``objective``: its own, or the objective's default."""

@@ -11,7 +11,7 @@ keeps the validation early stopping, a guard the paper does not mention.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -45,7 +45,7 @@ class ClassifierConfig:
     """
 
     hidden: tuple[int, ...] = (1000, 1000, 100, 50)
-    optimizer: str = "adam"
+    optimizer: str = field(default="adam", metadata={"choices": OPTIMIZERS})
     learning_rate: float = 1e-3
     batch_size: int = 512
     max_epochs: int = 15

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from vpil_data.envs.spec import EnvSpec
+from vpil_data.formats.episode import Episode
 from vpil_data.rl.policy import ActorCritic
 from vpil_data.rl.vec_env import NO_SEED, VecEnv
 
@@ -33,6 +34,13 @@ class EpisodeRecord:
     rewards: np.ndarray | None = None
     terminations: np.ndarray | None = None
     truncations: np.ndarray | None = None
+
+    def as_episode(self, episode_id: int, tier: str, demonstrator: str) -> Episode:
+        """The recorded steps as the :class:`Episode` every trajectory format writes."""
+        if self.actions is None:
+            raise ValueError("the episode was run without record=True")
+        return Episode(episode_id, self.seed, tier, demonstrator, self.observations, self.actions, self.rewards,
+                       self.terminations, self.truncations)
 
 
 def run_episodes(

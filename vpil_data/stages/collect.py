@@ -15,7 +15,6 @@ import numpy as np
 from vpil_data.artifacts.store import Draft, Store
 from vpil_data.errors import InputError
 from vpil_data.formats import mcap_log, pool_hdf5
-from vpil_data.formats.episode import Episode
 from vpil_data.formats.tables import write_table
 from vpil_data.rl.rollout import run_episodes
 from vpil_data.rl.vec_env import VecEnv
@@ -90,9 +89,7 @@ def run(config: CollectConfig, store: Store, progress: Progress = no_progress, f
                     key=lambda r: r.index,
                 )
                 for record in records:
-                    episode = Episode(ids[record.index], record.seed, tier["tier"], f"step-{tier['checkpoint_step']}",
-                                      record.observations, record.actions, record.rewards, record.terminations,
-                                      record.truncations)
+                    episode = record.as_episode(ids[record.index], tier["tier"], f"step-{tier['checkpoint_step']}")
                     writer.add(episode)
                     for column, value in zip(table, (episode.episode_id, episode.tier, episode.demonstrator,
                                                      episode.total_return, episode.length, episode.seed,

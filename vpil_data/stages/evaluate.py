@@ -14,7 +14,6 @@ import numpy as np
 from vpil_data.artifacts.store import Store
 from vpil_data.errors import InputError
 from vpil_data.formats import mcap_log
-from vpil_data.formats.episode import Episode
 from vpil_data.kinds import Policy
 from vpil_data.kinds.policy import evaluation_seeds
 from vpil_data.rl.rollout import run_episodes
@@ -48,8 +47,7 @@ def run(policy_ref: str, store: Store, episodes: int = 10, seed: int | None = No
     records = sorted(run_episodes(policy, spec, seeds, deterministic=deterministic, record=mcap is not None),
                      key=lambda r: r.index)
     if mcap is not None:
-        logged = (Episode(r.index, r.seed, "learner", artifact.ref, r.observations, r.actions, r.rewards,
-                          r.terminations, r.truncations) for r in records)
+        logged = (r.as_episode(r.index, "learner", artifact.ref) for r in records)
         mcap_log.write_episodes(Path(mcap), logged, env_id=spec.env_id, dt=spec.describe().dt,
                                 metadata={"policy": artifact.ref, "deterministic": str(deterministic)})
     returns = np.array([r.total_return for r in records])

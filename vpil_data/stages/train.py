@@ -73,8 +73,11 @@ class TrainConfig:
     """Settings of ``vpil train``.
 
     Attributes:
-        annotation: ref of the annotation to learn from.
-        method: one of :data:`METHODS`.
+        annotation: annotation ref: the Γ+ and Γ− to learn from.
+        method: ``compiler`` (α known), ``compiler-e`` (α estimated), ``gail`` (Γ+ as the
+            demonstrations), ``gail-expert`` (the skyline, the paper's GAIL_expert: as many of
+            the pool's expert-tier episodes as Γ+ has trajectories, the one method that reads
+            which are expert) or ``bc`` (behaviour cloning on Γ+).
         env_id: when given, must be the annotation's env (a guard against mix-ups).
         alpha: α for ``compiler`` (default: the annotation's configured α).
         alpha_estimate: ref of an ``alpha-estimate`` of the annotation, for ``compiler-e``.
@@ -83,7 +86,8 @@ class TrainConfig:
             given; ignored with ``alpha_estimate``.
         objective: ``paper`` (eq. 8) or ``reference`` (the authors' coded loss).
         steps: env-step budget (not used by ``bc``, which takes no env steps).
-        eval_every, eval_episodes: deterministic evaluation schedule.
+        eval_every: env steps between deterministic evaluations.
+        eval_episodes: episodes per deterministic evaluation (on fixed seeds apart from training's).
         checkpoint_every: env steps between resumable checkpoints.
         adversarial: the PPO learner and discriminator of the adversarial methods.
         bc: behaviour cloning settings.
