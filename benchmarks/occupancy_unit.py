@@ -17,8 +17,6 @@ import argparse
 import numpy as np
 
 from vpil_data.artifacts.store import Store
-from vpil_data.formats.tables import read_table, rows
-from vpil_data.stages import annotate
 from vpil_data.kinds import Annotation
 
 
@@ -35,7 +33,7 @@ def main() -> None:
         annotation = Annotation.resolve(store, ref)
         alpha = annotation.config["alpha"]
         pool = Annotation.of(annotation).pool()
-        episodes = {r["id"]: r for r in rows(read_table(pool.file("episodes.parquet"), "episodes"))}
+        episodes = {r["id"]: r for r in pool.episodes()}
         sides = [np.array(ids) for ids in Annotation.of(annotation).gamma_episodes()]
         expert = [np.array([episodes[i]["tier"] == "expert" for i in ids]) for ids in sides]
         length = [np.array([episodes[i]["length"] for i in ids], dtype=float) for ids in sides]

@@ -29,10 +29,12 @@ from pathlib import Path
 
 import numpy as np
 
+from vpil_data import api
 from vpil_data.artifacts.store import Store
 from vpil_data.formats.tables import read_table, rows
 from vpil_data.imitation.adversarial import AdversarialConfig
 from vpil_data.imitation.discriminator import DiscriminatorConfig
+from vpil_data.kinds.policy import CURVE_FILE
 from vpil_data.stages import annotate, estimate_alpha, train
 
 RESULTS = Path(__file__).parent / "results"
@@ -98,9 +100,9 @@ def main() -> None:
                                            alpha_estimate=alpha_estimate, steps=args.steps, adversarial=adversarial,
                                            eval_every=max(1, args.steps // 10), seed=seed,
                                            name=f"quality-a{alpha}-{method}-s{seed}")
-                result = train.run(config, store, progress=Reporter(f"a{alpha} {method} s{seed}"))
+                result = api.run(config, store, progress=Reporter(f"a{alpha} {method} s{seed}"))  # compiler-e: α̂ first
                 m = result.artifact.metrics
-                curve = rows(read_table(result.artifact.file("curve.parquet"), "learning-curve"))
+                curve = rows(read_table(result.artifact.file(CURVE_FILE), "learning-curve"))
                 run = {"alpha": alpha, "seed": seed, "method": method, "policy": result.artifact.ref,
                        "alpha_used": m["alpha"], "final_return": m["final_return_mean"],
                        "final_normalised": m["final_normalised_return"], "last100": m["train_return_last100"],

@@ -14,6 +14,8 @@ EXPERT = "expert"
 """The name of the best tier; the non-experts are ``non-expert-1``, ``non-expert-2``, … (worst first)."""
 TIERS_FILE = "tiers.parquet"
 CHECKPOINTS_FILE = "checkpoints.parquet"
+TRAINING_EPISODES_FILE = "training_episodes.parquet"
+POLICIES_FOLDER = "policies"
 MODE_COLUMNS = ("deterministic_return_mean", "deterministic_return_std", "stochastic_return_mean", "stochastic_return_std")
 """Tier returns in each action mode (mean action, sampled actions); ``return_mean`` is the configured one's."""
 

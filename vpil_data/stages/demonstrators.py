@@ -20,7 +20,8 @@ from vpil_data.envs.spec import EnvSpec
 from vpil_data.errors import InputError
 from vpil_data.formats.tables import write_table
 from vpil_data.kinds import EXPERT, Demonstrators
-from vpil_data.kinds.demonstrators import CHECKPOINTS_FILE, MODE_COLUMNS, TIERS_FILE, tier_names
+from vpil_data.kinds.demonstrators import (CHECKPOINTS_FILE, MODE_COLUMNS, POLICIES_FOLDER, TIERS_FILE,
+                                           TRAINING_EPISODES_FILE, tier_names)
 from vpil_data.rl import ppo
 from vpil_data.rl.policy import ActorCritic
 from vpil_data.rl.rollout import evaluate
@@ -145,14 +146,14 @@ def run(config: DemonstratorsConfig, store: Store, progress: Progress = no_progr
             })
 
             chosen = select_tiers(steps, [r.mean() for r in screened], config.tier_fractions)
-            (draft.path / "policies").mkdir()
+            (draft.path / POLICIES_FOLDER).mkdir()
             eval_seeds = np.random.default_rng(eval_seed).integers(0, 2**31 - 1, config.eval_episodes)
             table = {name: [] for name in ("tier", "checkpoint_step", "target_fraction", "return_mean", "return_std",
                                            "return_min", "return_max", "episodes", "length_mean", "policy_file",
                                            *MODE_COLUMNS)}
             for k, tier in enumerate(tier_names(len(config.tier_fractions))):
                 index, fraction = chosen[tier]
-                policy_file = f"policies/{tier}.pt"
+                policy_file = f"{POLICIES_FOLDER}/{tier}.pt"
                 torch.save(checkpoints[index][1], draft.path / policy_file)
                 # Both action modes on the same seeds, so a learner evaluated either way has its own 1.
                 by_mode = {deterministic: evaluate(policies[index], env, eval_seeds, deterministic=deterministic,
@@ -166,7 +167,7 @@ def run(config: DemonstratorsConfig, store: Store, progress: Progress = no_progr
                                                  by_mode[False][0].mean(), by_mode[False][0].std())):
                     table[column].append(value)
         write_table(draft.path / TIERS_FILE, "tiers", table)
-        write_table(draft.path / "training_episodes.parquet", "training-episodes", {
+        write_table(draft.path / TRAINING_EPISODES_FILE, "training-episodes", {
             "step": [e[0] for e in result.episodes], "return": [e[1] for e in result.episodes],
             "length": [e[2] for e in result.episodes],
         })
