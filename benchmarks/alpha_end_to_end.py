@@ -37,6 +37,7 @@ from vpil_data.artifacts.store import Store
 from vpil_data.stages import annotate, collect, estimate_alpha
 from vpil_data.stages.base import config_dict
 from vpil_data.kinds import Annotation
+from vpil_data.report import plots
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -191,12 +192,8 @@ def markdown(results: dict) -> str:
 
 
 def plot(runs: list[dict], args, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(args.estimators), figsize=(4.5 * len(args.estimators), 3.6), squeeze=False)
+    fig = plots.figure((4.5 * len(args.estimators), 3.6))
+    axes = fig.subplots(1, len(args.estimators), squeeze=False)
     for ax, estimator in zip(axes[0], args.estimators):
         for direction, marker in [(d, m) for d, m in (("under", "o"), ("over", "s")) if d in args.directions]:
             mine = [r for r in runs if r["estimator"] == estimator]
@@ -208,7 +205,6 @@ def plot(runs: list[dict], args, path: Path) -> None:
         ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 if __name__ == "__main__":

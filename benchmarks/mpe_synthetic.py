@@ -37,6 +37,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from vpil_data.mpe import bbe, elkan_noto, km1, km2  # noqa: E402
+from vpil_data.report import plots
 
 RESULTS = Path(__file__).parent / "results"
 ESTIMATORS_1D = {
@@ -175,12 +176,8 @@ def print_tables(rows: list[dict], summary: dict, demo: dict | None, args: argpa
 
 
 def plot(rows: list[dict], args: argparse.Namespace, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(args.mus), figsize=(5 * len(args.mus), 3.8), sharey=True, squeeze=False)
+    fig = plots.figure((5 * len(args.mus), 3.8))
+    axes = fig.subplots(1, len(args.mus), sharey=True, squeeze=False)
     for ax, mu in zip(axes[0], args.mus):
         for name in args.estimators:
             mae = [np.mean([r["mae"] for r in rows if r["estimator"] == name and r["mu"] == mu and r["n"] == n])
@@ -195,7 +192,6 @@ def plot(rows: list[dict], args: argparse.Namespace, path: Path) -> None:
     axes[0][-1].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 def main() -> None:

@@ -20,6 +20,7 @@ import numpy as np
 from vpil_data.envs import EnvSpec
 from vpil_data.rl import ppo
 from vpil_data.rl.rollout import evaluate
+from vpil_data.report import plots
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -61,12 +62,8 @@ def main() -> None:
            "machine": f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores", "runs": runs}
     (RESULTS / f"ppo_quality_{args.env}.json").write_text(json.dumps(out, indent=1))
     try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(6, 3.5))
+        fig = plots.figure((6, 3.5))
+        ax = fig.subplots()
         for run in runs:
             steps, rets = zip(*run["curve"])
             window = 20

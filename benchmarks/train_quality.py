@@ -36,6 +36,7 @@ from vpil_data.imitation.adversarial import AdversarialConfig
 from vpil_data.imitation.discriminator import DiscriminatorConfig
 from vpil_data.kinds.policy import CURVE_FILE
 from vpil_data.stages import annotate, estimate_alpha, train
+from vpil_data.report import plots
 
 RESULTS = Path(__file__).parent / "results"
 # benchmark method -> (`vpil train --method`, `--objective`, `--d-sampling`: None is the method's own);
@@ -242,12 +243,8 @@ def earlier_runs(out: Path, args) -> list[dict]:
 
 
 def plot(runs: list[dict], alphas: list[float], methods: list[str], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(alphas), figsize=(5 * len(alphas), 3.6), squeeze=False)
+    fig = plots.figure((5 * len(alphas), 3.6))
+    axes = fig.subplots(1, len(alphas), squeeze=False)
     for ax, alpha in zip(axes[0], alphas):
         for method in methods:
             mine = [r for r in runs if r["alpha"] == alpha and r["method"] == method and len(r["curve"]) > 1]
@@ -267,7 +264,6 @@ def plot(runs: list[dict], alphas: list[float], methods: list[str], path: Path) 
         ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 if __name__ == "__main__":
