@@ -13,8 +13,8 @@ from pathlib import Path
 import click
 from rich.table import Table
 
-from vpil_cli.main import (cli, config_from, config_option, describe_help, err, fail, handle_errors, out, pass_store,
-                           print_ref, run_stage)
+from vpil_cli.main import (cli, config_from, config_option, describe_help, err, fail, handle_errors, out,
+                           parameter_option, pass_store, print_ref, run_stage)
 from vpil_data import api
 from vpil_data.artifacts.store import Store
 from vpil_data.demo import DemoConfig
@@ -23,7 +23,6 @@ from vpil_data.errors import InputError
 from vpil_data.kinds import Demonstrators, Pool
 from vpil_data.report import inspect as inspect_report
 from vpil_data.report.tables import RowTable, artifacts_table, demonstrators_table, tier_detail_table
-from vpil_data.stages.annotate import export_pairs
 
 def _preset(ctx, param, name: str):
     """``--preset NAME`` as the PPO settings it names."""
@@ -166,14 +165,15 @@ def annotate_group(ctx, force: bool, **options):
 
 @annotate_group.command("export-pairs")
 @click.option("--pool", "pool_ref", required=True, help="pool ref")
-@click.option("--n", "n_pairs", type=int, default=50, show_default=True, help="number of pairs")
-@click.option("--alpha", type=float, default=None, help="draw the episodes with this expert ratio (default: uniformly)")
-@click.option("--seed", type=int, default=0, show_default=True)
+@parameter_option(api.export_pairs, "n_pairs", "--n", help="number of pairs")
+@parameter_option(api.export_pairs, "alpha", "--alpha", type=float,
+                  help="draw the episodes with this expert ratio (default: uniformly)")
+@parameter_option(api.export_pairs, "seed", "--seed")
 @pass_store
 @handle_errors
 def export_pairs_command(store: Store, pool_ref: str, n_pairs: int, alpha: float | None, seed: int) -> None:
     """Write pairs for a human to label, as JSONL on standard output (add a "verdict" to each)."""
-    for pair in export_pairs(Pool.resolve(store, pool_ref), n_pairs, seed, alpha):
+    for pair in api.export_pairs(Pool.resolve(store, pool_ref), n_pairs, seed, alpha):
         click.echo(json.dumps(pair))
 
 
@@ -298,8 +298,8 @@ def train_command(store: Store, force: bool, resume: bool, resume_from: Path | N
 
 @cli.command("evaluate")
 @click.argument("policy_ref")
-@click.option("--episodes", type=int, default=10, show_default=True)
-@click.option("--seed", type=int, default=None, help="evaluation seed stream (default: the training run's)")
+@parameter_option(api.evaluate, "episodes", "--episodes", help="evaluation episodes")
+@parameter_option(api.evaluate, "seed", "--seed", type=int, help="evaluation seed stream (default: the training run's)")
 @click.option("--stochastic", is_flag=True, help="sample actions instead of taking the mean")
 @click.option("--mcap", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="log the evaluation episodes to this new MCAP file")
@@ -324,7 +324,7 @@ def evaluate_command(store: Store, policy_ref, episodes, seed, stochastic, mcap)
 @cli.command("inspect")
 @click.argument("target")
 @click.option("--episode", type=int, default=None, help="print this episode's steps as a table")
-@click.option("--max-steps", type=int, default=50, show_default=True, help="steps printed with --episode")
+@parameter_option(inspect_report.inspect, "max_steps", "--max-steps", help="steps printed with --episode")
 @pass_store
 @handle_errors
 def inspect_command(store: Store, target: str, episode: int | None, max_steps: int) -> None:

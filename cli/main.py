@@ -7,6 +7,7 @@ and tables go to standard error. Exit status: 0 success, 2 bad input, 1 anything
 from __future__ import annotations
 
 import functools
+import inspect
 import os
 import sys
 from typing import Any, Callable
@@ -112,6 +113,17 @@ def config_option(config_class: type, path: str, *declarations: str, **overrides
         settings["type"] = type(info.default)
     settings.update(overrides)
     return click.option(*declarations, path.replace(".", "__"), **settings)
+
+
+def parameter_option(function: Callable, parameter: str, *declarations: str, **overrides: Any) -> Callable:
+    """A click option for a keyword of a library function (not a config field): its default is
+    the function's own."""
+    default = inspect.signature(function).parameters[parameter].default
+    settings: dict[str, Any] = {"default": default, "show_default": default is not None}
+    if isinstance(default, (int, float)) and not isinstance(default, bool):
+        settings["type"] = type(default)
+    settings.update(overrides)
+    return click.option(*declarations, parameter, **settings)
 
 
 def describe_help(config_class: type, path: str) -> str:

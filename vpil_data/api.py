@@ -54,7 +54,7 @@ __all__ = [
     "EstimateAlphaConfig", "Occupancy", "OccupancyConfig", "Policy", "Pool", "Store", "TrainConfig", "annotate",
     "collect", "estimate_alpha", "evaluate", "export", "occupancy", "run", "train", "train_demonstrators",
     "DIRECTIONS", "KINDS", "PPO_PRESETS", "PROTOCOLS", "default_samplings", "estimate_alpha_config",
-    "parse_fractions", "ppo_preset", "protocol_value",
+    "export_pairs", "parse_fractions", "ppo_preset", "protocol_value",
 ]
 
 PROTOCOLS = tuple(PROTOCOLS)
@@ -168,9 +168,15 @@ def train(store: StoreLike, *, annotation: Input, progress: Progress | None = No
     return _artifact(TrainConfig(annotation=_ref(annotation), **settings), store, progress, force, resume=resume)
 
 
-def evaluate(store: StoreLike, policy: Input, **options: Any) -> _evaluate.Evaluation:
-    """Re-run a policy's evaluation (options: ``episodes``, ``seed``, ``deterministic``, ``mcap``)."""
-    return _evaluate.run(_ref(policy) if isinstance(policy, str) else f"policy/{policy.ref}", _store(store), **options)
+def evaluate(store: StoreLike, policy: Input, episodes: int = _evaluate.EPISODES, seed: int | None = None,
+             deterministic: bool = True, mcap: str | os.PathLike | None = None) -> _evaluate.Evaluation:
+    """Re-run a policy's evaluation on ``episodes`` seeds (default: the training run's own stream),
+    optionally logged to a new MCAP file."""
+    ref = _ref(policy) if isinstance(policy, str) else f"policy/{policy.ref}"
+    return _evaluate.run(ref, _store(store), episodes, seed, deterministic, Path(mcap) if mcap is not None else None)
+
+
+export_pairs = _annotate.export_pairs
 
 
 def export(store: StoreLike, pool: Input, format_name: str, directory: str | os.PathLike) -> Path:

@@ -217,7 +217,7 @@ def _truth(plus, minus, pairs, tier_of, config: AnnotateConfig) -> dict:
     return truth
 
 
-def export_pairs(pool: Pool, n_pairs: int, seed: int, alpha: float | None = None) -> list[dict]:
+def export_pairs(pool: Pool, n_pairs: int = 50, seed: int = 0, alpha: float | None = None) -> list[dict]:
     """Pairs of pool episode ids for a human to label (``{"left", "right"}``, no verdict)."""
     if n_pairs < 1:
         raise InputError(f"--n must be positive, got {n_pairs}")

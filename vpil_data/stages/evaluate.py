@@ -33,7 +33,11 @@ class Evaluation:
         return float(self.returns.mean())
 
 
-def run(policy_ref: str, store: Store, episodes: int = 10, seed: int | None = None, deterministic: bool = True,
+EPISODES = 10
+"""Episodes of a re-run evaluation by default (a training run's own evaluation has its ``eval_episodes``)."""
+
+
+def run(policy_ref: str, store: Store, episodes: int = EPISODES, seed: int | None = None, deterministic: bool = True,
         mcap: Path | None = None) -> Evaluation:
     """Evaluate on ``episodes`` seeds (default: the training run's own evaluation seeds)."""
     if episodes < 1:
