@@ -27,7 +27,7 @@ class Kind(Artifact):
     def of(cls: type[K], artifact: Artifact) -> K:
         """The typed view of ``artifact``; a one-line error if it is of another kind."""
         if artifact.kind != cls.KIND:
-            raise InputError(f"{artifact.kind} {artifact.ref} is not a {cls.KIND}")
+            raise InputError(f"{artifact.ref} is of kind {artifact.kind}, not {cls.KIND}")
         if isinstance(artifact, cls):
             return artifact
         return cls(artifact.kind, artifact.name, artifact.version, artifact.path, artifact.manifest)
