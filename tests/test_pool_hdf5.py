@@ -258,3 +258,51 @@ def test_writer_streams_to_disk(tmp_path: Path, episodes: list[Episode]) -> None
     writer.close()
     writer.close()
     assert episode_ids(path) == list(range(len(episodes)))
+
+
+def _outside_file(tmp_path: Path) -> Path:
+    """A file outside the store holding a 'secret' actions array."""
+    outside = tmp_path / "outside.h5"
+    with h5py.File(outside, "w") as f:
+        f.create_dataset("secret", data=np.full((100, ACT_DIM), 7.0, dtype=np.float32))
+    return outside
+
+
+def _swap_actions(pool: Path, how: str, outside: Path, steps: int) -> None:
+    """Replace episode 0's actions with data that lives outside the pool file."""
+    with h5py.File(pool, "r+") as f:
+        group = f["episode_0"]
+        if how != "soft-link-group":
+            del group["actions"]
+        if how == "external-link":
+            group["actions"] = h5py.ExternalLink(str(outside), "secret")
+        elif how == "external-storage":
+            raw = outside.with_suffix(".bin")
+            np.full((steps, ACT_DIM), 7.0, dtype=np.float32).tofile(raw)
+            group.create_dataset("actions", shape=(steps, ACT_DIM), dtype=np.float32, external=[(str(raw), 0, h5py.h5f.UNLIMITED)])
+        elif how == "virtual":
+            layout = h5py.VirtualLayout(shape=(steps, ACT_DIM), dtype=np.float32)
+            layout[:] = h5py.VirtualSource(str(outside), "secret", shape=(100, ACT_DIM))[:steps]
+            group.create_virtual_dataset("actions", layout)
+        elif how == "soft-link-group":
+            del f["episode_1"]
+            f["episode_1"] = h5py.SoftLink("/episode_2")
+        elif how == "extra-external-link":
+            group["extra"] = h5py.ExternalLink(str(outside), "secret")
+            group.create_dataset("actions", data=np.zeros((steps, ACT_DIM), dtype=np.float32))
+
+
+@pytest.mark.parametrize("how", ["external-link", "external-storage", "virtual", "soft-link-group", "extra-external-link"])
+def test_data_outside_the_file_is_refused_by_every_reader(tmp_path: Path, pool: Path, episodes: list[Episode], how: str):
+    from vpil_data.formats.minari_export import _copy_episodes
+
+    outside = _outside_file(tmp_path)
+    _swap_actions(pool, how, outside, episodes[0].length)
+    with pytest.raises(InputError, match="holds its data itself"):
+        _copy_episodes(pool, tmp_path / "export.h5", None, OBS_DIM, ACT_DIM)  # what vpil export minari copies
+    if how == "extra-external-link":
+        return  # the fast readers read only the datasets they know, none of them outside
+    for read in (lambda: read_transitions(pool), lambda: summarise(pool), lambda: list(iter_episodes(pool)),
+                 lambda: read_episode(pool, 0 if how != "soft-link-group" else 1)):
+        with pytest.raises(InputError, match="holds its data itself"):
+            read()

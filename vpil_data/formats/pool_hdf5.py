@@ -275,12 +275,42 @@ def _ids(file: h5py.File) -> list[int]:
     return sorted(ids)
 
 
+def _inside(parent: h5py.h5g.GroupID, name: bytes, where: str) -> None:
+    """Refuse a link that can lead out of the file: vpil follows hard links only.
+
+    An external link (or a soft link, which vpil never writes) can name an object in any
+    file on the machine; following it would read, print or export bytes from outside the
+    store as if they were the pool's.
+    """
+    link_type = parent.links.get_info(name).type
+    if link_type != h5py.h5l.TYPE_HARD:
+        kind = "an external link" if link_type == h5py.h5l.TYPE_EXTERNAL else "a soft link"
+        raise InputError(f"{where}: {name.decode(errors='replace')!r} is {kind}; a pool file holds its data itself")
+
+
+def _stored_inside(dataset: h5py.h5d.DatasetID, where: str) -> None:
+    """Refuse a dataset whose bytes live in other files (external storage, a virtual dataset)."""
+    plist = dataset.get_create_plist()
+    if plist.get_layout() == h5py.h5d.VIRTUAL:
+        raise InputError(f"{where} is a virtual dataset (its data lives in other files); a pool file holds its data itself")
+    if plist.get_external_count():
+        raise InputError(f"{where} keeps its data in an external file; a pool file holds its data itself")
+
+
 def _group(file: h5py.File, episode_id: int) -> tuple[h5py.Group, int]:
-    """The group of one episode and its T, after checking its datasets' shapes."""
-    group = file.get(f"episode_{int(episode_id)}")
+    """The group of one episode and its T, after checking its links, storage and datasets' shapes."""
+    name = f"episode_{int(episode_id)}".encode()
+    where = f"{file.filename}: episode {episode_id}"
+    if not file.id.links.exists(name):
+        raise InputError(f"{file.filename}: no episode {episode_id}")
+    _inside(file.id, name, file.filename)
+    group = file.get(name.decode())
     if not isinstance(group, h5py.Group):
         raise InputError(f"{file.filename}: no episode {episode_id}")
-    where = f"{file.filename}: episode {episode_id}"
+    for member in group.keys():  # every object in the group: the Minari export copies them all
+        _inside(group.id, member.encode(), where)
+        if isinstance(group[member], h5py.Dataset):
+            _stored_inside(group[member].id, f"{where}: {member}")
     for name in ("id", "total_steps"):
         if name not in group.attrs:
             raise InputError(f"{where} has no {name!r} attribute")
@@ -390,6 +420,7 @@ def _open_group(file: h5py.File, episode_id: int) -> tuple[h5py.h5g.GroupID, int
     name = f"episode_{int(episode_id)}".encode()
     if not file.id.links.exists(name):
         raise InputError(f"{file.filename}: no episode {episode_id}")
+    _inside(file.id, name, file.filename)
     group = h5py.h5g.open(file.id, name)
     if not h5py.h5a.exists(group, b"total_steps"):
         raise InputError(f"{file.filename}: episode {episode_id} has no 'total_steps' attribute")
@@ -406,9 +437,12 @@ def _dataset(file: h5py.File, episode_id: int, group: h5py.h5g.GroupID, steps: i
     """A low-level dataset of an episode, checked to have its rank and rows."""
     _, rows, ndim = DATASETS[name]
     want = steps + 1 if rows == "T+1" else steps
+    where = f"{file.filename}: episode {episode_id}"
     if not group.links.exists(name.encode()):
-        raise InputError(f"{file.filename}: episode {episode_id} has no {name!r} dataset")
+        raise InputError(f"{where} has no {name!r} dataset")
+    _inside(group, name.encode(), where)
     dataset = h5py.h5d.open(group, name.encode())
+    _stored_inside(dataset, f"{where}: {name}")
     if len(dataset.shape) != ndim or dataset.shape[0] != want:
         raise InputError(f"{file.filename}: episode {episode_id}: {name} has shape {dataset.shape}, "
                          f"expected {want} rows ({rows}, T = {steps}) and {ndim} dimension(s)")
