@@ -366,15 +366,19 @@ def show_command(store: Store, ref: str, as_json: bool) -> None:
 
 @cli.command("verify")
 @click.argument("ref")
+@click.option("--shallow", is_flag=True, help="check this artifact only, not the inputs it was made from")
 @pass_store
 @handle_errors
-def verify_command(store: Store, ref: str) -> None:
-    """Re-hash every file of an artifact and check its inputs."""
+def verify_command(store: Store, ref: str, shallow: bool) -> None:
+    """Re-hash every file of an artifact and of its whole lineage, recompute fingerprints, check inputs."""
     artifact = store.resolve(ref)
-    problems = store.verify(artifact)
+    problems = store.verify(artifact, deep=not shallow)
     if problems:
-        raise InputError(f"{artifact.kind} {artifact.ref} failed verification: " + "; ".join(problems))
-    out.print(f"{artifact.kind} {artifact.ref}: {len(artifact.manifest['files'])} files intact, inputs unchanged")
+        raise InputError(f"{artifact.kind} {artifact.ref} failed verification ({len(problems)} problem"
+                         f"{'s' if len(problems) > 1 else ''}): " + "; ".join(problems))
+    scope = "this artifact only (--shallow)" if shallow else f"and its {len(store.lineage(artifact)) - 1} inputs down the lineage"
+    out.print(f"{artifact.kind} {artifact.ref}: {len(artifact.manifest['files'])} files intact, fingerprint matches, "
+              f"{scope}")
 
 
 @cli.command("lineage")

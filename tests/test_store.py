@@ -119,7 +119,7 @@ def test_verify_detects_tampering_and_extra_files(store):
     assert any("sha256 differs" in p for p in problems)
     assert any("unlisted file stray.txt" in p for p in problems)
     (artifact.path / "data.txt").unlink()
-    assert any("missing file data.txt" in p for p in store.verify(artifact))
+    assert any("data.txt is missing" in p for p in store.verify(artifact))
 
 
 def test_verify_detects_changed_input(store):

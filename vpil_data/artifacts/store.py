@@ -70,14 +70,51 @@ class Artifact:
         return self.manifest["metrics"]
 
     def file(self, relative: str) -> Path:
-        """Path of a data file listed in the manifest."""
-        if relative not in self.manifest["files"]:
+        """Path of a data file listed in the manifest, checked against it before anything reads it.
+
+        The file must have the size and sha256 its manifest records (hashed once per process
+        while it stays unchanged on disk: ~20 ms for a 300-episode Hopper pool), and be a
+        plain file, not a link; otherwise a one-line :class:`InputError` names the artifact
+        and the file, so no stage computes on damaged data.
+        """
+        record = self.manifest["files"].get(relative)
+        if record is None:
             raise InputError(f"{self.kind} {self.ref} has no file {relative!r}")
-        return self.path / relative
+        path = self.path / relative
+        problem = file_problem(path, record, self.path)
+        if problem:
+            raise InputError(f"{self.kind} {self.ref} is damaged: {relative} {problem}; nothing was computed from it "
+                             f"(vpil verify {self.kind}/{self.ref} lists every problem)")
+        return path
 
     @property
     def manifest_sha256(self) -> str:
         return sha256_file(self.path / MANIFEST)
+
+
+_CHECKED: dict[tuple[str, int, int], str] = {}
+"""(path, size, mtime) -> sha256 of files already hashed in this process."""
+
+
+def file_problem(path: Path, record: dict[str, Any], artifact_root: Path) -> str | None:
+    """What is wrong with one of an artifact's files against its manifest record, or None."""
+    for part in [path, *path.parents]:
+        if part == artifact_root:
+            break
+        if part.is_symlink():
+            return "is a symbolic link (an artifact holds its own files)"
+    if not path.is_file():
+        return "is missing"
+    stat = path.stat()
+    if stat.st_size != record["size"]:
+        return f"has size {stat.st_size}, its manifest says {record['size']}"
+    key = (str(path), stat.st_size, stat.st_mtime_ns)
+    if key not in _CHECKED:
+        _CHECKED[key] = sha256_file(path)
+    if _CHECKED[key] != record["sha256"]:
+        del _CHECKED[key]
+        return "has changed: its sha256 differs from the manifest"
+    return None
 
 
 class Draft:
@@ -163,29 +200,47 @@ class Store:
                 return artifact
         return None
 
-    def verify(self, artifact: Artifact) -> list[str]:
-        """Re-hash every file; return one line per problem (empty when intact)."""
-        problems = []
-        present = {str(p.relative_to(artifact.path)) for p in artifact.path.rglob("*") if p.is_file()}
-        for relative, record in artifact.manifest["files"].items():
-            path = artifact.path / relative
-            if not path.is_file():
-                problems.append(f"missing file {relative}")
-            elif path.stat().st_size != record["size"]:
-                problems.append(f"{relative}: size {path.stat().st_size} != {record['size']}")
-            elif sha256_file(path) != record["sha256"]:
-                problems.append(f"{relative}: sha256 differs from the manifest")
-        for extra in sorted(present - set(artifact.manifest["files"]) - {MANIFEST}):
-            problems.append(f"unlisted file {extra}")
-        for entry in artifact.manifest["inputs"]:
+    def verify(self, artifact: Artifact, deep: bool = True) -> list[str]:
+        """Every problem of an artifact, one line each (empty when intact).
+
+        Re-hashes every file against the manifest, looks for unlisted files and links,
+        recomputes the fingerprint from the manifest's config and inputs (an edited config
+        no longer matches it), checks each input's manifest is the one used and, with
+        ``deep``, does all of that for every input down the lineage. Problems of an input
+        start with its kind and ref.
+        """
+        problems: list[str] = []
+        seen: set[tuple[str, str]] = set()
+        self._verify(artifact, deep, problems, seen, prefix="")
+        return problems
+
+    def _verify(self, artifact: Artifact, deep: bool, problems: list[str], seen: set, prefix: str) -> None:
+        seen.add((artifact.kind, artifact.ref))
+        manifest = artifact.manifest
+        for relative, record in sorted(manifest["files"].items()):
+            problem = file_problem(artifact.path / relative, record, artifact.path)
+            if problem:
+                problems.append(f"{prefix}{relative} {problem}")
+        for path in sorted(artifact.path.rglob("*")):
+            relative = str(path.relative_to(artifact.path))
+            if path.is_symlink() and relative not in manifest["files"]:
+                problems.append(f"{prefix}{relative} is a symbolic link (an artifact holds its own files)")
+            elif path.is_file() and relative not in manifest["files"] and relative != MANIFEST:
+                problems.append(f"{prefix}unlisted file {relative}")
+        recorded = [entry["manifest_sha256"] for entry in manifest["inputs"]]
+        if _fingerprint(manifest["kind"], manifest["config"], recorded) != manifest["fingerprint"]:
+            problems.append(f"{prefix}the manifest's config or inputs were edited: they no longer give its fingerprint")
+        for entry in manifest["inputs"]:
+            where = f"{prefix}input {entry['kind']}/{entry['ref']}"
             try:
                 parent = self.resolve(entry["ref"], entry["kind"])
             except InputError as error:
-                problems.append(f"input {entry['kind']} {entry['ref']}: {error}")
+                problems.append(f"{where}: {error}")
                 continue
             if parent.manifest_sha256 != entry["manifest_sha256"]:
-                problems.append(f"input {entry['kind']} {entry['ref']}: manifest changed since use")
-        return problems
+                problems.append(f"{where}: its manifest changed after this artifact was made from it")
+            if deep and (parent.kind, parent.ref) not in seen:
+                self._verify(parent, deep, problems, seen, prefix=f"{parent.kind}/{parent.ref}: ")
 
     def lineage(self, artifact: Artifact) -> list[tuple[int, Artifact]]:
         """The artifact and its inputs, depth first, each with its depth."""
@@ -199,7 +254,8 @@ class Store:
 
     @staticmethod
     def fingerprint(kind: str, config: dict[str, Any], inputs: list[Artifact]) -> str:
-        return sha256_json({"kind": kind, "config": config, "inputs": [a.manifest_sha256 for a in inputs]})
+        """sha256 of the kind, the config and the inputs' manifest hashes (what ``verify`` recomputes)."""
+        return _fingerprint(kind, config, [a.manifest_sha256 for a in inputs])
 
     def create(
         self,
@@ -272,6 +328,10 @@ class Store:
                 continue
             draft.path.mkdir()  # so the caller's cleanup finds a folder to remove
             return self._load(kind, name, version)
+
+
+def _fingerprint(kind: str, config: dict[str, Any], input_manifest_hashes: list[str]) -> str:
+    return sha256_json({"kind": kind, "config": config, "inputs": input_manifest_hashes})
 
 
 def _jsonable(value: Any) -> Any:

@@ -53,7 +53,6 @@ class Annotation(Kind):
 
     def truth(self) -> dict:
         """The ground truth: for evaluation and the expert skyline only."""
-        path = self.file(TRUTH_FILE)
-        if not path.is_file():
+        if not (self.path / TRUTH_FILE).is_file():
             raise InputError(f"annotation {self.ref} has lost its ground truth file {TRUTH_FILE}")
-        return json.loads(path.read_text())
+        return json.loads(self.file(TRUTH_FILE).read_text())

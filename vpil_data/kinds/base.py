@@ -34,8 +34,13 @@ class Kind(Artifact):
 
     @classmethod
     def resolve(cls: type[K], store: Store, ref: str) -> K:
-        """The artifact of this kind that ``ref`` names (newest version when none is given)."""
-        return cls.of(store.resolve(ref, cls.KIND))
+        """The artifact of this kind that ``ref`` names (newest version when none is given), with
+        every file checked against its manifest: what a stage builds on is never damaged, even
+        a file it does not read itself (its children would)."""
+        artifact = cls.of(store.resolve(ref, cls.KIND))
+        for relative in artifact.manifest["files"]:
+            artifact.file(relative)
+        return artifact
 
     @property
     def store(self) -> Store:

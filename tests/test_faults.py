@@ -1,0 +1,90 @@
+"""Fault injection: damaged stored data is never computed on, and `verify` finds every problem."""
+
+import json
+import shutil
+
+import pytest
+
+from vpil_data import api
+from vpil_data.artifacts import Store
+from vpil_data.errors import InputError
+
+
+@pytest.fixture
+def copied(pipeline, tmp_path):
+    """A copy of the session store with an annotation, to damage freely."""
+    store, trained, pool = pipeline
+    shutil.copytree(store.root, tmp_path / "store")
+    copy = Store(tmp_path / "store")
+    annotation = api.annotate(copy, pool=pool.ref, alpha=0.3333, n_trajectories=6, name="faults")
+    return copy, api.Demonstrators.resolve(copy, trained.ref), api.Pool.resolve(copy, pool.ref), annotation
+
+
+def flip_a_byte(path):
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def artifacts_of(store):
+    return sorted(str(p.parent.relative_to(store.root)) for p in store.root.glob("*/*/*/manifest.json"))
+
+
+CONSUMERS = {
+    "demonstrators": lambda s, t, p, a: api.collect(s, demonstrators=t.ref, episodes=1, name="from-damaged"),
+    "pool": lambda s, t, p, a: api.annotate(s, pool=p.ref, alpha=0.3333, n_trajectories=6, name="from-damaged"),
+    "annotation": lambda s, t, p, a: api.occupancy(s, annotation=a.ref, name="from-damaged"),
+}
+DAMAGED = [("demonstrators", "tiers.parquet"), ("demonstrators", "policies/expert.pt"),
+           ("pool", "trajectories.h5"), ("pool", "episodes.parquet"), ("annotation", "gamma.parquet")]
+
+
+@pytest.mark.parametrize("kind, relative", DAMAGED)
+@pytest.mark.parametrize("fault", ["flip", "truncate", "delete"])
+def test_a_stage_refuses_a_damaged_input_and_writes_nothing(copied, kind, relative, fault):
+    store, trained, pool, annotation = copied
+    target = {"demonstrators": trained, "pool": pool, "annotation": annotation}[kind]
+    path = store.resolve(f"{kind}/{target.ref}").path / relative
+    if fault == "flip":
+        flip_a_byte(path)
+    elif fault == "truncate":
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    else:
+        path.unlink()
+    before = artifacts_of(store)
+    with pytest.raises(InputError) as error:
+        CONSUMERS[kind](store, trained, pool, annotation)
+    message = str(error.value)
+    assert f"{kind} {target.ref} is damaged" in message and relative in message and "\n" not in message
+    assert artifacts_of(store) == before and not any((store.root / ".tmp").iterdir())
+
+
+def test_verify_follows_the_lineage_recomputes_fingerprints_and_lists_every_problem(copied):
+    store, trained, pool, annotation = copied
+    assert store.verify(annotation) == []
+    flip_a_byte(pool.path / "trajectories.h5")
+    flip_a_byte(trained.path / "tiers.parquet")
+    problems = store.verify(annotation)  # the child of a damaged pool is not "intact"
+    assert any(p.startswith(f"pool/{pool.ref}: trajectories.h5") for p in problems)
+    assert any(p.startswith(f"demonstrators/{trained.ref}: tiers.parquet") for p in problems)
+    assert store.verify(annotation, deep=False) == []  # --shallow checks the artifact itself only
+    # an edited config no longer gives the recorded fingerprint
+    manifest_path = annotation.path / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    manifest["config"]["alpha"] = 0.9
+    manifest_path.write_text(json.dumps(manifest))
+    edited = store.resolve(f"annotation/{annotation.ref}")
+    shallow = store.verify(edited, deep=False)
+    assert any("no longer give its fingerprint" in p for p in shallow)
+
+
+def test_a_link_inside_an_artifact_is_refused(copied, tmp_path):
+    store, trained, pool, annotation = copied
+    outside = tmp_path / "outside.parquet"
+    episodes = pool.path / "episodes.parquet"
+    shutil.copy(episodes, outside)
+    episodes.unlink()
+    episodes.symlink_to(outside)  # same bytes, but they live outside the store
+    with pytest.raises(InputError, match="symbolic link"):
+        api.annotate(store, pool=pool.ref, alpha=0.3333, n_trajectories=6, name="from-link")
+    assert any("symbolic link" in p for p in store.verify(pool))
