@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import signal
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -95,7 +96,26 @@ def _seed(value: int) -> int | None:
     return None if value == NO_SEED else int(value)
 
 
-def _worker(remote, spec: EnvSpec, count: int, fast: bool) -> None:
+def _die_with_parent() -> None:
+    """Linux: have the kernel kill this worker when the process that started it dies (even by
+    SIGKILL, which runs no cleanup); elsewhere the closed pipe below does it, a step later."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _worker(remote, parent_ends, spec: EnvSpec, count: int, fast: bool) -> None:
+    _die_with_parent()
+    # A forked worker holds copies of the parent's pipe ends; with them open it would never
+    # see EOF when the parent dies, and would wait forever.
+    for end in parent_ends:
+        end.close()
+    if os.getppid() == 1:  # the parent died before the line above took effect
+        return
     envs = _EnvSlice(spec, count, fast)
     try:
         while True:
@@ -144,7 +164,8 @@ class VecEnv:
         context = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
         for part in self._slices[1:]:
             here, there = context.Pipe()
-            process = context.Process(target=_worker, args=(there, spec, part.stop - part.start, fast), daemon=True)
+            process = context.Process(target=_worker, args=(there, [here, *self._remotes], spec,
+                                                            part.stop - part.start, fast), daemon=True)
             process.start()
             there.close()
             self._remotes.append(here)
