@@ -11,6 +11,7 @@ import json
 from pathlib import Path
 
 import click
+from rich.markup import escape
 from rich.table import Table
 
 from vpil_cli.main import (cli, config_from, config_option, describe_help, err, fail, handle_errors, out,
@@ -379,6 +380,17 @@ def verify_command(store: Store, ref: str, shallow: bool) -> None:
     scope = "this artifact only (--shallow)" if shallow else f"and its {len(store.lineage(artifact)) - 1} inputs down the lineage"
     out.print(f"{artifact.kind} {artifact.ref}: {len(artifact.manifest['files'])} files intact, fingerprint matches, "
               f"{scope}")
+
+
+@cli.command("gc")
+@pass_store
+@handle_errors
+def gc_command(store: Store) -> None:
+    """Remove drafts that killed stages left behind (a live stage's drafts are kept)."""
+    removed = store.remove_stale_drafts()
+    for path in removed:
+        err.print(f"removed {escape(str(path))}")
+    out.print(f"{len(removed)} stale draft{'s' if len(removed) != 1 else ''} removed from {escape(str(store.root))}")
 
 
 @cli.command("lineage")

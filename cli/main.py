@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import inspect
 import os
+import signal
 import sys
 from typing import Any, Callable
 
@@ -67,6 +68,8 @@ class RichProgress:
         self.bars.__exit__(*exc)
 
     def __call__(self, task: str, completed: float, total: float | None, **fields: Any) -> None:
+        if _stop_requested:
+            raise KeyboardInterrupt
         if task not in self.tasks:
             self.tasks[task] = self.bars.add_task(task, total=total, info="")
         info = "  ".join(f"{k}={_short(v)}" for k, v in fields.items() if k in _SHOWN)
@@ -150,7 +153,23 @@ def cli(ctx: click.Context, store_dir: str | None) -> None:
 pass_store = click.make_pass_decorator(Store)
 
 
+_stop_requested: list[int] = []
+
+
+def _stop(signum: int, frame: Any) -> None:
+    """SIGTERM and SIGINT unwind the stage: its draft is removed and nothing is committed.
+
+    The KeyboardInterrupt raised here can land where Python swallows exceptions (a
+    finaliser, a logging lock); the request is kept, so the next progress report raises it
+    again from the stage's own loop.
+    """
+    _stop_requested.append(signum)
+    raise KeyboardInterrupt
+
+
 def main() -> None:
     from vpil_cli import commands  # noqa: F401  (registers the commands)
 
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
     cli()

@@ -41,3 +41,77 @@ def test_env_workers_exit_when_their_parent_is_killed(signal_number):
     while any(alive(pid) for pid in workers) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not any(alive(pid) for pid in workers)
+
+
+def vpil(store, *args, **popen):
+    command = [sys.executable, "-m", "vpil_cli", "--store", str(store), *args]
+    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "MUJOCO_GL": "egl"}, **popen)
+
+
+def drafts(root):
+    """Drafts in <store>/.tmp and staging folders beside the versions of <kind>/<name>."""
+    from vpil_data.artifacts.store import KINDS
+
+    return sorted([*(root / ".tmp").glob("*"), *(p for kind in KINDS for p in (root / kind).glob("*/.*"))])
+
+
+def wait_for_a_draft(root, process):
+    deadline = time.monotonic() + 120
+    while not drafts(root):
+        assert process.poll() is None and time.monotonic() < deadline, process.communicate()
+        time.sleep(0.05)
+
+
+@pytest.mark.parametrize("signal_number", [signal.SIGTERM, signal.SIGINT])
+def test_a_stage_stopped_by_a_signal_leaves_nothing(pipeline, tmp_path, signal_number):
+    import shutil
+
+    store, trained, _ = pipeline
+    root = tmp_path / "store"
+    shutil.copytree(store.root, root)
+    before = sorted(root.glob("*/*/*/manifest.json"))
+    process = vpil(root, "collect", "--demonstrators", trained.ref, "--episodes", "400", "--name", "stopped")
+    wait_for_a_draft(root, process)
+    process.send_signal(signal_number)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130, stderr
+    assert "nothing was committed" in stderr and len(stderr.strip().splitlines()[-1:]) == 1
+    assert drafts(root) == [] and sorted(root.glob("*/*/*/manifest.json")) == before
+
+
+def test_a_killed_stage_leaves_a_draft_that_the_next_write_and_gc_remove(pipeline, tmp_path):
+    import shutil
+
+    from vpil_data.artifacts import Store
+
+    store, trained, _ = pipeline
+    root = tmp_path / "store"
+    shutil.copytree(store.root, root)
+    process = vpil(root, "collect", "--demonstrators", trained.ref, "--episodes", "400", "--name", "killed")
+    wait_for_a_draft(root, process)
+    process.kill()
+    process.communicate(timeout=60)
+    left = drafts(root)
+    assert left and Store(root).stale_drafts() == sorted(left)
+    # a live writer's draft is never taken for stale
+    live = root / ".tmp" / f"pool-live-{os.getpid()}-x"
+    live.mkdir()
+    gc = subprocess.run([sys.executable, "-m", "vpil_cli", "--store", str(root), "gc"], capture_output=True, text=True)
+    assert gc.returncode == 0 and gc.stdout.strip().startswith(f"{len(left)} stale draft")
+    assert drafts(root) == [live]
+
+
+def test_names_are_anchored_and_bounded(store):
+    from vpil_data.errors import InputError
+
+    for bad in ("trailing\n", "a" * 101, "Upper", "-dash"):
+        with pytest.raises(InputError, match="invalid artifact name"):
+            store.create("pool", bad, {}, [], lambda draft: None)
+    assert store.create("pool", "a" * 100, {}, [], lambda draft: None).name == "a" * 100
+    import vpil_schemas
+    from jsonschema import ValidationError
+
+    manifest = __import__("json").loads((store.resolve("a" * 100).path / "manifest.json").read_text())
+    with pytest.raises(ValidationError):
+        vpil_schemas.validate("manifest", {**manifest, "name": "trailing\n"})

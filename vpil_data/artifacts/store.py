@@ -28,7 +28,9 @@ from vpil_data.errors import InputError
 
 KINDS = ("demonstrators", "pool", "annotation", "occupancy", "alpha-estimate", "policy")
 MANIFEST = "manifest.json"
-_NAME = re.compile(r"^[a-z0-9][a-z0-9._-]*$")
+MAX_NAME = 100
+_NAME = re.compile(rf"[a-z0-9][a-z0-9._-]{{0,{MAX_NAME - 1}}}")  # used with fullmatch: no trailing newline
+_DRAFT = re.compile(r"^(?:[a-z-]+-.*-|\.)(?P<pid>\d+)-[^/]*$")  # drafts and staging folders carry their owner's pid
 _REF = re.compile(r"^(?:(?P<kind>[a-z-]+)/)?(?P<name>[a-z0-9][a-z0-9._-]*)(?:@(?P<version>\d+))?$")
 
 
@@ -252,6 +254,24 @@ class Store:
 
     # -- writing -----------------------------------------------------------------------
 
+    def stale_drafts(self) -> list[Path]:
+        """Draft and staging folders whose writing process is gone (killed before it could
+        clean up): never an artifact, and safe to remove. A live writer's drafts are kept."""
+        candidates = list((self.root / ".tmp").glob("*")) + list(self.root.glob("*/*/.*"))
+        stale = []
+        for path in candidates:
+            match = _DRAFT.match(path.name)
+            if path.is_dir() and match and not _process_alive(int(match["pid"])):
+                stale.append(path)
+        return sorted(stale)
+
+    def remove_stale_drafts(self) -> list[Path]:
+        """Remove :meth:`stale_drafts`; return what was removed (``vpil gc``, and before every write)."""
+        removed = self.stale_drafts()
+        for path in removed:
+            shutil.rmtree(path, ignore_errors=True)
+        return removed
+
     @staticmethod
     def fingerprint(kind: str, config: dict[str, Any], inputs: list[Artifact]) -> str:
         """sha256 of the kind, the config and the inputs' manifest hashes (what ``verify`` recomputes)."""
@@ -273,13 +293,15 @@ class Store:
         """
         if kind not in KINDS:
             raise ValueError(f"unknown artifact kind {kind!r}")
-        if not _NAME.match(name):
-            raise InputError(f"invalid artifact name {name!r}: use lower-case letters, digits, '.', '_' and '-'")
+        if not _NAME.fullmatch(name):
+            raise InputError(f"invalid artifact name {name!r}: use up to {MAX_NAME} lower-case letters, digits, "
+                             "'.', '_' and '-', starting with a letter or digit")
         canonical_json(config)  # fail early on a config that cannot be serialised
         tmp_root = self.root / ".tmp"
         try:
             tmp_root.mkdir(parents=True, exist_ok=True)
-            draft_dir = Path(tempfile.mkdtemp(prefix=f"{kind}-{name}-", dir=tmp_root))
+            self.remove_stale_drafts()
+            draft_dir = Path(tempfile.mkdtemp(prefix=f"{kind}-{name}-{os.getpid()}-", dir=tmp_root))
         except OSError as error:
             raise InputError(f"cannot write to store {self.root}: {error.strerror}") from None
         try:
@@ -319,7 +341,7 @@ class Store:
             staged.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
             # A unique staging name, then rename to the version folder: rename of a folder
             # onto an existing non-empty one fails, so a concurrent writer never clobbers.
-            staging = parent / f".{uuid.uuid4().hex}"
+            staging = parent / f".{os.getpid()}-{uuid.uuid4().hex}"
             os.rename(draft.path, staging)
             try:
                 os.rename(staging, parent / str(version))
@@ -328,6 +350,18 @@ class Store:
                 continue
             draft.path.mkdir()  # so the caller's cleanup finds a folder to remove
             return self._load(kind, name, version)
+
+
+def _process_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
 
 
 def _fingerprint(kind: str, config: dict[str, Any], input_manifest_hashes: list[str]) -> str:
