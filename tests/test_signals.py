@@ -115,3 +115,18 @@ def test_names_are_anchored_and_bounded(store):
     manifest = __import__("json").loads((store.resolve("a" * 100).path / "manifest.json").read_text())
     with pytest.raises(ValidationError):
         vpil_schemas.validate("manifest", {**manifest, "name": "trailing\n"})
+
+
+def test_identical_stages_started_together_make_one_artifact(pipeline, tmp_path):
+    import shutil
+
+    store, trained, _ = pipeline
+    root = tmp_path / "store"
+    shutil.copytree(store.root, root)
+    args = ("collect", "--demonstrators", trained.ref, "--episodes", "30", "--name", "together")
+    first, second = vpil(root, *args), vpil(root, *args)
+    outputs = [p.communicate(timeout=300) for p in (first, second)]
+    assert first.returncode == second.returncode == 0, outputs
+    assert outputs[0][0].strip().splitlines()[-1] == outputs[1][0].strip().splitlines()[-1] == "together@1"
+    assert sorted(p.name for p in (root / "pool" / "together").iterdir()) == ["1"]
+    assert sum("found existing" in err for _, err in outputs) == 1

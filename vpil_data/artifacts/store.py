@@ -8,6 +8,8 @@ or is killed leaves no half artifact; an existing version is never overwritten.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
 import re
@@ -17,7 +19,7 @@ import uuid
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import jsonschema
 
@@ -253,6 +255,25 @@ class Store:
         return result
 
     # -- writing -----------------------------------------------------------------------
+
+    @contextlib.contextmanager
+    def writing(self, fingerprint: str) -> Iterator[None]:
+        """Hold the lock of one fingerprint: two stages with the same config and inputs run one
+        after the other, so the second finds the first one's artifact instead of computing it
+        again (and they never share a checkpoint). The lock is the kernel's (``flock``), so a
+        killed holder releases it."""
+        locks = self.root / ".locks"
+        try:
+            locks.mkdir(parents=True, exist_ok=True)
+            handle = open(locks / f"{fingerprint[:32]}.lock", "a+")
+        except OSError as error:
+            raise InputError(f"cannot write to store {self.root}: {error.strerror}") from None
+        with handle:
+            fcntl.flock(handle, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(handle, fcntl.LOCK_UN)
 
     def stale_drafts(self) -> list[Path]:
         """Draft and staging folders whose writing process is gone (killed before it could

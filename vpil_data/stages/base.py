@@ -43,10 +43,16 @@ def find_or_create(
     write: Callable[[Draft], None],
     force: bool = False,
 ) -> StageResult[K]:
-    """Return the artifact of ``kind`` this config and these inputs made before, or make it now."""
-    if not force:
-        existing = store.find_fingerprint(kind.KIND, name, Store.fingerprint(kind.KIND, config, inputs))
-        if existing is not None:
-            return StageResult(kind.of(existing), reused=True)
-    artifact = store.create(kind.KIND, name, config, inputs, write, environment_versions())
-    return StageResult(kind.of(artifact), reused=False)
+    """Return the artifact of ``kind`` this config and these inputs made before, or make it now.
+
+    Runs under the fingerprint's lock: a second identical stage started meanwhile waits,
+    then returns this one's artifact.
+    """
+    fingerprint = Store.fingerprint(kind.KIND, config, inputs)
+    with store.writing(fingerprint):
+        if not force:
+            existing = store.find_fingerprint(kind.KIND, name, fingerprint)
+            if existing is not None:
+                return StageResult(kind.of(existing), reused=True)
+        artifact = store.create(kind.KIND, name, config, inputs, write, environment_versions())
+        return StageResult(kind.of(artifact), reused=False)

@@ -215,7 +215,7 @@ def checkpoint_path(store: Store, fingerprint: str) -> Path:
 
 def _save_checkpoint(path: Path, payload: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_suffix(".partial")
+    partial = path.with_suffix(f".{os.getpid()}.partial")  # each writer its own, even two forced runs
     torch.save(payload, partial)
     os.replace(partial, path)  # a kill mid-write leaves the previous checkpoint whole
 
