@@ -86,6 +86,7 @@ def _train_stage(config: TrainConfig, store: Store, progress: Progress = no_prog
                  resume: bool = False, resume_from: Path | None = None) -> StageResult[Policy]:
     """The train stage, estimating α first (with ``config.alpha_protocol``) for a compiler-e
     run given no estimate: composition lives here, above the stages."""
+    config.validate()  # bad settings fail before any input is read or α estimated
     if config.method == "compiler-e" and config.alpha_estimate is None:
         annotation = Annotation.resolve(store, config.annotation)
         estimate_config = _estimate_alpha.protocol_config(config.alpha_protocol, annotation.ref, seed=config.seed)

@@ -179,6 +179,13 @@ class Store:
             raise InputError(f"unknown {wanted} {name}@{version}: versions are {available}")
         return self._load(found_kind, name, version)
 
+    def refuse_output_inside(self, path: str | os.PathLike[str], what: str) -> None:
+        """An output written outside the store's control must not land inside it: committed
+        artifacts never change, and drafts are the store's own."""
+        target, root = Path(path).absolute().resolve(), self.root.resolve()
+        if target == root or root in target.parents:
+            raise InputError(f"{what} {path} is inside the store {self.root}: write it somewhere else")
+
     def display_ref(self, artifact: Artifact) -> str:
         """The shortest ref every command accepts as it is: ``name@version``, or
         ``kind/name@version`` where another kind holds the same name."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -58,6 +59,9 @@ class DiscriminatorConfig:
             raise InputError(f"unknown discriminator activation {self.activation!r}: use tanh or relu")
         if not self.hidden or min(self.hidden) < 1 or self.batch_size < 1 or self.updates < 0:
             raise InputError("the discriminator needs positive layer sizes and batch size, and updates >= 0")
+        if not all(math.isfinite(v) for v in (self.learning_rate, self.gradient_penalty, self.entropy_coef)):
+            raise InputError("the discriminator's learning rate, gradient penalty and entropy weight must be finite "
+                             f"numbers, got {self.learning_rate}, {self.gradient_penalty}, {self.entropy_coef}")
         if self.gradient_penalty < 0 or self.entropy_coef < 0 or self.learning_rate <= 0:
             raise InputError("discriminator learning rate must be positive, penalty and entropy weights non-negative")
 

@@ -23,6 +23,8 @@ Block = Union[str, RowTable]
 
 def inspect(target: str, store: Store, episode: int | None = None, max_steps: int = 50) -> list[Block]:
     """Blocks describing ``target``: a path to a .mcap, .h5 or artifact folder, or a ref."""
+    if max_steps < 1:
+        raise InputError(f"--max-steps must be positive, got {max_steps}")
     path = Path(target)
     if path.is_dir():
         if not (path / "manifest.json").is_file():

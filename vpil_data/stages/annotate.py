@@ -28,6 +28,7 @@ estimators and learners read, never opens it.
 from __future__ import annotations
 
 import hashlib
+import math
 import json
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -97,8 +98,9 @@ class AnnotateConfig:
             raise InputError(f"--n-trajectories must be an even number >= 2, got {self.n_trajectories}")
         if not 0 <= self.flip_rate <= 1:
             raise InputError(f"--flip-rate must be in [0, 1], got {self.flip_rate}")
-        if self.non_expert_mix is not None and (any(w < 0 for w in self.non_expert_mix) or sum(self.non_expert_mix) <= 0):
-            raise InputError("--non-expert-mix weights must be non-negative and not all zero")
+        if self.non_expert_mix is not None and (not all(math.isfinite(w) and w >= 0 for w in self.non_expert_mix)
+                                                or sum(self.non_expert_mix) <= 0):
+            raise InputError("--non-expert-mix weights must be finite, non-negative and not all zero")
 
 
 def _largest_remainder(total: int, weights: list[float]) -> list[int]:
@@ -221,6 +223,8 @@ def export_pairs(pool: Pool, n_pairs: int = 50, seed: int = 0, alpha: float | No
     """Pairs of pool episode ids for a human to label (``{"left", "right"}``, no verdict)."""
     if n_pairs < 1:
         raise InputError(f"--n must be positive, got {n_pairs}")
+    if seed < 0:
+        raise InputError(f"--seed must be non-negative, got {seed}")
     episodes = pool.episodes()
     rng = np.random.default_rng(seed)
     if alpha is not None:

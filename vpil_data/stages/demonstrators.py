@@ -81,6 +81,12 @@ class DemonstratorsConfig:
         fractions = list(self.tier_fractions)
         if not fractions or any(not 0 < f < 1 for f in fractions) or fractions != sorted(set(fractions)):
             raise InputError("tier fractions must be distinct, increasing and inside (0, 1)")
+        rollout = self.ppo.n_envs * self.ppo.n_steps
+        rollouts = -(-self.steps // rollout)
+        if rollouts < len(self.tier_fractions):  # each rollout ends at most one checkpoint, and each tier needs its own
+            raise InputError(f"--steps {self.steps} is {rollouts} PPO rollout(s) of {rollout} steps, too few checkpoints for "
+                             f"{len(self.tier_fractions) + 1} tiers: give --steps of at least "
+                             f"{len(self.tier_fractions) * rollout}")
         if self.screen_episodes < 1 or self.eval_episodes < 2:
             raise InputError("screen_episodes must be >= 1 and eval_episodes >= 2 (for a std)")
         self.ppo.validate()

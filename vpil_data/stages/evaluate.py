@@ -42,8 +42,12 @@ def run(policy_ref: str, store: Store, episodes: int = EPISODES, seed: int | Non
     """Evaluate on ``episodes`` seeds (default: the training run's own evaluation seeds)."""
     if episodes < 1:
         raise InputError(f"--episodes must be positive, got {episodes}")
+    if seed is not None and seed < 0:
+        raise InputError(f"--seed must be non-negative, got {seed}")
     if mcap is not None and Path(mcap).exists():
         raise InputError(f"{mcap}: already exists; refusing to overwrite it")
+    if mcap is not None:
+        store.refuse_output_inside(mcap, "the MCAP log")
     artifact = Policy.resolve(store, policy_ref)
     spec = artifact.env
     policy = artifact.load()

@@ -11,6 +11,7 @@ from vpil_data.kinds import Pool
 
 def export(pool: Pool, format_name: str, directory: Path) -> Path:
     """Write the pool into ``directory``; return what was written (never overwrites)."""
+    pool.store.refuse_output_inside(directory, "the export folder")
     trajectories = pool.trajectories_file
     env = pool.env
     if format_name == "minari":
