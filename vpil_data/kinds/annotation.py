@@ -29,6 +29,7 @@ class Gamma:
 class Annotation(Kind):
     KIND = "annotation"
     SUFFIX = "-annotation"
+    WITHHOLDABLE = (TRUTH_FILE,)
 
     @property
     def alpha(self) -> float | None:

@@ -22,6 +22,9 @@ class Kind(Artifact):
 
     KIND: ClassVar[str] = ""
     SUFFIX: ClassVar[str] = ""
+    WITHHOLDABLE: ClassVar[tuple[str, ...]] = ()
+    """Files a user may remove on purpose (an annotation's ground truth, to prove a learner
+    never reads it): absent, they are not damage; present, they are checked like the rest."""
 
     @classmethod
     def of(cls: type[K], artifact: Artifact) -> K:
@@ -39,6 +42,8 @@ class Kind(Artifact):
         a file it does not read itself (its children would)."""
         artifact = cls.of(store.resolve(ref, cls.KIND))
         for relative in artifact.manifest["files"]:
+            if relative in cls.WITHHOLDABLE and not (artifact.path / relative).exists():
+                continue
             artifact.file(relative)
         return artifact
 
