@@ -11,7 +11,6 @@ import json
 from pathlib import Path
 
 import click
-from rich.markup import escape
 from rich.table import Table
 
 from vpil_cli.main import (cli, config_from, config_option, describe_help, err, fail, handle_errors, out,
@@ -389,8 +388,8 @@ def gc_command(store: Store) -> None:
     """Remove drafts that killed stages left behind (a live stage's drafts are kept)."""
     removed = store.remove_stale_drafts()
     for path in removed:
-        err.print(f"removed {escape(str(path))}")
-    out.print(f"{len(removed)} stale draft{'s' if len(removed) != 1 else ''} removed from {escape(str(store.root))}")
+        err.print(f"removed {path}")
+    out.print(f"{len(removed)} stale draft{'s' if len(removed) != 1 else ''} removed from {store.root}")
 
 
 @cli.command("lineage")

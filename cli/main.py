@@ -15,20 +15,21 @@ from typing import Any, Callable
 
 import click
 from rich.console import Console
-from rich.markup import escape
+from rich.text import Text
 from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from vpil_data.artifacts.store import Store
 from vpil_data.configs import build, describe
 from vpil_data.errors import InputError
 
-out = Console(highlight=False, soft_wrap=True, width=None if sys.stdout.isatty() else 140)
-err = Console(stderr=True, highlight=False, width=None if sys.stderr.isatty() else 140)
+# markup off: paths, refs and messages are printed as they are ("st[/x]" is a valid folder name)
+out = Console(highlight=False, markup=False, soft_wrap=True, width=None if sys.stdout.isatty() else 140)
+err = Console(stderr=True, highlight=False, markup=False, width=None if sys.stderr.isatty() else 140)
 
 
 def fail(message: str, status: int) -> None:
     """One line on standard error (library messages may carry newlines), then exit."""
-    err.print("[bold red]error:[/] " + escape(" ".join(message.split())), soft_wrap=True)
+    err.print(Text("error: ", style="bold red") + Text(" ".join(message.split())), soft_wrap=True)
     sys.exit(status)
 
 

@@ -19,6 +19,28 @@ import vpil_schemas
 from vpil_data.errors import InputError
 
 
+MAX_FILE_BYTES = 16 << 20
+"""A label file larger than this is refused (100,000 pairs take about 6 MB)."""
+MAX_PROBLEMS_LISTED = 20
+"""Bad lines named in the error; the rest are counted."""
+
+
+def read_label_bytes(path: Path) -> bytes:
+    """The bytes of a label file: a regular file of at most :data:`MAX_FILE_BYTES`, or a one-line error."""
+    path = Path(path)
+    try:
+        if not path.is_file():
+            raise InputError(f"cannot read label file {path}: " + ("not a regular file" if path.exists()
+                                                                  else "no such file"))
+        with open(path, "rb") as handle:
+            data = handle.read(MAX_FILE_BYTES + 1)
+    except OSError as error:
+        raise InputError(f"cannot read label file {path}: {error.strerror}") from None
+    if len(data) > MAX_FILE_BYTES:
+        raise InputError(f"label file {path} is larger than {MAX_FILE_BYTES >> 20} MB; split it")
+    return data
+
+
 @dataclass(frozen=True)
 class Label:
     line: int
@@ -31,9 +53,9 @@ class Label:
 def _parse_lines(path: Path) -> list[tuple[int, object]]:
     """(line number, raw row) pairs; a raw row that cannot be parsed is an error string."""
     try:
-        text = path.read_text()
-    except (OSError, UnicodeDecodeError) as error:
-        raise InputError(f"cannot read label file {path}: {error}") from None
+        text = read_label_bytes(path).decode("utf-8-sig")  # spreadsheets start UTF-8 files with a BOM
+    except UnicodeDecodeError as error:
+        raise InputError(f"cannot read label file {path}: not UTF-8 text (byte {error.start})") from None
     if path.suffix.lower() == ".csv":
         reader = csv.DictReader(text.splitlines())
         if reader.fieldnames is None or not {"left", "right", "verdict"} <= set(reader.fieldnames):
@@ -96,7 +118,9 @@ def read_labels(path: Path, episode_ids: Collection[int]) -> list[Label]:
         first_use.update({label.left: number, label.right: number})
         labels.append(label)
     if problems:
-        raise InputError(f"{path}: {len(problems)} bad line(s): " + " | ".join(problems))
+        shown = " | ".join(problems[:MAX_PROBLEMS_LISTED])
+        more = len(problems) - MAX_PROBLEMS_LISTED
+        raise InputError(f"{path}: {len(problems):,} bad line(s): {shown}" + (f" | and {more:,} more" if more > 0 else ""))
     if not labels:
         raise InputError(f"{path}: no labels")
     return labels

@@ -39,7 +39,7 @@ import vpil_schemas
 from vpil_data.artifacts.store import Draft, Store
 from vpil_data.errors import InputError
 from vpil_data.feedback import Pair, expected_fractions, expected_sample, expected_split, simulate_pairs
-from vpil_data.formats.labels import read_labels
+from vpil_data.formats.labels import read_label_bytes, read_labels
 from vpil_data.formats.tables import write_table
 from vpil_data.kinds import EXPERT, Annotation, Pool
 from vpil_data.kinds.annotation import GAMMA_FILE, PAIRS_FILE, TRUTH_FILE
@@ -149,10 +149,7 @@ def label_pairs(labels, rng: np.random.Generator) -> list[Pair]:
 
 
 def _file_sha256(path: Path) -> str:
-    try:
-        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-    except OSError as error:
-        raise InputError(f"cannot read label file {path}: {error.strerror}") from None
+    return hashlib.sha256(read_label_bytes(path)).hexdigest()
 
 
 def run(config: AnnotateConfig, store: Store, progress: Progress = no_progress, force: bool = False) -> StageResult:

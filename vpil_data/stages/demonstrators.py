@@ -81,15 +81,19 @@ class DemonstratorsConfig:
         fractions = list(self.tier_fractions)
         if not fractions or any(not 0 < f < 1 for f in fractions) or fractions != sorted(set(fractions)):
             raise InputError("tier fractions must be distinct, increasing and inside (0, 1)")
-        rollout = self.ppo.n_envs * self.ppo.n_steps
-        rollouts = -(-self.steps // rollout)
-        if rollouts < len(self.tier_fractions):  # each rollout ends at most one checkpoint, and each tier needs its own
-            raise InputError(f"--steps {self.steps} is {rollouts} PPO rollout(s) of {rollout} steps, too few checkpoints for "
-                             f"{len(self.tier_fractions) + 1} tiers: give --steps of at least "
-                             f"{len(self.tier_fractions) * rollout}")
         if self.screen_episodes < 1 or self.eval_episodes < 2:
             raise InputError("screen_episodes must be >= 1 and eval_episodes >= 2 (for a std)")
         self.ppo.validate()
+
+    def check_budget(self) -> None:
+        """The step budget must give every tier a checkpoint of its own (checked once the store
+        has taken the draft, so an unwritable store is reported first)."""
+        rollout = self.ppo.n_envs * self.ppo.n_steps
+        rollouts = -(-self.steps // rollout)
+        if rollouts < len(self.tier_fractions):  # each rollout ends at most one checkpoint
+            raise InputError(f"--steps {self.steps} is {rollouts} PPO rollout(s) of {rollout} steps, too few checkpoints "
+                             f"for {len(self.tier_fractions) + 1} tiers: give --steps of at least "
+                             f"{len(self.tier_fractions) * rollout}")
 
 
 def select_tiers(steps: list[int], screen_means: list[float], fractions: tuple[float, ...]) -> dict[str, tuple[int, float]]:
@@ -127,6 +131,7 @@ def run(config: DemonstratorsConfig, store: Store, progress: Progress = no_progr
     train_seed, screen_seed, eval_seed = (int(s.generate_state(1)[0]) for s in np.random.SeedSequence(config.seed).spawn(3))
 
     def write(draft: Draft) -> None:
+        config.check_budget()
         checkpoints: list[tuple[int, dict]] = []
         every = max(config.ppo.n_envs * config.ppo.n_steps, config.steps // config.n_checkpoints)
         result = ppo.train(
