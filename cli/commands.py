@@ -262,6 +262,7 @@ def _sampling_help() -> str:
                callback=_preset, help="PPO settings of the learner")
 @config_option(api.TrainConfig, "eval_every", "--eval-every")
 @config_option(api.TrainConfig, "eval_episodes", "--eval-episodes")
+@config_option(api.TrainConfig, "checkpoint_every", "--checkpoint-every")
 @config_option(api.TrainConfig, "adversarial.discriminator.learning_rate", "--d-lr")
 @config_option(api.TrainConfig, "adversarial.discriminator.batch_size", "--d-batch")
 @config_option(api.TrainConfig, "adversarial.discriminator.updates", "--d-updates")
@@ -283,8 +284,10 @@ def train_command(store: Store, force: bool, resume: bool, resume_from: Path | N
     stage = functools.partial(api.run, resume=resume, resume_from=resume_from)
     try:
         result = run_stage(stage, config_from(api.TrainConfig, options), store, force)
-    except KeyboardInterrupt:
-        fail("interrupted; nothing was committed, the last checkpoint is kept: add --resume to continue", 130)
+    except KeyboardInterrupt as stop:
+        kept = getattr(stop, "checkpoint", None)  # where --resume would continue, if a checkpoint was written
+        fail("interrupted; nothing was committed; " + (f"the last checkpoint is kept ({kept}): add --resume to continue"
+                                                       if kept else "no checkpoint was written yet"), 130)
     m = result.artifact.metrics
     if m.get("alpha_protocol"):
         interval = m.get("alpha_interval")
@@ -342,11 +345,14 @@ def inspect_command(store: Store, target: str, episode: int | None, max_steps: i
 @handle_errors
 def ls_command(store: Store, kind: str | None) -> None:
     """List artifacts, optionally of one kind."""
-    artifacts = store.list(kind)
-    if not artifacts:
+    broken: list[str] = []
+    artifacts = store.list(kind, broken)
+    if artifacts:
+        render(artifacts_table(artifacts), to_stdout=True)
+    elif not broken:
         err.print(f"no artifacts in {store.root}")
-        return
-    render(artifacts_table(artifacts), to_stdout=True)
+    for problem in broken:
+        err.print(f"broken: {problem}", soft_wrap=True)
 
 
 @cli.command("show")

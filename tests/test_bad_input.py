@@ -70,3 +70,62 @@ def test_a_store_path_with_brackets_is_printed_as_it_is(pipeline, tmp_path):
     result = vpil(odd, "collect", "--demonstrators", trained.ref, "--episodes", "1", "--name", "bracketed")
     assert result.returncode == 0, result.stderr
     assert "st[/x]" in result.stderr and result.stdout.strip().splitlines()[-1] == "bracketed@1"
+
+
+def test_ls_lists_the_rest_when_one_manifest_is_broken(pipeline, tmp_path):
+    import shutil
+
+    store, trained, pool = pipeline
+    copy = tmp_path / "store"
+    shutil.copytree(store.root, copy)
+    (copy / "pool" / pool.name / str(pool.version) / "manifest.json").write_text("{")
+    listing = vpil(copy, "ls")
+    assert listing.returncode == 0 and trained.ref in listing.stdout
+    assert "broken:" in listing.stderr and "corrupt manifest" in listing.stderr
+
+
+def test_a_damaged_policy_file_is_one_line_without_unpickling_advice(tmp_path):
+    from vpil_data.errors import InputError
+    from vpil_data.rl.policy import ActorCritic
+
+    for content in (b"", b"\x80\x02garbage", b"PK\x03\x04" + b"\x00" * 40):
+        path = tmp_path / "policy.pt"
+        path.write_bytes(content)
+        with pytest.raises(InputError) as error:
+            ActorCritic.load(path)
+        assert "not a readable vpil policy file" in str(error.value) and "weights_only" not in str(error.value)
+
+
+def test_an_interrupted_training_says_whether_a_checkpoint_exists(pipeline, tmp_path):
+    import shutil
+    import signal
+
+    from test_signals import drafts, vpil as start, wait_for_a_draft
+
+    from vpil_data import api
+
+    store, _, pool = pipeline
+    root = tmp_path / "store"
+    shutil.copytree(store.root, root)
+    annotation = api.annotate(root, pool=pool.ref, alpha=0.3333, n_trajectories=6, name="stopped")
+    process = start(root, "train", "--annotation", annotation.ref, "--method", "gail", "--steps", "200000",
+                    "--checkpoint-every", "200000")
+    wait_for_a_draft(root, process)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 130 and "no checkpoint was written yet" in stderr, stderr
+    assert drafts(root) == []
+
+
+def test_manifests_and_evaluation_records_are_strict_json(store):
+    import json
+
+    def strict(text):
+        return json.loads(text, parse_constant=lambda name: pytest.fail(f"{name} in a JSON file"))
+
+    def write(draft):
+        draft.metrics.update({"fine": 1.5, "undefined": float("nan"), "nested": [float("inf"), 2]})
+
+    artifact = store.create("pool", "strict", {}, [], write)
+    metrics = strict((artifact.path / "manifest.json").read_text())["metrics"]
+    assert metrics == {"fine": 1.5, "undefined": None, "nested": [None, 2]}

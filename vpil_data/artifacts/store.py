@@ -25,7 +25,7 @@ import jsonschema
 
 import vpil_schemas
 from vpil_data import __version__
-from vpil_data.artifacts.hashing import canonical_json, sha256_file, sha256_json
+from vpil_data.artifacts.hashing import canonical_json, sha256_file, sha256_json, strict_json
 from vpil_data.errors import InputError
 
 KINDS = ("demonstrators", "pool", "annotation", "occupancy", "alpha-estimate", "policy")
@@ -192,7 +192,9 @@ class Store:
         shared = any(self.versions(k, artifact.name) for k in KINDS if k != artifact.kind)
         return f"{artifact.kind}/{artifact.ref}" if shared else artifact.ref
 
-    def list(self, kind: str | None = None) -> list[Artifact]:
+    def list(self, kind: str | None = None, broken: list[str] | None = None) -> list[Artifact]:
+        """Every artifact (of ``kind``). With ``broken``, an artifact whose manifest cannot be
+        read is described there and left out instead of failing the whole listing."""
         result = []
         for k in [kind] if kind else KINDS:
             folder = self.root / k
@@ -200,7 +202,12 @@ class Store:
                 continue
             for name_dir in sorted(folder.iterdir()):
                 for version in self.versions(k, name_dir.name):
-                    result.append(self._load(k, name_dir.name, version))
+                    try:
+                        result.append(self._load(k, name_dir.name, version))
+                    except InputError as error:
+                        if broken is None:
+                            raise
+                        broken.append(str(error))
         return result
 
     def find_fingerprint(self, kind: str, name: str, fingerprint: str) -> Artifact | None:
@@ -397,6 +404,7 @@ def _fingerprint(kind: str, config: dict[str, Any], input_manifest_hashes: list[
 
 
 def _jsonable(value: Any) -> Any:
-    """Metrics as plain JSON (numpy scalars and arrays become numbers and lists)."""
-    return json.loads(json.dumps(value, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+    """Metrics as strict JSON: numpy scalars and arrays become numbers and lists, NaN and
+    infinities None (a manifest is read by other tools too)."""
+    return strict_json(json.loads(json.dumps(value, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))))
 

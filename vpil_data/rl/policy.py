@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from vpil_data.artifacts.hashing import plain
+from vpil_data.errors import InputError
 from vpil_data.nn import ACTIVATIONS, linear, mlp
 
 CHECKPOINT_FORMAT = "vpil-policy/1"
@@ -178,4 +179,9 @@ class ActorCritic(nn.Module):
 
     @classmethod
     def load(cls, path: Path) -> "ActorCritic":
-        return cls.from_checkpoint(torch.load(path, weights_only=True))
+        """A saved policy; a file that is not one is a one-line :class:`InputError` (loaded as
+        data only: a policy file never runs code)."""
+        try:
+            return cls.from_checkpoint(torch.load(path, weights_only=True))
+        except Exception as error:  # noqa: BLE001 - torch raises many kinds; its advice to unpickle is not ours
+            raise InputError(f"{path}: not a readable vpil policy file ({type(error).__name__})") from None

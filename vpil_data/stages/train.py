@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from vpil_data.artifacts.hashing import strict_json
 from vpil_data.artifacts.store import Draft, Store
 from vpil_data.envs.spec import EnvInfo, EnvSpec
 from vpil_data.errors import InputError
@@ -209,6 +210,15 @@ def make_objective(method: str, objective: str, alpha: float | None) -> objectiv
 # -- checkpoints ---------------------------------------------------------------------------------
 
 
+class Interrupted(KeyboardInterrupt):
+    """A training run stopped by Ctrl-C or SIGTERM; ``checkpoint`` is the file ``resume``
+    continues from, or None when the run stopped before its first checkpoint."""
+
+    def __init__(self, checkpoint: Path | None) -> None:
+        super().__init__()
+        self.checkpoint = checkpoint
+
+
 def checkpoint_path(store: Store, fingerprint: str) -> Path:
     return store.root / ".runs" / fingerprint[:24] / "checkpoint.pt"
 
@@ -304,12 +314,15 @@ def run(config: TrainConfig, store: Store, progress: Progress = no_progress, for
             "expert_return_stochastic": reference.expert_stochastic,
             "env_steps": env_steps, "wall_time_s": round(time.perf_counter() - start, 1), **extra,
         })
-        (draft.path / EVALUATION_FILE).write_text(json.dumps(
+        (draft.path / EVALUATION_FILE).write_text(json.dumps(strict_json(
             {"seeds": seeds, "reference": reference.__dict__, "final": final,
-             "final_stochastic": {"return_mean": stochastic_mean, "return_std": stochastic_std}},
-            indent=1, sort_keys=True) + "\n")
+             "final_stochastic": {"return_mean": stochastic_mean, "return_std": stochastic_std}}),
+            indent=1, sort_keys=True, allow_nan=False) + "\n")
 
-    result = find_or_create(store, Policy, name, plain, inputs, write, force or state is not None)
+    try:
+        result = find_or_create(store, Policy, name, plain, inputs, write, force or state is not None)
+    except KeyboardInterrupt:
+        raise Interrupted(checkpoint if checkpoint.is_file() else None) from None
     if checkpoint.is_file() and not result.reused:
         checkpoint.unlink()  # the artifact holds the result now
     return result
