@@ -10,14 +10,29 @@ from vpil_data.artifacts import Store
 from vpil_data.errors import InputError
 
 
-@pytest.fixture
-def copied(pipeline, tmp_path):
-    """A copy of the session store with an annotation, to damage freely."""
+@pytest.fixture(scope="module")
+def made(pipeline, tmp_path_factory):
+    """The session store plus an annotation, an α estimate and a BC policy, made once."""
+    from test_train import TINY
+
     store, trained, pool = pipeline
-    shutil.copytree(store.root, tmp_path / "store")
-    copy = Store(tmp_path / "store")
+    root = tmp_path_factory.mktemp("faults") / "store"
+    shutil.copytree(store.root, root)
+    copy = Store(root)
     annotation = api.annotate(copy, pool=pool.ref, alpha=0.3333, n_trajectories=6, name="faults")
-    return copy, api.Demonstrators.resolve(copy, trained.ref), api.Pool.resolve(copy, pool.ref), annotation
+    estimate = api.estimate_alpha(copy, annotation=annotation, bootstrap_resamples=5, hidden=(16,), max_epochs=2)
+    policy = api.train(copy, annotation=annotation, method="bc", eval_episodes=2, adversarial=TINY)
+    return root, trained.ref, pool.ref, annotation.ref, estimate.ref, policy.ref
+
+
+@pytest.fixture
+def copied(made, tmp_path):
+    """A fresh copy of the made store, to damage freely."""
+    root, *refs = made
+    shutil.copytree(root, tmp_path / "store")
+    copy = Store(tmp_path / "store")
+    kinds = (api.Demonstrators, api.Pool, api.Annotation, api.AlphaEstimate, api.Policy)
+    return (copy, *(kind.resolve(copy, ref) for kind, ref in zip(kinds, refs)))
 
 
 def flip_a_byte(path):
@@ -31,21 +46,34 @@ def artifacts_of(store):
 
 
 CONSUMERS = {
-    "demonstrators": lambda s, t, p, a: api.collect(s, demonstrators=t.ref, episodes=1, name="from-damaged"),
-    "pool": lambda s, t, p, a: api.annotate(s, pool=p.ref, alpha=0.3333, n_trajectories=6, name="from-damaged"),
-    "annotation": lambda s, t, p, a: api.occupancy(s, annotation=a.ref, name="from-damaged"),
+    "demonstrators": lambda s, t, p, a, e, pi: api.collect(s, demonstrators=t.ref, episodes=1, name="from-damaged"),
+    "pool": lambda s, t, p, a, e, pi: api.annotate(s, pool=p.ref, alpha=0.3333, n_trajectories=6, name="from-damaged"),
+    "annotation": lambda s, t, p, a, e, pi: api.occupancy(s, annotation=a.ref, name="from-damaged"),
+    "alpha-estimate": lambda s, t, p, a, e, pi: api.train(s, annotation=a.ref, method="compiler-e",
+                                                          alpha_estimate=e.ref, steps=512, name="from-damaged"),
+    "policy": lambda s, t, p, a, e, pi: api.evaluate(s, pi, episodes=1),
 }
 DAMAGED = [("demonstrators", "tiers.parquet"), ("demonstrators", "policies/expert.pt"),
-           ("pool", "trajectories.h5"), ("pool", "episodes.parquet"), ("annotation", "gamma.parquet")]
+           ("pool", "trajectories.h5"), ("pool", "episodes.parquet"), ("annotation", "gamma.parquet"),
+           ("annotation", "pairs.parquet"), ("alpha-estimate", "estimate.json"), ("policy", "policy.pt"),
+           ("policy", "evaluation.json")]
 
 
-@pytest.mark.parametrize("kind, relative", DAMAGED)
-@pytest.mark.parametrize("fault", ["flip", "truncate", "delete"])
+FAULTS = ([(kind, relative, fault) for kind, relative in DAMAGED for fault in ("flip", "truncate", "delete")]
+          + [(kind, "manifest.json", "edit") for kind in CONSUMERS])
+
+
+@pytest.mark.parametrize("kind, relative, fault", FAULTS)
 def test_a_stage_refuses_a_damaged_input_and_writes_nothing(copied, kind, relative, fault):
-    store, trained, pool, annotation = copied
-    target = {"demonstrators": trained, "pool": pool, "annotation": annotation}[kind]
+    store, trained, pool, annotation, estimate, policy = copied
+    target = {"demonstrators": trained, "pool": pool, "annotation": annotation, "alpha-estimate": estimate,
+              "policy": policy}[kind]
     path = store.resolve(f"{kind}/{target.ref}").path / relative
-    if fault == "flip":
+    if fault == "edit":  # a config value changed by hand, the manifest still valid JSON and schema
+        manifest = json.loads(path.read_text())
+        manifest["config"]["seed"] = manifest["config"].get("seed", 0) + 1
+        path.write_text(json.dumps(manifest))
+    elif fault == "flip":
         flip_a_byte(path)
     elif fault == "truncate":
         path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
@@ -53,14 +81,15 @@ def test_a_stage_refuses_a_damaged_input_and_writes_nothing(copied, kind, relati
         path.unlink()
     before = artifacts_of(store)
     with pytest.raises(InputError) as error:
-        CONSUMERS[kind](store, trained, pool, annotation)
+        CONSUMERS[kind](store, trained, pool, annotation, estimate, policy)
     message = str(error.value)
-    assert f"{kind} {target.ref} is damaged" in message and relative in message and "\n" not in message
+    assert f"{kind} {target.ref} is damaged" in message and "\n" not in message
+    assert (relative in message) if fault != "edit" else ("were edited" in message)
     assert artifacts_of(store) == before and not any((store.root / ".tmp").iterdir())
 
 
 def test_verify_follows_the_lineage_recomputes_fingerprints_and_lists_every_problem(copied):
-    store, trained, pool, annotation = copied
+    store, trained, pool, annotation, _, _ = copied
     assert store.verify(annotation) == []
     flip_a_byte(pool.path / "trajectories.h5")
     flip_a_byte(trained.path / "tiers.parquet")
@@ -79,7 +108,7 @@ def test_verify_follows_the_lineage_recomputes_fingerprints_and_lists_every_prob
 
 
 def test_a_link_inside_an_artifact_is_refused(copied, tmp_path):
-    store, trained, pool, annotation = copied
+    store, trained, pool, annotation, _, _ = copied
     outside = tmp_path / "outside.parquet"
     episodes = pool.path / "episodes.parquet"
     shutil.copy(episodes, outside)

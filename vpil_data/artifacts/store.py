@@ -245,8 +245,7 @@ class Store:
                 problems.append(f"{prefix}{relative} is a symbolic link (an artifact holds its own files)")
             elif path.is_file() and relative not in manifest["files"] and relative != MANIFEST:
                 problems.append(f"{prefix}unlisted file {relative}")
-        recorded = [entry["manifest_sha256"] for entry in manifest["inputs"]]
-        if _fingerprint(manifest["kind"], manifest["config"], recorded) != manifest["fingerprint"]:
+        if not fingerprint_matches(manifest):
             problems.append(f"{prefix}the manifest's config or inputs were edited: they no longer give its fingerprint")
         for entry in manifest["inputs"]:
             where = f"{prefix}input {entry['kind']}/{entry['ref']}"
@@ -385,6 +384,12 @@ class Store:
                 continue
             draft.path.mkdir()  # so the caller's cleanup finds a folder to remove
             return self._load(kind, name, version)
+
+
+def fingerprint_matches(manifest: dict[str, Any]) -> bool:
+    """Whether the manifest's config and inputs still give its fingerprint (an edit breaks it)."""
+    recorded = [entry["manifest_sha256"] for entry in manifest["inputs"]]
+    return _fingerprint(manifest["kind"], manifest["config"], recorded) == manifest["fingerprint"]
 
 
 def _process_alive(pid: int) -> bool:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar, TypeVar
 
-from vpil_data.artifacts.store import Artifact, Store
+from vpil_data.artifacts.store import Artifact, Store, fingerprint_matches
 from vpil_data.errors import InputError
 
 K = TypeVar("K", bound="Kind")
@@ -41,6 +41,9 @@ class Kind(Artifact):
         every file checked against its manifest: what a stage builds on is never damaged, even
         a file it does not read itself (its children would)."""
         artifact = cls.of(store.resolve(ref, cls.KIND))
+        if not fingerprint_matches(artifact.manifest):
+            raise InputError(f"{artifact.kind} {artifact.ref} is damaged: its manifest's config or inputs were edited "
+                             f"(vpil verify {artifact.kind}/{artifact.ref} lists every problem)")
         for relative in artifact.manifest["files"]:
             if relative in cls.WITHHOLDABLE and not (artifact.path / relative).exists():
                 continue
