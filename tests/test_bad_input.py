@@ -129,3 +129,12 @@ def test_manifests_and_evaluation_records_are_strict_json(store):
     artifact = store.create("pool", "strict", {}, [], write)
     metrics = strict((artifact.path / "manifest.json").read_text())["metrics"]
     assert metrics == {"fine": 1.5, "undefined": None, "nested": [None, 2]}
+
+
+def test_committed_artifacts_are_read_only(pipeline):
+    import stat
+
+    _, trained, pool = pipeline
+    for artifact in (trained, pool):
+        for path in [artifact.path, *artifact.path.rglob("*")]:
+            assert not path.stat().st_mode & (stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH), path

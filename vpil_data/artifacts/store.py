@@ -383,7 +383,16 @@ class Store:
                 os.rename(staging, draft.path)
                 continue
             draft.path.mkdir()  # so the caller's cleanup finds a folder to remove
+            _read_only(parent / str(version))
             return self._load(kind, name, version)
+
+
+def _read_only(folder: Path) -> None:
+    """A committed artifact never changes: its files and folders lose their write bits (a
+    command that would write into one fails, where the user runs without root)."""
+    for path in sorted(folder.rglob("*"), reverse=True):
+        path.chmod(0o444 if path.is_file() else 0o555)
+    folder.chmod(0o555)
 
 
 def fingerprint_matches(manifest: dict[str, Any]) -> bool:
