@@ -315,7 +315,6 @@ def test_an_adversarial_round_weights_the_policys_episodes(pipeline, annotation,
     """In a real round, the discriminator gets the rollout's rows weighted 1/T per episode."""
     from vpil_data.imitation import adversarial, sampling
     from vpil_data.rl.vec_env import VecEnv
-    from vpil_data.stages import collect
 
     store, _, pool = pipeline
     spec = Pool.of(pool).env
