@@ -138,3 +138,25 @@ def test_committed_artifacts_are_read_only(pipeline):
     for artifact in (trained, pool):
         for path in [artifact.path, *artifact.path.rglob("*")]:
             assert not path.stat().st_mode & (stat.S_IWUSR | stat.S_IWGRP | stat.S_IWOTH), path
+
+
+@pytest.mark.parametrize("format_name", ["mcap", "minari"])
+def test_a_full_disk_during_export_is_one_line_and_leaves_nothing(pipeline, tmp_path, monkeypatch, format_name):
+    import errno
+
+    from vpil_data import api
+    from vpil_data.errors import InputError
+    from vpil_data.formats import mcap_log, minari_export
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    if format_name == "mcap":
+        monkeypatch.setattr(mcap_log.os, "fsync", full)
+    else:
+        monkeypatch.setattr(minari_export.json, "dump", full)
+    store, _, pool = pipeline
+    out = tmp_path / "out"
+    with pytest.raises(InputError, match="No space left on device"):
+        api.export(store, pool, format_name, out)
+    assert not out.exists() or not [p for p in out.rglob("*") if p.is_file()]

@@ -121,6 +121,8 @@ def write_episodes(
         stream = tmp.open("xb")
     except FileNotFoundError:
         raise InputError(f"{path}: folder {path.parent} does not exist") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot write it ({exc.strerror or exc})") from None
     try:
         with stream:
             count = _write(stream, episodes, path, step_ns=round(dt * 1e9), record=record)
@@ -129,6 +131,9 @@ def write_episodes(
         if path.exists():
             raise InputError(f"{path}: created by someone else while writing; not replaced")
         os.replace(tmp, path)
+    except OSError as exc:  # a full disk, a folder made read-only meanwhile: bad input, nothing left
+        tmp.unlink(missing_ok=True)
+        raise InputError(f"{path}: cannot write it ({exc.strerror or exc})") from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

@@ -162,7 +162,10 @@ def export_minari(
     metadata.update({key: value for key, value in optional.items() if value is not None})
     metadata["minari_version"] = MINARI_VERSION
 
-    target.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"{target.parent}: cannot create it ({exc.strerror})") from None
     tmp = target.parent / f".{target.name}.{secrets.token_hex(4)}.tmp"
     try:
         (tmp / "data").mkdir(parents=True)
@@ -181,6 +184,9 @@ def export_minari(
             os.rename(tmp, target)
         except OSError as exc:
             raise InputError(f"{target}: cannot move the export into place ({exc.strerror})") from None
+    except OSError as exc:  # a full disk, a read-only folder: bad input, and nothing is left behind
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise InputError(f"{target}: cannot write the export ({exc.strerror or exc})") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
