@@ -25,7 +25,8 @@ def test_the_guides_python_example_runs(tmp_path, monkeypatch, capsys):
     assert isinstance(namespace["policy"], Policy) and isinstance(namespace["estimate"], AlphaEstimate)
     # a second run of the same settings reuses every artifact
     again = namespace["vpil"].train(namespace["store"], annotation=namespace["annotation"], method="compiler-e",
-                                    alpha_estimate=namespace["estimate"], steps=20_000, eval_every=10_000)
+                                    alpha_estimate=namespace["estimate"], steps=10_000, eval_every=5_000,
+                                    eval_episodes=3)
     assert again == namespace["policy"]
 
 
