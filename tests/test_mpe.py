@@ -141,6 +141,67 @@ def test_project_simplex():
     assert project_simplex(np.array([0.2, 0.3, 0.5])) == pytest.approx([0.2, 0.3, 0.5])
 
 
+def km_qps(monkeypatch, *args, **kwargs):
+    """The QPs ``km`` asks :func:`simplex_qp` for, as (K, u, v0, tol, rtol, what it got), both rules."""
+    import vpil_data.mpe.kernel_mean as kernel_mean
+
+    asked = []
+
+    def recording(K, u, **options):
+        out = simplex_qp(K, u, **options)
+        asked.append((K, np.array(u), options.get("v0"), options["tol"], options["rtol"], out))
+        return out
+
+    monkeypatch.setattr(kernel_mean, "simplex_qp", recording)
+    for rule in ("gradient", "sample_size"):
+        km(*args, rule=rule, **kwargs)
+    return asked
+
+
+def test_simplex_qp_solves_km_instances_exactly(monkeypatch):
+    """On the QPs KM builds (2-D demo cut to 5 points a side, so the exhaustive reference can
+    enumerate every support), the solution KM gets is feasible, its value is f at it, within
+    KM's certified accuracy of the exact minimum, and at tol 1e-13 equal to it."""
+    component, mixture = ramaswamy_demo(3, n=60)
+    asked = km_qps(monkeypatch, component, mixture, subsample=5, seed=2)
+    asked = list({u.tobytes(): (K, u, *rest) for K, u, *rest in asked}.values())  # KM1 and KM2 share QPs
+    assert len(asked) >= 15 and asked[0][0].shape == (10, 10)
+    far = 0
+    for K, u, v0, tol, rtol, (v, value, info) in asked:
+        assert v.min() >= 0.0 and abs(v.sum() - 1.0) <= 1e-12  # on the simplex
+        assert value == pytest.approx(float((u - v) @ K @ (u - v)), abs=1e-13)
+        expected = brute_force_simplex_qp(K, u)
+        assert value >= expected - 1e-12  # nothing beats the exact minimum
+        assert value - expected <= max(tol, rtol * value, 1e-10)  # what KM asked for
+        far += expected > 1e-3  # past the kink: the solution is not u itself
+        _, tight, _ = simplex_qp(K, u, tol=1e-13)
+        assert tight == pytest.approx(expected, rel=1e-9, abs=1e-11)
+    assert far >= 5
+
+
+def test_simplex_qp_agrees_with_clarabel_on_km_instances(monkeypatch):
+    """The same against a maintained solver (clarabel, in the ``bench`` extra), 200 points."""
+    clarabel = pytest.importorskip("clarabel")
+    sparse = pytest.importorskip("scipy.sparse")
+    component, mixture = ramaswamy_demo(1, n=100)
+    asked = km_qps(monkeypatch, component, mixture)
+    assert asked[0][0].shape == (200, 200)
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = 1e-12
+    for K, u, *_, (v, value, info) in asked[:12]:
+        assert v.min() >= 0.0 and abs(v.sum() - 1.0) <= 1e-12
+        n = u.size
+        A = sparse.vstack([sparse.csc_matrix(np.ones((1, n))), -sparse.identity(n, format="csc")]).tocsc()
+        solution = clarabel.DefaultSolver(sparse.csc_matrix(np.triu(2 * K)), -2 * (K @ u), A, np.r_[1.0, np.zeros(n)],
+                                          [clarabel.ZeroConeT(1), clarabel.NonnegativeConeT(n)], settings).solve()
+        w = np.maximum(np.array(solution.x), 0.0)
+        w /= w.sum()
+        reference = float((u - w) @ K @ (u - w))
+        assert value <= reference + 1e-9  # ours is not worse ...
+        assert np.sqrt(value) == pytest.approx(np.sqrt(reference), abs=1e-6)  # ... and d̂ is the same
+
+
 # ----------------------------------------------------------------------------- KM
 
 def test_km_on_the_ramaswamy_demo():

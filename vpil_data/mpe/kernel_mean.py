@@ -23,6 +23,13 @@ published practice (``seed`` picks them; smaller samples are used whole; 2000 a 
 2-D takes a few seconds). The QP solver is an active-set method (:func:`simplex_qp`):
 past the kink the solutions have a handful of support points, where projected-gradient
 methods (FISTA) need thousands of iterations to get d̂ accurate enough for its slope.
+It was measured against maintained QP solvers (clarabel, DAQP, quadprog; OSQP and scipy's
+SLSQP on 1-D) on the QPs KM itself builds (``benchmarks/km_qp.py``, "KM's simplex QP" in
+docs/benchmarks.md): its d̂ stayed within KM's 1e-5 of the best any of them found, KM1 and
+KM2 came out the same with clarabel, DAQP and quadprog on every data set, it was level
+with DAQP given the same warm start at ≤ 100 variables (binned 1-D scores), and at 800 and
+4,000 variables (2-D points) the fastest of them took 65 times its time per QP or more;
+so it stays.
 """
 
 from __future__ import annotations
