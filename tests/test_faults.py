@@ -117,3 +117,25 @@ def test_a_link_inside_an_artifact_is_refused(copied, tmp_path):
     with pytest.raises(InputError, match="symbolic link"):
         api.annotate(store, pool=pool.ref, alpha=0.3333, n_trajectories=6, name="from-link")
     assert any("symbolic link" in p for p in store.verify(pool))
+
+
+def test_every_file_of_every_input_kind_is_checked(made, tmp_path):
+    """Beyond the files each consumer reads: a byte flipped in any file of any artifact a
+    stage builds on (checkpoints, curves, plots, logs included) stops that stage."""
+    root, *refs = made
+    kinds = (api.Demonstrators, api.Pool, api.Annotation, api.AlphaEstimate, api.Policy)
+    originals = {kind.KIND: kind.resolve(Store(root), ref) for kind, ref in zip(kinds, refs)}
+    checked = 0
+    for kind_name, artifact in originals.items():
+        for relative in artifact.manifest["files"]:
+            copy_root = tmp_path / f"{kind_name}-{relative.replace('/', '-')}"
+            shutil.copytree(root, copy_root)
+            store = Store(copy_root)
+            flip_a_byte(store.resolve(f"{kind_name}/{artifact.ref}").path / relative)
+            inputs = [kind.of(store.resolve(f"{kind.KIND}/{ref}")) for kind, ref in zip(kinds, refs)]  # unchecked
+            with pytest.raises(InputError, match=f"{kind_name} {artifact.ref} is damaged"):
+                CONSUMERS[kind_name](store, *inputs)
+            assert not any((copy_root / ".tmp").iterdir())
+            shutil.rmtree(copy_root)
+            checked += 1
+    assert checked >= 20
