@@ -78,7 +78,9 @@ def test_ls_lists_the_rest_when_one_manifest_is_broken(pipeline, tmp_path):
     store, trained, pool = pipeline
     copy = tmp_path / "store"
     shutil.copytree(store.root, copy)
-    (copy / "pool" / pool.name / str(pool.version) / "manifest.json").write_text("{")
+    from test_faults import writable
+
+    writable(copy / "pool" / pool.name / str(pool.version) / "manifest.json").write_text("{")
     listing = vpil(copy, "ls")
     assert listing.returncode == 0 and trained.ref in listing.stdout
     assert "broken:" in listing.stderr and "corrupt manifest" in listing.stderr

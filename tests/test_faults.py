@@ -35,7 +35,21 @@ def copied(made, tmp_path):
     return (copy, *(kind.resolve(copy, ref) for kind, ref in zip(kinds, refs)))
 
 
+def writable(path):
+    """Committed artifacts are read-only (0444/0555); as any user but root, a test that damages
+    one on purpose must make it writable first."""
+    for folder in (path.parent, *path.parent.parents):
+        if folder.name.isdigit():  # up to the version folder
+            folder.chmod(0o755)
+            break
+        folder.chmod(0o755)
+    if path.exists():
+        path.chmod(0o644)
+    return path
+
+
 def flip_a_byte(path):
+    writable(path)
     data = bytearray(path.read_bytes())
     data[len(data) // 2] ^= 0xFF
     path.write_bytes(bytes(data))
@@ -68,7 +82,7 @@ def test_a_stage_refuses_a_damaged_input_and_writes_nothing(copied, kind, relati
     store, trained, pool, annotation, estimate, policy = copied
     target = {"demonstrators": trained, "pool": pool, "annotation": annotation, "alpha-estimate": estimate,
               "policy": policy}[kind]
-    path = store.resolve(f"{kind}/{target.ref}").path / relative
+    path = writable(store.resolve(f"{kind}/{target.ref}").path / relative)
     if fault == "edit":  # a config value changed by hand, the manifest still valid JSON and schema
         manifest = json.loads(path.read_text())
         manifest["config"]["seed"] = manifest["config"].get("seed", 0) + 1
@@ -98,7 +112,7 @@ def test_verify_follows_the_lineage_recomputes_fingerprints_and_lists_every_prob
     assert any(p.startswith(f"demonstrators/{trained.ref}: tiers.parquet") for p in problems)
     assert store.verify(annotation, deep=False) == []  # --shallow checks the artifact itself only
     # an edited config no longer gives the recorded fingerprint
-    manifest_path = annotation.path / "manifest.json"
+    manifest_path = writable(annotation.path / "manifest.json")
     manifest = json.loads(manifest_path.read_text())
     manifest["config"]["alpha"] = 0.9
     manifest_path.write_text(json.dumps(manifest))
@@ -110,7 +124,7 @@ def test_verify_follows_the_lineage_recomputes_fingerprints_and_lists_every_prob
 def test_a_link_inside_an_artifact_is_refused(copied, tmp_path):
     store, trained, pool, annotation, _, _ = copied
     outside = tmp_path / "outside.parquet"
-    episodes = pool.path / "episodes.parquet"
+    episodes = writable(pool.path / "episodes.parquet")
     shutil.copy(episodes, outside)
     episodes.unlink()
     episodes.symlink_to(outside)  # same bytes, but they live outside the store

@@ -130,3 +130,33 @@ def test_identical_stages_started_together_make_one_artifact(pipeline, tmp_path)
     assert outputs[0][0].strip().splitlines()[-1] == outputs[1][0].strip().splitlines()[-1] == "together@1"
     assert sorted(p.name for p in (root / "pool" / "together").iterdir()) == ["1"]
     assert sum("found existing" in err for _, err in outputs) == 1
+
+
+def test_a_training_killed_after_a_checkpoint_resumes_and_leaves_nothing(pipeline, tmp_path):
+    """Killed outright mid-run: a stale draft and the checkpoint are left; gc removes the one,
+    --resume finishes from the other, and the finished run removes its checkpoint."""
+    import shutil
+
+    from vpil_data import api
+
+    store, _, pool = pipeline
+    root = tmp_path / "store"
+    shutil.copytree(store.root, root)
+    annotation = api.annotate(root, pool=pool.ref, alpha=0.3333, n_trajectories=6, name="killed")
+    args = ("train", "--annotation", annotation.ref, "--method", "gail", "--steps", "12288", "--checkpoint-every",
+            "2048", "--eval-episodes", "2", "--eval-every", "12288")
+    process = vpil(root, *args)
+    deadline = time.monotonic() + 180
+    while not list(root.glob(".runs/*/checkpoint.pt")):
+        assert process.poll() is None and time.monotonic() < deadline, process.communicate()
+        time.sleep(0.1)
+    process.kill()
+    process.communicate(timeout=60)
+    assert drafts(root) and list(root.glob(".runs/*/checkpoint.pt"))
+    assert subprocess.run([sys.executable, "-m", "vpil_cli", "--store", str(root), "gc"]).returncode == 0
+    assert drafts(root) == []
+    resumed = vpil(root, *args, "--resume")
+    out, err = resumed.communicate(timeout=300)
+    assert resumed.returncode == 0, err
+    assert out.strip().splitlines()[-1] == "killed-gail@1"
+    assert not list(root.glob(".runs/*/checkpoint.pt")) and drafts(root) == []
