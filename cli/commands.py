@@ -378,11 +378,12 @@ def show_command(store: Store, ref: str, as_json: bool) -> None:
 def verify_command(store: Store, ref: str, shallow: bool) -> None:
     """Re-hash every file of an artifact and of its whole lineage, recompute fingerprints, check inputs."""
     artifact = store.resolve(ref)
-    problems = store.verify(artifact, deep=not shallow)
+    checked: set[tuple[str, str]] = set()
+    problems = store.verify(artifact, deep=not shallow, checked=checked)
     if problems:
         raise InputError(f"{artifact.kind} {artifact.ref} failed verification ({len(problems)} problem"
                          f"{'s' if len(problems) > 1 else ''}): " + "; ".join(problems))
-    scope = "this artifact only (--shallow)" if shallow else f"and its {len(store.lineage(artifact)) - 1} inputs down the lineage"
+    scope = "this artifact only (--shallow)" if shallow else f"and its {len(checked) - 1} inputs down the lineage"
     out.print(f"{artifact.kind} {artifact.ref}: {len(artifact.manifest['files'])} files intact, fingerprint matches, "
               f"{scope}")
 

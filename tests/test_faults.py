@@ -38,11 +38,12 @@ def copied(made, tmp_path):
 def writable(path):
     """Committed artifacts are read-only (0444/0555); as any user but root, a test that damages
     one on purpose must make it writable first."""
-    for folder in (path.parent, *path.parent.parents):
-        if folder.name.isdigit():  # up to the version folder
-            folder.chmod(0o755)
-            break
+    folder = path.parent
+    while True:  # every folder up to and including the version folder
         folder.chmod(0o755)
+        if folder.name.isdigit():
+            break
+        folder = folder.parent
     if path.exists():
         path.chmod(0o644)
     return path

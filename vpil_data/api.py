@@ -44,7 +44,8 @@ from vpil_data.stages.annotate import AnnotateConfig
 from vpil_data.stages.base import Progress, StageResult, no_progress
 from vpil_data.stages.collect import CollectConfig
 from vpil_data.stages.demonstrators import DemonstratorsConfig, parse_fractions
-from vpil_data.stages.estimate_alpha import DIRECTIONS, PROTOCOLS, EstimateAlphaConfig, protocol_value
+from vpil_data.stages.estimate_alpha import DIRECTIONS, EstimateAlphaConfig, protocol_value
+from vpil_data.stages.estimate_alpha import PROTOCOLS as _PROTOCOLS
 from vpil_data.stages.estimate_alpha import protocol_config as estimate_alpha_config
 from vpil_data.stages.occupancy import OccupancyConfig
 from vpil_data.stages.train import TrainConfig
@@ -57,7 +58,8 @@ __all__ = [
     "export_pairs", "parse_fractions", "ppo_preset", "protocol_value",
 ]
 
-PROTOCOLS = tuple(PROTOCOLS)
+PROTOCOLS = tuple(_PROTOCOLS)
+"""The named estimate-alpha settings (``measured``, ``paper``)."""
 PPO_PRESETS = tuple(sorted(_PRESETS))
 """Named PPO settings (:func:`ppo_preset`): ``default`` (CleanRL's), ``reference`` (the COMPILER code's PPO2),
 ``rl-zoo-hopper``."""

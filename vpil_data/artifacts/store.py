@@ -218,17 +218,18 @@ class Store:
                 return artifact
         return None
 
-    def verify(self, artifact: Artifact, deep: bool = True) -> list[str]:
+    def verify(self, artifact: Artifact, deep: bool = True, checked: set[tuple[str, str]] | None = None) -> list[str]:
         """Every problem of an artifact, one line each (empty when intact).
 
         Re-hashes every file against the manifest, looks for unlisted files and links,
         recomputes the fingerprint from the manifest's config and inputs (an edited config
         no longer matches it), checks each input's manifest is the one used and, with
         ``deep``, does all of that for every input down the lineage. Problems of an input
-        start with its kind and ref.
+        start with its kind and ref. ``checked`` receives the (kind, ref) of every artifact
+        looked at, each once however many paths lead to it.
         """
         problems: list[str] = []
-        seen: set[tuple[str, str]] = set()
+        seen: set[tuple[str, str]] = set() if checked is None else checked
         self._verify(artifact, deep, problems, seen, prefix="")
         return problems
 

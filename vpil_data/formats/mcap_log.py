@@ -131,11 +131,10 @@ def write_episodes(
         if path.exists():
             raise InputError(f"{path}: created by someone else while writing; not replaced")
         os.replace(tmp, path)
-    except OSError as exc:  # a full disk, a folder made read-only meanwhile: bad input, nothing left
+    except BaseException as exc:
         tmp.unlink(missing_ok=True)
-        raise InputError(f"{path}: cannot write it ({exc.strerror or exc})") from None
-    except BaseException:
-        tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError):  # a full disk, a folder made read-only meanwhile: bad input, nothing left
+            raise InputError(f"{path}: cannot write it ({exc.strerror or exc})") from None
         raise
     return count
 

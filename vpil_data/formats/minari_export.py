@@ -184,11 +184,10 @@ def export_minari(
             os.rename(tmp, target)
         except OSError as exc:
             raise InputError(f"{target}: cannot move the export into place ({exc.strerror})") from None
-    except OSError as exc:  # a full disk, a read-only folder: bad input, and nothing is left behind
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
-        raise InputError(f"{target}: cannot write the export ({exc.strerror or exc})") from None
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(exc, OSError):  # a full disk, a read-only folder: bad input, and nothing is left behind
+            raise InputError(f"{target}: cannot write the export ({exc.strerror or exc})") from None
         raise
     _add_namespace_files(out_root, dataset_id)
     return target
