@@ -348,3 +348,32 @@ def test_a_reference_stored_before_the_per_mode_one_still_reads():
     assert old.normalise(60.0, True) == old.normalise(60.0, False) == pytest.approx(0.5)
     new = Reference.from_record({"random_return": 10.0, "expert_deterministic": 210.0, "expert_stochastic": 110.0})
     assert (new.normalise(110.0, True), new.normalise(110.0, False)) == (pytest.approx(0.5), pytest.approx(1.0))
+
+
+def test_the_policys_samples_carry_the_actions_the_env_executed(pipeline, annotation, monkeypatch):
+    """The pools hold clipped actions; so must the policy's rows the discriminator sees, or it
+    could tell the sides apart by actions outside the bounds alone."""
+    from vpil_data.imitation import adversarial
+    from vpil_data.rl.vec_env import VecEnv
+
+    store, _, pool = pipeline
+    spec = Pool.of(pool).env
+    info = spec.describe()
+    gamma = Annotation.of(annotation).gamma()
+    pairs = {objectives.GAMMA_PLUS: gamma.plus.features(), objectives.GAMMA_MINUS: gamma.minus.features()}
+    trajectories = {objectives.GAMMA_PLUS: gamma.plus.trajectories, objectives.GAMMA_MINUS: gamma.minus.trajectories}
+    trainer = adversarial.AdversarialTrainer(info, pairs, trajectories, objectives.compiler(0.5), TINY,
+                                             total_steps=2048, seed=0)
+    seen = {}
+    monkeypatch.setattr(trainer.discriminator, "update",
+                        lambda samples, weights=None: seen.setdefault("samples", samples) is None or {})
+    collect_rollout = trainer.learner.collect
+    monkeypatch.setattr(trainer.learner, "collect", lambda envs: seen.setdefault("rollout", collect_rollout(envs)))
+    with VecEnv(spec, TINY.ppo.n_envs, 1) as envs:
+        trainer.learner.start(envs)
+        trainer.round(envs)
+    _, raw = seen["rollout"].transitions()
+    assert (np.abs(raw) > info.action_high).any()  # the Gaussian policy samples past the bounds
+    actions = seen["samples"][:, info.obs_dim:]
+    assert (actions <= info.action_high).all() and (actions >= info.action_low).all()
+    np.testing.assert_array_equal(actions, np.clip(raw, info.action_low, info.action_high))
