@@ -22,7 +22,7 @@ from vpil_data.demo import run as run_demo
 from vpil_data.errors import InputError
 from vpil_data.kinds import Demonstrators, Pool
 from vpil_data.report import inspect as inspect_report
-from vpil_data.report.tables import RowTable, artifacts_table, demonstrators_table, tier_detail_table
+from vpil_data.report.tables import RowTable, artifacts_table, demonstrators_table, table1, tier_detail_table
 
 def _preset(ctx, param, name: str):
     """``--preset NAME`` as the PPO settings it names."""
@@ -33,9 +33,6 @@ def _fractions(ctx, param, value):
     """``0.3,0.5`` (or the field's tuple default) as a tuple of floats."""
     return api.parse_fractions(value) if isinstance(value, str) else value
 
-
-def _comma(values) -> str:
-    return ",".join(f"{v:g}" for v in values)
 
 
 def render(table: RowTable, to_stdout: bool = False) -> None:
@@ -66,8 +63,7 @@ def demonstrators_group() -> None:
                callback=_preset, help="PPO settings: default (CleanRL's), reference (the COMPILER code's PPO2), "
                                       "rl-zoo-hopper")
 @config_option(api.DemonstratorsConfig, "n_checkpoints", "--checkpoints")
-@config_option(api.DemonstratorsConfig, "tier_fractions", "--tier-fractions", type=str, callback=_fractions,
-               default=_comma(api.DemonstratorsConfig.tier_fractions))
+@config_option(api.DemonstratorsConfig, "tier_fractions", "--tier-fractions", type=str, callback=_fractions)
 @config_option(api.DemonstratorsConfig, "eval_episodes", "--eval-episodes")
 @config_option(api.DemonstratorsConfig, "deterministic", "--deterministic")
 @click.option("--force", is_flag=True, help="make a new version even if this config was run before")
@@ -96,8 +92,9 @@ def demonstrators_show(store: Store, ref: str) -> None:
 @pass_store
 @handle_errors
 def demonstrators_list(store: Store) -> None:
-    """List demonstrators artifacts."""
-    render(artifacts_table(store.list(Demonstrators.KIND)), to_stdout=True)
+    """Table 1 of every demonstrators artifact: the store's and those shipped with vpil
+    (builtin-*, usable anywhere as builtin/NAME, e.g. --demonstrators builtin/hopper)."""
+    render(table1(store.list(Demonstrators.KIND)), to_stdout=True)
 
 
 # -- collect and export --------------------------------------------------------------------

@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import inspect
 import os
+import shlex
 import signal
 import sys
 from typing import Any, Callable
@@ -148,7 +149,7 @@ def config_from(config_class: type, options: dict[str, Any], **fields: Any) -> A
 @click.pass_context
 def cli(ctx: click.Context, store_dir: str | None) -> None:
     """vpil: imitation learning from vague pairwise feedback."""
-    ctx.obj = Store(store_dir)
+    ctx.obj = Store(store_dir, command=shlex.join(["vpil", *sys.argv[1:]]))
 
 
 pass_store = click.make_pass_decorator(Store)

@@ -25,6 +25,7 @@ import jsonschema
 
 import vpil_schemas
 from vpil_data import __version__
+from vpil_data import builtin
 from vpil_data.artifacts.hashing import canonical_json, sha256_file, sha256_json, strict_json
 from vpil_data.errors import InputError
 
@@ -37,8 +38,13 @@ _REF = re.compile(r"^(?:(?P<kind>[a-z-]+)/)?(?P<name>[a-z0-9][a-z0-9._-]*)(?:@(?
 
 
 def parse_ref(ref: str) -> tuple[str | None, str, int | None]:
-    """Split ``[kind/]name[@version]`` into its parts; raise :class:`InputError` if malformed."""
+    """Split ``[kind/]name[@version]`` into its parts; raise :class:`InputError` if malformed.
+
+    ``builtin/NAME`` is the shipped artifact ``builtin-NAME`` (:mod:`vpil_data.builtin`).
+    """
     match = _REF.match(ref.strip())
+    if match and match["kind"] == "builtin":
+        return None, builtin.PREFIX + match["name"], int(match["version"]) if match["version"] else None
     if not match or (match["kind"] and match["kind"] not in KINDS):
         raise InputError(f"malformed ref {ref!r}: expected [kind/]name[@version], e.g. hopper-v5-ppo@1")
     version = int(match["version"]) if match["version"] else None
@@ -132,13 +138,14 @@ class Draft:
 class Store:
     """The artifact store rooted at a folder (``--store``, ``$VPIL_STORE`` or ``./vpil-store``)."""
 
-    def __init__(self, root: str | os.PathLike[str] | None = None) -> None:
+    def __init__(self, root: str | os.PathLike[str] | None = None, command: str | None = None) -> None:
         self.root = Path(root or os.environ.get("VPIL_STORE") or "vpil-store").absolute()
+        self.command = command  # the command line recorded in what this store writes (None: from Python)
 
     # -- reading -----------------------------------------------------------------------
 
     def _load(self, kind: str, name: str, version: int) -> Artifact:
-        path = self.root / kind / name / str(version)
+        path = self._folder(kind, name) / str(version)
         try:
             manifest = json.loads((path / MANIFEST).read_text())
             vpil_schemas.validate("manifest", manifest)
@@ -149,8 +156,16 @@ class Store:
             raise InputError(f"corrupt manifest in {path}: {first_line}") from None
         return Artifact(kind, name, version, path, manifest)
 
+    def _folder(self, kind: str, name: str) -> Path:
+        """Where ``kind/name``'s versions live: in the store, else (for a ``builtin-`` name the
+        store does not hold) among the artifacts shipped with vpil."""
+        own = self.root / kind / name
+        if name.startswith(builtin.PREFIX) and not own.is_dir():
+            return builtin.ROOT / kind / name
+        return own
+
     def versions(self, kind: str, name: str) -> list[int]:
-        folder = self.root / kind / name
+        folder = self._folder(kind, name)
         if not folder.is_dir():
             return []
         return sorted(int(p.name) for p in folder.iterdir() if p.name.isdigit())
@@ -197,13 +212,12 @@ class Store:
         read is described there and left out instead of failing the whole listing."""
         result = []
         for k in [kind] if kind else KINDS:
-            folder = self.root / k
-            if not folder.is_dir():
-                continue
-            for name_dir in sorted(folder.iterdir()):
-                for version in self.versions(k, name_dir.name):
+            names = {p.name for root in (self.root, builtin.ROOT) if (root / k).is_dir() for p in (root / k).iterdir()
+                     if p.is_dir() and (root == self.root or p.name.startswith(builtin.PREFIX))}
+            for name in sorted(names):
+                for version in self.versions(k, name):
                     try:
-                        result.append(self._load(k, name_dir.name, version))
+                        result.append(self._load(k, name, version))
                     except InputError as error:
                         if broken is None:
                             raise
@@ -370,6 +384,7 @@ class Store:
                 "files": files,
                 "metrics": _jsonable(draft.metrics),
                 "environment": environment,
+                "command": self.command,
             }
             vpil_schemas.validate("manifest", manifest)
             staged = draft.path / MANIFEST

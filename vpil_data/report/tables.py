@@ -30,6 +30,28 @@ def demonstrators_table(artifact: Artifact, tiers: list[dict]) -> RowTable:
     return table
 
 
+def table1(artifacts: list[Artifact]) -> RowTable:
+    """The paper's Table 1 over several demonstrators artifacts: per env the dims of S and A
+    and each tier's return mean ± std (a non-expert's share of the expert's in brackets)."""
+    width = max((len(a.metrics["tiers"]) for a in artifacts), default=3)
+    names = [f"non-expert-{k + 1}" for k in range(width - 1)] + ["expert"]
+    table = RowTable("demonstrators (Table 1)", ["ref", "env", "algo", "dim S", "dim A", *names, "episodes per tier"])
+    for a in artifacts:
+        tiers = a.metrics["tiers"]
+        expert = tiers.get("expert", {}).get("return_mean")
+        cells = []
+        for name in names:
+            tier = tiers.get(name)
+            if tier is None:
+                cells.append("—")
+                continue
+            share = f" ({tier['return_mean'] / expert:.0%})" if name != "expert" and expert else ""
+            cells.append(mean_std(tier["return_mean"], tier["return_std"]) + share)
+        table.rows.append([a.ref, a.config["env_id"], a.config.get("algo", "ppo"), a.metrics["obs_dim"],
+                           a.metrics["act_dim"], *cells, a.config.get("eval_episodes", "")])
+    return table
+
+
 def tier_detail_table(tiers: list[dict]) -> RowTable:
     """Every tier, with its return in both action modes where measured (artifacts made before
     that have only the configured mode's)."""

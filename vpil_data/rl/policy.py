@@ -1,4 +1,6 @@
-"""Gaussian actor-critic policies and the observation normaliser that travels with them."""
+"""The policies that artifacts store, each acting on raw observations: PPO's Gaussian
+actor-critic (with the observation normaliser that travels with it) and ARS's linear
+policy; :func:`load_policy` reads either from its file."""
 
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ from vpil_data.errors import InputError
 from vpil_data.nn import ACTIVATIONS, linear, mlp
 
 CHECKPOINT_FORMAT = "vpil-policy/1"
+LINEAR_FORMAT = "vpil-linear-policy/1"
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
@@ -181,7 +184,85 @@ class ActorCritic(nn.Module):
     def load(cls, path: Path) -> "ActorCritic":
         """A saved policy; a file that is not one is a one-line :class:`InputError` (loaded as
         data only: a policy file never runs code)."""
-        try:
-            return cls.from_checkpoint(torch.load(path, weights_only=True))
-        except Exception as error:  # noqa: BLE001 - torch raises many kinds; its advice to unpickle is not ours
-            raise InputError(f"{path}: not a readable vpil policy file ({type(error).__name__})") from None
+        policy = load_policy(path)
+        if not isinstance(policy, cls):
+            raise InputError(f"{path}: holds a {type(policy).__name__}, not a Gaussian actor-critic")
+        return policy
+
+
+class LinearPolicy:
+    """a = M · (s − μ) / σ: ARS's linear policy on normalised raw observations.
+
+    Its sampled mode adds a Gaussian of std ``action_noise`` times the half-width of the
+    action range; the env clips actions to the bounds in either mode.
+
+    Args:
+        obs_dim, act_dim: observation and action widths.
+        action_low, action_high: the env's action bounds (for the sampled mode's scale).
+        action_noise: std of the sampled mode's noise, as a fraction of the half-width.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, action_low: np.ndarray, action_high: np.ndarray,
+                 action_noise: float) -> None:
+        self.obs_dim, self.act_dim, self.action_noise = obs_dim, act_dim, float(action_noise)
+        self.weight = np.zeros((act_dim, obs_dim))  # M_0 = 0 (Algorithm 2, line 1)
+        self.obs_mean, self.obs_std = np.zeros(obs_dim), np.ones(obs_dim)
+        self.action_low, self.action_high = np.asarray(action_low, float), np.asarray(action_high, float)
+
+    def set_normaliser(self, rms: RunningMeanStd) -> None:
+        self.obs_mean, self.obs_std = rms.mean.copy(), np.sqrt(rms.var + 1e-8)
+
+    def normalise(self, obs: np.ndarray) -> np.ndarray:
+        return (obs - self.obs_mean) / self.obs_std
+
+    def act(self, obs: np.ndarray, deterministic: bool = False, generator: torch.Generator | None = None) -> np.ndarray:
+        """Actions for a batch of raw observations (unclipped; the env slice clips)."""
+        actions = self.normalise(np.asarray(obs, dtype=np.float64)) @ self.weight.T
+        if deterministic:
+            return actions
+        noise = torch.randn(actions.shape, generator=generator, dtype=torch.float64).numpy()
+        return actions + noise * (self.action_noise * (self.action_high - self.action_low) / 2)
+
+    def copy(self) -> "LinearPolicy":
+        return LinearPolicy.from_checkpoint(self.checkpoint())
+
+    def checkpoint(self) -> dict[str, Any]:
+        """Everything needed to rebuild the policy; plain types and tensors only."""
+        return {"format": LINEAR_FORMAT, "obs_dim": self.obs_dim, "act_dim": self.act_dim,
+                "action_noise": self.action_noise,
+                **{k: torch.as_tensor(getattr(self, k)).clone()
+                   for k in ("weight", "obs_mean", "obs_std", "action_low", "action_high")}}
+
+    @classmethod
+    def from_checkpoint(cls, data: dict[str, Any]) -> "LinearPolicy":
+        if data.get("format") != LINEAR_FORMAT:
+            raise ValueError(f"not a {LINEAR_FORMAT} checkpoint")
+        policy = cls(data["obs_dim"], data["act_dim"], data["action_low"].numpy(), data["action_high"].numpy(),
+                     data["action_noise"])
+        policy.weight, policy.obs_mean, policy.obs_std = (data[k].numpy().astype(np.float64).copy()
+                                                          for k in ("weight", "obs_mean", "obs_std"))
+        if policy.weight.shape != (policy.act_dim, policy.obs_dim) or policy.obs_mean.shape != (policy.obs_dim,):
+            raise ValueError("linear policy arrays do not match its dims")
+        return policy
+
+
+Policy = ActorCritic | LinearPolicy
+"""What a demonstrators or policy artifact stores: either acts on raw observations."""
+_FORMATS: dict[str, type[ActorCritic] | type[LinearPolicy]] = {CHECKPOINT_FORMAT: ActorCritic, LINEAR_FORMAT: LinearPolicy}
+
+
+def policy_from_checkpoint(data: dict[str, Any]) -> Policy:
+    """Rebuild whichever policy ``data`` (a ``checkpoint()`` dict) holds."""
+    kind = _FORMATS.get(data.get("format")) if isinstance(data, dict) else None
+    if kind is None:
+        raise ValueError("not a vpil policy checkpoint")
+    return kind.from_checkpoint(data)
+
+
+def load_policy(path: Path) -> Policy:
+    """A saved policy of either kind; a file that is not one is a one-line :class:`InputError`
+    (loaded as data only: a policy file never runs code)."""
+    try:
+        return policy_from_checkpoint(torch.load(path, weights_only=True))
+    except Exception as error:  # noqa: BLE001 - torch raises many kinds; its advice to unpickle is not ours
+        raise InputError(f"{path}: not a readable vpil policy file ({type(error).__name__})") from None

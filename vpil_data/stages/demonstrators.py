@@ -3,14 +3,19 @@
 Like the paper's Table 1, a demonstrators artifact holds an expert and non-experts of
 graded quality. One training run provides all of them: checkpoints are taken along the
 way, each is screened over a few episodes, the best is the expert and, for each target
-fraction (by default 30 % and 50 %), the checkpoint whose return is nearest to that
-fraction of the expert's becomes a non-expert. Each tier's return is then measured on
-fresh seeds over ``eval_episodes`` episodes.
+fraction (by default the paper's Table-1 ratio for the env, :data:`PAPER_TIER_FRACTIONS`),
+the checkpoint whose return is nearest to that fraction of the expert's becomes a
+non-expert. Each tier's return is then measured on fresh seeds over ``eval_episodes``
+episodes.
+
+The learner is PPO or ARS (:mod:`vpil_data.rl.ars`, with the ARS paper's per-env settings
+by default); a config's per-env defaults are filled in before it is fingerprinted, so the
+manifest says what ran.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -22,11 +27,20 @@ from vpil_data.formats.tables import write_table
 from vpil_data.kinds import EXPERT, Demonstrators
 from vpil_data.kinds.demonstrators import (CHECKPOINTS_FILE, MODE_COLUMNS, POLICIES_FOLDER, TIERS_FILE,
                                            TRAINING_EPISODES_FILE, tier_names)
-from vpil_data.rl import ppo
-from vpil_data.rl.policy import ActorCritic
+from vpil_data.rl import ars, ppo
+from vpil_data.rl.policy import policy_from_checkpoint
 from vpil_data.rl.rollout import evaluate
 from vpil_data.rl.vec_env import VecEnv
 from vpil_data.stages.base import Progress, StageResult, config_dict, find_or_create, no_progress
+
+PAPER_TIER_FRACTIONS: dict[str, tuple[float, float]] = {
+    # Table 1 of the paper: each non-expert's return over the expert's, rounded
+    "Hopper-v5": (0.32, 0.50), "Swimmer-v5": (0.46, 0.62), "Walker2d-v5": (0.13, 0.24), "HalfCheetah-v5": (0.33, 0.54),
+}
+"""Default ``tier_fractions`` of the paper's four envs."""
+OTHER_TIER_FRACTIONS = (0.3, 0.5)
+"""Default ``tier_fractions`` of every other env."""
+
 
 @dataclass(frozen=True)
 class DemonstratorsConfig:
@@ -36,11 +50,14 @@ class DemonstratorsConfig:
         env_id, env_kwargs: the env (kwargs as sorted key/value pairs).
         steps: env steps of training.
         seed: seeds training, screening and evaluation (each from its own stream).
-        algo: the RL algorithm; PPO is the one implemented.
-        ppo: PPO settings (see :data:`vpil_data.rl.ppo.PRESETS`).
+        algo: the RL algorithm: ``ppo`` or ``ars`` (Augmented Random Search, linear policies).
+        ppo: PPO settings (see :data:`vpil_data.rl.ppo.PRESETS`); used when ``algo`` is ppo.
+        ars: ARS settings; by default the ARS paper's for the env (:data:`vpil_data.rl.ars.PRESETS`).
         n_checkpoints: checkpoints taken, evenly spaced over training, plus the initial policy.
         tier_fractions: non-expert targets as fractions of the expert's return, lowest first:
-            ``non-expert-1`` is nearest to the first.
+            ``non-expert-1`` is nearest to the first. By default the paper's Table-1 ratios for
+            its four envs (Hopper 0.32,0.5; Swimmer 0.46,0.62; Walker2d 0.13,0.24; HalfCheetah
+            0.33,0.54), else 0.3,0.5.
         screen_episodes: episodes per checkpoint to rank them.
         eval_episodes: episodes per tier for the reported mean ± std.
         deterministic: measure returns with the mean action (default: sampled actions, as
@@ -52,10 +69,11 @@ class DemonstratorsConfig:
     env_kwargs: tuple[tuple[str, object], ...] = ()
     steps: int = 1_000_000
     seed: int = 0
-    algo: str = field(default="ppo", metadata={"choices": ("ppo",)})
+    algo: str = field(default="ppo", metadata={"choices": ("ppo", "ars")})
     ppo: ppo.PPOConfig = field(default_factory=ppo.PPOConfig)
+    ars: ars.ARSConfig | None = None
     n_checkpoints: int = 20
-    tier_fractions: tuple[float, ...] = (0.3, 0.5)
+    tier_fractions: tuple[float, ...] | None = None
     screen_episodes: int = 10
     eval_episodes: int = 20
     deterministic: bool = False
@@ -69,9 +87,20 @@ class DemonstratorsConfig:
     def artifact_name(self) -> str:
         return self.name or slug(f"{self.env_id}-{self.algo}")
 
+    def resolved(self) -> "DemonstratorsConfig":
+        """This config with its per-env defaults filled in (tier fractions; ARS settings for ars)."""
+        fractions = self.tier_fractions or PAPER_TIER_FRACTIONS.get(self.env_id, OTHER_TIER_FRACTIONS)
+        settings = (self.ars or ars.preset(self.env_id)) if self.algo == "ars" else None
+        return replace(self, tier_fractions=tuple(fractions), ars=settings)
+
+    @property
+    def n_workers(self) -> int | None:
+        """Env-stepping processes of the chosen learner (also used for screening)."""
+        return self.ars.n_workers if self.algo == "ars" and self.ars else self.ppo.n_workers
+
     def validate(self) -> None:
-        if self.algo != "ppo":
-            raise InputError(f"unknown algo {self.algo!r}: vpil trains demonstrators with ppo")
+        if self.algo not in ("ppo", "ars"):
+            raise InputError(f"unknown algo {self.algo!r}: vpil trains demonstrators with ppo or ars")
         if self.steps < 1:
             raise InputError(f"--steps must be positive, got {self.steps}")
         if self.seed < 0:
@@ -84,10 +113,14 @@ class DemonstratorsConfig:
         if self.screen_episodes < 1 or self.eval_episodes < 2:
             raise InputError("screen_episodes must be >= 1 and eval_episodes >= 2 (for a std)")
         self.ppo.validate()
+        if self.ars is not None:
+            self.ars.validate()
 
     def check_budget(self) -> None:
         """The step budget must give every tier a checkpoint of its own (checked once the store
         has taken the draft, so an unwritable store is reported first)."""
+        if self.algo == "ars":  # an iteration's length varies; each ends at most one checkpoint
+            return
         rollout = self.ppo.n_envs * self.ppo.n_steps
         rollouts = -(-self.steps // rollout)
         if rollouts < len(self.tier_fractions):  # each rollout ends at most one checkpoint
@@ -123,6 +156,7 @@ def select_tiers(steps: list[int], screen_means: list[float], fractions: tuple[f
 
 def run(config: DemonstratorsConfig, store: Store, progress: Progress = no_progress, force: bool = False) -> StageResult:
     """Train, screen checkpoints, measure tiers; write a ``demonstrators`` artifact."""
+    config = config.resolved()
     config.validate()
     env = config.env
     info = env.describe()  # unknown ids and non-Box action spaces fail here, before any work
@@ -133,17 +167,20 @@ def run(config: DemonstratorsConfig, store: Store, progress: Progress = no_progr
     def write(draft: Draft) -> None:
         config.check_budget()
         checkpoints: list[tuple[int, dict]] = []
-        every = max(config.ppo.n_envs * config.ppo.n_steps, config.steps // config.n_checkpoints)
-        result = ppo.train(
-            env, config.ppo, config.steps, train_seed,
+        every = config.steps // config.n_checkpoints
+        if config.algo == "ppo":
+            every = max(config.ppo.n_envs * config.ppo.n_steps, every)
+        learner = ppo if config.algo == "ppo" else ars
+        result = learner.train(
+            env, config.ppo if config.algo == "ppo" else config.ars, config.steps, train_seed,
             progress=lambda step, stats: progress("train", step, config.steps, **stats),
             checkpoint_every=every,
             on_checkpoint=lambda step, policy: checkpoints.append((step, policy.checkpoint())),
         )
         steps = [s for s, _ in checkpoints]
-        policies = [ActorCritic.from_checkpoint(c) for _, c in checkpoints]
+        policies = [policy_from_checkpoint(c) for _, c in checkpoints]
         # One set of env workers for all screening and evaluation episodes, not one per checkpoint.
-        with VecEnv(env, min(8, max(config.screen_episodes, config.eval_episodes)), config.ppo.n_workers) as envs:
+        with VecEnv(env, min(8, max(config.screen_episodes, config.eval_episodes)), config.n_workers) as envs:
             screen_seeds = np.random.default_rng(screen_seed).integers(0, 2**31 - 1, config.screen_episodes)
             screened = []
             for k, policy in enumerate(policies):
