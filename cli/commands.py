@@ -411,13 +411,16 @@ def lineage_command(store: Store, ref: str) -> None:
 
 @cli.command("demo")
 @config_option(DemoConfig, "env_id", "--env")
+@config_option(DemoConfig, "alpha", "--alpha")
 @config_option(DemoConfig, "steps", "--steps", type=int)
 @config_option(DemoConfig, "episodes", "--episodes", type=int)
 @config_option(DemoConfig, "seed", "--seed")
+@config_option(DemoConfig, "plot", "--plot")
 @pass_store
 @handle_errors
 def demo_command(store: Store, **options) -> None:
-    """Run every stage end to end on built-in defaults and summarise."""
+    """The paper's point end to end on a shipped demonstrator: at α = 0.1, COMPILER-E (α
+    estimated, never the truth) against GAIL and BC on Γ+; the outcome table and a PNG."""
     from vpil_cli.main import RichProgress
 
     with RichProgress() as progress:

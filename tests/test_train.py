@@ -227,6 +227,28 @@ def test_demo_outcome_table(pipeline, annotation):
     assert row[5] == f"{expert['deterministic_return_mean']:.1f} / {expert['stochastic_return_mean']:.1f}"
 
 
+def test_demo_verdict_compares_each_learner_with_the_expert_tier_in_the_same_mode(pipeline, annotation):
+    from dataclasses import replace
+
+    from vpil_data import demo
+
+    store, trained, _ = pipeline
+    policies = [train.run(tiny_train(annotation, method), store).artifact for method in ("gail", "bc")]
+    tiers = Demonstrators.of(trained).tiers()
+    expert = next(t for t in tiers if t["tier"] == "expert")["deterministic_return_mean"]
+
+    def learner(method: str, final: float):  # a policy artifact whose final return is set
+        return replace(policies[0], manifest={**policies[0].manifest,
+                                              "metrics": {"method": method, "final_return_mean": final}})
+
+    near, far = expert - 1.0, expert - 10.0
+    assert demo.nearest_is_compiler_e([learner("compiler-e", near), learner("gail", far), learner("bc", far)], tiers)
+    assert not demo.nearest_is_compiler_e([learner("compiler-e", far), learner("gail", near), learner("bc", far)], tiers)
+    # above the expert counts as far as below it: nearness, not size
+    assert not demo.nearest_is_compiler_e([learner("compiler-e", expert + 20), learner("gail", far), learner("bc", far)],
+                                          tiers)
+
+
 @pytest.mark.parametrize("penalty", [0.0, 10.0])
 def test_discriminator_learns_to_reward_demonstration_like_samples(penalty):
     from vpil_data.imitation.discriminator import DiscriminatorConfig, DiscriminatorTrainer

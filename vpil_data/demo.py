@@ -1,29 +1,61 @@
-"""``vpil demo``: every stage end to end on built-in defaults, then a summary.
+"""``vpil demo``: the paper's point, end to end, on a shipped demonstrator.
 
-demonstrators -> pool -> annotation (α = 0.2, N = 100) -> occupancy and α estimate ->
-COMPILER-E (with that estimate), GAIL and BC -> one table of α, α̂ and returns.
+shipped demonstrators -> pool -> annotation (α = 0.1, N = 100) -> occupancy and α
+estimate -> COMPILER-E (with that estimate, never the truth), GAIL and BC on Γ+ -> the
+outcome table, the learning curves as a PNG, and whether COMPILER-E ended nearer the
+expert tier than both baselines.
 
-The default env, InvertedPendulum-v5, learns in tens of thousands of steps, so the whole
-chain runs in a few minutes on two cores and still gives three distinct tiers.
+At α = 0.1 only a tenth of the demonstrations are expert; Γ+ is mostly non-expert, so a
+learner that imitates Γ+ (GAIL, BC) learns a non-expert, while COMPILER-E recovers the
+expert's occupancy from Γ± (Theorem 2) with an α it estimated itself. The paper's four
+envs use the demonstrators that ship with vpil (``builtin/<env>``); any other env trains
+small PPO demonstrators first, as the demo always did.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
+from pathlib import Path
 
-from vpil_data import api
+from vpil_data import api, builtin
 from vpil_data.artifacts.store import Artifact, Store, slug
+from vpil_data.errors import InputError
+from vpil_data.kinds import Demonstrators
+from vpil_data.report import plots
 from vpil_data.report.inspect import annotation_table, policy_table, pool_returns_table
 from vpil_data.report.tables import RowTable, demonstrators_table
 from vpil_data.stages.base import Progress, no_progress
 from vpil_data.stages.estimate_alpha import DIRECTIONS, protocol_config
 
-DEFAULT_ENV = "InvertedPendulum-v5"
-# (demonstrator training steps, pool episodes per tier, imitation steps) for a small but real run
-BUDGETS = {"InvertedPendulum-v5": (60_000, 50, 100_000), "Hopper-v5": (300_000, 50, 1_000_000)}
-FALLBACK_BUDGET = (200_000, 50, 500_000)
+DEFAULT_ENV = "Hopper-v5"
 DEMO_METHODS = ("compiler-e", "gail", "bc")
-DEMO_ALPHA = 0.2  # the expert ratio the demo annotates with (N = 100, as in the paper)
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How much the demo does on one env.
+
+    Attributes:
+        episodes: pool episodes per tier.
+        imitation_steps: env steps of each adversarial learner.
+        demonstrator_steps: PPO steps to train demonstrators, for envs none ship for.
+    """
+
+    episodes: int
+    imitation_steps: int
+    demonstrator_steps: int = 200_000
+
+
+BUDGETS: dict[str, Budget] = {
+    "Hopper-v5": Budget(100, 400_000),
+    "HalfCheetah-v5": Budget(100, 400_000),
+    "Walker2d-v5": Budget(100, 400_000),
+    "Swimmer-v5": Budget(100, 400_000),
+    "InvertedPendulum-v5": Budget(50, 100_000, demonstrator_steps=60_000),
+}
+"""Per-env budgets; other envs get :data:`FALLBACK_BUDGET`."""
+FALLBACK_BUDGET = Budget(50, 500_000)
 
 
 @dataclass(frozen=True)
@@ -31,16 +63,29 @@ class DemoConfig:
     """Settings of ``vpil demo``.
 
     Attributes:
-        env_id: gymnasium env id.
-        steps: demonstrator training steps (default: per env, :data:`BUDGETS`).
+        env_id: gymnasium env id; the paper's four use the shipped demonstrators.
+        alpha: the expert ratio of the annotated demonstrations (N = 100, as in the paper).
+        steps: env steps of each adversarial learner (default: per env, :data:`BUDGETS`).
         episodes: pool episodes per tier (default: per env).
         seed: seeds every stage.
+        plot: where the learning-curve PNG goes (default ``vpil-demo-<env>-seed<seed>.png``
+            in the current folder).
     """
 
     env_id: str = DEFAULT_ENV
+    alpha: float = 0.1
     steps: int | None = None
     episodes: int | None = None
     seed: int = 0
+    plot: str | None = None
+
+    @property
+    def budget(self) -> Budget:
+        return BUDGETS.get(self.env_id, FALLBACK_BUDGET)
+
+    @property
+    def plot_path(self) -> Path:
+        return Path(self.plot or f"vpil-demo-{slug(self.env_id)}-seed{self.seed}.png")
 
 
 @dataclass
@@ -48,30 +93,45 @@ class DemoSummary:
     artifacts: list[Artifact]
     tables: list[RowTable] = field(default_factory=list)
     lines: list[str] = field(default_factory=list)
+    compiler_e_nearest: bool | None = None
 
     @property
     def last(self) -> Artifact:
         return self.artifacts[-1]
 
 
+def demonstrators(config: DemoConfig, store: Store, progress: Progress) -> api.StageResult:
+    """The shipped demonstrators of the env, or (for an env none ship for) small PPO ones."""
+    shipped = builtin.ref_for(config.env_id)
+    if shipped is not None:
+        return api.StageResult(Demonstrators.resolve(store, shipped), reused=True)
+    return api.run(api.DemonstratorsConfig(env_id=config.env_id, steps=config.budget.demonstrator_steps,
+                                           seed=config.seed, n_checkpoints=30, screen_episodes=8, eval_episodes=10,
+                                           name=f"demo-{slug(config.env_id)}"), store, progress)
+
+
 def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> DemoSummary:
-    default_steps, default_episodes, imitation_steps = BUDGETS.get(config.env_id, FALLBACK_BUDGET)
-    trained = api.run(api.DemonstratorsConfig(env_id=config.env_id, steps=config.steps or default_steps,
-                                              seed=config.seed, n_checkpoints=30, screen_episodes=8, eval_episodes=10,
-                                              name=f"demo-{slug(config.env_id)}"), store, progress)
-    pool = api.run(api.CollectConfig(trained.artifact.ref, config.episodes or default_episodes, seed=config.seed,
-                                     mcap=True), store, progress)
-    annotated = api.run(api.AnnotateConfig(pool.artifact.ref, DEMO_ALPHA, 100, seed=config.seed), store, progress)
+    store.refuse_output_inside(config.plot_path, "--plot")
+    if config.plot_path.exists():
+        raise InputError(f"--plot {config.plot_path} already exists: give another path or remove it")
+    budget = config.budget
+    steps = config.steps or budget.imitation_steps
+    trained = demonstrators(config, store, progress)
+    pool = api.run(api.CollectConfig(trained.artifact.ref, config.episodes or budget.episodes, seed=config.seed),
+                   store, progress)
+    annotated = api.run(api.AnnotateConfig(pool.artifact.ref, config.alpha, 100, seed=config.seed), store, progress)
     occupied = api.run(api.OccupancyConfig(annotated.artifact.ref), store, progress)
     estimated = api.run(protocol_config("measured", annotated.artifact.ref, seed=config.seed, directions=DIRECTIONS,
                                         max_train_per_side=2_000), store, progress)  # the paper's network, less data
-    policies = [api.run(api.TrainConfig(annotated.artifact.ref, method, steps=imitation_steps,
-                                        eval_every=max(1, imitation_steps // 10), seed=config.seed,
+    policies = [api.run(api.TrainConfig(annotated.artifact.ref, method, steps=steps,
+                                        eval_every=max(1, steps // 10), seed=config.seed,
                                         alpha_estimate=estimated.artifact.ref if method == "compiler-e" else None),
                         store, progress) for method in DEMO_METHODS]
     results = (trained, pool, annotated, occupied, estimated, *policies)
+    tiers = trained.artifact.tiers()
+    learned = [p.artifact for p in policies]
     summary = DemoSummary([r.artifact for r in results])
-    summary.tables.append(demonstrators_table(trained.artifact, trained.artifact.tiers()))
+    summary.tables.append(demonstrators_table(trained.artifact, tiers))
     summary.tables.append(pool_returns_table(pool.artifact))
     summary.tables.append(annotation_table(annotated.artifact))
     truth = annotated.artifact.truth()  # evaluation: the estimate never saw this
@@ -79,12 +139,11 @@ def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> D
     low, high = estimated.artifact.interval
     summary.tables.append(RowTable("expert ratio", ["true α", "realised α", "α̂ under (BBE)", "95 % interval",
                                                     "α̂ over (BBE)"],
-                                   [[f"{DEMO_ALPHA:.3f}", f"{truth['realised_alpha']:.3f}", f"{m['alpha_under']:.3f}",
+                                   [[f"{config.alpha:.3f}", f"{truth['realised_alpha']:.3f}", f"{m['alpha_under']:.3f}",
                                      f"{low:.3f}–{high:.3f}", f"{m['alpha_over']:.3f}"]]))
     summary.lines += [f"warning: {flag}" for flag in estimated.artifact.flags]
-    summary.tables.append(policy_table([p.artifact for p in policies]))
-    summary.tables.append(outcome_table(DEMO_ALPHA, estimated.artifact.alpha, [p.artifact for p in policies],
-                                        trained.artifact.tiers()))
+    summary.tables.append(policy_table(learned))
+    summary.tables.append(outcome_table(config.alpha, estimated.artifact.alpha, learned, tiers))
     o = occupied.artifact.metrics
     summary.lines.append(f"Theorem 2 on a 2-D projection: TV(recovered p_E, true expert) = "
                          f"{o['tv_recovered_vs_true_expert']:.3f} vs TV(p+, true expert) = {o['tv_gamma_plus_vs_true_expert']:.3f}"
@@ -93,8 +152,26 @@ def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> D
         verb = "reused" if result.reused else "wrote"
         summary.lines.append(f"{verb} {result.artifact.kind:<14} {store.display_ref(result.artifact):<36} "
                              f"{result.artifact.path}")
-    summary.lines.append(f"inspect the log:  vpil --store {store.root} inspect {pool.artifact.path / 'trajectories.mcap'}")
+    staged = config.plot_path.with_name(f".{config.plot_path.name}.{os.getpid()}.png")  # whole or not at all
+    plots.methods_curves(staged, {p.metrics["method"]: p.curve() for p in learned},
+                         {t["tier"]: t["deterministic_return_mean"] for t in tiers},
+                         f"{config.env_id}, α = {config.alpha:g} (α̂ = {estimated.artifact.alpha:.3f}), seed {config.seed}")
+    os.replace(staged, config.plot_path)
+    summary.lines.append(f"learning curves: {config.plot_path.absolute()}")
+    summary.compiler_e_nearest = nearest_is_compiler_e(learned, tiers)
+    summary.lines.append("COMPILER-E, which never saw which demonstrations are expert, ended "
+                         + ("nearer the expert tier than GAIL and BC on Γ+" if summary.compiler_e_nearest
+                            else "NOT nearer the expert tier than both GAIL and BC on Γ+ this time")
+                         + " (final returns with the mean action)")
     return summary
+
+
+def nearest_is_compiler_e(policies: list[Artifact], tiers: list[dict]) -> bool:
+    """Whether COMPILER-E's final mean-action return is nearer the expert tier's (same mode)
+    than every other learner's."""
+    expert = next(t for t in tiers if t["tier"] == "expert")["deterministic_return_mean"]
+    gaps = {p.metrics["method"]: abs(expert - p.metrics["final_return_mean"]) for p in policies}
+    return all(gaps["compiler-e"] < gap for method, gap in gaps.items() if method != "compiler-e")
 
 
 def outcome_table(alpha: float, alpha_hat: float, policies: list[Artifact], tiers: list[dict]) -> RowTable:

@@ -14,3 +14,9 @@ ROOT = Path(__file__).parent
 """The shipped artifacts' store folder."""
 PREFIX = "builtin-"
 """Names of shipped artifacts start with this; ``builtin/NAME`` is the ref ``builtin-NAME``."""
+
+
+def ref_for(env_id: str) -> str | None:
+    """The ref of the shipped demonstrators of ``env_id`` (``Hopper-v5`` -> ``builtin/hopper``), or None."""
+    short = env_id.rsplit("-v", 1)[0].lower()
+    return f"builtin/{short}" if (ROOT / "demonstrators" / f"{PREFIX}{short}").is_dir() else None

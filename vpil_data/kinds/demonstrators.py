@@ -8,7 +8,7 @@ from vpil_data.envs.spec import EnvSpec
 from vpil_data.errors import InputError
 from vpil_data.formats.tables import read_table, rows
 from vpil_data.kinds.base import Kind
-from vpil_data.rl.policy import ActorCritic
+from vpil_data.rl.policy import Actor, load_policy
 
 EXPERT = "expert"
 """The name of the best tier; the non-experts are ``non-expert-1``, ``non-expert-2``, … (worst first)."""
@@ -38,9 +38,9 @@ class Demonstrators(Kind):
         """The tier table, one dict per tier (non-experts first, the expert last)."""
         return rows(read_table(self.file(TIERS_FILE), "tiers"))
 
-    def policy(self, tier: str) -> ActorCritic:
-        """The policy of one tier."""
+    def policy(self, tier: str) -> Actor:
+        """The policy of one tier (a PPO actor-critic or an ARS linear policy)."""
         for row in self.tiers():
             if row["tier"] == tier:
-                return ActorCritic.load(self.file(row["policy_file"]))
+                return load_policy(self.file(row["policy_file"]))
         raise InputError(f"demonstrators {self.ref} has no tier {tier!r}")

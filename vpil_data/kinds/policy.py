@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vpil_data.envs.spec import EnvSpec
+from vpil_data.formats.tables import read_table, rows
 from vpil_data.kinds.annotation import Annotation
 from vpil_data.kinds.base import Kind
 from vpil_data.rl.policy import ActorCritic
@@ -69,6 +70,10 @@ class Policy(Kind):
     def evaluation(self) -> dict:
         """The final evaluation record: seeds, reference, final returns."""
         return json.loads(self.file(EVALUATION_FILE).read_text())
+
+    def curve(self) -> list[dict]:
+        """The learning curve, one dict per evaluation (``step``, ``eval_return_mean``, ...)."""
+        return rows(read_table(self.file(CURVE_FILE), "learning-curve"))
 
     def reference(self) -> Reference:
         return Reference.from_record(self.evaluation()["reference"])

@@ -41,6 +41,28 @@ def learning_curve(path: Path, curve: list[dict], title: str) -> None:
     _save(fig, path, 100)
 
 
+def methods_curves(path: Path, curves: dict[str, list[dict]], tiers: dict[str, float], title: str) -> None:
+    """Several learners' deterministic evaluations against env steps, with the demonstrator
+    tiers' returns (same action mode) as horizontal lines; a learner evaluated once (BC) is a
+    dashed line at its return."""
+    fig = figure((6.4, 4))
+    ax = fig.subplots()
+    longest = max((row["step"] for curve in curves.values() for row in curve), default=1) or 1
+    for method, curve in curves.items():
+        steps = [row["step"] for row in curve]
+        returns = [row["eval_return_mean"] for row in curve]
+        if len(curve) > 1:
+            ax.plot(steps, returns, marker="o", markersize=3, label=method)
+        else:
+            ax.plot([0, longest], returns * 2, linestyle="--", label=f"{method} (no env steps)")
+    for tier, value in tiers.items():
+        ax.axhline(value, color="grey", linewidth=0.8, linestyle=":" if tier != "expert" else "-")
+        ax.annotate(tier, (longest, value), fontsize=7, color="grey", ha="right", va="bottom")
+    ax.set_xlabel("env steps"), ax.set_ylabel("return (mean action)"), ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8, loc="upper left")
+    _save(fig, path, 100)
+
+
 def alpha_trace(path: Path, results: list[dict], estimator: str) -> None:
     """α̂ per iteration of Algorithm 1, one line per direction."""
     fig = figure((5, 3.2))

@@ -246,12 +246,12 @@ class LinearPolicy:
         return policy
 
 
-Policy = ActorCritic | LinearPolicy
-"""What a demonstrators or policy artifact stores: either acts on raw observations."""
+Actor = ActorCritic | LinearPolicy
+"""Anything vpil stores that acts: a PPO actor-critic or an ARS linear policy, each on raw observations."""
 _FORMATS: dict[str, type[ActorCritic] | type[LinearPolicy]] = {CHECKPOINT_FORMAT: ActorCritic, LINEAR_FORMAT: LinearPolicy}
 
 
-def policy_from_checkpoint(data: dict[str, Any]) -> Policy:
+def policy_from_checkpoint(data: dict[str, Any]) -> Actor:
     """Rebuild whichever policy ``data`` (a ``checkpoint()`` dict) holds."""
     kind = _FORMATS.get(data.get("format")) if isinstance(data, dict) else None
     if kind is None:
@@ -259,7 +259,7 @@ def policy_from_checkpoint(data: dict[str, Any]) -> Policy:
     return kind.from_checkpoint(data)
 
 
-def load_policy(path: Path) -> Policy:
+def load_policy(path: Path) -> Actor:
     """A saved policy of either kind; a file that is not one is a one-line :class:`InputError`
     (loaded as data only: a policy file never runs code)."""
     try:

@@ -16,7 +16,7 @@ import torch
 
 from vpil_data.envs.spec import EnvSpec
 from vpil_data.formats.episode import Episode
-from vpil_data.rl.policy import ActorCritic
+from vpil_data.rl.policy import Actor
 from vpil_data.rl.vec_env import NO_SEED, VecEnv
 
 
@@ -44,7 +44,7 @@ class EpisodeRecord:
 
 
 def run_episodes(
-    policy: ActorCritic,
+    policy: Actor,
     spec: EnvSpec,
     seeds: Sequence[int],
     *,
@@ -138,7 +138,7 @@ class _Buffer:
         episode.truncations = np.asarray(self.truncations, dtype=bool)
 
 
-def evaluate(policy: ActorCritic, spec: EnvSpec, seeds: Sequence[int], **kwargs) -> tuple[np.ndarray, np.ndarray]:
+def evaluate(policy: Actor, spec: EnvSpec, seeds: Sequence[int], **kwargs) -> tuple[np.ndarray, np.ndarray]:
     """Returns and lengths of one episode per seed, in seed order; keyword arguments as :func:`run_episodes`."""
     returns, lengths = np.zeros(len(seeds)), np.zeros(len(seeds), dtype=int)
     for episode in run_episodes(policy, spec, seeds, **kwargs):
