@@ -4,17 +4,26 @@
 # skips every env whose artifact exists (same config, same fingerprint) and trains the rest.
 # Usage: benchmarks/builtin_demonstrators.sh [ENV ...]   (default: all four)
 #
-# Budgets: enough ARS steps to pass the paper's Table-1 expert; checkpoints dense enough
-# that the learning phase (where the non-expert tiers come from) holds several of them.
+# Budgets: enough steps to pass the paper's Table-1 expert; checkpoints dense enough that
+# the learning phase (where the non-expert tiers come from) holds several of them.
 # Swimmer's learner finds its best policy within ~100k steps, so it trains for no more.
+# ARS's linear policies are measured, and their pools collected, with the mean action
+# (--deterministic), as the paper's DDPG demonstrators act: with sampled actions the
+# Hopper expert falls in some episodes (3,364 ± 469 against 3,528 ± 4 with the mean
+# action). HalfCheetah's linear policies flip over now and then even with the mean action
+# (2,957 ± 1,948), so HalfCheetah trains with PPO, whose Gaussian policy it learns steadily.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 store="${STORE:-/work/bench/store}"
-declare -A steps=([HalfCheetah-v5]=4000000 [Hopper-v5]=10000000 [Walker2d-v5]=20000000 [Swimmer-v5]=100000)
-declare -A checkpoints=([HalfCheetah-v5]=100 [Hopper-v5]=200 [Walker2d-v5]=200 [Swimmer-v5]=100)
-for env in ${@:-HalfCheetah-v5 Hopper-v5 Walker2d-v5 Swimmer-v5}; do
+declare -A recipe=(
+  [Hopper-v5]="--algo ars --steps 10000000 --checkpoints 200 --deterministic"
+  [Walker2d-v5]="--algo ars --steps 20000000 --checkpoints 200 --deterministic"
+  [Swimmer-v5]="--algo ars --steps 100000 --checkpoints 100 --deterministic"
+  [HalfCheetah-v5]="--algo ppo --steps 2000000 --checkpoints 100"
+)
+for env in ${@:-Hopper-v5 Walker2d-v5 Swimmer-v5 HalfCheetah-v5}; do
   name="builtin-$(echo "${env%-v*}" | tr '[:upper:]' '[:lower:]')"
   echo "== $env as $name $(date -u +%FT%TZ)"
-  .venv/bin/vpil --store "$store" demonstrators train --env "$env" --algo ars --steps "${steps[$env]}" \
-    --checkpoints "${checkpoints[$env]}" --eval-episodes 50 --name "$name"
+  # shellcheck disable=SC2086
+  .venv/bin/vpil --store "$store" demonstrators train --env "$env" ${recipe[$env]} --eval-episodes 50 --name "$name"
 done

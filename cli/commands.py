@@ -38,7 +38,7 @@ def _fractions(ctx, param, value):
 def render(table: RowTable, to_stdout: bool = False) -> None:
     rich_table = Table(title=table.title, title_justify="left")
     for column in table.columns:
-        rich_table.add_column(column)
+        rich_table.add_column(column, overflow="fold")  # wrap long refs rather than cut them
     for row in table.rows:
         rich_table.add_row(*(str(cell) for cell in row))
     (out if to_stdout else err).print(rich_table)
@@ -94,7 +94,7 @@ def demonstrators_show(store: Store, ref: str) -> None:
 def demonstrators_list(store: Store) -> None:
     """Table 1 of every demonstrators artifact: the store's and those shipped with vpil
     (builtin-*, usable anywhere as builtin/NAME, e.g. --demonstrators builtin/hopper)."""
-    render(table1(store.list(Demonstrators.KIND)), to_stdout=True)
+    render(table1(store.list(Demonstrators.KIND, shipped=True)), to_stdout=True)
 
 
 # -- collect and export --------------------------------------------------------------------
@@ -105,7 +105,7 @@ def demonstrators_list(store: Store) -> None:
                help="demonstrators ref, e.g. hopper-v5-ppo@1")
 @config_option(api.CollectConfig, "episodes", "--episodes")
 @config_option(api.CollectConfig, "seed", "--seed")
-@config_option(api.CollectConfig, "deterministic", "--deterministic")
+@config_option(api.CollectConfig, "deterministic", "--deterministic/--sampled", default=None)
 @config_option(api.CollectConfig, "mcap", "--mcap")
 @config_option(api.CollectConfig, "name", "--name")
 @click.option("--force", is_flag=True, help="make a new version even if this config was run before")

@@ -207,12 +207,14 @@ class Store:
         shared = any(self.versions(k, artifact.name) for k in KINDS if k != artifact.kind)
         return f"{artifact.kind}/{artifact.ref}" if shared else artifact.ref
 
-    def list(self, kind: str | None = None, broken: list[str] | None = None) -> list[Artifact]:
-        """Every artifact (of ``kind``). With ``broken``, an artifact whose manifest cannot be
-        read is described there and left out instead of failing the whole listing."""
+    def list(self, kind: str | None = None, broken: list[str] | None = None, shipped: bool = False) -> list[Artifact]:
+        """Every artifact (of ``kind``) in the store; with ``shipped``, also those shipped with
+        vpil that the store does not shadow. With ``broken``, an artifact whose manifest cannot
+        be read is described there and left out instead of failing the whole listing."""
         result = []
+        roots = (self.root, builtin.ROOT) if shipped else (self.root,)
         for k in [kind] if kind else KINDS:
-            names = {p.name for root in (self.root, builtin.ROOT) if (root / k).is_dir() for p in (root / k).iterdir()
+            names = {p.name for root in roots if (root / k).is_dir() for p in (root / k).iterdir()
                      if p.is_dir() and (root == self.root or p.name.startswith(builtin.PREFIX))}
             for name in sorted(names):
                 for version in self.versions(k, name):

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from vpil_data import builtin
 from vpil_data.artifacts.store import Artifact
 
 
@@ -32,7 +33,8 @@ def demonstrators_table(artifact: Artifact, tiers: list[dict]) -> RowTable:
 
 def table1(artifacts: list[Artifact]) -> RowTable:
     """The paper's Table 1 over several demonstrators artifacts: per env the dims of S and A
-    and each tier's return mean ± std (a non-expert's share of the expert's in brackets)."""
+    and each tier's return mean ± std (a non-expert's share of the expert's in brackets).
+    Shipped artifacts are named as they are typed, ``builtin/NAME@version``."""
     width = max((len(a.metrics["tiers"]) for a in artifacts), default=3)
     names = [f"non-expert-{k + 1}" for k in range(width - 1)] + ["expert"]
     table = RowTable("demonstrators (Table 1)", ["ref", "env", "algo", "dim S", "dim A", *names, "episodes per tier"])
@@ -47,7 +49,9 @@ def table1(artifacts: list[Artifact]) -> RowTable:
                 continue
             share = f" ({tier['return_mean'] / expert:.0%})" if name != "expert" and expert else ""
             cells.append(mean_std(tier["return_mean"], tier["return_std"]) + share)
-        table.rows.append([a.ref, a.config["env_id"], a.config.get("algo", "ppo"), a.metrics["obs_dim"],
+        shipped = a.path.is_relative_to(builtin.ROOT)
+        ref = f"builtin/{a.name.removeprefix(builtin.PREFIX)}@{a.version}" if shipped else a.ref
+        table.rows.append([ref, a.config["env_id"], a.config.get("algo", "ppo"), a.metrics["obs_dim"],
                            a.metrics["act_dim"], *cells, a.config.get("eval_episodes", "")])
     return table
 

@@ -30,7 +30,9 @@ class CollectConfig:
         demonstrators: ref of the demonstrators artifact.
         episodes: episodes per tier.
         seed: seeds the env resets (one seed per episode, recorded) and the action noise.
-        deterministic: act with the mean action instead of sampling (the paper samples).
+        deterministic: act with the mean action instead of sampling; by default the mode the
+            demonstrators' tiers were measured in (sampled for PPO ones, as the paper samples;
+            the mean action for the shipped ARS ones), so a pool's tiers are the ones listed.
         mcap: also write ``trajectories.mcap`` for Foxglove.
         n_envs: envs stepped in parallel per tier.
         name: the artifact's name (default: the demonstrators' name ending in ``-pool``).
@@ -39,7 +41,7 @@ class CollectConfig:
     demonstrators: str
     episodes: int = 100
     seed: int = 0
-    deterministic: bool = False
+    deterministic: bool | None = None
     mcap: bool = False
     n_envs: int = 8
     name: str | None = None
@@ -70,8 +72,9 @@ def run(config: CollectConfig, store: Store, progress: Progress = no_progress, f
     env = source.env
     tiers = source.tiers()
     name = config.name or source.child_name(Pool.SUFFIX)
+    deterministic = bool(source.config.get("deterministic", False)) if config.deterministic is None else config.deterministic
     plain = config_dict(config) | {"demonstrators": source.ref, "name": name, "env_id": env.env_id,
-                                   "env_kwargs": dict(env.kwargs)}
+                                   "env_kwargs": dict(env.kwargs), "deterministic": deterministic}
     total = config.episodes * len(tiers)
 
     def write(draft: Draft) -> None:
@@ -84,7 +87,7 @@ def run(config: CollectConfig, store: Store, progress: Progress = no_progress, f
                 ids = range(k * config.episodes, (k + 1) * config.episodes)
                 seeds = [episode_seed(config.seed, i) for i in ids]
                 records = sorted(
-                    run_episodes(policy, env, seeds, deterministic=config.deterministic,
+                    run_episodes(policy, env, seeds, deterministic=deterministic,
                                  action_seed=action_seed(config.seed, k), record=True, envs=envs),
                     key=lambda r: r.index,
                 )
