@@ -12,9 +12,10 @@ did when the learners seeded the global generator.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Callable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -31,6 +32,23 @@ def use_threads(n: int) -> None:
         n: threads, at least 1.
     """
     torch.set_num_threads(n)
+
+
+@contextlib.contextmanager
+def threads(n: int) -> Iterator[None]:
+    """Run a block with ``n`` intra-op threads of torch, then restore the count.
+
+    Acting with a small network on a handful of observations is fastest on one thread: the
+    others only spin, on the cores the env workers need (measured in ``vpil collect`` on
+    HalfCheetah with two other jobs on the machine: 640 env steps/s with torch's default two
+    threads, 4,600 with one).
+    """
+    before = torch.get_num_threads()
+    use_threads(n)
+    try:
+        yield
+    finally:
+        use_threads(before)
 
 
 def linear(in_features: int, out_features: int, generator: torch.Generator | None = None) -> nn.Linear:

@@ -16,6 +16,7 @@ import torch
 
 from vpil_data.envs.spec import EnvSpec
 from vpil_data.formats.episode import Episode
+from vpil_data.nn import threads
 from vpil_data.rl.policy import Actor
 from vpil_data.rl.vec_env import NO_SEED, VecEnv
 
@@ -76,7 +77,7 @@ def run_episodes(
     generator = torch.Generator().manual_seed(action_seed)
     running = [i if i < len(seeds) else -1 for i in range(n_envs)]  # each env's episode index; -1: idle
     pending = list(range(n_envs, len(seeds)))
-    with nullcontext(envs) if envs is not None else VecEnv(spec, n_envs, n_workers) as envs:
+    with nullcontext(envs) if envs is not None else VecEnv(spec, n_envs, n_workers) as envs, threads(1):
         obs = envs.reset([seeds[i] if i >= 0 else NO_SEED for i in running])
         buffers = [_Buffer(o) for o in obs] if record else []
         returns, lengths = np.zeros(n_envs), np.zeros(n_envs, dtype=int)
