@@ -200,3 +200,17 @@ def test_use_threads_sets_torch_threads():
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+
+
+def test_threads_sets_the_count_for_the_block_and_restores_it():
+    import torch
+
+    from vpil_data.nn import threads, use_threads
+
+    use_threads(2)
+    with threads(1):
+        assert torch.get_num_threads() == 1
+    assert torch.get_num_threads() == 2
+    with pytest.raises(RuntimeError), threads(1):
+        raise RuntimeError("restored even so")
+    assert torch.get_num_threads() == 2
