@@ -18,13 +18,13 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
 from vpil_data.envs.spec import EnvSpec
 from vpil_data.errors import InputError
 from vpil_data.rl.policy import LinearPolicy, RunningMeanStd
+from vpil_data.rl.training import CheckpointFn, ProgressFn, TrainResult
 from vpil_data.rl.vec_env import NO_SEED, VecEnv
 
 
@@ -77,22 +77,6 @@ PRESETS: dict[str, ARSConfig] = {
 def preset(env_id: str) -> ARSConfig:
     """The ARS settings for ``env_id``: its :data:`PRESETS` entry, else the defaults."""
     return PRESETS.get(env_id, ARSConfig())
-
-
-@dataclass
-class TrainResult:
-    policy: LinearPolicy
-    episodes: list[tuple[int, float, int]]  # (env step at the episode's end, unshifted return, length)
-    env_steps: int
-    wall_time_s: float
-
-    @property
-    def steps_per_second(self) -> float:
-        return self.env_steps / self.wall_time_s
-
-
-ProgressFn = Callable[[int, dict[str, float]], None]
-CheckpointFn = Callable[[int, LinearPolicy], None]
 
 
 def rollouts(envs: VecEnv, weights: np.ndarray, policy: LinearPolicy, seeds: np.ndarray,

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -25,6 +25,7 @@ from vpil_data.envs.spec import EnvInfo, EnvSpec
 from vpil_data.errors import InputError
 from vpil_data.nn import use_threads
 from vpil_data.rl.policy import ActorCritic, PolicyConfig, RunningMeanStd
+from vpil_data.rl.training import CheckpointFn, ProgressFn, TrainResult
 from vpil_data.rl.vec_env import VecEnv
 
 
@@ -125,22 +126,6 @@ def preset(name: str, **overrides: Any) -> PPOConfig:
     if name not in PRESETS:
         raise InputError(f"unknown PPO preset {name!r}: choose from {', '.join(PRESETS)}")
     return replace(PRESETS[name], **overrides)
-
-
-@dataclass
-class TrainResult:
-    policy: ActorCritic
-    episodes: list[tuple[int, float, int]]  # (env step at the episode's end, return, length)
-    env_steps: int
-    wall_time_s: float
-
-    @property
-    def steps_per_second(self) -> float:
-        return self.env_steps / self.wall_time_s
-
-
-ProgressFn = Callable[[int, dict[str, float]], None]
-CheckpointFn = Callable[[int, ActorCritic], None]
 
 
 def resolve_device(name: str) -> torch.device:
