@@ -10,6 +10,11 @@ learner that imitates Γ+ (GAIL, BC) learns a non-expert, while COMPILER-E recov
 expert's occupancy from Γ± (Theorem 2) with an α it estimated itself. The paper's four
 envs use the demonstrators that ship with vpil (``builtin/<env>``); any other env trains
 small PPO demonstrators first, as the demo always did.
+
+The default env is HalfCheetah: its episodes all last 1,000 steps, so Γ+'s transitions
+are as non-expert as its trajectories. On Hopper the expert's episodes are two to three
+times longer than the non-experts' (they fall), most of Γ+'s transitions are the
+expert's, and GAIL reaches the expert too (docs/benchmarks.md, "The demo").
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ from vpil_data.report.tables import RowTable, demonstrators_table
 from vpil_data.stages.base import Progress, no_progress
 from vpil_data.stages.estimate_alpha import DIRECTIONS, protocol_config
 
-DEFAULT_ENV = "Hopper-v5"
+DEFAULT_ENV = "HalfCheetah-v5"
 DEMO_METHODS = ("compiler-e", "gail", "bc")
 
 
@@ -48,8 +53,8 @@ class Budget:
 
 
 BUDGETS: dict[str, Budget] = {
+    "HalfCheetah-v5": Budget(100, 800_000),
     "Hopper-v5": Budget(100, 400_000),
-    "HalfCheetah-v5": Budget(100, 400_000),
     "Walker2d-v5": Budget(100, 400_000),
     "Swimmer-v5": Budget(100, 400_000),
     "InvertedPendulum-v5": Budget(50, 100_000, demonstrator_steps=60_000),
