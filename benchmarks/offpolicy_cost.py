@@ -26,7 +26,7 @@ def sb3_rate(algo: str, env_id: str, steps: int) -> float:
     import torch
     from stable_baselines3 import SAC, TD3
 
-    torch.set_num_threads(os.cpu_count() or 1)
+    torch.set_num_threads(1)  # a second thread only spins when the machine is shared
     model = {"td3": TD3, "sac": SAC}[algo]("MlpPolicy", env_id, learning_starts=WARMUP, batch_size=256,
                                            policy_kwargs={"net_arch": [256, 256]}, seed=0, device="cpu", verbose=0)
     model.learn(WARMUP)
