@@ -223,9 +223,6 @@ class LinearPolicy:
         noise = torch.randn(actions.shape, generator=generator, dtype=torch.float64).numpy()
         return actions + noise * (self.action_noise * (self.action_high - self.action_low) / 2)
 
-    def copy(self) -> "LinearPolicy":
-        return LinearPolicy.from_checkpoint(self.checkpoint())
-
     def checkpoint(self) -> dict[str, Any]:
         """Everything needed to rebuild the policy; plain types and tensors only."""
         return {"format": LINEAR_FORMAT, "obs_dim": self.obs_dim, "act_dim": self.act_dim,
