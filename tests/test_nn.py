@@ -66,10 +66,12 @@ def test_policy_from_a_generator_matches_the_globally_seeded_one(config):
 def test_discriminator_keeps_its_checkpoint_keys():
     rng = np.random.default_rng(0)
     trainer = DiscriminatorTrainer(*discriminator_data(rng), objectives.compiler(0.3),
-                                   DiscriminatorConfig(hidden=(8, 6)), seed=0)
-    assert sorted(trainer.state()["network"]) == sorted(
+                                   DiscriminatorConfig(hidden=(8, 6)), seeds=0)
+    state = trainer.state()["network"]
+    assert sorted(state) == sorted(
         ["mean", "std", "body.0.weight", "body.0.bias", "body.2.weight", "body.2.bias", "body.4.weight", "body.4.bias"])
-    assert isinstance(trainer.network, vnn.NormalisedMLP)
+    assert state["body.0.weight"].shape == (8, 4)  # one member's slice: the layout of a solo NormalisedMLP
+    vnn.NormalisedMLP(4, (8, 6), torch.nn.Tanh, np.zeros(4), np.ones(4)).load_state_dict(state)
 
 
 # -- nothing seeds or draws from torch's global generator ------------------------------------
@@ -80,7 +82,7 @@ def test_seeded_learners_leave_the_global_generator_alone():
     rng = np.random.default_rng(0)
     info = PENDULUM.describe()
 
-    learner = ppo.PPO(info, TINY, 2 * 64 * 2, seed=3)
+    learner = ppo.PPO(info, TINY, 2 * 64 * 2, seeds=3)
     with VecEnv(PENDULUM, TINY.n_envs, 1) as envs:
         learner.start(envs)
         learner.learn(learner.collect(envs))
@@ -89,21 +91,21 @@ def test_seeded_learners_leave_the_global_generator_alone():
 
     data, trajectories = discriminator_data(rng)
     trainer = DiscriminatorTrainer(data, trajectories, objectives.compiler(0.3),
-                                   DiscriminatorConfig(hidden=(8,), updates=3, gradient_penalty=1.0), seed=4)
-    trainer.update(rng.normal(size=(50, 4)))
-    trainer.update(rng.normal(size=(50, 4)), np.ones(50))  # weighted (multinomial) sampling too
+                                   DiscriminatorConfig(hidden=(8,), updates=3, gradient_penalty=1.0), seeds=4)
+    trainer.update(rng.normal(size=(1, 50, 4)))
+    trainer.update(rng.normal(size=(1, 50, 4)), [np.ones(50)])  # weighted (multinomial) sampling too
 
     train_bc(info, rng.normal(size=(200, info.obs_dim)), rng.normal(size=(200, info.act_dim)),
              BCConfig(epochs=2, batch_size=32), seed=5)
     train_classifier(rng.normal(size=(100, 3)), rng.normal(1, 1, (100, 3)), SMALL_CLASSIFIER, rng)
-    ActorCritic.from_checkpoint(learner.policy.checkpoint())
+    ActorCritic.from_checkpoint(learner.member(0).checkpoint())
 
     assert torch.equal(torch.get_rng_state(), before)
 
 
 def test_ppo_loads_a_state_saved_with_the_global_generator():
     info = PENDULUM.describe()
-    a = ppo.PPO(info, TINY, 2 * 64 * 3, seed=3)
+    a = ppo.PPO(info, TINY, 2 * 64 * 3, seeds=3)
     with VecEnv(PENDULUM, TINY.n_envs, 1) as envs:
         a.start(envs)
         a.learn(a.collect(envs))
@@ -111,7 +113,7 @@ def test_ppo_loads_a_state_saved_with_the_global_generator():
     buffer = io.BytesIO()
     torch.save({**a.state(), "torch_rng": torch.Generator().manual_seed(77).get_state()}, buffer)
     buffer.seek(0)
-    b = ppo.PPO(info, TINY, 2 * 64 * 3, seed=99)
+    b = ppo.PPO(info, TINY, 2 * 64 * 3, seeds=99)
     before = torch.get_rng_state()
     b.load_state(torch.load(buffer, weights_only=False))
     assert torch.equal(torch.get_rng_state(), before)  # the old key is ignored, not restored
@@ -132,9 +134,9 @@ def test_construction_order_does_not_matter():
     info = PENDULUM.describe()
     data, trajectories = discriminator_data(np.random.default_rng(0))
     config = DiscriminatorConfig(hidden=(8,))
-    make_ppo = lambda: params(ppo.PPO(info, TINY, 1000, seed=0).policy)  # noqa: E731
+    make_ppo = lambda: params(ppo.PPO(info, TINY, 1000, seeds=0).policy)  # noqa: E731
     make_discriminator = lambda: params(  # noqa: E731
-        DiscriminatorTrainer(data, trajectories, objectives.compiler(0.3), config, seed=1).network)
+        DiscriminatorTrainer(data, trajectories, objectives.compiler(0.3), config, seeds=1).network)
     make_bc = lambda: params(train_bc(info, np.ones((20, info.obs_dim)), np.zeros((20, info.act_dim)),  # noqa: E731
                                       BCConfig(epochs=1), seed=2)[0])
     x = np.random.default_rng(1).normal(size=(60, 3))

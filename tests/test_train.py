@@ -259,16 +259,17 @@ def test_discriminator_learns_to_reward_demonstration_like_samples(penalty):
     trainer = DiscriminatorTrainer({objectives.GAMMA_PLUS: demonstrations},
                                    {objectives.GAMMA_PLUS: np.arange(len(demonstrations)) // 100}, objectives.gail(),
                                    DiscriminatorConfig(hidden=(32,), updates=300, learning_rate=1e-3,
-                                                       gradient_penalty=penalty), seed=0)
-    stats = trainer.update(policy_samples)
-    expert_like, policy_like = trainer.reward(demonstrations[:100], "neg-log-d"), trainer.reward(policy_samples[:100], "neg-log-d")
+                                                       gradient_penalty=penalty), seeds=0)
+    stats, = trainer.update(policy_samples[None])
+    expert_like = trainer.reward(demonstrations[None, :100], "neg-log-d")
+    policy_like = trainer.reward(policy_samples[None, :100], "neg-log-d")
     assert expert_like.mean() > policy_like.mean() + (1.0 if not penalty else 0.2)
     if not penalty:
         assert stats["discriminator_accuracy"] > 0.95
     if penalty:  # the penalised critic stays near 1-Lipschitz between the two samples
-        points = torch.as_tensor(np.linspace(-1, 1, 50)[:, None].repeat(3, 1), dtype=torch.float32).requires_grad_(True)
+        points = torch.as_tensor(np.linspace(-1, 1, 50)[None, :, None].repeat(3, 2), dtype=torch.float32).requires_grad_(True)
         gradient, = torch.autograd.grad(trainer.network(points).sum(), points)
-        assert gradient.norm(dim=1).max() < 3.0
+        assert gradient.norm(dim=-1).max() < 3.0
 
 
 def test_discriminator_state_round_trip():
@@ -278,8 +279,8 @@ def test_discriminator_state_round_trip():
     data = {objectives.GAMMA_PLUS: rng.normal(size=(100, 2)), objectives.GAMMA_MINUS: rng.normal(size=(100, 2))}
     trajectories = {k: np.arange(100) // 10 for k in data}
     make = lambda: DiscriminatorTrainer(data, trajectories, objectives.compiler(0.3), DiscriminatorConfig(hidden=(8,)),  # noqa: E731
-                                        seed=0)
-    a, policy = make(), rng.normal(size=(64, 2))
+                                        seeds=0)
+    a, policy = make(), rng.normal(size=(1, 64, 2))
     a.update(policy)
     buffer = io.BytesIO()
     torch.save(a.state(), buffer)  # as a checkpoint travels: through a file
@@ -328,8 +329,8 @@ def test_policy_weights_decide_which_policy_rows_the_discriminator_sees():
     weights = np.r_[np.ones(500), np.zeros(500)]
     trainer = DiscriminatorTrainer({objectives.GAMMA_PLUS: demonstrations},
                                    {objectives.GAMMA_PLUS: np.arange(1000) // 50}, objectives.gail(),
-                                   DiscriminatorConfig(hidden=(16,), updates=200, learning_rate=3e-3), seed=0)
-    stats = trainer.update(policy, weights)
+                                   DiscriminatorConfig(hidden=(16,), updates=200, learning_rate=3e-3), seeds=0)
+    stats, = trainer.update(policy[None], [weights])
     assert stats["discriminator_accuracy"] > 0.95  # with the zero-weight rows drawn it could not pass 0.75
 
 
@@ -344,7 +345,7 @@ def test_an_adversarial_round_weights_the_policys_episodes(pipeline, annotation,
     pairs = {objectives.GAMMA_PLUS: gamma.plus.features(), objectives.GAMMA_MINUS: gamma.minus.features()}
     trajectories = {objectives.GAMMA_PLUS: gamma.plus.trajectories, objectives.GAMMA_MINUS: gamma.minus.trajectories}
     trainer = adversarial.AdversarialTrainer(spec.describe(), pairs, trajectories, objectives.compiler(0.5), TINY,
-                                             total_steps=2048, seed=0)
+                                             total_steps=2048, seeds=0)
     seen = {}
     update = trainer.discriminator.update
     monkeypatch.setattr(trainer.discriminator, "update",
@@ -354,15 +355,16 @@ def test_an_adversarial_round_weights_the_policys_episodes(pipeline, annotation,
     with VecEnv(spec, TINY.ppo.n_envs, 1) as envs:
         trainer.learner.start(envs)
         trainer.round(envs)
-    dones = seen["rollout"].dones
+    dones = seen["rollout"].dones[:, 0]  # the one seed's
     assert dones.any()  # InvertedPendulum's random start policy falls within the rollout
-    typical = np.mean([length for _, _, length in trainer.learner.episodes])  # the episodes it finished
+    typical = np.mean([length for _, _, length in trainer.learner.episodes[0]])  # the episodes it finished
     expected = sampling.rollout_weights(dones, np.zeros(TINY.ppo.n_envs), typical, "episode")
-    np.testing.assert_allclose(seen["weights"], expected)
+    weights, = seen["weights"]
+    np.testing.assert_allclose(weights, expected)
     # a finished episode of T steps: its rows weigh 1/T each, one episode's worth in all
     column = dones[:, 0]
     end = int(np.flatnonzero(column)[0])
-    np.testing.assert_allclose(seen["weights"].reshape(dones.shape)[: end + 1, 0], 1 / (end + 1))
+    np.testing.assert_allclose(weights.reshape(dones.shape)[: end + 1, 0], 1 / (end + 1))
 
 
 def test_a_reference_stored_before_the_per_mode_one_still_reads():
@@ -385,10 +387,10 @@ def test_the_policys_samples_carry_the_actions_the_env_executed(pipeline, annota
     pairs = {objectives.GAMMA_PLUS: gamma.plus.features(), objectives.GAMMA_MINUS: gamma.minus.features()}
     trajectories = {objectives.GAMMA_PLUS: gamma.plus.trajectories, objectives.GAMMA_MINUS: gamma.minus.trajectories}
     trainer = adversarial.AdversarialTrainer(info, pairs, trajectories, objectives.compiler(0.5), TINY,
-                                             total_steps=2048, seed=0)
+                                             total_steps=2048, seeds=0)
     seen = {}
     monkeypatch.setattr(trainer.discriminator, "update",
-                        lambda samples, weights=None: seen.setdefault("samples", samples) is None or {})
+                        lambda samples, weights=None: seen.setdefault("samples", samples) is None or [{}])
     collect_rollout = trainer.learner.collect
     monkeypatch.setattr(trainer.learner, "collect", lambda envs: seen.setdefault("rollout", collect_rollout(envs)))
     with VecEnv(spec, TINY.ppo.n_envs, 1) as envs:
@@ -396,6 +398,6 @@ def test_the_policys_samples_carry_the_actions_the_env_executed(pipeline, annota
         trainer.round(envs)
     _, raw = seen["rollout"].transitions()
     assert (np.abs(raw) > info.action_high).any()  # the Gaussian policy samples past the bounds
-    actions = seen["samples"][:, info.obs_dim:]
+    actions = seen["samples"][..., info.obs_dim:]
     assert (actions <= info.action_high).all() and (actions >= info.action_low).all()
     np.testing.assert_array_equal(actions, np.clip(raw, info.action_low, info.action_high))

@@ -15,7 +15,7 @@ from __future__ import annotations
 import contextlib
 import math
 from dataclasses import dataclass
-from typing import Callable, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -118,6 +118,130 @@ class NormalisedMLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(n, in_dim) inputs -> (n,) logits."""
         return self.body((x - self.mean) / self.std).squeeze(-1)
+
+
+class StackedNormalisedMLP(nn.Module):
+    """K :class:`NormalisedMLP` members of one shape, stacked: (K, n, in_dim) -> (K, n) logits.
+
+    Its state_dict is the members' own, keys unchanged, each value with a leading K dimension.
+    """
+
+    def __init__(self, members: Sequence[NormalisedMLP]) -> None:
+        super().__init__()
+        self.body = stack_mlp([m.body for m in members])
+        self.register_buffer("mean", torch.stack([m.mean for m in members]))
+        self.register_buffer("std", torch.stack([m.std for m in members]))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.body((x - self.mean[:, None]) / self.std[:, None]).squeeze(-1)
+
+
+class StackedLinear(nn.Module):
+    """K independent linear layers applied at once: ``y[k] = x[k] W[k]ᵀ + b[k]``.
+
+    ``weight`` is (K, out, in) and ``bias`` (K, out), so member k's slice has the layout of
+    an ``nn.Linear`` state_dict. Every op acts on each member's slice alone, and its result
+    for member k does not depend on K (checked bit for bit in the tests): a learner trained
+    among K others computes what it computes alone.
+    """
+
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(weight)
+        self.bias = nn.Parameter(bias)
+
+    @classmethod
+    def stack(cls, layers: Sequence[nn.Linear]) -> "StackedLinear":
+        return cls(torch.stack([layer.weight.detach() for layer in layers]),
+                   torch.stack([layer.bias.detach() for layer in layers]))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(K, n, in) -> (K, n, out)."""
+        if self.weight.shape[1] == 1:
+            # torch computes a one-column batched matmul of batch size 1 another way (gemv)
+            # than one of batch size K; the product written out is the same for every K
+            return (x * self.weight).sum(-1, keepdim=True) + self.bias[:, None, :]
+        return torch.baddbmm(self.bias[:, None, :], x, self.weight.transpose(1, 2))
+
+
+def stack_mlp(members: Sequence[nn.Sequential]) -> nn.Sequential:
+    """The K MLPs ``members`` (of one shape, from :func:`mlp`) as one stacked MLP.
+
+    Module indices stay those of :func:`mlp`, so the stacked state_dict has the members'
+    keys, each value with a leading member dimension.
+    """
+    return nn.Sequential(*(StackedLinear.stack([m[i] for m in members]) if isinstance(layer, nn.Linear) else layer
+                           for i, layer in enumerate(members[0])))
+
+
+def member_state(stacked: nn.Module, k: int) -> dict[str, torch.Tensor]:
+    """Member ``k``'s state_dict from a stacked module whose every entry has a leading member
+    dimension (copies, not views)."""
+    return {key: value[k].detach().clone() for key, value in stacked.state_dict().items()}
+
+
+def finite_members(stacked: nn.Module) -> torch.Tensor:
+    """(K,) bool: which members' parameters are all finite."""
+    return torch.stack([torch.isfinite(p.detach()).flatten(1).all(1) for p in stacked.parameters()]).all(0)
+
+
+class Adam(torch.optim.Optimizer):
+    """Adam (Kingma & Ba 2015, Algorithm 1) from elementwise ops that each round once.
+
+    torch's fused and foreach Adams use compound kernels (lerp, addcmul, fused multiply-add)
+    whose vectorised body and scalar tail round differently; which elements of a stacked
+    tensor land in the tail depends on its size, so a member's update would depend on K.
+    Products, sums, quotients and square roots round alike on either path. The state_dict
+    has torch Adam's layout (``step``, ``exp_avg``, ``exp_avg_sq`` per parameter), so
+    checkpoints of either load into the other.
+    """
+
+    def __init__(self, params, lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> None:
+        super().__init__(params, {"lr": lr, "betas": betas, "eps": eps})
+
+    @torch.no_grad()
+    def step(self, closure=None) -> None:
+        for group in self.param_groups:
+            params = [p for p in group["params"] if p.grad is not None]
+            if not params:
+                continue
+            for p in params:
+                if not self.state[p]:
+                    self.state[p] = {"step": torch.tensor(0.0), "exp_avg": torch.zeros_like(p),
+                                     "exp_avg_sq": torch.zeros_like(p)}
+            states = [self.state[p] for p in params]
+            grads = [p.grad for p in params]
+            m, v = [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states]
+            for s in states:
+                s["step"] += 1
+            step = float(states[0]["step"])
+            beta1, beta2 = group["betas"]
+            torch._foreach_mul_(m, beta1)  # m ← β1 m + (1 − β1) g
+            torch._foreach_add_(m, torch._foreach_mul(grads, 1 - beta1))
+            torch._foreach_mul_(v, beta2)  # v ← β2 v + (1 − β2) g²
+            torch._foreach_add_(v, torch._foreach_mul(torch._foreach_mul(grads, grads), 1 - beta2))
+            # θ ← θ − lr / (1 − β1^t) · m / (√v / √(1 − β2^t) + ε)
+            denominator = torch._foreach_add(torch._foreach_div(torch._foreach_sqrt(v), math.sqrt(1 - beta2**step)),
+                                             group["eps"])
+            update = torch._foreach_div(m, denominator)
+            torch._foreach_mul_(update, group["lr"] / (1 - beta1**step))
+            torch._foreach_sub_(params, update)
+
+
+def member_optimiser_state(optimiser: torch.optim.Optimizer, k: int) -> dict[str, Any]:
+    """Member ``k``'s slice of a stacked model's optimiser state_dict (its moments; the shared step)."""
+    full = optimiser.state_dict()
+    return {"state": {i: {name: value if name == "step" else value[k].clone() for name, value in moments.items()}
+                      for i, moments in full["state"].items()},
+            "param_groups": full["param_groups"]}
+
+
+def stack_optimiser_states(states: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The members' optimiser state_dicts (:func:`member_optimiser_state`) as one of the stacked model."""
+    moments = [s["state"] for s in states]
+    return {"param_groups": states[0]["param_groups"],
+            "state": {i: {name: moments[0][i][name] if name == "step" else torch.stack([m[i][name] for m in moments])
+                          for name in moments[0][i]} for i in moments[0]}}
 
 
 @dataclass(frozen=True)

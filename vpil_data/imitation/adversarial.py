@@ -10,6 +10,7 @@ the only thing the methods change (:mod:`vpil_data.imitation.objectives`).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 
@@ -51,36 +52,55 @@ class AdversarialConfig:
 
 
 class AdversarialTrainer:
-    """A PPO learner and a discriminator, advanced one rollout at a time."""
+    """K PPO learners and their discriminators (one pair per seed), advanced one rollout at a time.
+
+    Solo training is K = 1; a seed's results do not depend on the seeds beside it (see
+    :class:`~vpil_data.rl.ppo.PPO`). Seed ``s``'s discriminator is seeded with ``s + 1``.
+    ``objective``: one for all seeds, or one per seed (differing in weights only: COMPILER-E
+    seeds each with its own α̂).
+    """
 
     def __init__(self, info: EnvInfo, sources: dict[str, np.ndarray], trajectories: dict[str, np.ndarray],
-                 objective: Objective, config: AdversarialConfig, total_steps: int, seed: int) -> None:
+                 objective: Objective | Sequence[Objective], config: AdversarialConfig, total_steps: int,
+                 seeds: int | Sequence[int]) -> None:
         config.validate()
-        self.info, self.objective, self.config = info, objective, config
-        self.reward_kind = config.reward or objective.reward
-        self.learner = PPO(info, config.ppo, total_steps, seed)
-        self.discriminator = DiscriminatorTrainer(sources, trajectories, objective, config.discriminator, seed + 1)
-        self.last_discriminator: dict[str, float] = {}
+        self.info, self.config = info, config
+        self.objective = objective if isinstance(objective, Objective) else objective[0]
+        self.reward_kind = config.reward or self.objective.reward
+        self.learner = PPO(info, config.ppo, total_steps, seeds)
+        self.discriminator = DiscriminatorTrainer(sources, trajectories, objective, config.discriminator,
+                                                  [seed + 1 for seed in self.learner.seeds])
+        self.last_discriminator: list[dict[str, float]] = [{} for _ in self.learner.seeds]
 
-    def round(self, envs: VecEnv) -> dict[str, float]:
-        start_lengths = self.learner.episode_length.copy()
-        rollout = self.learner.collect(envs)
+    def round(self, envs: VecEnv) -> list[dict[str, float]]:
+        """One round of every seed; returns each seed's diagnostics."""
+        learner = self.learner
+        start_lengths = learner.episode_length.copy()
+        rollout = learner.collect(envs)
         observations, actions = rollout.transitions()
-        samples = state_action(observations, actions, self.info.action_low, self.info.action_high)
-        if self.learner.rollouts_done % self.config.policy_updates_per_round == 0:
-            recent = [length for _, _, length in self.learner.episodes[-100:]]
-            weights = rollout_weights(rollout.dones, start_lengths, float(np.mean(recent)) if recent else None,
-                                      self.discriminator.sampling)
+        samples = state_action(observations.reshape(-1, observations.shape[-1]), actions.reshape(-1, actions.shape[-1]),
+                               self.info.action_low, self.info.action_high).reshape(*observations.shape[:2], -1)
+        if learner.rollouts_done % self.config.policy_updates_per_round == 0:
+            weights = []
+            for k, episodes in enumerate(learner.episodes):
+                recent = [length for _, _, length in episodes[-100:]]
+                weights.append(rollout_weights(rollout.dones[:, k], start_lengths[k],
+                                               float(np.mean(recent)) if recent else None, self.discriminator.sampling))
             self.last_discriminator = self.discriminator.update(samples, weights)
-        rewards = self.discriminator.reward(samples, self.reward_kind).reshape(rollout.env_rewards.shape)
-        stats = self.learner.learn(rollout, rewards)
-        return {**stats, **self.last_discriminator, "imitation_reward": float(rewards.mean())}
+        rewards = self.discriminator.reward(samples, self.reward_kind)  # (K, n_steps * n_envs), time-major per seed
+        rewards = np.swapaxes(rewards.reshape(learner.n_seeds, *rollout.env_rewards.shape[::2]), 0, 1)
+        stats = learner.learn(rollout, rewards)
+        return [{**stats[k], **self.last_discriminator[k], "imitation_reward": float(rewards[:, k].mean())}
+                for k in range(learner.n_seeds)]
 
-    def state(self) -> dict:
-        return {"learner": self.learner.state(), "discriminator": self.discriminator.state(),
-                "last_discriminator": self.last_discriminator}
+    def state(self, k: int = 0) -> dict:
+        """Seed ``k``'s learner and discriminator: the dict a solo trainer of that seed saves."""
+        return {"learner": self.learner.state(k), "discriminator": self.discriminator.state(k),
+                "last_discriminator": self.last_discriminator[k]}
 
-    def load_state(self, state: dict) -> None:
-        self.learner.load_state(state["learner"])
-        self.discriminator.load_state(state["discriminator"])
-        self.last_discriminator = state["last_discriminator"]
+    def load_state(self, states: dict | Sequence[dict]) -> None:
+        """Continue from :meth:`state`'s dicts, one per seed (a single dict for one seed)."""
+        states = [states] if isinstance(states, dict) else list(states)
+        self.learner.load_state([s["learner"] for s in states])
+        self.discriminator.load_state([s["discriminator"] for s in states])
+        self.last_discriminator = [s["last_discriminator"] for s in states]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -13,7 +14,8 @@ from vpil_data.errors import InputError
 from vpil_data.imitation import objectives
 from vpil_data.imitation.objectives import Objective
 from vpil_data.imitation.sampling import SAMPLINGS, SourceSampler, check_sampling
-from vpil_data.nn import ACTIVATIONS, NormalisedMLP
+from vpil_data.nn import (ACTIVATIONS, Adam, NormalisedMLP, StackedNormalisedMLP, member_optimiser_state,
+                           member_state, stack_optimiser_states)
 
 
 @dataclass(frozen=True)
@@ -85,19 +87,33 @@ class Discriminator(NormalisedMLP):
 
 
 class DiscriminatorTrainer:
-    """A discriminator, its optimiser, and the samples of every fixed source.
+    """K discriminators (one per seed), their optimiser, and the samples of every fixed source.
+
+    The members share the fixed data and its input statistics; each draws its minibatches
+    from its own generator and has its own parameters and moments, stacked so that one
+    batched op updates all K (:class:`~vpil_data.nn.StackedNormalisedMLP`).
 
     Args:
         sources: the fixed data, ``{source: (n, obs_dim + act_dim)}`` (Γ+, Γ−, expert);
-            the policy's samples arrive with each :meth:`update`.
+            the policies' samples arrive with each :meth:`update`.
         trajectories: ``{source: (n,)}``, the trajectory of every row (for ``episode``
             sampling).
-        objective: which sources, labels and weights.
+        objective: which sources, labels and weights; one per member, or one for all (the
+            members' objectives may differ in their weights only).
+        seeds: one per member.
     """
 
-    def __init__(self, sources: dict[str, np.ndarray], trajectories: dict[str, np.ndarray], objective: Objective,
-                 config: DiscriminatorConfig, seed: int) -> None:
+    def __init__(self, sources: dict[str, np.ndarray], trajectories: dict[str, np.ndarray],
+                 objective: Objective | Sequence[Objective], config: DiscriminatorConfig, seeds: int | Sequence[int]) -> None:
         config.validate()
+        self.seeds = [int(seeds)] if isinstance(seeds, (int, np.integer)) else [int(s) for s in seeds]
+        members = [objective] * len(self.seeds) if isinstance(objective, Objective) else list(objective)
+        objective = members[0]
+        if len(members) != len(self.seeds) or any(
+                [(t.source, t.label) for t in o.terms] != [(t.source, t.label) for t in objective.terms] for o in members):
+            raise InputError("stacked discriminators need one objective per seed, all with the same terms")
+        # each member's own term weights (COMPILER-E seeds' α̂ differ); the terms themselves are shared
+        self.term_weights = torch.tensor([[t.weight for t in o.terms] for o in members])
         missing = [s for s in objective.sources if s != objectives.POLICY and s not in sources]
         if missing:
             raise InputError(f"objective {objective.name} needs data for {', '.join(missing)}")
@@ -108,60 +124,85 @@ class DiscriminatorTrainer:
         data = np.concatenate([v for v in sources.values()])
         in_dim = data.shape[1]
         mean, std = (data.mean(0), data.std(0) + 1e-6) if config.normalize else (np.zeros(in_dim), np.ones(in_dim))
-        # Two private generators from ``seed``, none global: one for the initial parameters
+        # Two private generators per seed, none global: one for the initial parameters
         # (used only here), one for the minibatches (saved with the state).
-        self.generator = torch.Generator().manual_seed(seed)
-        self.network = Discriminator(in_dim, config, mean, std, torch.Generator().manual_seed(seed))
-        self.optimiser = torch.optim.Adam(self.network.parameters(), lr=config.learning_rate)
+        self.generators = [torch.Generator().manual_seed(seed) for seed in self.seeds]
+        self.network = StackedNormalisedMLP([Discriminator(in_dim, config, mean, std, torch.Generator().manual_seed(seed))
+                                             for seed in self.seeds])
+        self.optimiser = Adam(self.network.parameters(), lr=config.learning_rate)
+        self._members = torch.arange(len(self.seeds))[:, None]
 
-    def update(self, policy_samples: np.ndarray, policy_weights: np.ndarray | None = None) -> dict[str, float]:
-        """``updates`` minibatch steps; returns the last loss and the accuracy on its batch.
+    def _draw(self, sampler: SourceSampler, count: int) -> torch.Tensor:
+        """(K, count) row indices, member k's from its own generator."""
+        return torch.stack([sampler.sample(count, generator) for generator in self.generators])
 
-        ``policy_weights``: per row of ``policy_samples``, its weight under this
-        discriminator's sampling (:func:`vpil_data.imitation.sampling.rollout_weights`);
-        ``None`` draws them uniformly.
+    def update(self, policy_samples: np.ndarray, policy_weights: Sequence[np.ndarray | None] | None = None
+               ) -> list[dict[str, float]]:
+        """``updates`` minibatch steps of every member; returns each one's last loss and the
+        accuracy on its batch.
+
+        ``policy_samples``: (K, n, dim), member k's policy's rows. ``policy_weights``: per
+        member, each row's weight under this discriminator's sampling
+        (:func:`vpil_data.imitation.sampling.rollout_weights`); ``None`` draws uniformly.
         """
-        data = {**self.sources, objectives.POLICY: torch.as_tensor(policy_samples, dtype=torch.float32)}
-        samplers = {**self.samplers, objectives.POLICY: SourceSampler.from_weights(policy_weights, len(policy_samples))}
-        stats: dict[str, float] = {}
+        policy = torch.as_tensor(policy_samples, dtype=torch.float32)
+        weights = policy_weights if policy_weights is not None else [None] * len(self.seeds)
+        policy_samplers = [SourceSampler.from_weights(w, policy.shape[1]) for w in weights]
+        stats: list[dict[str, float]] = []
         for _ in range(self.config.updates):
-            batches = {s: data[s][samplers[s].sample(self.config.batch_size, self.generator)]
-                       for s in self.objective.sources}
+            batches = {}
+            for source in self.objective.sources:  # each generator draws the sources in this order
+                if source == objectives.POLICY:
+                    rows = torch.stack([sampler.sample(self.config.batch_size, generator)
+                                        for sampler, generator in zip(policy_samplers, self.generators)])
+                    batches[source] = policy[self._members, rows]
+                else:
+                    batches[source] = self.sources[source][self._draw(self.samplers[source], self.config.batch_size)]
             logits = {s: self.network(x) for s, x in batches.items()}
-            loss = objectives.loss(self.objective, logits)
+            loss = objectives.loss(self.objective, logits, term_weights=self.term_weights)
             if self.config.entropy_coef:
-                z = torch.cat(list(logits.values()))
-                entropy = (F.softplus(z) - z * torch.sigmoid(z)).mean()  # mean Bernoulli entropy of σ(z)
+                z = torch.cat(list(logits.values()), dim=-1)
+                entropy = (F.softplus(z) - z * torch.sigmoid(z)).mean(-1)  # mean Bernoulli entropy of σ(z)
                 loss = loss - self.config.entropy_coef * entropy
             if self.config.gradient_penalty:
                 loss = loss + self.config.gradient_penalty * self._penalty(batches)
             self.optimiser.zero_grad(set_to_none=True)
-            loss.backward()
+            loss.sum().backward()  # the members share no parameter: each gets its own gradient
             self.optimiser.step()
             with torch.no_grad():
-                correct = [((logits[t.source] > 0).float() == t.label).float().mean() for t in self.objective.terms]
-                stats = {"discriminator_loss": float(loss), "discriminator_accuracy": float(torch.stack(correct).mean())}
+                correct = torch.stack([((logits[t.source] > 0).float() == t.label).float().mean(-1)
+                                       for t in self.objective.terms]).mean(0)
+                stats = [{"discriminator_loss": l, "discriminator_accuracy": a}
+                         for l, a in zip(loss.tolist(), correct.tolist())]
         return stats
 
     def _penalty(self, batches: dict[str, torch.Tensor]) -> torch.Tensor:
-        real = torch.cat([batches[t.source] for t in self.objective.terms if t.label == 1.0])
+        real = torch.cat([batches[t.source] for t in self.objective.terms if t.label == 1.0], dim=1)
         fake = batches[objectives.POLICY]
-        real = real[torch.randint(len(real), (len(fake),), generator=self.generator)]
-        mix = torch.rand(len(fake), 1, generator=self.generator)
+        count = fake.shape[1]
+        real = real[self._members, torch.stack([torch.randint(real.shape[1], (count,), generator=g) for g in self.generators])]
+        mix = torch.stack([torch.rand(count, 1, generator=g) for g in self.generators])
         points = (mix * real + (1 - mix) * fake).requires_grad_(True)
         gradient, = torch.autograd.grad(self.network(points).sum(), points, create_graph=True)
-        return (gradient.norm(dim=1) - 1).pow(2).mean()
+        return (gradient.norm(dim=-1) - 1).pow(2).mean(-1)
 
     @torch.no_grad()
     def reward(self, samples: np.ndarray, kind: str) -> np.ndarray:
-        """The policy's reward for each (s, a) row."""
+        """(K, n): each member's policy reward for its (K, n, dim) rows."""
         return objectives.REWARDS[kind](self.network(torch.as_tensor(samples, dtype=torch.float32))).numpy()
 
-    def state(self) -> dict:
-        return {"network": self.network.state_dict(), "optimiser": self.optimiser.state_dict(),
-                "generator": self.generator.get_state()}
+    def state(self, k: int = 0) -> dict:
+        """Member ``k``'s network, moments and generator: the dict a solo trainer of its seed saves."""
+        return {"network": member_state(self.network, k), "optimiser": member_optimiser_state(self.optimiser, k),
+                "generator": self.generators[k].get_state()}
 
-    def load_state(self, state: dict) -> None:
-        self.network.load_state_dict(state["network"])
-        self.optimiser.load_state_dict(state["optimiser"])
-        self.generator.set_state(state["generator"])
+    def load_state(self, states: dict | Sequence[dict]) -> None:
+        """Continue from :meth:`state`'s dicts, one per member (a single dict for one)."""
+        states = [states] if isinstance(states, dict) else list(states)
+        with torch.no_grad():
+            for key, value in self.network.state_dict().items():
+                for k, state in enumerate(states):
+                    value[k].copy_(state["network"][key])
+        self.optimiser.load_state_dict(stack_optimiser_states([s["optimiser"] for s in states]))
+        for generator, state in zip(self.generators, states):
+            generator.set_state(state["generator"])

@@ -86,27 +86,32 @@ REWARDS = {
 
 
 def loss(objective: Objective, logits: dict[str, torch.Tensor],
-         weights: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+         weights: dict[str, torch.Tensor] | None = None, term_weights: torch.Tensor | None = None) -> torch.Tensor:
     """The negated objective, normalised by the total weight (so learning rates transfer).
 
     ``logits[source]`` holds the discriminator's logits on that source's samples. Each term's
     expectation is their mean, or, with ``weights``, the ``weights[source]``-weighted mean
     (per-sample probabilities, scaled freely: each source's weights are normalised to sum to
     1), which makes the loss an exact expectation over a discrete density.
+
+    Logits of shape (K, n) (K stacked discriminators) give K losses, one per member;
+    ``term_weights`` (K, n_terms) then gives each member its own term weights (COMPILER-E
+    seeds whose α̂ differ), in place of the objective's.
     """
-    total = sum(t.weight for t in objective.terms)
-    value = sum(t.weight * _expected_cross_entropy(logits[t.source], t.label,
-                                                   None if weights is None else weights[t.source])
-                for t in objective.terms if t.weight > 0)
-    return value / total
+    if term_weights is None:
+        term_weights = torch.tensor([t.weight for t in objective.terms])
+    value = sum(term_weights[..., i] * _expected_cross_entropy(logits[t.source], t.label,
+                                                               None if weights is None else weights[t.source])
+                for i, t in enumerate(objective.terms) if bool((term_weights[..., i] > 0).any()))
+    return value / term_weights.sum(-1)
 
 
 def _expected_cross_entropy(logits: torch.Tensor, label: float, weights: torch.Tensor | None) -> torch.Tensor:
-    targets = torch.full_like(logits, label)
+    # reduced over the last dim only: (K, n) logits of K stacked discriminators give K losses
+    terms = F.binary_cross_entropy_with_logits(logits, torch.full_like(logits, label), reduction="none")
     if weights is None:
-        return F.binary_cross_entropy_with_logits(logits, targets)
-    summed = F.binary_cross_entropy_with_logits(logits, targets, weight=weights, reduction="sum")
-    return summed / weights.sum()
+        return terms.mean(-1)
+    return (terms * weights).sum(-1) / weights.sum(-1)
 
 
 def optimal_logits(objective: Objective, densities: dict[str, torch.Tensor]) -> torch.Tensor:

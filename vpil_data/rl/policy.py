@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -15,7 +15,7 @@ from torch import nn
 
 from vpil_data.artifacts.hashing import plain
 from vpil_data.errors import InputError
-from vpil_data.nn import ACTIVATIONS, linear, mlp
+from vpil_data.nn import ACTIVATIONS, StackedLinear, linear, member_state, mlp, stack_mlp
 
 CHECKPOINT_FORMAT = "vpil-policy/1"
 LINEAR_FORMAT = "vpil-linear-policy/1"
@@ -188,6 +188,101 @@ class ActorCritic(nn.Module):
         if not isinstance(policy, cls):
             raise InputError(f"{path}: holds a {type(policy).__name__}, not a Gaussian actor-critic")
         return policy
+
+
+class _Rows(torch.autograd.Function):
+    """(K, d) -> (K, n, d) by repetition, its gradient summed member by member.
+
+    A plain broadcast would sum the gradient over n in one reduction whose order torch
+    chooses by the tensor's shape, so member k's sum would depend on K.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, n: int) -> torch.Tensor:
+        return x[:, None].expand(-1, n, -1)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
+        # each member's slice copied first: a sum's vectorised order also depends on where it starts in memory
+        return torch.stack([g.clone(memory_format=torch.contiguous_format).sum(0) for g in grad]), None
+
+
+class StackedActorCritic(nn.Module):
+    """K independent :class:`ActorCritic` members, their parameters stacked, evaluated at once.
+
+    What one batched op does here, K small ones would do apart: on small networks each op
+    costs torch's fixed overhead, so K learners update for little more than one. Member k's
+    results do not depend on the others or on K (:class:`~vpil_data.nn.StackedLinear`). The
+    state_dict is the members' own, keys unchanged, each value with a leading K dimension.
+
+    Args:
+        members: the initial policies (one config), e.g. each built from its seed.
+    """
+
+    def __init__(self, members: Sequence[ActorCritic]) -> None:
+        super().__init__()
+        first = members[0]
+        self.obs_dim, self.act_dim, self.config, self.clip_obs = first.obs_dim, first.act_dim, first.config, first.clip_obs
+        self.pi_body = stack_mlp([m.pi_body for m in members])
+        self.vf_body = None if first.vf_body is None else stack_mlp([m.vf_body for m in members])
+        self.mean_head = StackedLinear.stack([m.mean_head for m in members])
+        self.value_head = StackedLinear.stack([m.value_head for m in members])
+        self.log_std = nn.Parameter(torch.stack([m.log_std.detach() for m in members]))
+        self.register_buffer("obs_mean", torch.stack([m.obs_mean for m in members]))
+        self.register_buffer("obs_std", torch.stack([m.obs_std for m in members]))
+        self.normalise_obs = first.normalise_obs
+
+    @property
+    def n_members(self) -> int:
+        return self.log_std.shape[0]
+
+    def set_normaliser(self, k: int, rms: RunningMeanStd | None) -> None:
+        self.normalise_obs = rms is not None
+        if rms is not None:
+            self.obs_mean[k].copy_(torch.as_tensor(rms.mean))
+            self.obs_std[k].copy_(torch.as_tensor(np.sqrt(rms.var + 1e-8)))
+
+    def normalise(self, obs: torch.Tensor) -> torch.Tensor:
+        """Raw (K, n, obs_dim) float64 observations -> float32 network inputs."""
+        if self.normalise_obs:
+            obs = ((obs - self.obs_mean[:, None]) / self.obs_std[:, None]).clamp(-self.clip_obs, self.clip_obs)
+        return obs.float()
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(K, n, obs_dim) normalised inputs -> (action means (K, n, act_dim), values (K, n))."""
+        hidden = self.pi_body(x)
+        value_hidden = hidden if self.vf_body is None else self.vf_body(x)
+        return self.mean_head(hidden), self.value_head(value_hidden).squeeze(-1)
+
+    def log_prob(self, mean: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """(K, n) log densities; as :meth:`ActorCritic.log_prob`, member by member."""
+        log_std = _Rows.apply(self.log_std, mean.shape[1])
+        z = (actions - mean) * torch.exp(-log_std)
+        return (-0.5 * z.pow(2) - log_std - _HALF_LOG_2PI).sum(-1)
+
+    def entropy(self) -> torch.Tensor:
+        """(K,) entropies of the members' Gaussians."""
+        return (0.5 + _HALF_LOG_2PI + self.log_std).sum(-1)
+
+    def member(self, k: int) -> ActorCritic:
+        """Member ``k`` as a stand-alone :class:`ActorCritic` (a copy)."""
+        policy = ActorCritic(self.obs_dim, self.act_dim, self.config, self.clip_obs, generator=torch.Generator())
+        policy.load_state_dict(member_state(self, k))
+        policy.normalise_obs = self.normalise_obs
+        return policy
+
+    def load_member(self, k: int, data: dict[str, Any]) -> None:
+        """Set member ``k`` from an :meth:`ActorCritic.checkpoint` dict."""
+        with torch.no_grad():
+            for key, value in self.state_dict().items():
+                value[k].copy_(data["state_dict"][key])
+        self.normalise_obs = data["normalise_obs"]
+
+    @torch.no_grad()
+    def act_deterministic(self, obs: np.ndarray) -> np.ndarray:
+        """Mean actions for raw observations (K * n, obs_dim), member k acting on rows k*n .. (k+1)*n - 1."""
+        x = self.normalise(torch.as_tensor(obs).reshape(self.n_members, -1, self.obs_dim))
+        return self(x)[0].reshape(len(obs), self.act_dim).numpy().astype(np.float64)
 
 
 class LinearPolicy:

@@ -14,17 +14,16 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 import torch
-from torch import nn
 
 from vpil_data.artifacts.hashing import plain
 from vpil_data.envs.spec import EnvInfo, EnvSpec
 from vpil_data.errors import InputError
-from vpil_data.nn import use_threads
-from vpil_data.rl.policy import ActorCritic, PolicyConfig, RunningMeanStd
+from vpil_data.nn import Adam, finite_members, member_optimiser_state, stack_optimiser_states, use_threads
+from vpil_data.rl.policy import ActorCritic, PolicyConfig, RunningMeanStd, StackedActorCritic
 from vpil_data.rl.training import CheckpointFn, ProgressFn, TrainResult
 from vpil_data.rl.vec_env import VecEnv
 
@@ -138,127 +137,179 @@ def resolve_device(name: str) -> torch.device:
 
 @dataclass
 class Rollout:
-    """One rollout of ``n_steps`` x ``n_envs`` transitions, before any reward shaping.
+    """One rollout of ``n_steps`` x ``n_envs`` transitions per seed, before any reward shaping.
 
-    ``raw_obs`` and ``actions`` are what a discriminator scores; ``env_rewards`` are the
-    env's own (the imitation learners replace them, evaluation keeps them).
+    Arrays are (n_steps, K, n_envs, ...): step, seed, env. ``raw_obs`` and ``actions`` are
+    what a discriminator scores; ``env_rewards`` are the env's own (the imitation learners
+    replace them, evaluation keeps them).
     """
 
-    inputs: np.ndarray  # (n_steps, n_envs, obs_dim) float32: normalised policy inputs
-    raw_obs: np.ndarray  # (n_steps, n_envs, obs_dim) float64: env observations
-    actions: np.ndarray  # (n_steps, n_envs, act_dim) float32: sampled, unclipped
-    log_probs: np.ndarray  # (n_steps, n_envs)
-    values: np.ndarray  # (n_steps, n_envs)
-    env_rewards: np.ndarray  # (n_steps, n_envs)
-    dones: np.ndarray  # (n_steps, n_envs): 1 where the episode ended after this step
-    bootstrap: np.ndarray  # (n_steps, n_envs): γ·V(final obs) where a time limit cut the episode
-    last_value: np.ndarray  # (n_envs,)
+    inputs: np.ndarray  # (n_steps, K, n_envs, obs_dim) float32: normalised policy inputs
+    raw_obs: np.ndarray  # (n_steps, K, n_envs, obs_dim) float64: env observations
+    actions: np.ndarray  # (n_steps, K, n_envs, act_dim) float32: sampled, unclipped
+    log_probs: np.ndarray  # (n_steps, K, n_envs)
+    values: np.ndarray  # (n_steps, K, n_envs)
+    env_rewards: np.ndarray  # (n_steps, K, n_envs)
+    dones: np.ndarray  # (n_steps, K, n_envs): 1 where the episode ended after this step
+    bootstrap: np.ndarray  # (n_steps, K, n_envs): γ·V(final obs) where a time limit cut the episode
+    last_value: np.ndarray  # (K, n_envs)
 
     def transitions(self) -> tuple[np.ndarray, np.ndarray]:
-        """(observations, actions) as flat (n, dim) arrays, in time-major order."""
-        return self.raw_obs.reshape(-1, self.raw_obs.shape[-1]), self.actions.reshape(-1, self.actions.shape[-1])
+        """(observations, actions) as (K, n_steps * n_envs, dim) arrays, each seed's in time-major order."""
+        return _per_seed(self.raw_obs), _per_seed(self.actions)
+
+
+def _per_seed(x: np.ndarray) -> np.ndarray:
+    """(n_steps, K, n_envs, ...) -> (K, n_steps * n_envs, ...), time-major within each seed."""
+    x = np.swapaxes(x, 0, 1)
+    return x.reshape(x.shape[0], x.shape[1] * x.shape[2], *x.shape[3:])
 
 
 class PPO:
-    """The PPO learner: a policy, its optimiser and normalisers, stepped one rollout at a time.
+    """K independent PPO learners, one per seed, stepped and updated together.
+
+    Solo training is K = 1. Each seed has its own random streams (numpy ``rngs[k]`` for env
+    reset seeds and minibatch order, ``action_generators[k]`` for action noise), its own
+    normalisers, episodes and optimiser moments; the networks of all seeds are one
+    :class:`StackedActorCritic`, so a minibatch step of K seeds costs about one of a single
+    seed. Seed k's results do not depend on which other seeds train beside it (tested bit
+    for bit). The envs are one :class:`VecEnv` of ``K * n_envs``: seed k owns envs
+    ``k * n_envs`` to ``(k + 1) * n_envs - 1``.
+
+    A seed whose parameters stop being finite is *diverged*: it is recorded in
+    :attr:`diverged`, its envs stop stepping, and the others carry on (every op acts on a
+    seed's own slice, so a NaN stays in it).
 
     :func:`train` runs it on the env's reward; the adversarial imitation loop calls
     :meth:`collect` and :meth:`learn` itself, with rewards of its own in between.
     """
 
-    def __init__(self, info: EnvInfo, config: PPOConfig, total_steps: int, seed: int) -> None:
+    def __init__(self, info: EnvInfo, config: PPOConfig, total_steps: int, seeds: int | Sequence[int]) -> None:
         config.validate()
         if total_steps < 1:
             raise InputError(f"PPO needs a positive step budget, got {total_steps}")
+        self.seeds = [int(seeds)] if isinstance(seeds, (int, np.integer)) else [int(s) for s in seeds]
+        if not self.seeds:
+            raise InputError("PPO needs at least one seed")
+        if len(self.seeds) > 1 and config.target_kl is not None:
+            raise InputError("target_kl stops each seed's epochs at its own point; train such seeds one at a time")
         self.config, self.info = config, info
         self.device = resolve_device(config.device)
         use_threads(config.torch_threads)
-        # Private generators, none global: the initial parameters come from their own one
-        # (used only here), the action noise from another, both seeded with ``seed``.
-        self.rng = np.random.default_rng(seed)
-        self.action_generator = torch.Generator().manual_seed(seed)
+        k, n = len(self.seeds), config.n_envs
+        # Private generators per seed, none global: the initial parameters come from their own
+        # one (used only here), the action noise from another, both seeded with the seed.
+        self.rngs = [np.random.default_rng(seed) for seed in self.seeds]
+        self.action_generators = [torch.Generator().manual_seed(seed) for seed in self.seeds]
         self.n_rollouts = -(-total_steps // (config.n_envs * config.n_steps))
-        self.policy = ActorCritic(info.obs_dim, info.act_dim, config.policy, config.clip_obs,
-                                  generator=torch.Generator().manual_seed(seed))
+        self.policy = StackedActorCritic([ActorCritic(info.obs_dim, info.act_dim, config.policy, config.clip_obs,
+                                                      generator=torch.Generator().manual_seed(seed))
+                                          for seed in self.seeds])
         self.policy.to(self.device)
-        # fused Adam: one kernel for all parameters, a third faster on small CPU networks
-        self.optimiser = torch.optim.Adam(self.policy.parameters(), lr=config.learning_rate, eps=1e-5, fused=True)
+        # elementwise, so each seed's moments are its own (see vpil_data.nn.Adam for why not torch's)
+        self.optimiser = Adam(self.policy.parameters(), lr=config.learning_rate, eps=1e-5)
         self.policy.to("cpu")
-        self.obs_rms = RunningMeanStd(info.obs_dim) if config.normalize_obs else None
-        self.return_rms = RunningMeanStd(()) if config.normalize_reward else None
-        self.discounted_return = np.zeros(config.n_envs)
-        self.episodes: list[tuple[int, float, int]] = []  # (env step at its end, env return, length)
-        self.episode_return = np.zeros(config.n_envs)
-        self.episode_length = np.zeros(config.n_envs, dtype=int)
-        self.steps = 0
+        self.obs_rms = [RunningMeanStd(info.obs_dim) for _ in self.seeds] if config.normalize_obs else None
+        self.return_rms = [RunningMeanStd(()) for _ in self.seeds] if config.normalize_reward else None
+        self.discounted_return = np.zeros((k, n))
+        self.episodes: list[list[tuple[int, float, int]]] = [[] for _ in self.seeds]  # (env step at end, return, length)
+        self.episode_return = np.zeros((k, n))
+        self.episode_length = np.zeros((k, n), dtype=int)
+        self.steps = 0  # env steps of each seed
         self.rollouts_done = 0
-        self.obs: np.ndarray | None = None
+        self.diverged: dict[int, str] = {}  # seed index -> what went wrong
+        self.obs: np.ndarray | None = None  # (K, n_envs, obs_dim)
+
+    @property
+    def n_seeds(self) -> int:
+        return len(self.seeds)
+
+    @property
+    def alive(self) -> np.ndarray:
+        """(K,) bool: the seeds still training."""
+        return np.array([k not in self.diverged for k in range(self.n_seeds)])
 
     def start(self, envs: VecEnv) -> None:
-        """Reset every env (at the start, and when a run resumes) from the learner's rng."""
-        self.obs = envs.reset(self.rng.integers(0, 2**31 - 1, self.config.n_envs))
+        """Reset every env (at the start, and when a run resumes) from each seed's rng."""
+        n = self.config.n_envs
+        if envs.n_envs != self.n_seeds * n:
+            raise ValueError(f"PPO of {self.n_seeds} seeds x {n} envs needs {self.n_seeds * n} envs, got {envs.n_envs}")
+        seeds = np.concatenate([rng.integers(0, 2**31 - 1, n) for rng in self.rngs])
+        self.obs = envs.reset(seeds).reshape(self.n_seeds, n, -1)
         self.episode_return[:], self.episode_length[:] = 0.0, 0
         self.discounted_return[:] = 0.0
 
-    def _value_of(self, raw_obs: np.ndarray) -> np.ndarray:
+    def _sync_normalisers(self) -> None:
+        for k in range(self.n_seeds):
+            self.policy.set_normaliser(k, self.obs_rms[k] if self.obs_rms else None)
+
+    def _values_of(self, raw_obs: np.ndarray) -> np.ndarray:
         with torch.no_grad():
             return self.policy(self.policy.normalise(torch.as_tensor(raw_obs)))[1].numpy()
 
     def collect(self, envs: VecEnv) -> Rollout:
-        """Step the envs ``n_steps`` times with the current (stochastic) policy."""
-        config, policy = self.config, self.policy
-        n_steps, n_envs = config.n_steps, config.n_envs
+        """Step the envs ``n_steps`` times with the current (stochastic) policies."""
+        config, policy, info = self.config, self.policy, self.info
+        n_steps, n_envs, k = config.n_steps, config.n_envs, self.n_seeds
         if config.lr_schedule == "linear":
             for group in self.optimiser.param_groups:
                 group["lr"] = config.learning_rate * (1.0 - self.rollouts_done / self.n_rollouts)
-        policy.set_normaliser(self.obs_rms)  # frozen for the rollout, so stored inputs stay valid
-        shape = (n_steps, n_envs)
-        r = Rollout(np.zeros((*shape, self.info.obs_dim), np.float32), np.zeros((*shape, self.info.obs_dim)),
-                    np.zeros((*shape, self.info.act_dim), np.float32), np.zeros(shape, np.float32), np.zeros(shape),
-                    np.zeros(shape), np.zeros(shape), np.zeros(shape), np.zeros(n_envs))
+        self._sync_normalisers()  # frozen for the rollout, so stored inputs stay valid
+        shape = (n_steps, k, n_envs)
+        r = Rollout(np.zeros((*shape, info.obs_dim), np.float32), np.zeros((*shape, info.obs_dim)),
+                    np.zeros((*shape, info.act_dim), np.float32), np.zeros(shape, np.float32), np.zeros(shape),
+                    np.zeros(shape), np.zeros(shape), np.zeros(shape), np.zeros((k, n_envs)))
+        live = np.repeat(self.alive, n_envs)
         obs = self.obs
         for t in range(n_steps):
             with torch.no_grad():
                 x = policy.normalise(torch.as_tensor(obs))
                 mean, value = policy(x)
-                action = mean + torch.randn(mean.shape, generator=self.action_generator) * policy.log_std.exp()
+                noise = torch.stack([torch.randn(mean.shape[1:], generator=g) for g in self.action_generators])
+                action = mean + noise * policy.log_std.exp()[:, None]
                 logp = policy.log_prob(mean, action)
             r.inputs[t], r.actions[t], r.log_probs[t], r.values[t] = x.numpy(), action.numpy(), logp.numpy(), value.numpy()
             r.raw_obs[t] = obs
-            result = envs.step(action.numpy().astype(np.float64))
-            self.episode_return += result.rewards
+            result = envs.step(action.numpy().reshape(k * n_envs, -1).astype(np.float64), active=live)
+            rewards, done = result.rewards.reshape(k, n_envs), result.done.reshape(k, n_envs)
+            self.episode_return += rewards
             self.episode_length += 1
             self.steps += n_envs
-            if result.truncated.any():  # bootstrap: a time limit is not a terminal state
-                ends = np.flatnonzero(result.truncated & ~result.terminated)
-                if len(ends):
-                    r.bootstrap[t, ends] = config.gamma * self._value_of(result.final_obs[ends])
-            r.env_rewards[t], r.dones[t] = result.rewards, result.done
-            for i in np.flatnonzero(result.done):
-                self.episodes.append((self.steps, float(self.episode_return[i]), int(self.episode_length[i])))
-            self.episode_return[result.done], self.episode_length[result.done] = 0.0, 0
-            obs = result.obs
+            cut = (result.truncated & ~result.terminated).reshape(k, n_envs)
+            if cut.any():  # bootstrap: a time limit is not a terminal state
+                final = np.where(cut[..., None], result.final_obs.reshape(k, n_envs, -1), 0.0)
+                r.bootstrap[t] = np.where(cut, config.gamma * self._values_of(final), 0.0)
+            r.env_rewards[t], r.dones[t] = rewards, done
+            for s, i in zip(*np.nonzero(done)):
+                self.episodes[s].append((self.steps, float(self.episode_return[s, i]), int(self.episode_length[s, i])))
+            self.episode_return[done], self.episode_length[done] = 0.0, 0
+            obs = result.obs.reshape(k, n_envs, -1)
         self.obs = obs
-        r.last_value = self._value_of(obs)
+        r.last_value = self._values_of(obs)
         if self.obs_rms is not None:
-            self.obs_rms.update(r.raw_obs.reshape(-1, self.info.obs_dim))
+            for s, rms in enumerate(self.obs_rms):
+                rms.update(r.raw_obs[:, s].reshape(-1, info.obs_dim))
         return r
 
-    def learn(self, rollout: Rollout, rewards: np.ndarray | None = None) -> dict[str, float]:
-        """One PPO update on ``rollout``, with ``rewards`` (n_steps, n_envs) or the env's own."""
+    def learn(self, rollout: Rollout, rewards: np.ndarray | None = None) -> list[dict[str, float]]:
+        """One PPO update of every seed on ``rollout``, with ``rewards`` (n_steps, K, n_envs)
+        or the env's own; returns each seed's diagnostics."""
         config, n_steps = self.config, self.config.n_steps
         rewards = np.array(rollout.env_rewards if rewards is None else rewards, dtype=np.float64)
         if self.return_rms is not None:  # scale by the std of the discounted return (VecNormalize)
-            for t in range(n_steps):
-                self.discounted_return = self.discounted_return * config.gamma + rewards[t]
-                self.return_rms.update(self.discounted_return)
-                rewards[t] = np.clip(rewards[t] / np.sqrt(self.return_rms.var + 1e-8), -config.clip_reward, config.clip_reward)
-                self.discounted_return[rollout.dones[t] > 0] = 0.0
+            for s, rms in enumerate(self.return_rms):
+                discounted = self.discounted_return[s]
+                for t in range(n_steps):
+                    discounted = discounted * config.gamma + rewards[t, s]
+                    rms.update(discounted)
+                    rewards[t, s] = np.clip(rewards[t, s] / np.sqrt(rms.var + 1e-8), -config.clip_reward, config.clip_reward)
+                    discounted[rollout.dones[t, s] > 0] = 0.0
+                self.discounted_return[s] = discounted
         rewards += rollout.bootstrap
 
-        # -- GAE(λ) -----------------------------------------------------------------------
+        # -- GAE(λ), every env of every seed at once --------------------------------------
         advantages = np.zeros_like(rewards)
-        last_gae = np.zeros(config.n_envs)
+        last_gae = np.zeros(rewards.shape[1:])
         next_value = rollout.last_value
         for t in reversed(range(n_steps)):
             nonterminal = 1.0 - rollout.dones[t]
@@ -269,64 +320,80 @@ class PPO:
         returns = advantages + rollout.values
 
         # -- clipped-surrogate update -------------------------------------------------------
-        size, device = n_steps * config.n_envs, self.device
-        rows = lambda x: torch.as_tensor(x.reshape(size, -1), device=device)  # noqa: E731
-        flat = lambda x: torch.as_tensor(x.reshape(size), dtype=torch.float32, device=device)  # noqa: E731
+        device = self.device
+        rows = lambda x: torch.as_tensor(_per_seed(x), device=device)  # noqa: E731
+        flat = lambda x: torch.as_tensor(_per_seed(x), dtype=torch.float32, device=device)  # noqa: E731
         self.policy.to(device)
         stats = _update(self.policy, self.optimiser, config, rows(rollout.inputs), rows(rollout.actions),
-                        flat(rollout.log_probs), flat(advantages), flat(returns), flat(rollout.values), self.rng)
+                        flat(rollout.log_probs), flat(advantages), flat(returns), flat(rollout.values), self.rngs)
         self.policy.to("cpu")
         self.rollouts_done += 1
-        self.policy.set_normaliser(self.obs_rms)
+        finite = finite_members(self.policy).numpy()
+        for s in np.flatnonzero(~finite):
+            self.diverged.setdefault(int(s), f"parameters not finite after PPO update {self.rollouts_done}")
+        self._sync_normalisers()
         return stats
 
     @property
     def finished(self) -> bool:
         return self.rollouts_done >= self.n_rollouts
 
-    def recent_return(self, window: int = 20) -> float:
-        recent = [r for _, r, _ in self.episodes[-window:]]
+    def recent_return(self, k: int = 0, window: int = 20) -> float:
+        recent = [r for _, r, _ in self.episodes[k][-window:]]
         return float(np.mean(recent)) if recent else float("nan")
+
+    def member(self, k: int) -> ActorCritic:
+        """Seed ``k``'s current policy, stand-alone, with its normaliser."""
+        self._sync_normalisers()
+        return self.policy.member(k)
 
     # -- resuming ----------------------------------------------------------------------------
 
-    def state(self) -> dict[str, Any]:
-        """Everything :meth:`load_state` needs to continue, as torch-saveable plain types.
+    def state(self, k: int = 0) -> dict[str, Any]:
+        """Everything :meth:`load_state` needs to continue seed ``k``, as torch-saveable plain
+        types; the same dict a solo learner of that seed saves.
 
         The learner's randomness is its own: the numpy ``rng`` (minibatch order, env reset
         seeds) and the action-noise generator; training draws nothing from torch's global
         generator, so its state is not saved.
         """
-        self.policy.set_normaliser(self.obs_rms)
         return {
-            "policy": self.policy.checkpoint(), "optimiser": self.optimiser.state_dict(),
-            "obs_rms": self.obs_rms.state() if self.obs_rms else None,
-            "return_rms": {"mean": float(self.return_rms.mean), "var": float(self.return_rms.var),
-                           "count": float(self.return_rms.count)} if self.return_rms else None,
-            "rng": self.rng.bit_generator.state, "action_generator": self.action_generator.get_state(),
-            "episodes": self.episodes, "steps": self.steps,
+            "policy": self.member(k).checkpoint(),
+            "optimiser": member_optimiser_state(self.optimiser, k),
+            "obs_rms": self.obs_rms[k].state() if self.obs_rms else None,
+            "return_rms": {"mean": float(self.return_rms[k].mean), "var": float(self.return_rms[k].var),
+                           "count": float(self.return_rms[k].count)} if self.return_rms else None,
+            "rng": self.rngs[k].bit_generator.state, "action_generator": self.action_generators[k].get_state(),
+            "episodes": self.episodes[k], "steps": self.steps,
             "rollouts_done": self.rollouts_done,
         }
 
-    def load_state(self, state: dict[str, Any]) -> None:
-        """Continue from :meth:`state`'s dict.
+    def load_state(self, states: dict[str, Any] | Sequence[dict[str, Any]]) -> None:
+        """Continue from :meth:`state`'s dicts, one per seed (a single dict for one seed).
 
-        States saved before the learner stopped seeding torch's global generator also hold
-        a ``torch_rng``; it is ignored, since nothing the learner does draws from it.
+        Every seed must be at the same step (they train in lockstep). States saved before
+        the learner stopped seeding torch's global generator also hold a ``torch_rng``; it
+        is ignored, since nothing the learner does draws from it.
         """
-        self.policy.load_state_dict(state["policy"]["state_dict"])
-        self.policy.normalise_obs = state["policy"]["normalise_obs"]
-        self.optimiser.load_state_dict(state["optimiser"])
-        if self.obs_rms is not None:
-            self.obs_rms = RunningMeanStd.from_state(state["obs_rms"])
-        if self.return_rms is not None:
-            self.return_rms.mean = np.asarray(state["return_rms"]["mean"])
-            self.return_rms.var = np.asarray(state["return_rms"]["var"])
-            self.return_rms.count = state["return_rms"]["count"]
-        self.rng.bit_generator.state = state["rng"]
-        self.action_generator.set_state(state["action_generator"])
-        self.episodes = [tuple(e) for e in state["episodes"]]
-        self.steps, self.rollouts_done = state["steps"], state["rollouts_done"]
+        states = [states] if isinstance(states, dict) else list(states)
+        if len(states) != self.n_seeds:
+            raise InputError(f"{len(states)} learner states for {self.n_seeds} seeds")
+        if len({(s["steps"], s["rollouts_done"]) for s in states}) != 1:
+            raise InputError("the seeds' checkpoints are at different steps: resume them one at a time")
+        for k, state in enumerate(states):
+            self.policy.load_member(k, state["policy"])
+            if self.obs_rms is not None:
+                self.obs_rms[k] = RunningMeanStd.from_state(state["obs_rms"])
+            if self.return_rms is not None:
+                rms = self.return_rms[k]
+                rms.mean, rms.var = np.asarray(state["return_rms"]["mean"]), np.asarray(state["return_rms"]["var"])
+                rms.count = state["return_rms"]["count"]
+            self.rngs[k].bit_generator.state = state["rng"]
+            self.action_generators[k].set_state(state["action_generator"])
+            self.episodes[k] = [tuple(e) for e in state["episodes"]]
+        self.optimiser.load_state_dict(stack_optimiser_states([s["optimiser"] for s in states]))
+        self.steps, self.rollouts_done = states[0]["steps"], states[0]["rollouts_done"]
+        self._sync_normalisers()
 
 
 def train(
@@ -342,7 +409,7 @@ def train(
 
     ``on_checkpoint(step, policy)`` is called at step 0 and then every
     ``checkpoint_every`` steps (at the first rollout boundary past each multiple) and at the end,
-    with the live policy: copy what you need.
+    with a copy of the policy.
     """
     learner = PPO(spec.describe(), config, total_steps, seed)
     next_checkpoint, start = 0, time.perf_counter()
@@ -350,52 +417,67 @@ def train(
         learner.start(envs)
         while not learner.finished:
             if on_checkpoint and checkpoint_every and learner.steps >= next_checkpoint:
-                learner.policy.set_normaliser(learner.obs_rms)
-                on_checkpoint(learner.steps, learner.policy)
+                on_checkpoint(learner.steps, learner.member(0))
                 next_checkpoint = learner.steps + checkpoint_every
-            stats = learner.learn(learner.collect(envs))
+            stats = learner.learn(learner.collect(envs))[0]
+            if learner.diverged:
+                raise InputError(f"PPO diverged: {learner.diverged[0]}")
             if progress:
                 progress(learner.steps, {"return": learner.recent_return(),
                                          "steps_per_s": learner.steps / (time.perf_counter() - start), **stats})
+    policy = learner.member(0)
     if on_checkpoint:
-        on_checkpoint(learner.steps, learner.policy)
-    return TrainResult(learner.policy, learner.episodes, learner.steps, time.perf_counter() - start)
+        on_checkpoint(learner.steps, policy)
+    return TrainResult(policy, learner.episodes[0], learner.steps, time.perf_counter() - start)
 
 
-def _update(policy: ActorCritic, optimiser, config: PPOConfig, b_obs, b_act, b_logp, b_adv, b_ret, b_val, rng) -> dict[str, float]:
-    size = b_obs.shape[0]
+def _update(policy: StackedActorCritic, optimiser, config: PPOConfig, b_obs, b_act, b_logp, b_adv, b_ret, b_val,
+            rngs: list[np.random.Generator]) -> list[dict[str, float]]:
+    """``n_epochs`` of minibatch steps on every seed's (K, size, ...) rollout at once."""
+    k, size = b_obs.shape[:2]
     params = list(policy.parameters())
-    stats: dict[str, float] = {}
+    members = torch.arange(k, device=b_obs.device)[:, None]
+    stats: list[dict[str, float]] = []
     for _ in range(config.n_epochs):
-        # One gather per epoch, then contiguous slices: per-minibatch fancy indexing of six
-        # tensors costs more than the network on 64-sample minibatches.
-        order = torch.as_tensor(rng.permutation(size), device=b_obs.device)
-        obs, act, old_logp, adv_all, ret, old_val = (x[order] for x in (b_obs, b_act, b_logp, b_adv, b_ret, b_val))
+        # One gather per epoch (each seed in its own order), then contiguous slices: per-
+        # minibatch fancy indexing of six tensors costs more than the network on 64-sample minibatches.
+        order = torch.as_tensor(np.stack([rng.permutation(size) for rng in rngs]), device=b_obs.device)
+        obs, act, old_logp, adv_all, ret, old_val = (x[members, order] for x in (b_obs, b_act, b_logp, b_adv, b_ret, b_val))
         for begin in range(0, size, config.batch_size):
             batch = slice(begin, begin + config.batch_size)
-            mean, value = policy(obs[batch])
-            log_ratio = policy.log_prob(mean, act[batch]) - old_logp[batch]
+            mean, value = policy(obs[:, batch])
+            log_ratio = policy.log_prob(mean, act[:, batch]) - old_logp[:, batch]
             ratio = log_ratio.exp()
-            adv = adv_all[batch]
-            if config.normalize_advantage and adv.shape[0] > 1:
-                adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-            # L^CLIP (Schulman et al. 2017, eq. 7), as a loss to minimise
-            policy_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - config.clip_range, 1 + config.clip_range)).mean()
+            adv = adv_all[:, batch]
+            if config.normalize_advantage and adv.shape[1] > 1:
+                adv = (adv - adv.mean(1, keepdim=True)) / (adv.std(1, keepdim=True) + 1e-8)
+            # L^CLIP (Schulman et al. 2017, eq. 7), as a loss to minimise, per seed
+            policy_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - config.clip_range, 1 + config.clip_range)).mean(1)
             if config.clip_range_vf is None:
-                value_loss = 0.5 * (value - ret[batch]).pow(2).mean()
+                value_loss = 0.5 * (value - ret[:, batch]).pow(2).mean(1)
             else:
-                clipped = old_val[batch] + (value - old_val[batch]).clamp(-config.clip_range_vf, config.clip_range_vf)
-                value_loss = 0.5 * torch.max((value - ret[batch]).pow(2), (clipped - ret[batch]).pow(2)).mean()
+                clipped = old_val[:, batch] + (value - old_val[:, batch]).clamp(-config.clip_range_vf, config.clip_range_vf)
+                value_loss = 0.5 * torch.max((value - ret[:, batch]).pow(2), (clipped - ret[:, batch]).pow(2)).mean(1)
             entropy = policy.entropy()
             loss = policy_loss + config.vf_coef * value_loss - config.ent_coef * entropy
             optimiser.zero_grad(set_to_none=True)
-            loss.backward()
-            nn.utils.clip_grad_norm_(params, config.max_grad_norm, foreach=True)
+            loss.sum().backward()  # the seeds' losses share no parameter: each gets its own gradient
+            _clip_grad_norm_per_member(params, config.max_grad_norm)
             optimiser.step()
         with torch.no_grad():  # diagnostics of the epoch's last minibatch (as SB3 logs them)
-            stats = {"approx_kl": float(((ratio - 1) - log_ratio).mean()),
-                     "clip_fraction": float(((ratio - 1).abs() > config.clip_range).float().mean()),
-                     "value_loss": float(value_loss), "entropy": float(entropy)}
-        if config.target_kl is not None and stats["approx_kl"] > config.target_kl:
+            columns = {"approx_kl": ((ratio - 1) - log_ratio).mean(1),
+                       "clip_fraction": ((ratio - 1).abs() > config.clip_range).float().mean(1),
+                       "value_loss": value_loss, "entropy": entropy}
+            columns = {name: values.tolist() for name, values in columns.items()}
+            stats = [{name: values[s] for name, values in columns.items()} for s in range(k)]
+        if config.target_kl is not None and stats[0]["approx_kl"] > config.target_kl:  # one seed only (see PPO)
             break
     return stats
+
+
+def _clip_grad_norm_per_member(params: list[torch.Tensor], max_norm: float) -> None:
+    """``clip_grad_norm_`` for each member's slice apart: its global norm over its own gradients."""
+    norms = torch.stack([torch.linalg.vector_norm(p.grad.flatten(1), dim=1) for p in params], 1)
+    coef = (max_norm / (torch.linalg.vector_norm(norms, dim=1) + 1e-6)).clamp(max=1.0)
+    for p in params:
+        p.grad.mul_(coef.view(-1, *([1] * (p.dim() - 1))))

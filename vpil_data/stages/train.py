@@ -38,6 +38,8 @@ the step count, optimiser, normalisers and random streams carry on.
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import json
 import os
 import time
@@ -50,7 +52,7 @@ import torch
 
 from vpil_data.artifacts.hashing import strict_json
 from vpil_data.artifacts.store import Draft, Store
-from vpil_data.envs.spec import EnvInfo, EnvSpec
+from vpil_data.envs.spec import EnvInfo, EnvSpec, environment_versions
 from vpil_data.errors import InputError
 from vpil_data.formats.tables import write_table
 from vpil_data.imitation import objectives
@@ -62,7 +64,7 @@ from vpil_data.kinds.policy import (CURVE_FILE, CURVE_PLOT, EVALUATION_FILE, POL
 from vpil_data.report import plots
 from vpil_data.rl.rollout import evaluate
 from vpil_data.rl.vec_env import VecEnv
-from vpil_data.stages.base import Progress, StageResult, config_dict, find_or_create, no_progress
+from vpil_data.stages.base import Progress, StageResult, config_dict, no_progress
 
 METHODS = ("compiler", "compiler-e", "gail", "gail-expert", "bc")
 OBJECTIVES = ("paper", "reference")
@@ -249,127 +251,263 @@ def load_checkpoint(path: Path, fingerprint: str, config: dict) -> dict:
 # -- the stage -------------------------------------------------------------------------------------
 
 
+class Diverged(RuntimeError):
+    """A seed whose learner stopped being finite; the seeds trained beside it are unaffected."""
+
+    def __init__(self, seed: int, reason: str) -> None:
+        super().__init__(f"seed {seed} diverged: {reason}; no policy written for it")
+        self.seed, self.reason = seed, reason
+
+
+@dataclass
+class _Run:
+    """One seed's run of a batch: its config, identity in the store and checkpoint."""
+
+    config: TrainConfig
+    name: str
+    plain: dict[str, Any]
+    inputs: list
+    objective: objectives.Objective | None
+    alpha: float | None
+    estimate: AlphaEstimate | None
+    fingerprint: str
+    checkpoint: Path
+
+
+@dataclass
+class _Trained:
+    """What training left for a seed's artifact to record."""
+
+    policy: Any
+    curve: list[dict[str, Any]]
+    episodes: list
+    env_steps: int
+    wall_time_s: float
+    extra: dict[str, Any]
+
+
 def run(config: TrainConfig, store: Store, progress: Progress = no_progress, force: bool = False,
         resume: bool = False, resume_from: Path | None = None) -> StageResult:
     """Train a policy; write a ``policy`` artifact with its learning curve and final evaluation."""
-    config.validate()
+    result, = run_seeds([config], store, progress, force, resume, resume_from)
+    if isinstance(result, Diverged):
+        raise result
+    return result
+
+
+def run_seeds(configs: list[TrainConfig], store: Store, progress: Progress = no_progress, force: bool = False,
+              resume: bool = False, resume_from: Path | None = None) -> list[StageResult | Diverged]:
+    """Train one policy per config, the configs differing in their seed only; return each
+    seed's result, or its :class:`Diverged` error.
+
+    The adversarial methods train all seeds at once in one process (stacked networks, one
+    set of env workers; :class:`~vpil_data.imitation.adversarial.AdversarialTrainer`). Each
+    seed's artifact has the config, and so the fingerprint, of a solo run of that seed and
+    the same contents (a seed's results do not depend on the seeds beside it); its metrics
+    record the batch it was trained in. Seeds whose artifact exists are reused, not retrained.
+    """
+    for config in configs:
+        config.validate()
+    if len({dataclasses.replace(c, seed=0, alpha_estimate=None) for c in configs}) > 1:
+        raise InputError("seeds trained together must share every setting but the seed")
+    if resume_from is not None and len(configs) > 1:
+        raise InputError("--resume-from names one seed's checkpoint; use --resume for several seeds")
+    runs = [_plan(config, store) for config in configs]
+    try:
+        with contextlib.ExitStack() as locks:  # in fingerprint order, so two batches never deadlock
+            for fingerprint in sorted({r.fingerprint for r in runs}):
+                locks.enter_context(store.writing(fingerprint))
+            results: dict[int, StageResult | Diverged] = {}
+            todo = []
+            for i, planned in enumerate(runs):
+                existing = None if force or resume or resume_from else store.find_fingerprint(
+                    Policy.KIND, planned.name, planned.fingerprint)
+                if existing is not None:
+                    results[i] = StageResult(Policy.of(existing), reused=True)
+                else:
+                    todo.append(i)
+            # gail-expert draws its demonstrations with the seed, and target_kl ends each seed's
+            # epochs at its own point: their seeds train one after another
+            apart = configs[0].method == "gail-expert" or configs[0].adversarial.ppo.target_kl is not None
+            for group in ([[i] for i in todo] if apart else [todo] if todo else []):
+                states = ([load_checkpoint(resume_from or runs[i].checkpoint, runs[i].fingerprint, runs[i].plain)
+                           for i in group] if (resume or resume_from) else None)
+                results.update(zip(group, _train_and_write([runs[i] for i in group], states, store, progress)))
+    except KeyboardInterrupt:
+        saved = [r.checkpoint for r in runs if r.checkpoint.is_file()]
+        raise Interrupted(saved[0] if saved else None) from None
+    return [results[i] for i in range(len(runs))]
+
+
+def _plan(config: TrainConfig, store: Store) -> _Run:
     annotation = Annotation.resolve(store, config.annotation)
-    pool = annotation.pool()
-    spec = pool.env
+    spec = annotation.pool().env
     if config.env_id is not None and config.env_id != spec.env_id:
         raise InputError(f"annotation {annotation.ref} is of {spec.env_id}, not of --env {config.env_id}")
     alpha, estimate = resolve_alpha(config, annotation, store)
-    objective = make_objective(config.method, config.objective, alpha)
+    objective = make_objective(config.method, config.objective, alpha) if config.method != "bc" else None
     inputs = [annotation] + ([estimate] if estimate else [])
     name = config.name or annotation.child_name(f"-{config.method}")
     plain = config_dict(config) | {"annotation": annotation.ref, "name": name, "alpha_used": alpha,
                                    "alpha_estimate": estimate.ref if estimate else None}
     fingerprint = Store.fingerprint(Policy.KIND, plain, inputs)
-    checkpoint = checkpoint_path(store, fingerprint)
-    state = load_checkpoint(resume_from or checkpoint, fingerprint, plain) if (resume or resume_from) else None
-
-    def write(draft: Draft) -> None:
-        info = spec.describe()
-        gamma = annotation.gamma()
-        seeds = evaluation_seeds(config.seed, config.eval_episodes)
-        start = time.perf_counter()
-        with VecEnv(spec, min(8, config.eval_episodes), n_workers=1) as eval_envs:
-            reference = reference_returns(pool, spec, info, seeds, eval_envs)
-            if config.method == "bc":
-                policy, fit = train_bc(info, gamma.plus.observations, gamma.plus.actions, config.bc, config.seed)
-                mean, std = evaluate_policy(policy, spec, seeds, eval_envs)
-                curve = [{"step": 0, "eval_return_mean": mean, "eval_return_std": std,
-                          "eval_normalised_return": reference.normalise(mean, True), "train_return_last100": float("nan"),
-                          "discriminator_accuracy": float("nan")}]
-                episodes, env_steps, extra = [], 0, fit
-            else:
-                demonstrations = {objectives.GAMMA_PLUS: gamma.plus, objectives.GAMMA_MINUS: gamma.minus}
-                if config.method == "gail-expert":
-                    demonstrations = {objectives.EXPERT: expert_transitions(pool, len(gamma.plus_episodes), config.seed)}
-                policy, curve, episodes, env_steps, earlier_wall = _train_adversarial(
-                    config, info, spec, demonstrations, objective, seeds, eval_envs, reference, state,
-                    checkpoint, fingerprint, plain, progress)
-                extra = {"discriminator_sampling": config.adversarial.discriminator.sampling_for(objective),
-                         "demonstration_trajectories": {k: int(len(np.unique(v.trajectories)))
-                                                        for k, v in demonstrations.items()}}
-                start -= earlier_wall  # the wall time of the run before a resume counts too
-            stochastic_mean, stochastic_std = evaluate_policy(policy, spec, seeds, eval_envs, deterministic=False)
-        policy.save(draft.path / POLICY_FILE)
-        write_table(draft.path / CURVE_FILE, "learning-curve", {k: [row[k] for row in curve] for k in curve[0]})
-        write_table(draft.path / TRAINING_EPISODES_FILE, "training-episodes", {
-            "step": [e[0] for e in episodes], "return": [e[1] for e in episodes], "length": [e[2] for e in episodes]})
-        plots.learning_curve(draft.path / CURVE_PLOT, curve, f"{config.method} on {spec.env_id}")
-        last100 = [e[1] for e in episodes[-100:]]
-        final = curve[-1]
-        draft.metrics.update({
-            "method": config.method, "objective": objective.name if config.method != "bc" else None,
-            "alpha": alpha, **_alpha_provenance(estimate),
-            "final_return_mean": final["eval_return_mean"], "final_return_std": final["eval_return_std"],
-            "final_normalised_return": final["eval_normalised_return"],
-            "final_stochastic_return_mean": stochastic_mean, "final_stochastic_return_std": stochastic_std,
-            "final_stochastic_normalised_return": reference.normalise(stochastic_mean, False),
-            "train_return_last100": float(np.mean(last100)) if last100 else None,
-            "train_normalised_last100": reference.normalise(float(np.mean(last100)), False) if last100 else None,
-            "random_return": reference.random_return, "expert_return_deterministic": reference.expert_deterministic,
-            "expert_return_stochastic": reference.expert_stochastic,
-            "env_steps": env_steps, "wall_time_s": round(time.perf_counter() - start, 1), **extra,
-        })
-        (draft.path / EVALUATION_FILE).write_text(json.dumps(strict_json(
-            {"seeds": seeds, "reference": reference.__dict__, "final": final,
-             "final_stochastic": {"return_mean": stochastic_mean, "return_std": stochastic_std}}),
-            indent=1, sort_keys=True, allow_nan=False) + "\n")
-
-    try:
-        result = find_or_create(store, Policy, name, plain, inputs, write, force or state is not None)
-    except KeyboardInterrupt:
-        raise Interrupted(checkpoint if checkpoint.is_file() else None) from None
-    if checkpoint.is_file() and not result.reused:
-        checkpoint.unlink()  # the artifact holds the result now
-    return result
+    return _Run(config, name, plain, inputs, objective, alpha, estimate, fingerprint, checkpoint_path(store, fingerprint))
 
 
-def _train_adversarial(config: TrainConfig, info: EnvInfo, spec: EnvSpec,
-                       demonstrations: dict[str, Transitions], objective, seeds: list[int],
-                       eval_envs: VecEnv, reference: Reference, state: dict | None,
-                       checkpoint: Path, fingerprint: str, plain: dict, progress: Progress):
-    trainer = AdversarialTrainer(info, {k: v.features() for k, v in demonstrations.items()},
-                                 {k: v.trajectories for k, v in demonstrations.items()}, objective,
-                                 config.adversarial, config.steps, config.seed)
-    curve: list[dict[str, Any]] = []
+def _train_and_write(runs: list[_Run], states: list[dict] | None, store: Store, progress: Progress
+                     ) -> list[StageResult | Diverged]:
+    """Train the seeds of ``runs`` (together, for the adversarial methods) and write each one's artifact."""
+    config = runs[0].config
+    annotation = runs[0].inputs[0]
+    pool = annotation.pool()
+    spec = pool.env
+    info = spec.describe()
+    gamma = annotation.gamma()
+    seeds = [evaluation_seeds(r.config.seed, config.eval_episodes) for r in runs]
+    start = time.perf_counter()
+    with VecEnv(spec, min(8, config.eval_episodes), n_workers=1) as eval_envs:
+        references = [reference_returns(pool, spec, info, s, eval_envs) for s in seeds]
+        if config.method == "bc":
+            trained = [_train_bc(r.config, info, spec, gamma, s, eval_envs, reference)
+                       for r, s, reference in zip(runs, seeds, references)]
+        else:
+            demonstrations = {objectives.GAMMA_PLUS: gamma.plus, objectives.GAMMA_MINUS: gamma.minus}
+            if config.method == "gail-expert":  # trained one seed at a time (see run_seeds)
+                demonstrations = {objectives.EXPERT: expert_transitions(pool, len(gamma.plus_episodes), config.seed)}
+            trained = _train_adversarial(runs, info, spec, demonstrations, seeds, references, states, progress)
+        stochastic = [None if isinstance(t, Diverged) else evaluate_policy(t.policy, spec, s, eval_envs, deterministic=False)
+                      for t, s in zip(trained, seeds)]
+    results: list[StageResult | Diverged] = []
+    for planned, outcome, eval_seeds, reference, final_stochastic in zip(runs, trained, seeds, references, stochastic):
+        if isinstance(outcome, Diverged):
+            results.append(outcome)
+            continue
+        execution = {"seeds_together": [r.config.seed for r in runs]} if len(runs) > 1 else {}
+
+        def write(draft: Draft, planned=planned, outcome=outcome, eval_seeds=eval_seeds, reference=reference,
+                  final_stochastic=final_stochastic, execution=execution) -> None:
+            _write_policy(draft, planned, outcome, eval_seeds, reference, final_stochastic, execution,
+                          time.perf_counter() - start)
+
+        artifact = store.create(Policy.KIND, planned.name, planned.plain, planned.inputs, write, environment_versions())
+        if planned.checkpoint.is_file():
+            planned.checkpoint.unlink()  # the artifact holds the result now
+        results.append(StageResult(Policy.of(artifact), reused=False))
+    return results
+
+
+def _write_policy(draft: Draft, planned: _Run, trained: _Trained, seeds: list[int], reference: Reference,
+                  final_stochastic: tuple[float, float], execution: dict[str, Any], wall_time_s: float) -> None:
+    config, curve, episodes = planned.config, trained.curve, trained.episodes
+    stochastic_mean, stochastic_std = final_stochastic
+    trained.policy.save(draft.path / POLICY_FILE)
+    write_table(draft.path / CURVE_FILE, "learning-curve", {k: [row[k] for row in curve] for k in curve[0]})
+    write_table(draft.path / TRAINING_EPISODES_FILE, "training-episodes", {
+        "step": [e[0] for e in episodes], "return": [e[1] for e in episodes], "length": [e[2] for e in episodes]})
+    plots.learning_curve(draft.path / CURVE_PLOT, curve, f"{config.method} on {planned.inputs[0].pool().env.env_id}")
+    last100 = [e[1] for e in episodes[-100:]]
+    final = curve[-1]
+    draft.metrics.update({
+        "method": config.method, "objective": planned.objective.name if planned.objective else None,
+        "alpha": planned.alpha, **_alpha_provenance(planned.estimate),
+        "final_return_mean": final["eval_return_mean"], "final_return_std": final["eval_return_std"],
+        "final_normalised_return": final["eval_normalised_return"],
+        "final_stochastic_return_mean": stochastic_mean, "final_stochastic_return_std": stochastic_std,
+        "final_stochastic_normalised_return": reference.normalise(stochastic_mean, False),
+        "train_return_last100": float(np.mean(last100)) if last100 else None,
+        "train_normalised_last100": reference.normalise(float(np.mean(last100)), False) if last100 else None,
+        "random_return": reference.random_return, "expert_return_deterministic": reference.expert_deterministic,
+        "expert_return_stochastic": reference.expert_stochastic,
+        "env_steps": trained.env_steps, "wall_time_s": round(trained.wall_time_s + wall_time_s, 1),
+        **trained.extra, **execution,
+    })
+    (draft.path / EVALUATION_FILE).write_text(json.dumps(strict_json(
+        {"seeds": seeds, "reference": reference.__dict__, "final": final,
+         "final_stochastic": {"return_mean": stochastic_mean, "return_std": stochastic_std}}),
+        indent=1, sort_keys=True, allow_nan=False) + "\n")
+
+
+def _train_bc(config: TrainConfig, info: EnvInfo, spec: EnvSpec, gamma, seeds: list[int], eval_envs: VecEnv,
+              reference: Reference) -> _Trained:
+    policy, fit = train_bc(info, gamma.plus.observations, gamma.plus.actions, config.bc, config.seed)
+    mean, std = evaluate_policy(policy, spec, seeds, eval_envs)
+    curve = [{"step": 0, "eval_return_mean": mean, "eval_return_std": std,
+              "eval_normalised_return": reference.normalise(mean, True), "train_return_last100": float("nan"),
+              "discriminator_accuracy": float("nan")}]
+    return _Trained(policy, curve, [], 0, 0.0, fit)
+
+
+class _StackedActor:
+    """Acts with every seed's policy at once: member k on envs k*n .. (k+1)*n - 1 (deterministic only)."""
+
+    def __init__(self, learner) -> None:
+        self.learner = learner
+
+    def act(self, obs: np.ndarray, deterministic: bool = True, generator=None) -> np.ndarray:
+        # a diverged seed's NaN actions would only upset the physics of its own envs
+        return np.nan_to_num(self.learner.policy.act_deterministic(obs))
+
+
+def _train_adversarial(runs: list[_Run], info: EnvInfo, spec: EnvSpec,
+                       demonstrations: dict[str, Transitions],
+                       seeds: list[list[int]], references: list[Reference], states: list[dict] | None,
+                       progress: Progress) -> list[_Trained | Diverged]:
+    config = runs[0].config
+    k = len(runs)
+    trainer = AdversarialTrainer(info, {key: v.features() for key, v in demonstrations.items()},
+                                 {key: v.trajectories for key, v in demonstrations.items()},
+                                 [r.objective for r in runs], config.adversarial, config.steps,
+                                 [r.config.seed for r in runs])
+    curves: list[list[dict[str, Any]]] = [[] for _ in runs]
     wall_before = 0.0
-    if state is not None:
-        trainer.load_state(state["trainer"])
-        curve, wall_before = state["curve"], state["wall_time_s"]
+    if states is not None:
+        trainer.load_state([s["trainer"] for s in states])
+        curves, wall_before = [s["curve"] for s in states], states[0]["wall_time_s"]
     learner = trainer.learner
-    next_eval = (curve[-1]["step"] + config.eval_every) if curve else 0
+    next_eval = (curves[0][-1]["step"] + config.eval_every) if curves[0] else 0
     next_checkpoint = learner.steps + config.checkpoint_every
     start = time.perf_counter()
     wall = lambda: wall_before + time.perf_counter() - start  # noqa: E731
-    stats: dict[str, float] = {}
+    stats: list[dict[str, float]] = [{} for _ in runs]
+    ppo_config = config.adversarial.ppo
+    total = learner.n_rollouts * ppo_config.n_envs * ppo_config.n_steps
 
-    def evaluation_row() -> dict[str, Any]:
-        mean, std = evaluate_policy(learner.policy, spec, seeds, eval_envs)
-        last100 = [e[1] for e in learner.episodes[-100:]]
-        return {"step": learner.steps, "eval_return_mean": mean, "eval_return_std": std,
-                "eval_normalised_return": reference.normalise(mean, True),
-                "train_return_last100": float(np.mean(last100)) if last100 else float("nan"),
-                "discriminator_accuracy": stats.get("discriminator_accuracy", float("nan"))}
+    def evaluate_all() -> None:
+        # every seed's deterministic policy on its own evaluation seeds, all in one vector of envs
+        with VecEnv(spec, k * config.eval_episodes, ppo_config.n_workers) as envs:
+            returns, _ = evaluate(_StackedActor(learner), spec, [s for run_seeds in seeds for s in run_seeds],
+                                  deterministic=True, envs=envs)
+        for i, (curve, reference) in enumerate(zip(curves, references)):
+            mine = returns[i * config.eval_episodes:(i + 1) * config.eval_episodes]
+            last100 = [e[1] for e in learner.episodes[i][-100:]]
+            curve.append({"step": learner.steps, "eval_return_mean": float(mine.mean()), "eval_return_std": float(mine.std()),
+                          "eval_normalised_return": reference.normalise(float(mine.mean()), True),
+                          "train_return_last100": float(np.mean(last100)) if last100 else float("nan"),
+                          "discriminator_accuracy": stats[i].get("discriminator_accuracy", float("nan"))})
 
-    with VecEnv(spec, config.adversarial.ppo.n_envs, config.adversarial.ppo.n_workers) as envs:
+    with VecEnv(spec, k * ppo_config.n_envs, ppo_config.n_workers) as envs:
         learner.start(envs)
-        while not learner.finished:
+        while not learner.finished and learner.alive.any():
             if learner.steps >= next_eval:
-                curve.append(evaluation_row())
+                evaluate_all()
                 next_eval = learner.steps + config.eval_every
             stats = trainer.round(envs)
-            progress("train", learner.steps, learner.n_rollouts * config.adversarial.ppo.n_envs * config.adversarial.ppo.n_steps,
-                     **{"return": learner.recent_return(), "steps_per_s": learner.steps / max(wall(), 1e-9),
-                        "d_acc": stats.get("discriminator_accuracy", float("nan")),
-                        "eval": curve[-1]["eval_return_mean"] if curve else float("nan")})
+            alive = np.flatnonzero(learner.alive)
+            progress("train", learner.steps, total,
+                     **{"return": float(np.mean([learner.recent_return(i) for i in alive])) if len(alive) else float("nan"),
+                        "steps_per_s": len(alive) * learner.steps / max(wall(), 1e-9),
+                        "d_acc": float(np.mean([stats[i].get("discriminator_accuracy", np.nan) for i in alive])),
+                        "eval": float(np.mean([curves[i][-1]["eval_return_mean"] for i in alive])) if curves[0] else float("nan"),
+                        **({"seeds": len(alive)} if k > 1 else {})})
             if learner.steps >= next_checkpoint and not learner.finished:
-                _save_checkpoint(checkpoint, {"format": CHECKPOINT_FORMAT, "fingerprint": fingerprint, "config": plain,
-                                              "trainer": trainer.state(), "curve": curve, "wall_time_s": wall()})
+                for i in alive:
+                    _save_checkpoint(runs[i].checkpoint, {
+                        "format": CHECKPOINT_FORMAT, "fingerprint": runs[i].fingerprint, "config": runs[i].plain,
+                        "trainer": trainer.state(int(i)), "curve": curves[i], "wall_time_s": wall()})
                 next_checkpoint = learner.steps + config.checkpoint_every
-        curve.append(evaluation_row())
-    return learner.policy, curve, learner.episodes, learner.steps, wall_before
-
+        evaluate_all()
+    extra = {"discriminator_sampling": config.adversarial.discriminator.sampling_for(runs[0].objective),
+             "demonstration_trajectories": {key: int(len(np.unique(v.trajectories))) for key, v in demonstrations.items()}}
+    return [Diverged(r.config.seed, learner.diverged[i]) if i in learner.diverged else
+            _Trained(learner.member(i), curves[i], learner.episodes[i], learner.steps, wall_before, extra)
+            for i, r in enumerate(runs)]
