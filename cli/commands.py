@@ -13,8 +13,8 @@ from pathlib import Path
 import click
 from rich.table import Table
 
-from vpil_cli.main import (cli, config_from, config_option, describe_help, err, fail, handle_errors, out,
-                           parameter_option, pass_store, print_ref, run_stage)
+from vpil_cli.main import (RichProgress, cli, config_from, config_option, describe_help, err, fail, handle_errors, out,
+                           parameter_option, pass_store, print_ref, run_stage, seed_list)
 from vpil_data import api
 from vpil_data.artifacts.store import Store
 from vpil_data.demo import DemoConfig
@@ -269,6 +269,9 @@ def _sampling_help() -> str:
 @config_option(api.TrainConfig, "adversarial.discriminator.sampling", "--d-sampling", help=_sampling_help())
 @config_option(api.TrainConfig, "adversarial.policy_updates_per_round", "--policy-updates-per-round")
 @config_option(api.TrainConfig, "seed", "--seed")
+@click.option("--seeds", "seeds", default=None, callback=seed_list, metavar="SEED...",
+              help="train one policy per seed (--seeds 0 1 2 3 4, or 0-4), the seeds of an adversarial method "
+                   "together in one process; each seed's artifact is the one --seed makes")
 @config_option(api.TrainConfig, "name", "--name")
 @click.option("--force", is_flag=True, help="make a new version even if this config was run before")
 @click.option("--resume", is_flag=True, help="continue this config's killed run from its last checkpoint")
@@ -276,24 +279,50 @@ def _sampling_help() -> str:
               help="continue from this checkpoint file (it must be of the same config)")
 @pass_store
 @handle_errors
-def train_command(store: Store, force: bool, resume: bool, resume_from: Path | None, **options) -> None:
+def train_command(store: Store, force: bool, resume: bool, resume_from: Path | None, seeds: list[int] | None,
+                  **options) -> None:
     """Learn a policy from an annotation: COMPILER, COMPILER-E or a baseline, with evaluation."""
-    stage = functools.partial(api.run, resume=resume, resume_from=resume_from)
+    config = config_from(api.TrainConfig, options)
     try:
-        result = run_stage(stage, config_from(api.TrainConfig, options), store, force)
+        if seeds is not None:
+            if resume_from is not None:
+                raise InputError("--resume-from names one seed's checkpoint; use --resume with --seeds")
+            _train_seeds(config, seeds, store, force, resume)
+            return
+        result = run_stage(functools.partial(api.run, resume=resume, resume_from=resume_from), config, store, force)
     except KeyboardInterrupt as stop:
         kept = getattr(stop, "checkpoint", None)  # where --resume would continue, if a checkpoint was written
         fail("interrupted; nothing was committed; " + (f"the last checkpoint is kept ({kept}): add --resume to continue"
                                                        if kept else "no checkpoint was written yet"), 130)
-    m = result.artifact.metrics
+    _report_alpha(result.artifact.metrics)
+    render(inspect_report.policy_table([result.artifact]))
+    print_ref(result.artifact)
+
+
+def _train_seeds(config, seeds: list[int], store: Store, force: bool, resume: bool) -> None:
+    with RichProgress() as progress:
+        results = api.train_seeds(config, seeds, store, progress, force, resume)
+    written = [r for r in results if not isinstance(r, api.Diverged)]
+    for result in written:
+        verb = "found existing" if result.reused else "wrote"
+        err.print(f"{verb} {result.artifact.kind} {result.artifact.ref} (seed {result.artifact.config['seed']})")
+        _report_alpha(result.artifact.metrics)
+    if written:
+        render(inspect_report.policy_table([r.artifact for r in written]))
+    for result in written:
+        print_ref(result.artifact)
+    failed = [r for r in results if isinstance(r, api.Diverged)]
+    if failed:
+        fail("; ".join(str(f) for f in failed), 1)
+
+
+def _report_alpha(m: dict) -> None:
     if m.get("alpha_protocol"):
         interval = m.get("alpha_interval")
         shown = f" (95 % interval {interval[0]:.3f}–{interval[1]:.3f})" if interval else ""
         err.print(f"α̂ = {m['alpha']:.3f}{shown}, estimated with estimate-alpha's {m['alpha_protocol']} protocol")
         for flag in m.get("alpha_flags", []):
             err.print(f"warning: {flag}", soft_wrap=True)  # one line each, for grep
-    render(inspect_report.policy_table([result.artifact]))
-    print_ref(result.artifact)
 
 
 @cli.command("evaluate")

@@ -169,9 +169,44 @@ def _stop(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
 
+VARIADIC = ("--seeds",)
+"""Options that take several values, space-separated (``--seeds 0 1 2``), which click cannot express."""
+
+
+def gather_variadic(argv: list[str]) -> list[str]:
+    """``--seeds 0 1 2`` as ``--seeds 0,1,2``: the numbers after a :data:`VARIADIC` option joined."""
+    gathered: list[str] = []
+    i = 0
+    while i < len(argv):
+        gathered.append(argv[i])
+        if argv[i] in VARIADIC:
+            values = []
+            while i + 1 < len(argv) and argv[i + 1].replace(",", "").replace("-", "").isdigit():
+                values.append(argv[i + 1])
+                i += 1
+            gathered.append(",".join(values))
+        i += 1
+    return gathered
+
+
+def seed_list(ctx, param, value: str | None) -> list[int] | None:
+    """``0,1,2`` or ``0-4`` (from ``--seeds 0 1 2`` or ``--seeds 0-4``) as a list of seeds."""
+    if value is None:
+        return None
+    seeds: list[int] = []
+    for part in filter(None, value.split(",")):
+        first, _, last = part.partition("-")
+        if not first.isdigit() or (last and not last.isdigit()):
+            raise click.BadParameter(f"{part!r} is not a seed or a range of seeds such as 0-4")
+        seeds += list(range(int(first), int(last or first) + 1))
+    if not seeds:
+        raise click.BadParameter("give at least one seed, e.g. --seeds 0 1 2 or --seeds 0-4")
+    return seeds
+
+
 def main() -> None:
     from vpil_cli import commands  # noqa: F401  (registers the commands)
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
-    cli()
+    cli(args=gather_variadic(sys.argv[1:]))

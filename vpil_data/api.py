@@ -25,9 +25,10 @@ from __future__ import annotations
 import dataclasses
 import os
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 from vpil_data.artifacts.store import KINDS, Artifact, Store
+from vpil_data.errors import InputError
 from vpil_data.imitation import objectives as _objectives
 from vpil_data.kinds import AlphaEstimate, Annotation, Demonstrators, Occupancy, Policy, Pool
 from vpil_data.rl.ppo import PRESETS as _PRESETS
@@ -48,12 +49,13 @@ from vpil_data.stages.estimate_alpha import DIRECTIONS, EstimateAlphaConfig, pro
 from vpil_data.stages.estimate_alpha import PROTOCOLS as _PROTOCOLS
 from vpil_data.stages.estimate_alpha import protocol_config as estimate_alpha_config
 from vpil_data.stages.occupancy import OccupancyConfig
-from vpil_data.stages.train import TrainConfig
+from vpil_data.stages.train import Diverged, TrainConfig
 
 __all__ = [
     "AlphaEstimate", "AnnotateConfig", "Annotation", "CollectConfig", "Demonstrators", "DemonstratorsConfig",
     "EstimateAlphaConfig", "Occupancy", "OccupancyConfig", "Policy", "Pool", "Store", "TrainConfig", "annotate",
     "collect", "estimate_alpha", "evaluate", "export", "occupancy", "run", "train", "train_demonstrators",
+    "train_seeds", "Diverged",
     "DIRECTIONS", "KINDS", "PPO_PRESETS", "PROTOCOLS", "default_samplings", "estimate_alpha_config",
     "export_pairs", "parse_fractions", "ppo_preset", "protocol_value",
 ]
@@ -84,17 +86,38 @@ def _ref(value: Input) -> str:
     return value.ref if isinstance(value, Artifact) else value
 
 
-def _train_stage(config: TrainConfig, store: Store, progress: Progress = no_progress, force: bool = False,
-                 resume: bool = False, resume_from: Path | None = None) -> StageResult[Policy]:
-    """The train stage, estimating α first (with ``config.alpha_protocol``) for a compiler-e
-    run given no estimate: composition lives here, above the stages."""
+def _with_alpha_estimate(config: TrainConfig, store: Store, progress: Progress) -> TrainConfig:
+    """A compiler-e config given no estimate, with one made first (with ``config.alpha_protocol``,
+    seeded by the config's seed): composition lives here, above the stages."""
     config.validate()  # bad settings fail before any input is read or α estimated
     if config.method == "compiler-e" and config.alpha_estimate is None:
         annotation = Annotation.resolve(store, config.annotation)
         estimate_config = _estimate_alpha.protocol_config(config.alpha_protocol, annotation.ref, seed=config.seed)
         estimate = _estimate_alpha.run(estimate_config, store, progress).artifact
         config = dataclasses.replace(config, alpha_estimate=estimate.ref)
-    return _train.run(config, store, progress, force, resume=resume, resume_from=resume_from)
+    return config
+
+
+def _train_stage(config: TrainConfig, store: Store, progress: Progress = no_progress, force: bool = False,
+                 resume: bool = False, resume_from: Path | None = None) -> StageResult[Policy]:
+    """The train stage, estimating α first for a compiler-e run given no estimate."""
+    return _train.run(_with_alpha_estimate(config, store, progress), store, progress, force,
+                      resume=resume, resume_from=resume_from)
+
+
+def train_seeds(config: TrainConfig, seeds: Sequence[int], store: StoreLike, progress: Progress | None = None,
+                force: bool = False, resume: bool = False) -> list[StageResult[Policy] | Diverged]:
+    """Train ``config`` once per seed, the seeds of an adversarial method together in one
+    process (stacked networks; each seed's artifact is the one a solo run of it makes).
+
+    Returns each seed's result, or the :class:`~vpil_data.stages.train.Diverged` error of a
+    seed that diverged (the others are written all the same).
+    """
+    if len(set(seeds)) != len(seeds) or not seeds:
+        raise InputError(f"--seeds needs distinct seeds, got {list(seeds)}")
+    store, progress = _store(store), progress or no_progress
+    configs = [_with_alpha_estimate(dataclasses.replace(config, seed=int(seed)), store, progress) for seed in seeds]
+    return _train.run_seeds(configs, store, progress, force, resume=resume)
 
 
 _STAGES: dict[type, Callable[..., StageResult]] = {

@@ -190,23 +190,6 @@ class ActorCritic(nn.Module):
         return policy
 
 
-class _Rows(torch.autograd.Function):
-    """(K, d) -> (K, n, d) by repetition, its gradient summed member by member.
-
-    A plain broadcast would sum the gradient over n in one reduction whose order torch
-    chooses by the tensor's shape, so member k's sum would depend on K.
-    """
-
-    @staticmethod
-    def forward(ctx, x: torch.Tensor, n: int) -> torch.Tensor:
-        return x[:, None].expand(-1, n, -1)
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
-        # each member's slice copied first: a sum's vectorised order also depends on where it starts in memory
-        return torch.stack([g.clone(memory_format=torch.contiguous_format).sum(0) for g in grad]), None
-
-
 class StackedActorCritic(nn.Module):
     """K independent :class:`ActorCritic` members, their parameters stacked, evaluated at once.
 
@@ -256,7 +239,7 @@ class StackedActorCritic(nn.Module):
 
     def log_prob(self, mean: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """(K, n) log densities; as :meth:`ActorCritic.log_prob`, member by member."""
-        log_std = _Rows.apply(self.log_std, mean.shape[1])
+        log_std = self.log_std[:, None]
         z = (actions - mean) * torch.exp(-log_std)
         return (-0.5 * z.pow(2) - log_std - _HALF_LOG_2PI).sum(-1)
 

@@ -1,0 +1,164 @@
+"""Many seeds in one process: each seed's learner is its own, whatever trains beside it."""
+
+import dataclasses
+import numpy as np
+import pytest
+import torch
+
+from test_cli import vpil
+from test_train import Killed, kill_at, tiny_train
+from vpil_data.envs.spec import EnvSpec
+from vpil_data.formats.tables import read_table, rows
+from vpil_data.imitation import objectives
+from vpil_data.imitation.adversarial import AdversarialConfig, AdversarialTrainer
+from vpil_data.imitation.discriminator import DiscriminatorConfig, DiscriminatorTrainer
+from vpil_data.kinds.policy import CURVE_FILE, POLICY_FILE, TRAINING_EPISODES_FILE
+from vpil_data.rl import ppo
+from vpil_data.rl.vec_env import VecEnv
+from vpil_data.stages import annotate, train
+
+HOPPER = EnvSpec("Hopper-v5")
+SMALL = AdversarialConfig(ppo=ppo.preset("default", n_envs=4, n_steps=64, batch_size=64, n_epochs=2),
+                          discriminator=DiscriminatorConfig(gradient_penalty=1.0))
+
+
+@pytest.fixture(scope="module")
+def batch_annotation(pipeline):
+    store, _, pool = pipeline
+    return annotate.run(annotate.AnnotateConfig(pool.ref, 0.5, 4, seed=2, name="seeds-ann"), store).artifact
+
+
+def _hopper_trainer(seeds, objective=None, rounds=3):
+    info = HOPPER.describe()
+    rng = np.random.default_rng(0)
+    width = info.obs_dim + info.act_dim
+    sources = {objectives.GAMMA_PLUS: rng.normal(size=(500, width)), objectives.GAMMA_MINUS: rng.normal(size=(400, width))}
+    trajectories = {k: np.arange(len(v)) // 50 for k, v in sources.items()}
+    trainer = AdversarialTrainer(info, sources, trajectories, objective or objectives.compiler(0.3), SMALL, 10**6, seeds)
+    with VecEnv(HOPPER, SMALL.ppo.n_envs * len(trainer.learner.seeds), 2) as envs:
+        trainer.learner.start(envs)
+        stats = [trainer.round(envs) for _ in range(rounds)]
+    return trainer, stats
+
+
+def _same_state(a, b) -> bool:
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_same_state(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(_same_state(x, y) for x, y in zip(a, b))
+    if isinstance(a, torch.Tensor):
+        return torch.equal(a, b)
+    if isinstance(a, float) and isinstance(b, float) and np.isnan(a) and np.isnan(b):
+        return True
+    return a == b
+
+
+@pytest.mark.parametrize("others", [[0, 1, 2, 3, 4], [0, 3, 5]])  # two places in memory for seed 3's slices
+def test_seed_3_among_others_is_seed_3_alone_bit_for_bit(others):
+    alone, alone_stats = _hopper_trainer([3])
+    among, among_stats = _hopper_trainer(others)
+    k = others.index(3)
+    # everything a checkpoint holds: policy, optimiser moments, normalisers, random streams,
+    # episodes, and the discriminator's network, moments and generator
+    assert _same_state(alone.state(0), among.state(k))
+    assert [s[0] for s in alone_stats] == [s[k] for s in among_stats]
+    assert not _same_state(among.state(0)["learner"]["policy"], among.state(k)["learner"]["policy"])  # seeds differ
+
+
+def test_members_may_differ_in_their_objectives_weights():
+    """COMPILER-E seeds each have their own α̂: seed 1 with α = 0.2 among others with 0.4."""
+    alone, _ = _hopper_trainer([1], objectives.compiler(0.2), rounds=2)
+    among, _ = _hopper_trainer([0, 1, 2], [objectives.compiler(0.4), objectives.compiler(0.2),
+                                           objectives.compiler(0.4)], rounds=2)
+    assert _same_state(alone.state(0), among.state(1))
+    with pytest.raises(Exception, match="same terms"):
+        DiscriminatorTrainer({objectives.GAMMA_PLUS: np.zeros((4, 2)), objectives.GAMMA_MINUS: np.zeros((4, 2))},
+                             {objectives.GAMMA_PLUS: np.arange(4), objectives.GAMMA_MINUS: np.arange(4)},
+                             [objectives.compiler(0.3), objectives.gail()], DiscriminatorConfig(), [0, 1])
+
+
+def test_a_diverging_seed_stops_alone(monkeypatch):
+    alone, _ = _hopper_trainer([2])
+    poisoned = DiscriminatorTrainer.reward
+
+    def reward(self, samples, kind):  # seed 7 (member 1) gets NaN rewards: its PPO update diverges
+        values = poisoned(self, samples, kind)
+        if len(self.seeds) == 3:
+            values[1] = np.nan
+        return values
+
+    monkeypatch.setattr(DiscriminatorTrainer, "reward", reward)
+    among, _ = _hopper_trainer([0, 7, 2])
+    assert list(among.learner.diverged) == [1] and "not finite" in among.learner.diverged[1]
+    assert _same_state(alone.state(0), among.state(2))  # the others never saw it
+
+
+def _artifact_contents(artifact):
+    policy = torch.load(artifact.file(POLICY_FILE), weights_only=True)["state_dict"]
+    curve = rows(read_table(artifact.file(CURVE_FILE), "learning-curve"))
+    episodes = rows(read_table(artifact.file(TRAINING_EPISODES_FILE), "training-episodes"))
+    metrics = {k: v for k, v in artifact.metrics.items() if k not in ("wall_time_s", "seeds_together")}
+    return policy, curve, episodes, metrics
+
+
+def test_the_stage_writes_each_seed_as_its_solo_run_would(pipeline, batch_annotation):
+    store, _, _ = pipeline
+    config = tiny_train(batch_annotation, "compiler", name="batched")
+    results = train.run_seeds([dataclasses.replace(config, seed=s) for s in (0, 1, 2)], store)
+    assert [r.artifact.config["seed"] for r in results] == [0, 1, 2] and not any(r.reused for r in results)
+    assert all(r.artifact.metrics["seeds_together"] == [0, 1, 2] for r in results)
+    solo = train.run(dataclasses.replace(config, seed=1), store, force=True).artifact
+    assert solo.manifest["fingerprint"] == results[1].artifact.manifest["fingerprint"]
+    assert "seeds_together" not in solo.metrics
+    assert _same_state(_artifact_contents(solo), _artifact_contents(results[1].artifact))
+    # asked again, every seed is found, none retrained
+    again = train.run_seeds([dataclasses.replace(config, seed=s) for s in (2, 0)], store)
+    assert [r.reused for r in again] == [True, True]
+    assert [r.artifact.ref for r in again] == [results[2].artifact.ref, results[0].artifact.ref]
+
+
+def test_a_killed_batch_resumes_every_seed_as_a_killed_solo_run_resumes(pipeline, batch_annotation):
+    store, _, _ = pipeline
+    config = tiny_train(batch_annotation, "compiler", steps=2048, name="batch-resumed")
+    configs = [dataclasses.replace(config, seed=s) for s in (5, 6)]
+    with pytest.raises(Killed):
+        train.run_seeds(configs, store, progress=kill_at(1536))
+    assert not [a for a in store.list("policy") if a.name == "batch-resumed"]  # nothing committed
+    resumed = train.run_seeds(configs, store, resume=True)
+    solo_config = dataclasses.replace(config, seed=6, name="solo-resumed")
+    with pytest.raises(Killed):
+        train.run(solo_config, store, progress=kill_at(1536))
+    solo = train.run(solo_config, store, resume=True).artifact
+    assert [r.artifact.metrics["env_steps"] for r in resumed] == [2048, 2048]
+    ours, theirs = _artifact_contents(resumed[1].artifact), _artifact_contents(solo)
+    assert _same_state(ours[:3], theirs[:3])
+
+
+def test_gail_expert_seeds_train_one_at_a_time(pipeline, batch_annotation):
+    store, _, _ = pipeline
+    config = tiny_train(batch_annotation, "gail-expert", name="expert-seeds")
+    results = train.run_seeds([dataclasses.replace(config, seed=s) for s in (0, 1)], store)
+    assert [r.artifact.config["seed"] for r in results] == [0, 1]
+    assert all("seeds_together" not in r.artifact.metrics for r in results)
+
+
+def test_seeds_must_share_every_other_setting(pipeline, batch_annotation):
+    store, _, _ = pipeline
+    with pytest.raises(Exception, match="share every setting"):
+        train.run_seeds([tiny_train(batch_annotation, "compiler"), tiny_train(batch_annotation, "compiler", steps=2048)],
+                        store)
+
+
+def test_cli_trains_seeds_given_space_separated_or_as_a_range(pipeline, batch_annotation):
+    store, _, _ = pipeline
+    common = ["train", "--annotation", batch_annotation.ref, "--method", "gail", "--steps", "512",
+              "--eval-every", "512", "--eval-episodes", "2", "--name", "cli-seeds"]
+    result = vpil(store.root, *common, "--seeds", "3", "4")
+    assert result.returncode == 0, result.stderr
+    refs = result.stdout.split()[-2:]
+    assert refs == ["cli-seeds@1", "cli-seeds@2"]
+    assert [store.resolve(ref).config["seed"] for ref in refs] == [3, 4]
+    again = vpil(store.root, *common, "--seeds", "3-4")
+    assert again.returncode == 0 and again.stdout.split()[-2:] == refs and "found existing" in again.stderr
+    bad = vpil(store.root, *common, "--seeds", "x")
+    assert bad.returncode == 2 and "--seeds" in bad.stderr
