@@ -185,47 +185,86 @@ def finite_members(stacked: nn.Module) -> torch.Tensor:
     return torch.stack([torch.isfinite(p.detach()).flatten(1).all(1) for p in stacked.parameters()]).all(0)
 
 
-class Adam(torch.optim.Optimizer):
-    """Adam (Kingma & Ba 2015, Algorithm 1) from elementwise ops that each round once.
+class Adam:
+    """Adam (Kingma & Ba 2015, Algorithm 1) for stacked parameters, each member's gradient
+    first clipped to its own global norm (as ``clip_grad_norm_`` does for one model).
 
-    torch's fused and foreach Adams use compound kernels (lerp, addcmul, fused multiply-add)
-    whose vectorised body and scalar tail round differently; which elements of a stacked
-    tensor land in the tail depends on its size, so a member's update would depend on K.
-    Products, sums, quotients and square roots round alike on either path. The state_dict
-    has torch Adam's layout (``step``, ``exp_avg``, ``exp_avg_sq`` per parameter), so
-    checkpoints of either load into the other.
+    Every parameter has a leading member dimension K. The gradients of all parameters are
+    gathered into one (K, P) buffer and the moments kept as (K, P) buffers, so a step is a
+    dozen tensor ops whatever the number of parameters (torch's per-parameter kernels cost
+    more than the arithmetic on small networks). Only ops that round once (products, sums,
+    quotients, square roots; no fused multiply-add, lerp or addcmul, whose vectorised body
+    and scalar tail round differently) touch the numbers, so a member's update does not
+    depend on K. The state_dict has torch Adam's layout (``step``, ``exp_avg``,
+    ``exp_avg_sq`` per parameter), so checkpoints of either load into the other.
+
+    Args:
+        params: the stacked parameters.
+        lr: step size; ``param_groups[0]["lr"]`` may be changed between steps (schedules).
+        betas, eps: Adam's.
+        max_grad_norm: clip each member's gradient to this global norm first (``None``: no clip).
     """
 
-    def __init__(self, params, lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> None:
-        super().__init__(params, {"lr": lr, "betas": betas, "eps": eps})
+    def __init__(self, params, lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8,
+                 max_grad_norm: float | None = None) -> None:
+        self.params = list(params)
+        self.param_groups = [{"lr": lr, "betas": betas, "eps": eps, "params": list(range(len(self.params)))}]
+        self.max_grad_norm = max_grad_norm
+        members = self.params[0].shape[0]
+        self._sizes = [p[0].numel() for p in self.params]
+        self.exp_avg = torch.zeros(members, sum(self._sizes))
+        self.exp_avg_sq = torch.zeros_like(self.exp_avg)
+        self.steps = 0
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        for p in self.params:
+            p.grad = None
+
+    def _per_parameter(self, flat: torch.Tensor) -> list[torch.Tensor]:
+        """Views of a (K, P) buffer shaped as each parameter."""
+        return [part.view(p.shape) for part, p in zip(torch.split(flat, self._sizes, dim=1), self.params)]
 
     @torch.no_grad()
-    def step(self, closure=None) -> None:
-        for group in self.param_groups:
-            params = [p for p in group["params"] if p.grad is not None]
-            if not params:
-                continue
-            for p in params:
-                if not self.state[p]:
-                    self.state[p] = {"step": torch.tensor(0.0), "exp_avg": torch.zeros_like(p),
-                                     "exp_avg_sq": torch.zeros_like(p)}
-            states = [self.state[p] for p in params]
-            grads = [p.grad for p in params]
-            m, v = [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states]
-            for s in states:
-                s["step"] += 1
-            step = float(states[0]["step"])
-            beta1, beta2 = group["betas"]
-            torch._foreach_mul_(m, beta1)  # m ← β1 m + (1 − β1) g
-            torch._foreach_add_(m, torch._foreach_mul(grads, 1 - beta1))
-            torch._foreach_mul_(v, beta2)  # v ← β2 v + (1 − β2) g²
-            torch._foreach_add_(v, torch._foreach_mul(torch._foreach_mul(grads, grads), 1 - beta2))
-            # θ ← θ − lr / (1 − β1^t) · m / (√v / √(1 − β2^t) + ε)
-            denominator = torch._foreach_add(torch._foreach_div(torch._foreach_sqrt(v), math.sqrt(1 - beta2**step)),
-                                             group["eps"])
-            update = torch._foreach_div(m, denominator)
-            torch._foreach_mul_(update, group["lr"] / (1 - beta1**step))
-            torch._foreach_sub_(params, update)
+    def step(self) -> None:
+        group = self.param_groups[0]
+        beta1, beta2 = group["betas"]
+        members = self.exp_avg.shape[0]
+        grad = torch.cat([p.grad.reshape(members, -1) for p in self.params], dim=1)
+        if self.max_grad_norm is not None:
+            coefficient = (self.max_grad_norm / (torch.linalg.vector_norm(grad, dim=1) + 1e-6)).clamp(max=1.0)
+            grad.mul_(coefficient[:, None])
+        self.steps += 1
+        self.exp_avg.mul_(beta1).add_(grad * (1 - beta1))  # m ← β1 m + (1 − β1) g
+        self.exp_avg_sq.mul_(beta2).add_(grad * grad * (1 - beta2))  # v ← β2 v + (1 − β2) g²
+        # θ ← θ − lr / (1 − β1^t) · m / (√v / √(1 − β2^t) + ε)
+        denominator = self.exp_avg_sq.sqrt().div_(math.sqrt(1 - beta2**self.steps)).add_(group["eps"])
+        update = (self.exp_avg / denominator).mul_(group["lr"] / (1 - beta1**self.steps))
+        for p, change in zip(self.params, self._per_parameter(update)):
+            p.sub_(change)
+
+    def state_dict(self) -> dict[str, Any]:
+        if not self.steps:
+            return {"state": {}, "param_groups": [dict(self.param_groups[0])]}
+        step = torch.tensor(float(self.steps))
+        return {"state": {i: {"step": step.clone(), "exp_avg": m.clone(), "exp_avg_sq": v.clone()}
+                          for i, (m, v) in enumerate(zip(self._per_parameter(self.exp_avg),
+                                                         self._per_parameter(self.exp_avg_sq)))},
+                "param_groups": [dict(self.param_groups[0])]}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        saved = state["param_groups"][0]
+        self.param_groups[0].update({k: saved[k] for k in ("lr", "betas", "eps") if k in saved})
+        self.param_groups[0]["betas"] = tuple(self.param_groups[0]["betas"])
+        moments = state["state"]
+        if not moments:
+            self.steps = 0
+            self.exp_avg.zero_(), self.exp_avg_sq.zero_()
+            return
+        members = self.exp_avg.shape[0]
+        self.exp_avg.copy_(torch.cat([moments[i]["exp_avg"].reshape(members, -1) for i in range(len(self.params))], 1))
+        self.exp_avg_sq.copy_(torch.cat([moments[i]["exp_avg_sq"].reshape(members, -1)
+                                         for i in range(len(self.params))], 1))
+        self.steps = int(float(moments[0]["step"]))
 
 
 def member_optimiser_state(optimiser: torch.optim.Optimizer, k: int) -> dict[str, Any]:

@@ -206,8 +206,9 @@ class PPO:
                                                       generator=torch.Generator().manual_seed(seed))
                                           for seed in self.seeds])
         self.policy.to(self.device)
-        # elementwise, so each seed's moments are its own (see vpil_data.nn.Adam for why not torch's)
-        self.optimiser = Adam(self.policy.parameters(), lr=config.learning_rate, eps=1e-5)
+        # each seed's gradient clipped to its own norm, its moments its own (vpil_data.nn.Adam)
+        self.optimiser = Adam(self.policy.parameters(), lr=config.learning_rate, eps=1e-5,
+                              max_grad_norm=config.max_grad_norm)
         self.policy.to("cpu")
         self.obs_rms = [RunningMeanStd(info.obs_dim) for _ in self.seeds] if config.normalize_obs else None
         self.return_rms = [RunningMeanStd(()) for _ in self.seeds] if config.normalize_reward else None
@@ -435,7 +436,6 @@ def _update(policy: StackedActorCritic, optimiser, config: PPOConfig, b_obs, b_a
             rngs: list[np.random.Generator]) -> list[dict[str, float]]:
     """``n_epochs`` of minibatch steps on every seed's (K, size, ...) rollout at once."""
     k, size = b_obs.shape[:2]
-    params = list(policy.parameters())
     members = torch.arange(k, device=b_obs.device)[:, None]
     stats: list[dict[str, float]] = []
     for _ in range(config.n_epochs):
@@ -462,8 +462,7 @@ def _update(policy: StackedActorCritic, optimiser, config: PPOConfig, b_obs, b_a
             loss = policy_loss + config.vf_coef * value_loss - config.ent_coef * entropy
             optimiser.zero_grad(set_to_none=True)
             loss.sum().backward()  # the seeds' losses share no parameter: each gets its own gradient
-            _clip_grad_norm_per_member(params, config.max_grad_norm)
-            optimiser.step()
+            optimiser.step()  # clips each seed's gradient to max_grad_norm, then Adam
         with torch.no_grad():  # diagnostics of the epoch's last minibatch (as SB3 logs them)
             columns = {"approx_kl": ((ratio - 1) - log_ratio).mean(1),
                        "clip_fraction": ((ratio - 1).abs() > config.clip_range).float().mean(1),
@@ -473,11 +472,3 @@ def _update(policy: StackedActorCritic, optimiser, config: PPOConfig, b_obs, b_a
         if config.target_kl is not None and stats[0]["approx_kl"] > config.target_kl:  # one seed only (see PPO)
             break
     return stats
-
-
-def _clip_grad_norm_per_member(params: list[torch.Tensor], max_norm: float) -> None:
-    """``clip_grad_norm_`` for each member's slice apart: its global norm over its own gradients."""
-    norms = torch.stack([torch.linalg.vector_norm(p.grad.flatten(1), dim=1) for p in params], 1)
-    coef = (max_norm / (torch.linalg.vector_norm(norms, dim=1) + 1e-6)).clamp(max=1.0)
-    for p in params:
-        p.grad.mul_(coef.view(-1, *([1] * (p.dim() - 1))))
