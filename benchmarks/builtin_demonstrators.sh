@@ -17,7 +17,7 @@ cd "$(dirname "$0")/.."
 store="${STORE:-/work/bench/store}"
 declare -A recipe=(
   [Hopper-v5]="--algo ars --steps 10000000 --checkpoints 200 --deterministic"
-  [Walker2d-v5]="--algo ars --steps 20000000 --checkpoints 200 --deterministic"
+  [Walker2d-v5]="--algo ppo --steps 4000000 --checkpoints 200 --deterministic"
   [Swimmer-v5]="--algo ars --steps 100000 --checkpoints 100 --deterministic"
   [HalfCheetah-v5]="--algo ppo --steps 2000000 --checkpoints 100"
 )

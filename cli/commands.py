@@ -24,6 +24,10 @@ from vpil_data.kinds import Demonstrators, Pool
 from vpil_data.report import inspect as inspect_report
 from vpil_data.report.tables import RowTable, artifacts_table, demonstrators_table, table1, tier_detail_table
 
+SEEDS_HELP = ("one artifact per seed (--seeds 0 1 2 3 4, or 0-4), the seeds' learners trained together in one "
+              "process; each seed's artifact is the one --seed makes")
+
+
 def _preset(ctx, param, name: str):
     """``--preset NAME`` as the PPO settings it names."""
     return api.ppo_preset(name)
@@ -58,6 +62,7 @@ def demonstrators_group() -> None:
 @config_option(api.DemonstratorsConfig, "algo", "--algo")
 @config_option(api.DemonstratorsConfig, "steps", "--steps")
 @config_option(api.DemonstratorsConfig, "seed", "--seed")
+@click.option("--seeds", "seeds", default=None, callback=seed_list, metavar="SEED...", help=SEEDS_HELP)
 @config_option(api.DemonstratorsConfig, "name", "--name")
 @config_option(api.DemonstratorsConfig, "ppo", "--preset", type=click.Choice(api.PPO_PRESETS), default="default",
                callback=_preset, help="PPO settings: default (CleanRL's), reference (the COMPILER code's PPO2), "
@@ -69,9 +74,13 @@ def demonstrators_group() -> None:
 @click.option("--force", is_flag=True, help="make a new version even if this config was run before")
 @pass_store
 @handle_errors
-def demonstrators_train(store: Store, force: bool, **options) -> None:
+def demonstrators_train(store: Store, force: bool, seeds: list[int] | None, **options) -> None:
     """Train an agent and keep an expert and non-expert tiers from its checkpoints."""
-    result = run_stage(api.run, config_from(api.DemonstratorsConfig, options), store, force)
+    config = config_from(api.DemonstratorsConfig, options)
+    if seeds is not None:
+        _run_seeds(config, seeds, store, force, lambda artifacts: table1(artifacts))
+        return
+    result = run_stage(api.run, config, store, force)
     render(demonstrators_table(result.artifact, result.artifact.tiers()))
     print_ref(result.artifact)
 
@@ -270,8 +279,7 @@ def _sampling_help() -> str:
 @config_option(api.TrainConfig, "adversarial.policy_updates_per_round", "--policy-updates-per-round")
 @config_option(api.TrainConfig, "seed", "--seed")
 @click.option("--seeds", "seeds", default=None, callback=seed_list, metavar="SEED...",
-              help="train one policy per seed (--seeds 0 1 2 3 4, or 0-4), the seeds of an adversarial method "
-                   "together in one process; each seed's artifact is the one --seed makes")
+              help=SEEDS_HELP)
 @config_option(api.TrainConfig, "name", "--name")
 @click.option("--force", is_flag=True, help="make a new version even if this config was run before")
 @click.option("--resume", is_flag=True, help="continue this config's killed run from its last checkpoint")
@@ -287,7 +295,7 @@ def train_command(store: Store, force: bool, resume: bool, resume_from: Path | N
         if seeds is not None:
             if resume_from is not None:
                 raise InputError("--resume-from names one seed's checkpoint; use --resume with --seeds")
-            _train_seeds(config, seeds, store, force, resume)
+            _run_seeds(config, seeds, store, force, inspect_report.policy_table, resume=resume)
             return
         result = run_stage(functools.partial(api.run, resume=resume, resume_from=resume_from), config, store, force)
     except KeyboardInterrupt as stop:
@@ -299,16 +307,17 @@ def train_command(store: Store, force: bool, resume: bool, resume_from: Path | N
     print_ref(result.artifact)
 
 
-def _train_seeds(config, seeds: list[int], store: Store, force: bool, resume: bool) -> None:
+def _run_seeds(config, seeds: list[int], store: Store, force: bool, table, **options) -> None:
+    """Run a stage once per seed, the seeds together; print each artifact, then fail if any diverged."""
     with RichProgress() as progress:
-        results = api.train_seeds(config, seeds, store, progress, force, resume)
+        results = api.run_seeds(config, seeds, store, progress, force, **options)
     written = [r for r in results if not isinstance(r, api.Diverged)]
     for result in written:
         verb = "found existing" if result.reused else "wrote"
         err.print(f"{verb} {result.artifact.kind} {result.artifact.ref} (seed {result.artifact.config['seed']})")
         _report_alpha(result.artifact.metrics)
     if written:
-        render(inspect_report.policy_table([r.artifact for r in written]))
+        render(table([r.artifact for r in written]))
     for result in written:
         print_ref(result.artifact)
     failed = [r for r in results if isinstance(r, api.Diverged)]

@@ -162,3 +162,23 @@ def test_cli_trains_seeds_given_space_separated_or_as_a_range(pipeline, batch_an
     assert again.returncode == 0 and again.stdout.split()[-2:] == refs and "found existing" in again.stderr
     bad = vpil(store.root, *common, "--seeds", "x")
     assert bad.returncode == 2 and "--seeds" in bad.stderr
+
+
+@pytest.mark.parametrize("algo", ["ppo", "ars"])
+def test_demonstrators_of_several_seeds_are_their_solo_runs(store, algo):
+    from conftest import tiny_demonstrators_config
+    from vpil_data.stages import demonstrators
+
+    config = tiny_demonstrators_config(algo=algo, name=f"seeds-{algo}",
+                                       **({"steps": 3000} if algo == "ars" else {}))
+    together = demonstrators.run_seeds([dataclasses.replace(config, seed=s) for s in (1, 2)], store)
+    solo = demonstrators.run(dataclasses.replace(config, seed=2), store, force=True).artifact
+    batched = together[1].artifact
+    assert batched.manifest["fingerprint"] == solo.manifest["fingerprint"] and batched.metrics["seeds_together"] == [1, 2]
+    assert _same_state(batched.tiers(), solo.tiers())
+    for tier in ("expert", "non-expert-1"):
+        ours = torch.load(batched.file(f"policies/{tier}.pt"), weights_only=True)
+        theirs = torch.load(solo.file(f"policies/{tier}.pt"), weights_only=True)
+        assert _same_state(ours, theirs)
+    assert not _same_state(torch.load(together[0].artifact.file("policies/expert.pt"), weights_only=True),
+                           torch.load(batched.file("policies/expert.pt"), weights_only=True))

@@ -49,13 +49,14 @@ from vpil_data.stages.estimate_alpha import DIRECTIONS, EstimateAlphaConfig, pro
 from vpil_data.stages.estimate_alpha import PROTOCOLS as _PROTOCOLS
 from vpil_data.stages.estimate_alpha import protocol_config as estimate_alpha_config
 from vpil_data.stages.occupancy import OccupancyConfig
-from vpil_data.stages.train import Diverged, TrainConfig
+from vpil_data.stages.base import Diverged
+from vpil_data.stages.train import TrainConfig
 
 __all__ = [
     "AlphaEstimate", "AnnotateConfig", "Annotation", "CollectConfig", "Demonstrators", "DemonstratorsConfig",
     "EstimateAlphaConfig", "Occupancy", "OccupancyConfig", "Policy", "Pool", "Store", "TrainConfig", "annotate",
     "collect", "estimate_alpha", "evaluate", "export", "occupancy", "run", "train", "train_demonstrators",
-    "train_seeds", "Diverged",
+    "run_seeds", "Diverged",
     "DIRECTIONS", "KINDS", "PPO_PRESETS", "PROTOCOLS", "default_samplings", "estimate_alpha_config",
     "export_pairs", "parse_fractions", "ppo_preset", "protocol_value",
 ]
@@ -105,19 +106,24 @@ def _train_stage(config: TrainConfig, store: Store, progress: Progress = no_prog
                       resume=resume, resume_from=resume_from)
 
 
-def train_seeds(config: TrainConfig, seeds: Sequence[int], store: StoreLike, progress: Progress | None = None,
-                force: bool = False, resume: bool = False) -> list[StageResult[Policy] | Diverged]:
-    """Train ``config`` once per seed, the seeds of an adversarial method together in one
-    process (stacked networks; each seed's artifact is the one a solo run of it makes).
+def run_seeds(config: TrainConfig | DemonstratorsConfig, seeds: Sequence[int], store: StoreLike,
+              progress: Progress | None = None, force: bool = False, **options: Any) -> list[StageResult | Diverged]:
+    """Run ``config``'s stage once per seed, the seeds' learners trained together in one
+    process (stacked networks, one set of env workers); each seed's artifact is the one a
+    solo run of it makes. For ``vpil train`` and ``vpil demonstrators train``.
 
-    Returns each seed's result, or the :class:`~vpil_data.stages.train.Diverged` error of a
-    seed that diverged (the others are written all the same).
+    Returns each seed's result, or the :class:`~vpil_data.stages.base.Diverged` error of a
+    seed that diverged (the others are written all the same). ``options``: ``resume`` for
+    :class:`TrainConfig`.
     """
-    if len(set(seeds)) != len(seeds) or not seeds:
+    if not seeds or len(set(seeds)) != len(seeds):
         raise InputError(f"--seeds needs distinct seeds, got {list(seeds)}")
     store, progress = _store(store), progress or no_progress
-    configs = [_with_alpha_estimate(dataclasses.replace(config, seed=int(seed)), store, progress) for seed in seeds]
-    return _train.run_seeds(configs, store, progress, force, resume=resume)
+    configs = [dataclasses.replace(config, seed=int(seed)) for seed in seeds]
+    if isinstance(config, DemonstratorsConfig):
+        return _demonstrators.run_seeds(configs, store, progress, force)
+    configs = [_with_alpha_estimate(c, store, progress) for c in configs]
+    return _train.run_seeds(configs, store, progress, force, **options)
 
 
 _STAGES: dict[type, Callable[..., StageResult]] = {

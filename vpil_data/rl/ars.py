@@ -18,13 +18,14 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
 from vpil_data.envs.spec import EnvSpec
 from vpil_data.errors import InputError
 from vpil_data.rl.policy import LinearPolicy, RunningMeanStd
-from vpil_data.rl.training import CheckpointFn, ProgressFn, TrainResult
+from vpil_data.rl.training import CheckpointFn, ProgressFn, SeedCheckpointFn, TrainResult
 from vpil_data.rl.vec_env import NO_SEED, VecEnv
 
 
@@ -79,26 +80,28 @@ def preset(env_id: str) -> ARSConfig:
     return PRESETS.get(env_id, ARSConfig())
 
 
-def rollouts(envs: VecEnv, weights: np.ndarray, policy: LinearPolicy, seeds: np.ndarray,
-             reward_shift: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
-    """One episode per env, env ``k`` acting with the linear map ``weights[k]``.
+def rollouts(envs: VecEnv, weights: np.ndarray, obs_mean: np.ndarray, obs_std: np.ndarray, seeds: np.ndarray,
+             reward_shift: float, active: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
+    """One episode per active env, env ``i`` acting with the linear map ``weights[i]`` on
+    observations normalised by its row of ``obs_mean`` and ``obs_std``.
 
-    Returns shifted returns, unshifted returns, lengths, and the observations seen (for the
-    normaliser). Envs whose episode has ended sit idle until the last one ends.
+    Returns shifted returns, unshifted returns, lengths, and per vector step the
+    observations of the envs still running (for the normalisers), with their env indices.
+    Envs whose episode has ended sit idle until the last one ends.
     """
     n = envs.n_envs
-    obs = envs.reset(seeds)
-    active = np.ones(n, dtype=bool)
+    obs = envs.reset(np.where(active, seeds, NO_SEED))
+    active = active.copy()
     returns, lengths = np.zeros(n), np.zeros(n, dtype=int)
-    seen = [obs]
+    seen = [(obs[active], np.flatnonzero(active))]
     while active.any():
-        actions = np.einsum("kij,kj->ki", weights, policy.normalise(obs))
+        actions = np.einsum("kij,kj->ki", weights, (obs - obs_mean) / obs_std)
         result = envs.step(actions, np.full(n, NO_SEED), active)
         returns += np.where(active, result.rewards, 0.0)
         lengths += active
         active &= ~result.done
         obs = result.obs
-        seen.append(obs[active])
+        seen.append((obs[active], np.flatnonzero(active)))
     return returns - reward_shift * lengths, returns, lengths, seen
 
 
@@ -131,38 +134,75 @@ def train(
     what you need. Randomness: one numpy generator from ``seed`` draws the directions and
     the episodes' reset seeds.
     """
+    result, = train_seeds(spec, config, total_steps, [seed], progress, checkpoint_every,
+                          on_checkpoint and (lambda k, step, policy: on_checkpoint(step, policy)))
+    return result
+
+
+def train_seeds(
+    spec: EnvSpec,
+    config: ARSConfig,
+    total_steps: int,
+    seeds: Sequence[int],
+    progress: ProgressFn | None = None,
+    checkpoint_every: int | None = None,
+    on_checkpoint: SeedCheckpointFn | None = None,
+) -> list[TrainResult]:
+    """ARS of every seed at once: their 2N perturbations each in one vector of envs.
+
+    Each seed's run is the one :func:`train` makes of it (its own generator, normaliser,
+    step count and checkpoints; a seed that reaches ``total_steps`` stops while the others
+    go on). ``on_checkpoint(k, step, policy)`` as :func:`train`'s, for seed index ``k``;
+    ``progress`` gets the least step count of the seeds.
+    """
     config.validate()
     if total_steps < 1:
         raise InputError(f"ARS needs a positive step budget, got {total_steps}")
     info = spec.describe()
-    rng = np.random.default_rng(seed)
-    policy = LinearPolicy(info.obs_dim, info.act_dim, info.action_low, info.action_high, config.action_noise)
-    rms = RunningMeanStd(info.obs_dim) if config.normalize_obs else None
-    episodes: list[tuple[int, float, int]] = []
-    steps, next_checkpoint, start, stats = 0, 0, time.perf_counter(), {}
-    n = config.n_directions
-    with VecEnv(spec, 2 * n, config.n_workers) as envs:
-        while steps < total_steps:
-            if on_checkpoint and checkpoint_every and steps >= next_checkpoint:
-                on_checkpoint(steps, policy)
-                next_checkpoint = steps + checkpoint_every
-            # Algorithm 2, line 4: N directions δ_k; lines 5-6: the antithetic pair M ± ν δ_k
-            directions = rng.standard_normal((n, info.act_dim, info.obs_dim))
-            weights = policy.weight[None] + config.noise * np.concatenate([directions, -directions])
-            seeds = rng.integers(0, 2**31 - 1, n)
-            # both members of a pair start from the same state, so their difference is the direction's
-            shifted, returns, lengths, seen = rollouts(envs, weights, policy, np.concatenate([seeds, seeds]),
-                                                       config.reward_shift)
-            steps += int(lengths.sum())
-            episodes += [(steps, float(r), int(t)) for r, t in zip(returns, lengths)]
-            policy.weight = update(policy.weight, directions, shifted[:n], shifted[n:], config)
-            if rms is not None:  # line 8: statistics of every state seen so far
-                rms.update(np.concatenate(seen))
-                policy.set_normaliser(rms)
-            stats = {"return": float(returns.mean()), "return_max": float(returns.max()),
-                     "steps_per_s": steps / (time.perf_counter() - start)}
+    k, n = len(seeds), config.n_directions
+    rngs = [np.random.default_rng(seed) for seed in seeds]
+    policies = [LinearPolicy(info.obs_dim, info.act_dim, info.action_low, info.action_high, config.action_noise)
+                for _ in seeds]
+    normalisers = [RunningMeanStd(info.obs_dim) if config.normalize_obs else None for _ in seeds]
+    episodes: list[list[tuple[int, float, int]]] = [[] for _ in seeds]
+    steps, next_checkpoint = np.zeros(k, dtype=np.int64), np.zeros(k, dtype=np.int64)
+    start = time.perf_counter()
+    rows = np.arange(k * 2 * n).reshape(k, 2 * n)  # seed s's envs: its N "+" perturbations, then its N "−"
+    with VecEnv(spec, k * 2 * n, config.n_workers) as envs:
+        while (steps < total_steps).any():
+            running = steps < total_steps
+            weights = np.zeros((k, 2 * n, info.act_dim, info.obs_dim))
+            directions = np.zeros((k, n, info.act_dim, info.obs_dim))
+            reset_seeds = np.zeros((k, 2 * n), dtype=np.int64)
+            for s in np.flatnonzero(running):
+                if on_checkpoint and checkpoint_every and steps[s] >= next_checkpoint[s]:
+                    on_checkpoint(int(s), int(steps[s]), policies[s])
+                    next_checkpoint[s] = steps[s] + checkpoint_every
+                # Algorithm 2, line 4: N directions δ_k; lines 5-6: the antithetic pair M ± ν δ_k
+                directions[s] = rngs[s].standard_normal((n, info.act_dim, info.obs_dim))
+                weights[s] = policies[s].weight[None] + config.noise * np.concatenate([directions[s], -directions[s]])
+                # both members of a pair start from the same state, so their difference is the direction's
+                pair_seeds = rngs[s].integers(0, 2**31 - 1, n)
+                reset_seeds[s] = np.concatenate([pair_seeds, pair_seeds])
+            means = np.repeat(np.stack([p.obs_mean for p in policies]), 2 * n, axis=0)
+            stds = np.repeat(np.stack([p.obs_std for p in policies]), 2 * n, axis=0)
+            shifted, returns, lengths, seen = rollouts(envs, weights.reshape(k * 2 * n, info.act_dim, info.obs_dim),
+                                                       means, stds, reset_seeds.reshape(-1), config.reward_shift,
+                                                       np.repeat(running, 2 * n))
+            for s in np.flatnonzero(running):
+                mine = rows[s]
+                steps[s] += int(lengths[mine].sum())
+                episodes[s] += [(int(steps[s]), float(r), int(t)) for r, t in zip(returns[mine], lengths[mine])]
+                policies[s].weight = update(policies[s].weight, directions[s], shifted[mine[:n]], shifted[mine[n:]], config)
+                if normalisers[s] is not None:  # line 8: statistics of every state seen so far
+                    normalisers[s].update(np.concatenate([obs[(ids >= mine[0]) & (ids <= mine[-1])] for obs, ids in seen]))
+                    policies[s].set_normaliser(normalisers[s])
             if progress:
-                progress(steps, stats)
-    if on_checkpoint:
-        on_checkpoint(steps, policy)
-    return TrainResult(policy, episodes, steps, time.perf_counter() - start)
+                last = returns[rows[running]]
+                progress(int(steps.min()), {"return": float(last.mean()), "return_max": float(last.max()),
+                                            "steps_per_s": float(steps.sum()) / (time.perf_counter() - start)})
+    wall = time.perf_counter() - start
+    for s in range(k):
+        if on_checkpoint:
+            on_checkpoint(s, int(steps[s]), policies[s])
+    return [TrainResult(policies[s], episodes[s], int(steps[s]), wall) for s in range(k)]

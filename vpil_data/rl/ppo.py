@@ -24,7 +24,7 @@ from vpil_data.envs.spec import EnvInfo, EnvSpec
 from vpil_data.errors import InputError
 from vpil_data.nn import Adam, finite_members, member_optimiser_state, stack_optimiser_states, use_threads
 from vpil_data.rl.policy import ActorCritic, PolicyConfig, RunningMeanStd, StackedActorCritic
-from vpil_data.rl.training import CheckpointFn, ProgressFn, TrainResult
+from vpil_data.rl.training import CheckpointFn, ProgressFn, SeedCheckpointFn, TrainResult
 from vpil_data.rl.vec_env import VecEnv
 
 
@@ -412,24 +412,51 @@ def train(
     ``checkpoint_every`` steps (at the first rollout boundary past each multiple) and at the end,
     with a copy of the policy.
     """
-    learner = PPO(spec.describe(), config, total_steps, seed)
+    result, = train_seeds(spec, config, total_steps, [seed], progress, checkpoint_every,
+                          on_checkpoint and (lambda k, step, policy: on_checkpoint(step, policy)))
+    if isinstance(result, str):
+        raise InputError(f"PPO diverged: {result}")
+    return result
+
+
+def train_seeds(
+    spec: EnvSpec,
+    config: PPOConfig,
+    total_steps: int,
+    seeds: Sequence[int],
+    progress: ProgressFn | None = None,
+    checkpoint_every: int | None = None,
+    on_checkpoint: SeedCheckpointFn | None = None,
+) -> list[TrainResult | str]:
+    """:func:`train` of every seed at once (one stacked learner); each seed's run is the one
+    :func:`train` makes of it. ``on_checkpoint(k, step, policy)`` for seed index ``k``. A
+    seed that diverges stops alone; its entry is the reason instead of a result."""
+    learner = PPO(spec.describe(), config, total_steps, seeds)
     next_checkpoint, start = 0, time.perf_counter()
-    with VecEnv(spec, config.n_envs, config.n_workers) as envs:
+    with VecEnv(spec, learner.n_seeds * config.n_envs, config.n_workers) as envs:
         learner.start(envs)
-        while not learner.finished:
+        while not learner.finished and learner.alive.any():
             if on_checkpoint and checkpoint_every and learner.steps >= next_checkpoint:
-                on_checkpoint(learner.steps, learner.member(0))
+                for k in np.flatnonzero(learner.alive):
+                    on_checkpoint(int(k), learner.steps, learner.member(int(k)))
                 next_checkpoint = learner.steps + checkpoint_every
-            stats = learner.learn(learner.collect(envs))[0]
-            if learner.diverged:
-                raise InputError(f"PPO diverged: {learner.diverged[0]}")
+            stats = learner.learn(learner.collect(envs))
             if progress:
-                progress(learner.steps, {"return": learner.recent_return(),
-                                         "steps_per_s": learner.steps / (time.perf_counter() - start), **stats})
-    policy = learner.member(0)
-    if on_checkpoint:
-        on_checkpoint(learner.steps, policy)
-    return TrainResult(policy, learner.episodes[0], learner.steps, time.perf_counter() - start)
+                alive = np.flatnonzero(learner.alive)
+                progress(learner.steps, {"return": float(np.mean([learner.recent_return(int(k)) for k in alive])),
+                                         "steps_per_s": len(alive) * learner.steps / (time.perf_counter() - start),
+                                         **(stats[0] if learner.n_seeds == 1 else {})})
+    wall = time.perf_counter() - start
+    results: list[TrainResult | str] = []
+    for k in range(learner.n_seeds):
+        if k in learner.diverged:
+            results.append(learner.diverged[k])
+            continue
+        policy = learner.member(k)
+        if on_checkpoint:
+            on_checkpoint(k, learner.steps, policy)
+        results.append(TrainResult(policy, learner.episodes[k], learner.steps, wall))
+    return results
 
 
 def _update(policy: StackedActorCritic, optimiser, config: PPOConfig, b_obs, b_act, b_logp, b_adv, b_ret, b_val,

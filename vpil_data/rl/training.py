@@ -11,6 +11,8 @@ ProgressFn = Callable[[int, dict[str, float]], None]
 """``progress(env_steps, stats)``, called as training goes."""
 CheckpointFn = Callable[[int, Actor], None]
 """``on_checkpoint(env_steps, policy)`` with the live policy: copy what you need."""
+SeedCheckpointFn = Callable[[int, int, Actor], None]
+"""``on_checkpoint(seed_index, env_steps, policy)``: a :data:`CheckpointFn` of several seeds trained together."""
 
 
 @dataclass

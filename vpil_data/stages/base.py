@@ -29,6 +29,14 @@ class StageResult(Generic[K]):
     reused: bool  # True when an artifact with the same config and inputs already existed
 
 
+class Diverged(RuntimeError):
+    """A seed whose learner stopped being finite; the seeds trained beside it are unaffected."""
+
+    def __init__(self, seed: int, reason: str) -> None:
+        super().__init__(f"seed {seed} diverged: {reason}; nothing written for it")
+        self.seed, self.reason = seed, reason
+
+
 def config_dict(config: Any) -> dict[str, Any]:
     """A frozen config dataclass as plain JSON types (tuples become lists), for the manifest."""
     return plain(config)

@@ -15,13 +15,14 @@ manifest says what ran.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
 
 from vpil_data.artifacts.store import Draft, Store, slug
-from vpil_data.envs.spec import EnvSpec
+from vpil_data.envs.spec import EnvSpec, environment_versions
 from vpil_data.errors import InputError
 from vpil_data.formats.tables import write_table
 from vpil_data.kinds import EXPERT, Demonstrators
@@ -31,7 +32,8 @@ from vpil_data.rl import ars, ppo
 from vpil_data.rl.policy import policy_from_checkpoint
 from vpil_data.rl.rollout import evaluate
 from vpil_data.rl.vec_env import VecEnv
-from vpil_data.stages.base import Progress, StageResult, config_dict, find_or_create, no_progress
+from vpil_data.rl.training import TrainResult
+from vpil_data.stages.base import Diverged, Progress, StageResult, config_dict, no_progress
 
 PAPER_TIER_FRACTIONS: dict[str, tuple[float, float]] = {
     # Table 1 of the paper: each non-expert's return over the expert's, rounded
@@ -156,80 +158,132 @@ def select_tiers(steps: list[int], screen_means: list[float], fractions: tuple[f
 
 def run(config: DemonstratorsConfig, store: Store, progress: Progress = no_progress, force: bool = False) -> StageResult:
     """Train, screen checkpoints, measure tiers; write a ``demonstrators`` artifact."""
-    config = config.resolved()
-    config.validate()
+    result, = run_seeds([config], store, progress, force)
+    if isinstance(result, Diverged):
+        raise result
+    return result
+
+
+def run_seeds(configs: list[DemonstratorsConfig], store: Store, progress: Progress = no_progress,
+              force: bool = False) -> list[StageResult | Diverged]:
+    """:func:`run` of every config (they differ in their seed only), the learners trained
+    together in one process; each seed's artifact is the one its solo run writes (its metrics
+    also record the batch). Seeds whose artifact exists are reused."""
+    configs = [c.resolved() for c in configs]
+    for config in configs:
+        config.validate()
+    if len({replace(c, seed=0) for c in configs}) > 1:
+        raise InputError("seeds trained together must share every setting but the seed")
+    info = configs[0].env.describe()  # unknown ids and non-Box action spaces fail here, before any work
+    plains = [config_dict(c) | {"name": c.artifact_name} for c in configs]
+    fingerprints = [Store.fingerprint(Demonstrators.KIND, plain, []) for plain in plains]
+    results: dict[int, StageResult | Diverged] = {}
+    with contextlib.ExitStack() as locks:  # in fingerprint order, so two batches never deadlock
+        for fingerprint in sorted(set(fingerprints)):
+            locks.enter_context(store.writing(fingerprint))
+        todo = []
+        for i, (config, fingerprint) in enumerate(zip(configs, fingerprints)):
+            existing = None if force else store.find_fingerprint(Demonstrators.KIND, config.artifact_name, fingerprint)
+            if existing is not None:
+                results[i] = StageResult(Demonstrators.of(existing), reused=True)
+            else:
+                todo.append(i)
+        if todo:
+            configs[0].check_budget()
+            streams = {i: [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(configs[i].seed).spawn(3)]
+                       for i in todo}
+            trained = _train([configs[i] for i in todo], [streams[i][0] for i in todo], progress)
+            together = {"seeds_together": [configs[i].seed for i in todo]} if len(todo) > 1 else {}
+            for i, (result, checkpoints) in zip(todo, trained):
+                if isinstance(result, str):
+                    results[i] = Diverged(configs[i].seed, result)
+                    continue
+                _, screen_seed, eval_seed = streams[i]
+
+                def write(draft: Draft, config=configs[i], result=result, checkpoints=checkpoints,
+                          screen_seed=screen_seed, eval_seed=eval_seed) -> None:
+                    _measure_tiers(draft, config, info, result, checkpoints, screen_seed, eval_seed, progress)
+                    draft.metrics.update(together)
+
+                artifact = store.create(Demonstrators.KIND, configs[i].artifact_name, plains[i], [], write,
+                                        environment_versions())
+                results[i] = StageResult(Demonstrators.of(artifact), reused=False)
+    return [results[i] for i in range(len(configs))]
+
+
+def _train(configs: list[DemonstratorsConfig], train_seeds: list[int], progress: Progress
+           ) -> list[tuple[TrainResult | str, list[tuple[int, dict]]]]:
+    """Every config's learner, trained together; each one's result (or why it diverged) and checkpoints."""
+    config = configs[0]
+    checkpoints: list[list[tuple[int, dict]]] = [[] for _ in configs]
+    every = config.steps // config.n_checkpoints
+    if config.algo == "ppo":
+        every = max(config.ppo.n_envs * config.ppo.n_steps, every)
+    learner = ppo if config.algo == "ppo" else ars
+    results = learner.train_seeds(
+        config.env, config.ppo if config.algo == "ppo" else config.ars, config.steps, train_seeds,
+        progress=lambda step, stats: progress("train", step, config.steps, **stats),
+        checkpoint_every=every,
+        on_checkpoint=lambda k, step, policy: checkpoints[k].append((step, policy.checkpoint())),
+    )
+    return list(zip(results, checkpoints))
+
+
+def _measure_tiers(draft: Draft, config: DemonstratorsConfig, info, result: TrainResult,
+                   checkpoints: list[tuple[int, dict]], screen_seed: int, eval_seed: int, progress: Progress) -> None:
+    """Screen the checkpoints, pick the tiers, measure them; write the artifact's files."""
     env = config.env
-    info = env.describe()  # unknown ids and non-Box action spaces fail here, before any work
-    plain = config_dict(config)
-    plain["name"] = config.artifact_name
-    train_seed, screen_seed, eval_seed = (int(s.generate_state(1)[0]) for s in np.random.SeedSequence(config.seed).spawn(3))
-
-    def write(draft: Draft) -> None:
-        config.check_budget()
-        checkpoints: list[tuple[int, dict]] = []
-        every = config.steps // config.n_checkpoints
-        if config.algo == "ppo":
-            every = max(config.ppo.n_envs * config.ppo.n_steps, every)
-        learner = ppo if config.algo == "ppo" else ars
-        result = learner.train(
-            env, config.ppo if config.algo == "ppo" else config.ars, config.steps, train_seed,
-            progress=lambda step, stats: progress("train", step, config.steps, **stats),
-            checkpoint_every=every,
-            on_checkpoint=lambda step, policy: checkpoints.append((step, policy.checkpoint())),
-        )
-        steps = [s for s, _ in checkpoints]
-        policies = [policy_from_checkpoint(c) for _, c in checkpoints]
-        # One set of env workers for all screening and evaluation episodes, not one per checkpoint.
-        with VecEnv(env, min(8, max(config.screen_episodes, config.eval_episodes)), config.n_workers) as envs:
-            screen_seeds = np.random.default_rng(screen_seed).integers(0, 2**31 - 1, config.screen_episodes)
-            screened = []
-            for k, policy in enumerate(policies):
-                returns, _ = evaluate(policy, env, screen_seeds, deterministic=config.deterministic,
-                                      action_seed=screen_seed + k, envs=envs)
-                screened.append(returns)
-                progress("screen", k + 1, len(policies), step=steps[k], ret=float(returns.mean()))
-            write_table(draft.path / CHECKPOINTS_FILE, "checkpoints", {
-                "step": steps, "return_mean": [r.mean() for r in screened],
-                "return_std": [r.std() for r in screened], "episodes": [len(r) for r in screened],
-            })
-
-            chosen = select_tiers(steps, [r.mean() for r in screened], config.tier_fractions)
-            (draft.path / POLICIES_FOLDER).mkdir()
-            eval_seeds = np.random.default_rng(eval_seed).integers(0, 2**31 - 1, config.eval_episodes)
-            table = {name: [] for name in ("tier", "checkpoint_step", "target_fraction", "return_mean", "return_std",
-                                           "return_min", "return_max", "episodes", "length_mean", "policy_file",
-                                           *MODE_COLUMNS)}
-            for k, tier in enumerate(tier_names(len(config.tier_fractions))):
-                index, fraction = chosen[tier]
-                policy_file = f"{POLICIES_FOLDER}/{tier}.pt"
-                torch.save(checkpoints[index][1], draft.path / policy_file)
-                # Both action modes on the same seeds, so a learner evaluated either way has its own 1.
-                by_mode = {deterministic: evaluate(policies[index], env, eval_seeds, deterministic=deterministic,
-                                                   action_seed=eval_seed + k, envs=envs)
-                           for deterministic in (config.deterministic, not config.deterministic)}
-                returns, lengths = by_mode[config.deterministic]
-                progress("evaluate", k + 1, len(chosen), tier=tier, ret=float(returns.mean()))
-                for column, value in zip(table, (tier, steps[index], fraction, returns.mean(), returns.std(), returns.min(),
-                                                 returns.max(), len(returns), lengths.mean(), policy_file,
-                                                 by_mode[True][0].mean(), by_mode[True][0].std(),
-                                                 by_mode[False][0].mean(), by_mode[False][0].std())):
-                    table[column].append(value)
-        write_table(draft.path / TIERS_FILE, "tiers", table)
-        write_table(draft.path / TRAINING_EPISODES_FILE, "training-episodes", {
-            "step": [e[0] for e in result.episodes], "return": [e[1] for e in result.episodes],
-            "length": [e[2] for e in result.episodes],
-        })
-        draft.metrics.update({
-            "env_steps": result.env_steps,
-            "train_wall_time_s": round(result.wall_time_s, 2),
-            "train_steps_per_s": round(result.steps_per_second, 1),
-            "obs_dim": info.obs_dim,
-            "act_dim": info.act_dim,
-            "tiers": {t: {"checkpoint_step": s, "return_mean": m, "return_std": d}
-                      for t, s, m, d in zip(table["tier"], table["checkpoint_step"], table["return_mean"], table["return_std"])},
+    steps = [s for s, _ in checkpoints]
+    policies = [policy_from_checkpoint(c) for _, c in checkpoints]
+    # One set of env workers for all screening and evaluation episodes, not one per checkpoint.
+    with VecEnv(env, min(8, max(config.screen_episodes, config.eval_episodes)), config.n_workers) as envs:
+        screen_seeds = np.random.default_rng(screen_seed).integers(0, 2**31 - 1, config.screen_episodes)
+        screened = []
+        for k, policy in enumerate(policies):
+            returns, _ = evaluate(policy, env, screen_seeds, deterministic=config.deterministic,
+                                  action_seed=screen_seed + k, envs=envs)
+            screened.append(returns)
+            progress("screen", k + 1, len(policies), step=steps[k], ret=float(returns.mean()))
+        write_table(draft.path / CHECKPOINTS_FILE, "checkpoints", {
+            "step": steps, "return_mean": [r.mean() for r in screened],
+            "return_std": [r.std() for r in screened], "episodes": [len(r) for r in screened],
         })
 
-    return find_or_create(store, Demonstrators, config.artifact_name, plain, [], write, force)
+        chosen = select_tiers(steps, [r.mean() for r in screened], config.tier_fractions)
+        (draft.path / POLICIES_FOLDER).mkdir()
+        eval_seeds = np.random.default_rng(eval_seed).integers(0, 2**31 - 1, config.eval_episodes)
+        table = {name: [] for name in ("tier", "checkpoint_step", "target_fraction", "return_mean", "return_std",
+                                       "return_min", "return_max", "episodes", "length_mean", "policy_file",
+                                       *MODE_COLUMNS)}
+        for k, tier in enumerate(tier_names(len(config.tier_fractions))):
+            index, fraction = chosen[tier]
+            policy_file = f"{POLICIES_FOLDER}/{tier}.pt"
+            torch.save(checkpoints[index][1], draft.path / policy_file)
+            # Both action modes on the same seeds, so a learner evaluated either way has its own 1.
+            by_mode = {deterministic: evaluate(policies[index], env, eval_seeds, deterministic=deterministic,
+                                               action_seed=eval_seed + k, envs=envs)
+                       for deterministic in (config.deterministic, not config.deterministic)}
+            returns, lengths = by_mode[config.deterministic]
+            progress("evaluate", k + 1, len(chosen), tier=tier, ret=float(returns.mean()))
+            for column, value in zip(table, (tier, steps[index], fraction, returns.mean(), returns.std(), returns.min(),
+                                             returns.max(), len(returns), lengths.mean(), policy_file,
+                                             by_mode[True][0].mean(), by_mode[True][0].std(),
+                                             by_mode[False][0].mean(), by_mode[False][0].std())):
+                table[column].append(value)
+    write_table(draft.path / TIERS_FILE, "tiers", table)
+    write_table(draft.path / TRAINING_EPISODES_FILE, "training-episodes", {
+        "step": [e[0] for e in result.episodes], "return": [e[1] for e in result.episodes],
+        "length": [e[2] for e in result.episodes],
+    })
+    draft.metrics.update({
+        "env_steps": result.env_steps,
+        "train_wall_time_s": round(result.wall_time_s, 2),
+        "train_steps_per_s": round(result.steps_per_second, 1),
+        "obs_dim": info.obs_dim,
+        "act_dim": info.act_dim,
+        "tiers": {t: {"checkpoint_step": s, "return_mean": m, "return_std": d}
+                  for t, s, m, d in zip(table["tier"], table["checkpoint_step"], table["return_mean"], table["return_std"])},
+    })
 
 
 def parse_fractions(text: str) -> tuple[float, ...]:

@@ -64,7 +64,7 @@ from vpil_data.kinds.policy import (CURVE_FILE, CURVE_PLOT, EVALUATION_FILE, POL
 from vpil_data.report import plots
 from vpil_data.rl.rollout import evaluate
 from vpil_data.rl.vec_env import VecEnv
-from vpil_data.stages.base import Progress, StageResult, config_dict, no_progress
+from vpil_data.stages.base import Diverged, Progress, StageResult, config_dict, no_progress
 
 METHODS = ("compiler", "compiler-e", "gail", "gail-expert", "bc")
 OBJECTIVES = ("paper", "reference")
@@ -249,14 +249,6 @@ def load_checkpoint(path: Path, fingerprint: str, config: dict) -> dict:
 
 
 # -- the stage -------------------------------------------------------------------------------------
-
-
-class Diverged(RuntimeError):
-    """A seed whose learner stopped being finite; the seeds trained beside it are unaffected."""
-
-    def __init__(self, seed: int, reason: str) -> None:
-        super().__init__(f"seed {seed} diverged: {reason}; no policy written for it")
-        self.seed, self.reason = seed, reason
 
 
 @dataclass

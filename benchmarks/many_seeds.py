@@ -1,0 +1,172 @@
+"""Many seeds in one process: K COMPILER seeds trained together against one solo run.
+
+    python benchmarks/many_seeds.py --store /work/bench/store --annotation builtin-hopper-annotation@1 \\
+        --steps 100000 --seeds 5
+
+Three measurements, all on Hopper-v5 with the default PPO preset, in one run:
+
+1. **Throughput**: ``vpil train --method compiler`` of one seed, then of K seeds with
+   ``--seeds`` (the batched path), the same budget per seed, evaluation included.
+   Aggregate env steps per second = K × steps / wall time; the ratio is batched / solo.
+2. **Rollout side**: the batched stepping (K × 8 envs on the VecEnv workers, the stacked
+   policy acting) against raw ``mj_step`` on every core (one process per core stepping
+   its own Hopper model with random controls, no Python env, no policy).
+3. **Where the time goes**: a cProfile of the batched run, its wall time split into env
+   stepping, policy inference (the rest of collection), PPO update, discriminator update
+   and reward, and evaluation.
+
+The runs write policies named ``bench-seeds-*`` into --store (with --force, so each run
+trains). Writes benchmarks/results/many_seeds.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import dataclasses
+import json
+import multiprocessing as mp
+import os
+import platform
+import pstats
+import time
+from pathlib import Path
+
+import numpy as np
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def raw_mj_step(steps: int) -> float:
+    """mj_step of Hopper-v5's model with random controls, ``steps`` times; returns steps/s."""
+    import gymnasium
+
+    env = gymnasium.make("Hopper-v5")
+    model, data = env.unwrapped.model, env.unwrapped.data
+    import mujoco
+
+    rng = np.random.default_rng(0)
+    controls = rng.uniform(-1, 1, (1000, model.nu))
+    frame_skip = env.unwrapped.frame_skip
+    start = time.perf_counter()
+    for i in range(steps):
+        data.ctrl[:] = controls[i % 1000]
+        for _ in range(frame_skip):  # one env step is frame_skip physics steps
+            mujoco.mj_step(model, data)
+        if i % 1000 == 999:
+            mujoco.mj_resetData(model, data)
+    return steps / (time.perf_counter() - start)
+
+
+def raw_all_cores(steps: int) -> float:
+    with mp.get_context("fork").Pool(os.cpu_count()) as workers:
+        return float(sum(workers.map(raw_mj_step, [steps] * os.cpu_count())))
+
+
+def batched_stepping(k: int, steps: int) -> float:
+    """Env steps/s of K seeds' envs stepped by the VecEnv workers, the stacked policy acting."""
+    import torch
+
+    from vpil_data.envs.spec import EnvSpec
+    from vpil_data.rl import ppo
+    from vpil_data.rl.vec_env import VecEnv
+
+    spec = EnvSpec("Hopper-v5")
+    config = ppo.preset("default", n_steps=steps)
+    learner = ppo.PPO(spec.describe(), config, 10**7, list(range(k)))
+    with VecEnv(spec, k * config.n_envs) as envs, torch.no_grad():
+        learner.start(envs)
+        learner.collect(envs)  # warm
+        start = time.perf_counter()
+        learner.collect(envs)
+        return k * config.n_envs * steps / (time.perf_counter() - start)
+
+
+def train(store, annotation: str, seeds: list[int], steps: int, profile: bool = False):
+    from vpil_data import api
+
+    config = api.TrainConfig(annotation=annotation, method="compiler", steps=steps, name=f"bench-seeds-k{len(seeds)}")
+    profiler = cProfile.Profile() if profile else None
+    start = time.perf_counter()
+    if profiler:
+        profiler.enable()
+    results = api.train_seeds(config, seeds, store, force=True)
+    if profiler:
+        profiler.disable()
+    wall = time.perf_counter() - start
+    return results, wall, profiler
+
+
+def breakdown(profiler: cProfile.Profile, wall: float) -> dict[str, float]:
+    """Fractions of the wall time in each part, from the profile's cumulative times."""
+    stats = pstats.Stats(profiler)
+    cumulative = {}
+    for (path, _, name), (_, _, _, total, _) in stats.stats.items():
+        cumulative[(Path(path).name, name)] = cumulative.get((Path(path).name, name), 0.0) + total
+    get = lambda file, name: cumulative.get((file, name), 0.0)  # noqa: E731
+    collection_steps = get("vec_env.py", "step") - _evaluation_steps(stats)
+    parts = {
+        "env stepping (collection)": collection_steps,
+        "policy inference and bookkeeping (collection)": get("ppo.py", "collect") - collection_steps,
+        "PPO update": get("ppo.py", "learn"),
+        "discriminator update and reward": get("discriminator.py", "update") + get("discriminator.py", "reward"),
+        "evaluation during training": get("train.py", "evaluate_all"),
+        "references (expert and random policy episodes)": get("train.py", "reference_returns"),
+    }
+    parts["other"] = wall - sum(parts.values())
+    return {name: round(seconds / wall, 3) for name, seconds in parts.items()}
+
+
+def _evaluation_steps(stats: pstats.Stats) -> float:
+    """Time in VecEnv.step called from run_episodes (evaluation), to keep it out of collection."""
+    total = 0.0
+    for (path, _, name), (_, _, _, _, callers) in stats.stats.items():
+        if Path(path).name == "vec_env.py" and name == "step":
+            for (caller_path, _, caller), (_, _, _, cumulative) in callers.items():
+                if Path(caller_path).name == "rollout.py":
+                    total += cumulative
+    return total
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--store", required=True)
+    parser.add_argument("--annotation", required=True)
+    parser.add_argument("--steps", type=int, default=100_000)
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--out", type=Path, default=RESULTS / "many_seeds.json")
+    args = parser.parse_args()
+    from vpil_data.artifacts.store import Store
+
+    store = Store(args.store)
+    raw = raw_all_cores(20_000)
+    stepped = batched_stepping(args.seeds, 512)
+    print(f"raw mj_step on {os.cpu_count()} cores {raw:,.0f} steps/s; batched stepping of {args.seeds} seeds "
+          f"{stepped:,.0f} steps/s ({stepped / raw:.0%})", flush=True)
+    _, solo_wall, _ = train(store, args.annotation, [0], args.steps)
+    solo = args.steps / solo_wall
+    print(f"solo: {args.steps:,} steps in {solo_wall:.0f} s, {solo:,.0f} steps/s", flush=True)
+    results, batch_wall, profiler = train(store, args.annotation, list(range(args.seeds)), args.steps, profile=True)
+    batched = args.seeds * args.steps / batch_wall
+    print(f"{args.seeds} seeds: {args.seeds * args.steps:,} steps in {batch_wall:.0f} s, {batched:,.0f} steps/s "
+          f"({batched / solo:.2f}x solo)", flush=True)
+    parts = breakdown(profiler, batch_wall)
+    for name, fraction in parts.items():
+        print(f"  {name}: {fraction:.1%}")
+    record = {
+        "benchmark": "many_seeds", "annotation": args.annotation, "steps_per_seed": args.steps, "seeds": args.seeds,
+        "machine": {"platform": platform.platform(), "python": platform.python_version(), "cores": os.cpu_count()},
+        "raw_mj_step_steps_per_s": round(raw), "batched_stepping_steps_per_s": round(stepped),
+        "stepping_over_raw": round(stepped / raw, 3),
+        "solo_wall_s": round(solo_wall, 1), "solo_steps_per_s": round(solo),
+        "batched_wall_s": round(batch_wall, 1), "batched_steps_per_s": round(batched),
+        "batched_over_solo": round(batched / solo, 2), "batched_time_split": parts,
+        "final_returns": {r.artifact.config["seed"]: r.artifact.metrics["final_return_mean"] for r in results
+                          if not isinstance(r, Exception)},
+    }
+    args.out.write_text(json.dumps(record, indent=1) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
