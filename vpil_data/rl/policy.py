@@ -262,10 +262,16 @@ class StackedActorCritic(nn.Module):
         self.normalise_obs = data["normalise_obs"]
 
     @torch.no_grad()
-    def act_deterministic(self, obs: np.ndarray) -> np.ndarray:
-        """Mean actions for raw observations (K * n, obs_dim), member k acting on rows k*n .. (k+1)*n - 1."""
+    def act(self, obs: np.ndarray, deterministic: bool = True, generator: torch.Generator | None = None) -> np.ndarray:
+        """Mean actions for raw observations (K * n, obs_dim), member k acting on rows
+        k*n .. (k+1)*n - 1 (so :func:`~vpil_data.rl.rollout.evaluate` runs every member at once).
+
+        A diverged member's NaN actions come out as zeros, to upset no physics.
+        """
+        if not deterministic:
+            raise ValueError("sampled actions need a generator per member: act with member(k)")
         x = self.normalise(torch.as_tensor(obs).reshape(self.n_members, -1, self.obs_dim))
-        return self(x)[0].reshape(len(obs), self.act_dim).numpy().astype(np.float64)
+        return np.nan_to_num(self(x)[0].reshape(len(obs), self.act_dim).numpy().astype(np.float64))
 
 
 class LinearPolicy:

@@ -429,17 +429,6 @@ def _train_bc(config: TrainConfig, info: EnvInfo, spec: EnvSpec, gamma, seeds: l
     return _Trained(policy, curve, [], 0, 0.0, fit)
 
 
-class _StackedActor:
-    """Acts with every seed's policy at once: member k on envs k*n .. (k+1)*n - 1 (deterministic only)."""
-
-    def __init__(self, learner) -> None:
-        self.learner = learner
-
-    def act(self, obs: np.ndarray, deterministic: bool = True, generator=None) -> np.ndarray:
-        # a diverged seed's NaN actions would only upset the physics of its own envs
-        return np.nan_to_num(self.learner.policy.act_deterministic(obs))
-
-
 def _train_adversarial(runs: list[_Run], info: EnvInfo, spec: EnvSpec,
                        demonstrations: dict[str, Transitions],
                        seeds: list[list[int]], references: list[Reference], states: list[dict] | None,
@@ -467,7 +456,7 @@ def _train_adversarial(runs: list[_Run], info: EnvInfo, spec: EnvSpec,
     def evaluate_all() -> None:
         # every seed's deterministic policy on its own evaluation seeds, all in one vector of envs
         with VecEnv(spec, k * config.eval_episodes, ppo_config.n_workers) as envs:
-            returns, _ = evaluate(_StackedActor(learner), spec, [s for run_seeds in seeds for s in run_seeds],
+            returns, _ = evaluate(learner.policy, spec, [s for run_seeds in seeds for s in run_seeds],
                                   deterministic=True, envs=envs)
         for i, (curve, reference) in enumerate(zip(curves, references)):
             mine = returns[i * config.eval_episodes:(i + 1) * config.eval_episodes]
