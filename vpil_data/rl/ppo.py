@@ -415,7 +415,7 @@ def train(
     result, = train_seeds(spec, config, total_steps, [seed], progress, checkpoint_every,
                           on_checkpoint and (lambda k, step, policy: on_checkpoint(step, policy)))
     if isinstance(result, str):
-        raise InputError(f"PPO diverged: {result}")
+        raise RuntimeError(f"PPO diverged: {result}")
     return result
 
 
