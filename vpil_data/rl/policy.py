@@ -231,11 +231,9 @@ class StackedActorCritic(nn.Module):
             obs = ((obs - self.obs_mean[:, None]) / self.obs_std[:, None]).clamp(-self.clip_obs, self.clip_obs)
         return obs.float()
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(K, n, obs_dim) normalised inputs -> (action means (K, n, act_dim), values (K, n))."""
-        hidden = self.pi_body(x)
-        value_hidden = hidden if self.vf_body is None else self.vf_body(x)
-        return self.mean_head(hidden), self.value_head(value_hidden).squeeze(-1)
+    # (K, n, obs_dim) normalised inputs -> (action means (K, n, act_dim), values (K, n)): the
+    # same layers as a member's, stacked
+    forward = ActorCritic.forward
 
     def log_prob(self, mean: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """(K, n) log densities; as :meth:`ActorCritic.log_prob`, member by member."""
