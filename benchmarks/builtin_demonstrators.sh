@@ -12,6 +12,8 @@
 # Hopper expert falls in some episodes (3,364 ± 469 against 3,528 ± 4 with the mean
 # action). HalfCheetah's linear policies flip over now and then even with the mean action
 # (2,957 ± 1,948), so HalfCheetah trains with PPO, whose Gaussian policy it learns steadily.
+# Walker2d is not shipped: its recipe here (PPO, the better of the two tried) reaches a mean of
+# 3,616 but falls in about one episode in five (± 1,174); see docs/benchmarks.md, Table 1.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 store="${STORE:-/work/bench/store}"

@@ -51,8 +51,7 @@ def raw_mj_step(steps: int) -> float:
     start = time.perf_counter()
     for i in range(steps):
         data.ctrl[:] = controls[i % 1000]
-        for _ in range(frame_skip):  # one env step is frame_skip physics steps
-            mujoco.mj_step(model, data)
+        mujoco.mj_step(model, data, nstep=frame_skip)  # one env step is frame_skip physics steps
         if i % 1000 == 999:
             mujoco.mj_resetData(model, data)
     return steps / (time.perf_counter() - start)
@@ -90,7 +89,7 @@ def train(store, annotation: str, seeds: list[int], steps: int, profile: bool = 
     start = time.perf_counter()
     if profiler:
         profiler.enable()
-    results = api.train_seeds(config, seeds, store, force=True)
+    results = api.run_seeds(config, seeds, store, force=True)
     if profiler:
         profiler.disable()
     wall = time.perf_counter() - start
