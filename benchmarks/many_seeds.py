@@ -1,7 +1,7 @@
 """Many seeds in one process: K COMPILER seeds trained together against one solo run.
 
     python benchmarks/many_seeds.py --store /work/bench/store --annotation builtin-hopper-annotation@1 \\
-        --steps 100000 --seeds 5
+        --steps 100000 --seeds 5 --profile-steps 50000
 
 Three measurements, all on Hopper-v5 with the default PPO preset, in one run:
 
@@ -11,7 +11,8 @@ Three measurements, all on Hopper-v5 with the default PPO preset, in one run:
 2. **Rollout side**: the batched stepping (K × 8 envs on the VecEnv workers, the stacked
    policy acting) against raw ``mj_step`` on every core (one process per core stepping
    its own Hopper model with random controls, no Python env, no policy).
-3. **Where the time goes**: a cProfile of the batched run, its wall time split into env
+3. **Where the time goes**: a cProfile of a shorter batched run (a run of its own: the
+   profiler's per-call cost would slow the timed one), its wall time split into env
    stepping, policy inference (the rest of collection), PPO update, discriminator update
    and reward, and evaluation.
 
@@ -97,34 +98,27 @@ def train(store, annotation: str, seeds: list[int], steps: int, profile: bool = 
 
 
 def breakdown(profiler: cProfile.Profile, wall: float) -> dict[str, float]:
-    """Fractions of the wall time in each part, from the profile's cumulative times."""
+    """Fractions of the profiled run's wall time in each part, from cumulative times."""
     stats = pstats.Stats(profiler)
-    cumulative = {}
-    for (path, _, name), (_, _, _, total, _) in stats.stats.items():
-        cumulative[(Path(path).name, name)] = cumulative.get((Path(path).name, name), 0.0) + total
+    cumulative: dict[tuple[str, str], float] = {}
+    stepping_in_collection = 0.0
+    for (path, _, name), (_, _, _, total, callers) in stats.stats.items():
+        key = (Path(path).name, name)
+        cumulative[key] = cumulative.get(key, 0.0) + total
+        if key == ("vec_env.py", "step"):
+            stepping_in_collection += sum(c[3] for (caller_path, _, caller), c in callers.items()
+                                          if Path(caller_path).name == "ppo.py" and caller == "collect")
     get = lambda file, name: cumulative.get((file, name), 0.0)  # noqa: E731
-    collection_steps = get("vec_env.py", "step") - _evaluation_steps(stats)
     parts = {
-        "env stepping (collection)": collection_steps,
-        "policy inference and bookkeeping (collection)": get("ppo.py", "collect") - collection_steps,
+        "env stepping (collection)": stepping_in_collection,
+        "policy inference and bookkeeping (collection)": get("ppo.py", "collect") - stepping_in_collection,
         "PPO update": get("ppo.py", "learn"),
         "discriminator update and reward": get("discriminator.py", "update") + get("discriminator.py", "reward"),
         "evaluation during training": get("train.py", "evaluate_all"),
         "references (expert and random policy episodes)": get("train.py", "reference_returns"),
     }
-    parts["other"] = wall - sum(parts.values())
+    parts["other (final evaluation, writing)"] = wall - sum(parts.values())
     return {name: round(seconds / wall, 3) for name, seconds in parts.items()}
-
-
-def _evaluation_steps(stats: pstats.Stats) -> float:
-    """Time in VecEnv.step called from run_episodes (evaluation), to keep it out of collection."""
-    total = 0.0
-    for (path, _, name), (_, _, _, _, callers) in stats.stats.items():
-        if Path(path).name == "vec_env.py" and name == "step":
-            for (caller_path, _, caller), (_, _, _, cumulative) in callers.items():
-                if Path(caller_path).name == "rollout.py":
-                    total += cumulative
-    return total
 
 
 def main() -> None:
@@ -133,6 +127,7 @@ def main() -> None:
     parser.add_argument("--annotation", required=True)
     parser.add_argument("--steps", type=int, default=100_000)
     parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--profile-steps", type=int, default=50_000, help="steps per seed of the profiled run")
     parser.add_argument("--out", type=Path, default=RESULTS / "many_seeds.json")
     args = parser.parse_args()
     from vpil_data.artifacts.store import Store
@@ -145,11 +140,13 @@ def main() -> None:
     _, solo_wall, _ = train(store, args.annotation, [0], args.steps)
     solo = args.steps / solo_wall
     print(f"solo: {args.steps:,} steps in {solo_wall:.0f} s, {solo:,.0f} steps/s", flush=True)
-    results, batch_wall, profiler = train(store, args.annotation, list(range(args.seeds)), args.steps, profile=True)
+    results, batch_wall, _ = train(store, args.annotation, list(range(args.seeds)), args.steps)
     batched = args.seeds * args.steps / batch_wall
     print(f"{args.seeds} seeds: {args.seeds * args.steps:,} steps in {batch_wall:.0f} s, {batched:,.0f} steps/s "
           f"({batched / solo:.2f}x solo)", flush=True)
-    parts = breakdown(profiler, batch_wall)
+    # the profile is a run of its own: cProfile's per-call cost would slow the timed one
+    _, profiled_wall, profiler = train(store, args.annotation, list(range(args.seeds)), args.profile_steps, profile=True)
+    parts = breakdown(profiler, profiled_wall)
     for name, fraction in parts.items():
         print(f"  {name}: {fraction:.1%}")
     record = {

@@ -357,7 +357,9 @@ def _train_and_write(runs: list[_Run], states: list[dict] | None, store: Store, 
     gamma = annotation.gamma()
     seeds = [evaluation_seeds(r.config.seed, config.eval_episodes) for r in runs]
     start = time.perf_counter()
-    with VecEnv(spec, min(8, config.eval_episodes), n_workers=1) as eval_envs:
+    # min(8, episodes) envs, as a solo run has always used (sampled actions draw their noise per
+    # vector step), on every core
+    with VecEnv(spec, min(8, config.eval_episodes)) as eval_envs:
         references = [reference_returns(pool, spec, info, s, eval_envs) for s in seeds]
         if config.method == "bc":
             trained = [_train_bc(r.config, info, spec, gamma, s, eval_envs, reference)
