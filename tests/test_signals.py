@@ -133,8 +133,9 @@ def test_identical_stages_started_together_make_one_artifact(pipeline, tmp_path)
 
 
 def test_a_training_killed_after_a_checkpoint_resumes_and_leaves_nothing(pipeline, tmp_path):
-    """Killed outright mid-run: a stale draft and the checkpoint are left; gc removes the one,
-    --resume finishes from the other, and the finished run removes its checkpoint."""
+    """Killed outright mid-run: the checkpoint is left and no draft (a run opens its artifact's
+    draft only once training is done); --resume finishes from the checkpoint, and the
+    finished run removes it."""
     import shutil
 
     from vpil_data import api
@@ -152,9 +153,7 @@ def test_a_training_killed_after_a_checkpoint_resumes_and_leaves_nothing(pipelin
         time.sleep(0.1)
     process.kill()
     process.communicate(timeout=60)
-    assert drafts(root) and list(root.glob(".runs/*/checkpoint.pt"))
-    assert subprocess.run([sys.executable, "-m", "vpil_cli", "--store", str(root), "gc"]).returncode == 0
-    assert drafts(root) == []
+    assert drafts(root) == [] and list(root.glob(".runs/*/checkpoint.pt"))
     resumed = vpil(root, *args, "--resume")
     out, err = resumed.communicate(timeout=300)
     assert resumed.returncode == 0, err
