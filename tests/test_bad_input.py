@@ -102,7 +102,9 @@ def test_an_interrupted_training_says_whether_a_checkpoint_exists(pipeline, tmp_
     import shutil
     import signal
 
-    from test_signals import drafts, vpil as start, wait_for_a_draft
+    import time
+
+    from test_signals import drafts, vpil as start
 
     from vpil_data import api
 
@@ -110,9 +112,15 @@ def test_an_interrupted_training_says_whether_a_checkpoint_exists(pipeline, tmp_
     root = tmp_path / "store"
     shutil.copytree(store.root, root)
     annotation = api.annotate(root, pool=pool.ref, alpha=0.3333, n_trajectories=6, name="stopped")
+    locks = set(root.glob(".locks/*.lock"))
     process = start(root, "train", "--annotation", annotation.ref, "--method", "gail", "--steps", "200000",
                     "--checkpoint-every", "200000")
-    wait_for_a_draft(root, process)
+    # the run has begun once it holds its config's lock (its draft opens only when training is done)
+    deadline = time.monotonic() + 120
+    while set(root.glob(".locks/*.lock")) <= locks:
+        assert process.poll() is None and time.monotonic() < deadline, process.communicate()
+        time.sleep(0.05)
+    time.sleep(1.0)  # into the run: its reference episodes, then training
     process.send_signal(signal.SIGINT)
     _, stderr = process.communicate(timeout=120)
     assert process.returncode == 130 and "no checkpoint was written yet" in stderr, stderr
