@@ -8,6 +8,10 @@ truncations.
 
 The settings (:class:`PPOConfig`) express both the RL Zoo's tuned hyperparameters and the
 reference COMPILER's big-batch PPO2 ones; see :func:`preset`.
+
+Every learner here trains K seeds at once (solo is K = 1, the same code): the seeds'
+networks are stacked and updated by the same ops, and seed k's results do not depend on
+the seeds beside it (:class:`PPO`, :func:`train_seeds`).
 """
 
 from __future__ import annotations
