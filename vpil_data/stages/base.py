@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
-from typing import Any, Callable, Generic, Protocol, TypeVar
+from typing import Any, Callable, Generic, Iterator, Protocol, TypeVar
 
 from vpil_data.artifacts.hashing import plain
 from vpil_data.artifacts.store import Artifact, Draft, Store
@@ -42,6 +43,21 @@ def config_dict(config: Any) -> dict[str, Any]:
     return plain(config)
 
 
+@contextlib.contextmanager
+def holding(store: Store, kind: type[K], planned: list[tuple[str, str]], force: bool = False
+            ) -> Iterator[dict[int, StageResult[K]]]:
+    """Hold the lock of every ``(name, fingerprint)`` in ``planned`` and yield the results of
+    those whose artifact exists (by position; none with ``force``); the caller makes the rest
+    inside the block. Locks are taken in fingerprint order, so two batches never deadlock.
+    """
+    with contextlib.ExitStack() as locks:
+        for fingerprint in sorted({fingerprint for _, fingerprint in planned}):
+            locks.enter_context(store.writing(fingerprint))
+        found = {} if force else {i: store.find_fingerprint(kind.KIND, name, fingerprint)
+                                  for i, (name, fingerprint) in enumerate(planned)}
+        yield {i: StageResult(kind.of(artifact), reused=True) for i, artifact in found.items() if artifact is not None}
+
+
 def find_or_create(
     store: Store,
     kind: type[K],
@@ -57,10 +73,8 @@ def find_or_create(
     then returns this one's artifact.
     """
     fingerprint = Store.fingerprint(kind.KIND, config, inputs)
-    with store.writing(fingerprint):
-        if not force:
-            existing = store.find_fingerprint(kind.KIND, name, fingerprint)
-            if existing is not None:
-                return StageResult(kind.of(existing), reused=True)
+    with holding(store, kind, [(name, fingerprint)], force) as existing:
+        if existing:
+            return existing[0]
         artifact = store.create(kind.KIND, name, config, inputs, write, environment_versions())
         return StageResult(kind.of(artifact), reused=False)

@@ -15,7 +15,6 @@ manifest says what ran.
 
 from __future__ import annotations
 
-import contextlib
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -33,7 +32,7 @@ from vpil_data.rl.policy import policy_from_checkpoint
 from vpil_data.rl.rollout import evaluate
 from vpil_data.rl.vec_env import VecEnv
 from vpil_data.rl.training import TrainResult
-from vpil_data.stages.base import Diverged, Progress, StageResult, config_dict, no_progress
+from vpil_data.stages.base import Diverged, Progress, StageResult, config_dict, holding, no_progress
 
 PAPER_TIER_FRACTIONS: dict[str, tuple[float, float]] = {
     # Table 1 of the paper: each non-expert's return over the expert's, rounded
@@ -178,16 +177,9 @@ def run_seeds(configs: list[DemonstratorsConfig], store: Store, progress: Progre
     plains = [config_dict(c) | {"name": c.artifact_name} for c in configs]
     fingerprints = [Store.fingerprint(Demonstrators.KIND, plain, []) for plain in plains]
     results: dict[int, StageResult | Diverged] = {}
-    with contextlib.ExitStack() as locks:  # in fingerprint order, so two batches never deadlock
-        for fingerprint in sorted(set(fingerprints)):
-            locks.enter_context(store.writing(fingerprint))
-        todo = []
-        for i, (config, fingerprint) in enumerate(zip(configs, fingerprints)):
-            existing = None if force else store.find_fingerprint(Demonstrators.KIND, config.artifact_name, fingerprint)
-            if existing is not None:
-                results[i] = StageResult(Demonstrators.of(existing), reused=True)
-            else:
-                todo.append(i)
+    with holding(store, Demonstrators, [(c.artifact_name, f) for c, f in zip(configs, fingerprints)], force) as existing:
+        results.update(existing)
+        todo = [i for i in range(len(configs)) if i not in results]
         if todo:
             configs[0].check_budget()
             streams = {i: [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(configs[i].seed).spawn(3)]

@@ -38,7 +38,6 @@ the step count, optimiser, normalisers and random streams carry on.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import os
@@ -64,7 +63,7 @@ from vpil_data.kinds.policy import (CURVE_FILE, CURVE_PLOT, EVALUATION_FILE, POL
 from vpil_data.report import plots
 from vpil_data.rl.rollout import evaluate
 from vpil_data.rl.vec_env import VecEnv
-from vpil_data.stages.base import Diverged, Progress, StageResult, config_dict, no_progress
+from vpil_data.stages.base import Diverged, Progress, StageResult, config_dict, holding, no_progress
 
 METHODS = ("compiler", "compiler-e", "gail", "gail-expert", "bc")
 OBJECTIVES = ("paper", "reference")
@@ -264,6 +263,7 @@ class _Run:
     estimate: AlphaEstimate | None
     fingerprint: str
     checkpoint: Path
+    env_id: str
 
 
 @dataclass
@@ -306,18 +306,10 @@ def run_seeds(configs: list[TrainConfig], store: Store, progress: Progress = no_
         raise InputError("--resume-from names one seed's checkpoint; use --resume for several seeds")
     runs = [_plan(config, store) for config in configs]
     try:
-        with contextlib.ExitStack() as locks:  # in fingerprint order, so two batches never deadlock
-            for fingerprint in sorted({r.fingerprint for r in runs}):
-                locks.enter_context(store.writing(fingerprint))
-            results: dict[int, StageResult | Diverged] = {}
-            todo = []
-            for i, planned in enumerate(runs):
-                existing = None if force or resume or resume_from else store.find_fingerprint(
-                    Policy.KIND, planned.name, planned.fingerprint)
-                if existing is not None:
-                    results[i] = StageResult(Policy.of(existing), reused=True)
-                else:
-                    todo.append(i)
+        with holding(store, Policy, [(r.name, r.fingerprint) for r in runs],
+                     force or resume or resume_from is not None) as existing:
+            results: dict[int, StageResult | Diverged] = dict(existing)
+            todo = [i for i in range(len(runs)) if i not in results]
             # gail-expert draws its demonstrations with the seed, and target_kl ends each seed's
             # epochs at its own point: their seeds train one after another
             apart = configs[0].method == "gail-expert" or configs[0].adversarial.ppo.target_kl is not None
@@ -343,7 +335,8 @@ def _plan(config: TrainConfig, store: Store) -> _Run:
     plain = config_dict(config) | {"annotation": annotation.ref, "name": name, "alpha_used": alpha,
                                    "alpha_estimate": estimate.ref if estimate else None}
     fingerprint = Store.fingerprint(Policy.KIND, plain, inputs)
-    return _Run(config, name, plain, inputs, objective, alpha, estimate, fingerprint, checkpoint_path(store, fingerprint))
+    return _Run(config, name, plain, inputs, objective, alpha, estimate, fingerprint, checkpoint_path(store, fingerprint),
+                spec.env_id)
 
 
 def _train_and_write(runs: list[_Run], states: list[dict] | None, store: Store, progress: Progress
@@ -398,7 +391,7 @@ def _write_policy(draft: Draft, planned: _Run, trained: _Trained, seeds: list[in
     write_table(draft.path / CURVE_FILE, "learning-curve", {k: [row[k] for row in curve] for k in curve[0]})
     write_table(draft.path / TRAINING_EPISODES_FILE, "training-episodes", {
         "step": [e[0] for e in episodes], "return": [e[1] for e in episodes], "length": [e[2] for e in episodes]})
-    plots.learning_curve(draft.path / CURVE_PLOT, curve, f"{config.method} on {planned.inputs[0].pool().env.env_id}")
+    plots.learning_curve(draft.path / CURVE_PLOT, curve, f"{config.method} on {planned.env_id}")
     last100 = [e[1] for e in episodes[-100:]]
     final = curve[-1]
     draft.metrics.update({
