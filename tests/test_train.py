@@ -159,9 +159,7 @@ def test_resume_from_a_checkpoint_of_another_config(pipeline, annotation):
     config = tiny_train(annotation, "compiler", steps=2048, name="other-config")
     with pytest.raises(Killed):
         train.run(config, store, progress=kill_at(1536))
-    plain = train.config_dict(config) | {"annotation": annotation.ref, "name": "other-config",
-                                         "alpha_used": 0.5, "alpha_estimate": None}
-    path = train.checkpoint_path(store, Store.fingerprint("policy", plain, [annotation]))
+    path = train._plan(config, store).checkpoint
     assert path.is_file()
     with pytest.raises(InputError, match="another config"):
         train.run(tiny_train(annotation, "compiler", steps=4096, name="other-config"), store, resume_from=path)

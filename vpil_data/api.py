@@ -91,9 +91,10 @@ def _with_alpha_estimate(config: TrainConfig, store: Store, progress: Progress) 
     """A compiler-e config given no estimate, with one made first (with ``config.alpha_protocol``,
     seeded by the config's seed): composition lives here, above the stages."""
     config.validate()  # bad settings fail before any input is read or α estimated
-    if config.method == "compiler-e" and config.alpha_estimate is None:
+    if config.method in _train.ESTIMATED and config.alpha_estimate is None:
         annotation = Annotation.resolve(store, config.annotation)
-        estimate_config = _estimate_alpha.protocol_config(config.alpha_protocol, annotation.ref, seed=config.seed)
+        estimate_config = _estimate_alpha.protocol_config(config.alpha_protocol, annotation.ref, seed=config.seed,
+                                                          estimator=_train.ESTIMATED[config.method])
         estimate = _estimate_alpha.run(estimate_config, store, progress).artifact
         config = dataclasses.replace(config, alpha_estimate=estimate.ref)
     return config

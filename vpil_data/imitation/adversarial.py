@@ -1,4 +1,5 @@
-"""The adversarial imitation loop shared by COMPILER, COMPILER-E and GAIL.
+"""The adversarial imitation loop shared by COMPILER, COMPILER-E and GAIL (and, with a fixed
+learned reward in the discriminator's place, the PPO phase of T-REX and D-REX).
 
 One round: the PPO learner collects a rollout; every ``policy_updates_per_round``-th round
 the discriminator takes ``updates`` minibatch steps against that rollout's (s, a); the
@@ -19,6 +20,7 @@ from vpil_data.formats.episode import state_action
 from vpil_data.errors import InputError
 from vpil_data.imitation.discriminator import DiscriminatorConfig, DiscriminatorTrainer
 from vpil_data.imitation.objectives import Objective, REWARDS
+from vpil_data.imitation.preferences import LEARNED, LearnedReward
 from vpil_data.imitation.sampling import rollout_weights
 from vpil_data.rl.ppo import PPO, PPOConfig, preset
 from vpil_data.rl.vec_env import VecEnv
@@ -64,13 +66,28 @@ class AdversarialTrainer:
                  objective: Objective | Sequence[Objective], config: AdversarialConfig, total_steps: int,
                  seeds: int | Sequence[int]) -> None:
         config.validate()
-        self.info, self.config = info, config
-        self.objective = objective if isinstance(objective, Objective) else objective[0]
-        self.reward_kind = config.reward or self.objective.reward
-        self.learner = PPO(info, config.ppo, total_steps, seeds)
-        self.discriminator = DiscriminatorTrainer(sources, trajectories, objective, config.discriminator,
-                                                  [seed + 1 for seed in self.learner.seeds])
-        self.last_discriminator: list[dict[str, float]] = [{} for _ in self.learner.seeds]
+        first = objective if isinstance(objective, Objective) else objective[0]
+        learner = PPO(info, config.ppo, total_steps, seeds)
+        discriminator = DiscriminatorTrainer(sources, trajectories, objective, config.discriminator,
+                                             [seed + 1 for seed in learner.seeds])
+        self._setup(info, config, learner, discriminator, config.reward or first.reward)
+
+    @classmethod
+    def on_learned_reward(cls, info: EnvInfo, reward: LearnedReward, config: AdversarialConfig, total_steps: int,
+                          seeds: int | Sequence[int]) -> "AdversarialTrainer":
+        """PPO on a fixed learned reward (T-REX, D-REX): the same loop, its discriminator step a
+        no-op; ``reward`` holds one learned reward per seed, in ``seeds``' order."""
+        config.validate()
+        trainer = cls.__new__(cls)
+        trainer._setup(info, config, PPO(info, config.ppo, total_steps, seeds), reward, LEARNED)
+        return trainer
+
+    def _setup(self, info: EnvInfo, config: AdversarialConfig, learner: PPO,
+               discriminator: DiscriminatorTrainer | LearnedReward, reward_kind: str) -> None:
+        self.info, self.config, self.learner = info, config, learner
+        self.discriminator = discriminator  # or the learned reward in its place
+        self.reward_kind = reward_kind
+        self.last_discriminator: list[dict[str, float]] = [{} for _ in learner.seeds]
 
     def round(self, envs: VecEnv) -> list[dict[str, float]]:
         """One round of every seed; returns each seed's diagnostics."""

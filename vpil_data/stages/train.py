@@ -7,11 +7,19 @@ Methods:
   public API's :func:`vpil_data.api.train`, which the CLI calls, makes one first with
   ``estimate-alpha``'s protocol ``alpha_protocol`` when none is given); the policy records
   which protocol made α̂ and its interval.
+- ``compiler-e-km``: the same with α̂ from the kernel-mean estimator (KM1) in place of
+  BBE: the paper's second COMPILER-E row.
 - ``gail``: GAIL with Γ+ as the demonstrations (the paper's main baseline).
 - ``gail-expert``: GAIL on expert-level demonstrations (the skyline, the paper's
   GAIL_expert): as many episodes of the pool's expert tier as Γ+ has trajectories, drawn
   by the seed; the one method that reads which episodes are expert.
 - ``bc``: behaviour cloning on Γ+.
+- ``trex``: T-REX (Brown et al. 2019) as the paper sets it: a reward learned from every Γ+
+  trajectory ranked above every Γ− one (:mod:`vpil_data.imitation.preferences`), then PPO
+  on it.
+- ``drex``: D-REX (Brown, Goo & Niekum 2019): behaviour cloning on Γ+, rollouts of the clone
+  at a schedule of ε-greedy noise ranked by their noise
+  (:mod:`vpil_data.imitation.noise_ranking`), T-REX on those rankings, PPO on the result.
 
 ``objective="reference"`` swaps eq. 8 for the reference code's coded loss (compiler
 methods only). Evaluation: the deterministic policy every ``eval_every`` env steps on
@@ -57,7 +65,10 @@ from vpil_data.formats.tables import write_table
 from vpil_data.imitation import objectives
 from vpil_data.imitation.adversarial import AdversarialConfig, AdversarialTrainer
 from vpil_data.imitation.bc import BCConfig, train_bc
+from vpil_data.imitation.noise_ranking import NoiseRankingConfig, noisy_rollouts, ranked_by_noise
+from vpil_data.imitation.preferences import LearnedReward, PreferenceConfig, Ranked, RewardEnsemble, split_rows
 from vpil_data.kinds import EXPERT, AlphaEstimate, Annotation, Policy, Pool, Reference, Transitions
+from vpil_data.nn import threads
 from vpil_data.kinds.policy import (CURVE_FILE, CURVE_PLOT, EVALUATION_FILE, POLICY_FILE, TRAINING_EPISODES_FILE,
                                     evaluation_seeds)
 from vpil_data.report import plots
@@ -65,7 +76,13 @@ from vpil_data.rl.rollout import Block, evaluate, evaluate_blocks
 from vpil_data.rl.vec_env import VecEnv
 from vpil_data.stages.base import Diverged, Progress, StageResult, config_dict, holding, no_progress
 
-METHODS = ("compiler", "compiler-e", "gail", "gail-expert", "bc")
+METHODS = ("compiler", "compiler-e", "compiler-e-km", "gail", "gail-expert", "bc", "trex", "drex")
+ESTIMATED = {"compiler-e": None, "compiler-e-km": "km1"}
+"""The methods that train on α̂, each with the estimator that makes it (None: the protocol's own)."""
+LEARNED_REWARD = ("trex", "drex")
+SETTINGS_USED = {"preference": LEARNED_REWARD, "noise_ranking": ("drex",)}
+"""Settings that only some methods read; the others' fingerprints leave them out (so a new
+method's settings never change an existing artifact's identity)."""
 OBJECTIVES = ("paper", "reference")
 CHECKPOINT_FORMAT = "vpil-train-checkpoint/1"
 
@@ -76,13 +93,16 @@ class TrainConfig:
 
     Attributes:
         annotation: annotation ref: the Γ+ and Γ− to learn from.
-        method: ``compiler`` (α known), ``compiler-e`` (α estimated), ``gail`` (Γ+ as the
-            demonstrations), ``gail-expert`` (the skyline, the paper's GAIL_expert: as many of
-            the pool's expert-tier episodes as Γ+ has trajectories, the one method that reads
-            which are expert) or ``bc`` (behaviour cloning on Γ+).
+        method: ``compiler`` (α known), ``compiler-e`` (α estimated by BBE),
+            ``compiler-e-km`` (by KM1), ``gail`` (Γ+ as the demonstrations), ``gail-expert``
+            (the skyline, the paper's GAIL_expert: as many of the pool's expert-tier episodes
+            as Γ+ has trajectories, the one method that reads which are expert), ``bc``
+            (behaviour cloning on Γ+), ``trex`` (Γ+ ranked above Γ−) or ``drex`` (rollouts
+            of a clone ranked by injected noise).
         env_id: when given, must be the annotation's env (a guard against mix-ups).
         alpha: α for ``compiler`` (default: the annotation's configured α).
-        alpha_estimate: ref of an ``alpha-estimate`` of the annotation, for ``compiler-e``.
+        alpha_estimate: ref of an ``alpha-estimate`` of the annotation, for ``compiler-e``
+            (``compiler-e-km``: one made with a kernel-mean estimator).
         alpha_protocol: the ``estimate-alpha`` protocol (``measured`` or ``paper``) that
             :func:`vpil_data.api.train` estimates α with when ``alpha_estimate`` is not
             given; ignored with ``alpha_estimate``.
@@ -91,8 +111,11 @@ class TrainConfig:
         eval_every: env steps between deterministic evaluations.
         eval_episodes: episodes per deterministic evaluation (on fixed seeds apart from training's).
         checkpoint_every: env steps between resumable checkpoints.
-        adversarial: the PPO learner and discriminator of the adversarial methods.
-        bc: behaviour cloning settings.
+        adversarial: the PPO learner and discriminator of the adversarial methods (the PPO
+            learner alone for ``trex`` and ``drex``).
+        bc: behaviour cloning settings (``bc``, and ``drex``'s clone).
+        preference: T-REX reward learning (``trex``, ``drex``).
+        noise_ranking: D-REX's noise schedule (``drex``).
         seed: seeds the learner, the discriminator and the evaluation seeds.
         name: the artifact's name (default: the annotation's name ending in ``-<method>``).
     """
@@ -110,6 +133,8 @@ class TrainConfig:
     checkpoint_every: int = 100_000
     adversarial: AdversarialConfig = field(default_factory=AdversarialConfig)
     bc: BCConfig = field(default_factory=BCConfig)
+    preference: PreferenceConfig = field(default_factory=PreferenceConfig)
+    noise_ranking: NoiseRankingConfig = field(default_factory=NoiseRankingConfig)
     seed: int = 0
     name: str | None = None
 
@@ -124,14 +149,16 @@ class TrainConfig:
             raise InputError("--alpha applies to --method compiler only (compiler-e estimates it)")
         if self.alpha is not None and not 0 < self.alpha <= 1:
             raise InputError(f"--alpha must be in (0, 1], got {self.alpha}")
-        if self.alpha_estimate is not None and self.method != "compiler-e":
-            raise InputError("--alpha-estimate applies to --method compiler-e only")
+        if self.alpha_estimate is not None and self.method not in ESTIMATED:
+            raise InputError(f"--alpha-estimate applies to --method {' or '.join(ESTIMATED)} only")
         if min(self.steps, self.eval_every, self.eval_episodes, self.checkpoint_every) < 1:
             raise InputError("steps, eval-every, eval-episodes and checkpoint-every must be positive")
         if self.seed < 0:
             raise InputError(f"--seed must be non-negative, got {self.seed}")
         self.adversarial.validate()
         self.bc.validate()
+        self.preference.validate()
+        self.noise_ranking.validate()
 
 
 # -- evaluation ------------------------------------------------------------------------------
@@ -186,12 +213,16 @@ def resolve_alpha(config: TrainConfig, annotation: Annotation, store: Store) -> 
         if alpha is None:
             raise InputError(f"annotation {annotation.ref} was not simulated with an α: give --alpha")
         return float(alpha), None
-    if config.method != "compiler-e":
+    if config.method not in ESTIMATED:
         return None, None
     if config.alpha_estimate is None:
         raise InputError("compiler-e needs an alpha-estimate of the annotation: give --alpha-estimate, or train "
                          "through vpil train / vpil_data.api.train, which estimates α first")
     estimated = AlphaEstimate.resolve(store, config.alpha_estimate)
+    wanted = ESTIMATED[config.method]
+    if wanted is not None and estimated.config.get("estimator") not in ("km1", "km2"):
+        raise InputError(f"{config.method} needs an alpha-estimate made by a kernel-mean estimator; "
+                         f"{estimated.ref} was made by {estimated.config.get('estimator')}")
     made_from = estimated.annotation()
     if (made_from.name, made_from.version) != (annotation.name, annotation.version):
         raise InputError(f"alpha-estimate {estimated.ref} was made from annotation {made_from.ref}, "
@@ -207,7 +238,7 @@ def _alpha_provenance(estimate: AlphaEstimate | None) -> dict[str, Any]:
 
 
 def make_objective(method: str, objective: str, alpha: float | None) -> objectives.Objective:
-    if method in ("compiler", "compiler-e"):
+    if method == "compiler" or method in ESTIMATED:
         return objectives.compiler(alpha) if objective == "paper" else objectives.compiler_reference(alpha)
     return objectives.gail(objectives.EXPERT if method == "gail-expert" else objectives.GAMMA_PLUS)
 
@@ -351,10 +382,12 @@ def _plan(config: TrainConfig, store: Store) -> _Run:
     if config.env_id is not None and config.env_id != spec.env_id:
         raise InputError(f"annotation {annotation.ref} is of {spec.env_id}, not of --env {config.env_id}")
     alpha, estimate = resolve_alpha(config, annotation, store)
-    objective = make_objective(config.method, config.objective, alpha) if config.method != "bc" else None
+    adversarial = config.method not in ("bc", *LEARNED_REWARD)
+    objective = make_objective(config.method, config.objective, alpha) if adversarial else None
     inputs = [annotation] + ([estimate] if estimate else [])
     name = config.name or annotation.child_name(f"-{config.method}")
-    plain = config_dict(config) | {"annotation": annotation.ref, "name": name, "alpha_used": alpha,
+    unused = {key for key, methods in SETTINGS_USED.items() if config.method not in methods}
+    plain = {k: v for k, v in config_dict(config).items() if k not in unused} | {"annotation": annotation.ref, "name": name, "alpha_used": alpha,
                                    "alpha_estimate": estimate.ref if estimate else None}
     fingerprint = Store.fingerprint(Policy.KIND, plain, inputs)
     return _Run(config, name, plain, inputs, objective, alpha, estimate, fingerprint, checkpoint_path(store, fingerprint),
@@ -379,10 +412,20 @@ def _train_and_write(runs: list[_Run], states: list[dict] | None, store: Store, 
         trained = [_train_bc(r.config, info, spec, gamma, s, reference)
                    for r, s, reference in zip(runs, seeds, references)]
     else:
-        demonstrations = {objectives.GAMMA_PLUS: gamma.plus, objectives.GAMMA_MINUS: gamma.minus}
-        if config.method == "gail-expert":  # trained one seed at a time (see run_seeds)
-            demonstrations = {objectives.EXPERT: expert_transitions(pool, len(gamma.plus_episodes), config.seed)}
-        trained = _train_adversarial(runs, info, spec, demonstrations, seeds, references, states, progress)
+        if config.method in LEARNED_REWARD:
+            trainer, extras = _learned_reward_trainer(runs, info, spec, gamma, states, progress)
+        else:
+            demonstrations = {objectives.GAMMA_PLUS: gamma.plus, objectives.GAMMA_MINUS: gamma.minus}
+            if config.method == "gail-expert":  # trained one seed at a time (see run_seeds)
+                demonstrations = {objectives.EXPERT: expert_transitions(pool, len(gamma.plus_episodes), config.seed)}
+            trainer = AdversarialTrainer(info, {key: v.features() for key, v in demonstrations.items()},
+                                         {key: v.trajectories for key, v in demonstrations.items()},
+                                         [r.objective for r in runs], config.adversarial, config.steps,
+                                         [r.config.seed for r in runs])
+            extras = [{"discriminator_sampling": config.adversarial.discriminator.sampling_for(runs[0].objective),
+                       "demonstration_trajectories": {key: int(len(np.unique(v.trajectories)))
+                                                      for key, v in demonstrations.items()}}] * len(runs)
+        trained = _train_policy(runs, trainer, spec, seeds, references, states, progress, extras)
     finished = [i for i, t in enumerate(trained) if not isinstance(t, Diverged)]
     stochastic: list[tuple[float, float] | None] = [None] * len(trained)
     for i, outcome in zip(finished, evaluate_policies([trained[i].policy for i in finished], spec,
@@ -448,16 +491,52 @@ def _train_bc(config: TrainConfig, info: EnvInfo, spec: EnvSpec, gamma, seeds: l
     return _Trained(policy, curve, [], 0, 0.0, fit)
 
 
-def _train_adversarial(runs: list[_Run], info: EnvInfo, spec: EnvSpec,
-                       demonstrations: dict[str, Transitions],
-                       seeds: list[list[int]], references: list[Reference], states: list[dict] | None,
-                       progress: Progress) -> list[_Trained | Diverged]:
+def _learned_reward_trainer(runs: list[_Run], info: EnvInfo, spec: EnvSpec, gamma, states: list[dict] | None,
+                            progress: Progress) -> tuple[AdversarialTrainer, list[dict[str, Any]]]:
+    """T-REX's or D-REX's reward, learned for every seed (or taken from their checkpoints),
+    and the PPO loop on it; with each seed's record of how the reward was learned."""
+    config = runs[0].config
+    with threads(config.adversarial.ppo.torch_threads):  # the run's thread count, as PPO's updates have
+        return _learned_reward(runs, info, spec, gamma, states, progress)
+
+
+def _learned_reward(runs: list[_Run], info: EnvInfo, spec: EnvSpec, gamma, states: list[dict] | None,
+                    progress: Progress) -> tuple[AdversarialTrainer, list[dict[str, Any]]]:
+    config = runs[0].config
+    seed_list = [r.config.seed for r in runs]
+    include = config.preference.include_action
+    rows = lambda t: t.features() if include else t.observations  # noqa: E731
+    data = np.concatenate([rows(gamma.plus), rows(gamma.minus)])  # input statistics: the demonstrations'
+    ensemble = RewardEnsemble(data.shape[1], data.mean(0), data.std(0) + 1e-6, config.preference, seed_list)
+    if states is not None:  # the networks come from the checkpoints
+        fitted = [s["trainer"]["discriminator"]["fit"] for s in states]
+    elif config.method == "trex":  # every Γ+ trajectory is preferred to every Γ− one (the paper's T-REX)
+        ranked = Ranked.from_groups([(1.0, split_rows(rows(gamma.plus), gamma.plus.trajectories)),
+                                     (0.0, split_rows(rows(gamma.minus), gamma.minus.trajectories))])
+        fitted = ensemble.fit(ranked, lambda done: progress("reward", done, config.preference.iterations))
+    else:  # D-REX: clone Γ+, inject noise, rank by it
+        clones = [train_bc(info, gamma.plus.observations, gamma.plus.actions, config.bc, seed) for seed in seed_list]
+        rollouts = noisy_rollouts([policy for policy, _ in clones], seed_list, spec, config.noise_ranking,
+                                  config.adversarial.ppo.n_workers)
+        fitted = ensemble.fit([ranked_by_noise(r, config.noise_ranking, include) for r in rollouts],
+                              lambda done: progress("reward", done, config.preference.iterations))
+        fitted = [fit | {"bc_validation_nll": clone_fit["validation_nll"],
+                         "noise_levels": [level.epsilon for level in mine],
+                         "noise_returns_mean": [float(np.mean(level.returns)) for level in mine]}
+                  for fit, (_, clone_fit), mine in zip(fitted, clones, rollouts)]
+    trainer = AdversarialTrainer.on_learned_reward(info, LearnedReward(ensemble, info.obs_dim, fitted),
+                                                   config.adversarial, config.steps, seed_list)
+    trajectories = {"gamma_plus": len(np.unique(gamma.plus.trajectories)),
+                    "gamma_minus": len(np.unique(gamma.minus.trajectories))}
+    return trainer, [fit | {"demonstration_trajectories": trajectories} for fit in fitted]
+
+
+def _train_policy(runs: list[_Run], trainer: AdversarialTrainer, spec: EnvSpec, seeds: list[list[int]],
+                  references: list[Reference], states: list[dict] | None, progress: Progress,
+                  extras: list[dict[str, Any]]) -> list[_Trained | Diverged]:
+    """Run ``trainer``'s loop to the budget with evaluations and checkpoints; each seed's result."""
     config = runs[0].config
     k = len(runs)
-    trainer = AdversarialTrainer(info, {key: v.features() for key, v in demonstrations.items()},
-                                 {key: v.trajectories for key, v in demonstrations.items()},
-                                 [r.objective for r in runs], config.adversarial, config.steps,
-                                 [r.config.seed for r in runs])
     curves: list[list[dict[str, Any]]] = [[] for _ in runs]
     wall_before = 0.0
     if states is not None:
@@ -506,8 +585,6 @@ def _train_adversarial(runs: list[_Run], info: EnvInfo, spec: EnvSpec,
                         "trainer": trainer.state(int(i)), "curve": curves[i], "wall_time_s": wall()})
                 next_checkpoint = learner.steps + config.checkpoint_every
         evaluate_all()
-    extra = {"discriminator_sampling": config.adversarial.discriminator.sampling_for(runs[0].objective),
-             "demonstration_trajectories": {key: int(len(np.unique(v.trajectories))) for key, v in demonstrations.items()}}
     return [Diverged(r.config.seed, learner.diverged[i]) if i in learner.diverged else
-            _Trained(learner.member(i), curves[i], learner.episodes[i], learner.steps, wall_before, extra)
+            _Trained(learner.member(i), curves[i], learner.episodes[i], learner.steps, wall_before, extras[i])
             for i, r in enumerate(runs)]
