@@ -19,10 +19,11 @@ from vpil_data.envs.spec import EnvInfo
 from vpil_data.formats.episode import state_action
 from vpil_data.errors import InputError
 from vpil_data.imitation.discriminator import DiscriminatorConfig, DiscriminatorTrainer
-from vpil_data.imitation.objectives import Objective, REWARDS
+from vpil_data.imitation.airl import AIRLDiscriminator, policy_rows
+from vpil_data.imitation.objectives import AIRL, Objective, REWARDS
 from vpil_data.imitation.preferences import LEARNED, LearnedReward
 from vpil_data.imitation.sampling import rollout_weights
-from vpil_data.rl.ppo import PPO, PPOConfig, preset
+from vpil_data.rl.ppo import PPO, PPOConfig, Rollout, preset
 from vpil_data.rl.vec_env import VecEnv
 
 
@@ -64,12 +65,19 @@ class AdversarialTrainer:
 
     def __init__(self, info: EnvInfo, sources: dict[str, np.ndarray], trajectories: dict[str, np.ndarray],
                  objective: Objective | Sequence[Objective], config: AdversarialConfig, total_steps: int,
-                 seeds: int | Sequence[int]) -> None:
+                 seeds: int | Sequence[int], state_only: bool = False) -> None:
         config.validate()
         first = objective if isinstance(objective, Objective) else objective[0]
         learner = PPO(info, config.ppo, total_steps, seeds)
-        discriminator = DiscriminatorTrainer(sources, trajectories, objective, config.discriminator,
-                                             [seed + 1 for seed in learner.seeds])
+        discriminator_seeds = [seed + 1 for seed in learner.seeds]
+        if first.name == AIRL:  # sources hold airl.demonstration_rows; the logit needs log π
+            discriminator = AIRLDiscriminator(sources, trajectories, objective, config.discriminator,
+                                              discriminator_seeds, info.obs_dim, info.act_dim, config.ppo.gamma,
+                                              state_only)
+            discriminator.log_policy = learner.log_probability
+        else:
+            discriminator = DiscriminatorTrainer(sources, trajectories, objective, config.discriminator,
+                                                 discriminator_seeds)
         self._setup(info, config, learner, discriminator, config.reward or first.reward)
 
     @classmethod
@@ -94,9 +102,7 @@ class AdversarialTrainer:
         learner = self.learner
         start_lengths = learner.episode_length.copy()
         rollout = learner.collect(envs)
-        observations, actions = rollout.transitions()
-        samples = state_action(observations.reshape(-1, observations.shape[-1]), actions.reshape(-1, actions.shape[-1]),
-                               self.info.action_low, self.info.action_high).reshape(*observations.shape[:2], -1)
+        samples = self._policy_samples(rollout)
         if learner.rollouts_done % self.config.policy_updates_per_round == 0:
             weights = []
             for k, episodes in enumerate(learner.episodes):
@@ -109,6 +115,18 @@ class AdversarialTrainer:
         stats = learner.learn(rollout, rewards)
         return [{**stats[k], **self.last_discriminator[k], "imitation_reward": float(rewards[:, k].mean())}
                 for k in range(learner.n_seeds)]
+
+    def _policy_samples(self, rollout: Rollout) -> np.ndarray:
+        """(K, n_steps * n_envs, ·) rows of each seed's rollout, as its discriminator scores them."""
+        observations, actions = rollout.transitions()
+        clipped = np.clip(actions, self.info.action_low, self.info.action_high)
+        if not isinstance(self.discriminator, AIRLDiscriminator):
+            return state_action(observations.reshape(-1, observations.shape[-1]), clipped.reshape(-1, clipped.shape[-1])
+                                ).reshape(*observations.shape[:2], -1)
+        following = np.concatenate([rollout.raw_obs[1:], self.learner.obs[None]])  # s' (n_steps, K, n_envs, obs)
+        per_seed = lambda x: np.swapaxes(x, 0, 1).reshape(x.shape[1], -1, *x.shape[3:])  # noqa: E731
+        return policy_rows(observations, clipped, per_seed(following), per_seed(rollout.dones),
+                           per_seed(rollout.log_probs))
 
     def state(self, k: int = 0) -> dict:
         """Seed ``k``'s learner and discriminator: the dict a solo trainer of that seed saves."""

@@ -122,15 +122,22 @@ class DiscriminatorTrainer:
         self.sources = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in sources.items()}
         self.samplers = {k: SourceSampler(trajectories[k], self.sampling) for k in sources}
         data = np.concatenate([v for v in sources.values()])
-        in_dim = data.shape[1]
-        mean, std = (data.mean(0), data.std(0) + 1e-6) if config.normalize else (np.zeros(in_dim), np.ones(in_dim))
         # Two private generators per seed, none global: one for the initial parameters
         # (used only here), one for the minibatches (saved with the state).
         self.generators = [torch.Generator().manual_seed(seed) for seed in self.seeds]
-        self.network = StackedNormalisedMLP([Discriminator(in_dim, config, mean, std, torch.Generator().manual_seed(seed))
-                                             for seed in self.seeds])
+        self.network = self._network(data, [torch.Generator().manual_seed(seed) for seed in self.seeds])
         self.optimiser = Adam(self.network.parameters(), lr=config.learning_rate)
         self._members = torch.arange(len(self.seeds))[:, None]
+
+    def _network(self, data: np.ndarray, generators: list[torch.Generator]) -> torch.nn.Module:
+        """The K stacked networks, each member's initial parameters from its generator."""
+        in_dim = data.shape[1]
+        mean, std = (data.mean(0), data.std(0) + 1e-6) if self.config.normalize else (np.zeros(in_dim), np.ones(in_dim))
+        return StackedNormalisedMLP([Discriminator(in_dim, self.config, mean, std, g) for g in generators])
+
+    def _logits(self, source: str, rows: torch.Tensor) -> torch.Tensor:
+        """(K, n) logits of each member on its (K, n, dim) rows of ``source``."""
+        return self.network(rows)
 
     def _draw(self, sampler: SourceSampler, count: int) -> torch.Tensor:
         """(K, count) row indices, member k's from its own generator."""
@@ -158,7 +165,7 @@ class DiscriminatorTrainer:
                     batches[source] = policy[self._members, rows]
                 else:
                     batches[source] = self.sources[source][self._draw(self.samplers[source], self.config.batch_size)]
-            logits = {s: self.network(x) for s, x in batches.items()}
+            logits = {s: self._logits(s, x) for s, x in batches.items()}
             loss = objectives.loss(self.objective, logits, term_weights=self.term_weights)
             if self.config.entropy_coef:
                 z = torch.cat(list(logits.values()), dim=-1)
@@ -189,7 +196,7 @@ class DiscriminatorTrainer:
     @torch.no_grad()
     def reward(self, samples: np.ndarray, kind: str) -> np.ndarray:
         """(K, n): each member's policy reward for its (K, n, dim) rows."""
-        return objectives.REWARDS[kind](self.network(torch.as_tensor(samples, dtype=torch.float32))).numpy()
+        return objectives.REWARDS[kind](self._logits(objectives.POLICY, torch.as_tensor(samples, dtype=torch.float32))).numpy()
 
     def state(self, k: int = 0) -> dict:
         """Member ``k``'s network, moments and generator: the dict a solo trainer of its seed saves."""

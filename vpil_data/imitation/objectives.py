@@ -14,6 +14,8 @@ other side's probability, D = 1 − σ(z), so its policy reward −log D is soft
   ``weighted_cross_entropy_with_logits``, which scales label-1 terms only: the policy's 2α
   and Γ−'s 1 − α, both label 0, have no effect.)
 - GAIL (Ho & Ermon 2016): policy against the demonstrations, equal weights.
+- AIRL (Fu, Luo & Levine 2018): GAIL's terms, with a discriminator of AIRL's form
+  (:mod:`vpil_data.imitation.airl`).
 
 A new objective is a new list of :class:`Term`; the adversarial loop never changes.
 """
@@ -28,6 +30,7 @@ from torch.nn import functional as F
 from vpil_data.errors import InputError
 
 POLICY, GAMMA_PLUS, GAMMA_MINUS, EXPERT = "policy", "gamma_plus", "gamma_minus", "expert"
+AIRL = "airl"  # the objective whose discriminator has AIRL's form
 
 
 @dataclass(frozen=True)
@@ -70,6 +73,12 @@ def compiler_reference(alpha: float) -> Objective:
 def gail(demonstrations: str = GAMMA_PLUS) -> Objective:
     """Plain GAIL: ``demonstrations`` (Γ+, or the expert's own episodes) against the policy."""
     return Objective("gail", (Term(demonstrations, 1.0, 1.0), Term(POLICY, 0.0, 1.0)), "neg-log-d")
+
+
+def airl() -> Objective:
+    """AIRL (Fu, Luo & Levine 2018): Γ+ against the policy, with the disentangled discriminator
+    of :mod:`vpil_data.imitation.airl` (logit f − log π); reward f − log π."""
+    return Objective(AIRL, (Term(GAMMA_PLUS, 1.0, 1.0), Term(POLICY, 0.0, 1.0)), "logit")
 
 
 def _check_alpha(alpha: float) -> None:

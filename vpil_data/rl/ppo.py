@@ -296,6 +296,13 @@ class PPO:
                 rms.update(r.raw_obs[:, s].reshape(-1, info.obs_dim))
         return r
 
+    @torch.no_grad()
+    def log_probability(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """(K, n) log π_k(a|s) of each seed's current policy, on its (K, n, obs_dim) raw
+        observations, normalised as the last rollout's were (AIRL's discriminator needs it)."""
+        mean, _ = self.policy(self.policy.normalise(observations))
+        return self.policy.log_prob(mean, actions)
+
     def learn(self, rollout: Rollout, rewards: np.ndarray | None = None) -> list[dict[str, float]]:
         """One PPO update of every seed on ``rollout``, with ``rewards`` (n_steps, K, n_envs)
         or the env's own; returns each seed's diagnostics."""

@@ -13,6 +13,9 @@ Methods:
 - ``gail-expert``: GAIL on expert-level demonstrations (the skyline, the paper's
   GAIL_expert): as many episodes of the pool's expert tier as Γ+ has trajectories, drawn
   by the seed; the one method that reads which episodes are expert.
+- ``airl``: AIRL (Fu, Luo & Levine 2018) on Γ+: the disentangled discriminator
+  exp f / (exp f + π) with f = g + γh(s') − h(s), reward f − log π
+  (:mod:`vpil_data.imitation.airl`).
 - ``bc``: behaviour cloning on Γ+.
 - ``trex``: T-REX (Brown et al. 2019) as the paper sets it: a reward learned from every Γ+
   trajectory ranked above every Γ− one (:mod:`vpil_data.imitation.preferences`), then PPO
@@ -64,6 +67,7 @@ from vpil_data.errors import InputError
 from vpil_data.formats.tables import write_table
 from vpil_data.imitation import objectives
 from vpil_data.imitation.adversarial import AdversarialConfig, AdversarialTrainer
+from vpil_data.imitation.airl import AIRLConfig, demonstration_rows
 from vpil_data.imitation.bc import BCConfig, train_bc
 from vpil_data.imitation.noise_ranking import NoiseRankingConfig, noisy_rollouts, ranked_by_noise
 from vpil_data.imitation.preferences import LearnedReward, PreferenceConfig, Ranked, RewardEnsemble, split_rows
@@ -76,11 +80,11 @@ from vpil_data.rl.rollout import Block, evaluate, evaluate_blocks
 from vpil_data.rl.vec_env import VecEnv
 from vpil_data.stages.base import Diverged, Progress, StageResult, config_dict, holding, no_progress
 
-METHODS = ("compiler", "compiler-e", "compiler-e-km", "gail", "gail-expert", "bc", "trex", "drex")
+METHODS = ("compiler", "compiler-e", "compiler-e-km", "gail", "gail-expert", "airl", "bc", "trex", "drex")
 ESTIMATED = {"compiler-e": None, "compiler-e-km": "km1"}
 """The methods that train on α̂, each with the estimator that makes it (None: the protocol's own)."""
 LEARNED_REWARD = ("trex", "drex")
-SETTINGS_USED = {"preference": LEARNED_REWARD, "noise_ranking": ("drex",)}
+SETTINGS_USED = {"preference": LEARNED_REWARD, "noise_ranking": ("drex",), "airl": ("airl",)}
 """Settings that only some methods read; the others' fingerprints leave them out (so a new
 method's settings never change an existing artifact's identity)."""
 OBJECTIVES = ("paper", "reference")
@@ -96,7 +100,8 @@ class TrainConfig:
         method: ``compiler`` (α known), ``compiler-e`` (α estimated by BBE),
             ``compiler-e-km`` (by KM1), ``gail`` (Γ+ as the demonstrations), ``gail-expert``
             (the skyline, the paper's GAIL_expert: as many of the pool's expert-tier episodes
-            as Γ+ has trajectories, the one method that reads which are expert), ``bc``
+            as Γ+ has trajectories, the one method that reads which are expert), ``airl``
+            (AIRL on Γ+), ``bc``
             (behaviour cloning on Γ+), ``trex`` (Γ+ ranked above Γ−) or ``drex`` (rollouts
             of a clone ranked by injected noise).
         env_id: when given, must be the annotation's env (a guard against mix-ups).
@@ -116,6 +121,7 @@ class TrainConfig:
         bc: behaviour cloning settings (``bc``, and ``drex``'s clone).
         preference: T-REX reward learning (``trex``, ``drex``).
         noise_ranking: D-REX's noise schedule (``drex``).
+        airl: AIRL's own settings (``airl``).
         seed: seeds the learner, the discriminator and the evaluation seeds.
         name: the artifact's name (default: the annotation's name ending in ``-<method>``).
     """
@@ -135,6 +141,7 @@ class TrainConfig:
     bc: BCConfig = field(default_factory=BCConfig)
     preference: PreferenceConfig = field(default_factory=PreferenceConfig)
     noise_ranking: NoiseRankingConfig = field(default_factory=NoiseRankingConfig)
+    airl: AIRLConfig = field(default_factory=AIRLConfig)
     seed: int = 0
     name: str | None = None
 
@@ -240,6 +247,8 @@ def _alpha_provenance(estimate: AlphaEstimate | None) -> dict[str, Any]:
 def make_objective(method: str, objective: str, alpha: float | None) -> objectives.Objective:
     if method == "compiler" or method in ESTIMATED:
         return objectives.compiler(alpha) if objective == "paper" else objectives.compiler_reference(alpha)
+    if method == "airl":
+        return objectives.airl()
     return objectives.gail(objectives.EXPERT if method == "gail-expert" else objectives.GAMMA_PLUS)
 
 
@@ -418,10 +427,11 @@ def _train_and_write(runs: list[_Run], states: list[dict] | None, store: Store, 
             demonstrations = {objectives.GAMMA_PLUS: gamma.plus, objectives.GAMMA_MINUS: gamma.minus}
             if config.method == "gail-expert":  # trained one seed at a time (see run_seeds)
                 demonstrations = {objectives.EXPERT: expert_transitions(pool, len(gamma.plus_episodes), config.seed)}
-            trainer = AdversarialTrainer(info, {key: v.features() for key, v in demonstrations.items()},
-                                         {key: v.trajectories for key, v in demonstrations.items()},
+            rows = ({key: demonstration_rows(v.observations, v.actions, v.trajectories) for key, v in demonstrations.items()}
+                    if config.method == "airl" else {key: v.features() for key, v in demonstrations.items()})
+            trainer = AdversarialTrainer(info, rows, {key: v.trajectories for key, v in demonstrations.items()},
                                          [r.objective for r in runs], config.adversarial, config.steps,
-                                         [r.config.seed for r in runs])
+                                         [r.config.seed for r in runs], state_only=config.airl.state_only)
             extras = [{"discriminator_sampling": config.adversarial.discriminator.sampling_for(runs[0].objective),
                        "demonstration_trajectories": {key: int(len(np.unique(v.trajectories)))
                                                       for key, v in demonstrations.items()}}] * len(runs)

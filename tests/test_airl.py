@@ -1,0 +1,105 @@
+"""AIRL: the shaped f, the f − log π logit and reward, and its rows of demonstrations and rollouts."""
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import TINY_PPO
+from vpil_data.imitation import airl, objectives
+from vpil_data.imitation.adversarial import AdversarialConfig, AdversarialTrainer
+from vpil_data.imitation.discriminator import DiscriminatorConfig
+from vpil_data.rl import ppo
+from vpil_data.rl.vec_env import VecEnv
+from vpil_data.stages import annotate
+
+OBS, ACT, GAMMA = 3, 2, 0.9
+
+
+def trajectory(length, seed=0):
+    rng = np.random.default_rng(seed)
+    return rng.normal(size=(length, OBS)), rng.uniform(-1, 1, size=(length, ACT))
+
+
+def discriminator(state_only=False, seeds=(0, 1)):
+    observations, actions = trajectory(40)
+    rows = airl.demonstration_rows(observations, actions, np.repeat([0, 1], 20))
+    return airl.AIRLDiscriminator({objectives.GAMMA_PLUS: rows}, {objectives.GAMMA_PLUS: np.repeat([0, 1], 20)},
+                                  objectives.airl(), DiscriminatorConfig(hidden=(16,)), list(seeds), OBS, ACT, GAMMA,
+                                  state_only)
+
+
+def test_demonstration_rows_follow_each_trajectory_and_end_it():
+    observations, actions = trajectory(5)
+    rows = airl.demonstration_rows(observations, actions, np.array([0, 0, 0, 1, 1]))
+    following, end = rows[:, OBS + ACT:2 * OBS + ACT], rows[:, -1]
+    assert end.tolist() == [0, 0, 1, 0, 1]
+    assert np.array_equal(following[[0, 1, 3]], observations[[1, 2, 4]])  # s' is the next state of the same trajectory
+
+
+@pytest.mark.parametrize("state_only", [False, True])
+def test_the_shaping_term_telescopes_out_of_a_whole_episode(state_only):
+    """Σ γ^t f_t = Σ γ^t g_t − h(s_0) over an episode that ends: h shapes, it does not reward."""
+    network = discriminator(state_only).network
+    observations, actions = trajectory(30, seed=1)
+    rows = torch.as_tensor(airl.demonstration_rows(observations, actions, np.zeros(30, int)), dtype=torch.float32)
+    rows = rows.expand(2, -1, -1)
+    with torch.no_grad():
+        f = network(rows)
+        states = rows[..., :OBS]
+        g = network.g(states if state_only else rows[..., :OBS + ACT])
+        h0 = network.h(states[:, :1])[:, 0]
+    discount = GAMMA ** torch.arange(30, dtype=torch.float32)
+    assert torch.allclose((discount * f).sum(-1), (discount * g).sum(-1) - h0, atol=1e-4)
+    assert not torch.allclose(f, g, atol=1e-3)  # h is there: only the sum loses it
+
+
+def test_the_logit_and_reward_are_f_minus_log_pi():
+    trainer = discriminator()
+    observations, actions = trajectory(12, seed=2)
+    log_pi = np.random.default_rng(3).normal(size=(2, 12))
+    rows = airl.policy_rows(np.stack([observations] * 2), np.stack([actions] * 2),
+                            np.stack([np.roll(observations, -1, 0)] * 2), np.zeros((2, 12)), log_pi)
+    with torch.no_grad():
+        f = trainer.network(torch.as_tensor(rows, dtype=torch.float32)).numpy()
+    reward = trainer.reward(rows, "logit")
+    assert np.allclose(reward, f - log_pi, atol=1e-5)
+    d = 1 / (1 + np.exp(-reward))  # σ(z) is AIRL's D = exp f / (exp f + π)
+    assert np.allclose(d, np.exp(f) / (np.exp(f) + np.exp(log_pi)), atol=1e-5)
+    # the demonstrations' log π comes from the current policy, at each update
+    calls = []
+    trainer.log_policy = lambda s, a: calls.append(s.shape) or torch.full(s.shape[:2], 2.0)
+    demo = trainer.sources[objectives.GAMMA_PLUS][:5].expand(2, -1, -1)
+    assert torch.allclose(trainer._logits(objectives.GAMMA_PLUS, demo), trainer.network(demo) - 2.0)
+    trainer.update(rows)
+    assert calls[-1] == (2, trainer.config.batch_size, OBS)
+
+
+def test_airl_refuses_a_gradient_penalty():
+    with pytest.raises(Exception, match="gradient penalty"):
+        airl.AIRLDiscriminator({}, {}, objectives.airl(), DiscriminatorConfig(gradient_penalty=1.0), [0], OBS, ACT,
+                               GAMMA, False)
+
+
+def test_the_rollouts_rows_carry_next_states_ends_and_log_probabilities(pipeline):
+    store, _, pool = pipeline
+    annotation = annotate.run(annotate.AnnotateConfig(pool.ref, 0.5, 4, seed=2, name="airl-ann"), store).artifact
+    gamma, spec = annotation.gamma(), pool.env
+    info = spec.describe()
+    rows = airl.demonstration_rows(gamma.plus.observations, gamma.plus.actions, gamma.plus.trajectories)
+    config = AdversarialConfig(ppo=ppo.preset("default", **TINY_PPO))
+    trainer = AdversarialTrainer(info, {objectives.GAMMA_PLUS: rows}, {objectives.GAMMA_PLUS: gamma.plus.trajectories},
+                                 objectives.airl(), config, 10_000, [0, 1])
+    with VecEnv(spec, 2 * config.ppo.n_envs, 1) as envs:
+        trainer.learner.start(envs)
+        rollout = trainer.learner.collect(envs)
+    samples = trainer._policy_samples(rollout)  # (K, n_steps * n_envs, ·), time-major per seed
+    n_steps, n_envs, o, a = config.ppo.n_steps, config.ppo.n_envs, info.obs_dim, info.act_dim
+    for k in range(2):
+        grid = samples[k].reshape(n_steps, n_envs, -1)
+        assert np.array_equal(grid[..., -1], rollout.log_probs[:, k])
+        assert np.array_equal(grid[..., 2 * o + a], rollout.dones[:, k])
+        going = rollout.dones[:-1, k] == 0
+        assert np.array_equal(grid[:-1, :, o + a:2 * o + a][going], rollout.raw_obs[1:, k][going])
+        assert np.array_equal(grid[-1, :, o + a:2 * o + a][rollout.dones[-1, k] == 0],
+                              trainer.learner.obs[k][rollout.dones[-1, k] == 0])
+    assert trainer.reward_kind == "logit"

@@ -1,0 +1,127 @@
+"""AIRL: adversarial inverse reinforcement learning (Fu, Luo & Levine, ICLR 2018), on Γ+.
+
+The discriminator has the disentangled form
+
+    D(s, a, s') = exp f(s, a, s') / (exp f(s, a, s') + π(a|s)),
+    f(s, a, s') = g(s, a) + γ h(s') − h(s)                          (AIRL, eq. 3-4)
+
+so its logit is z = f − log π(a|s), and the policy's reward log D − log(1 − D) is that
+same z, f − log π (the ``logit`` reward). ``state_only`` uses g(s) in place of g(s, a),
+the paper's state-only reward (its section 5), which it recommends when the reward should
+transfer. g and h are networks of the discriminator's shape (the vague-feedback paper gives
+every method the same discriminator); h(s') counts 0 past the end of an episode (an
+absorbing state), for the demonstrations and the policy alike: a pool keeps no state after
+a time limit, and treating both sides the same keeps the end from telling them apart.
+
+log π(a|s) is the current policy's: the policy's own rows carry the log-probabilities
+with which they were sampled (the policy has not changed since, in the loop's round); the
+demonstrations' are computed at each update with ``log_policy``, which the loop sets.
+
+A row of a source is concat(s, a, s', end), and a policy row has log π(a|s) after it
+(:func:`demonstration_rows`, :func:`policy_rows`); a is clipped to the action bounds, as
+for every discriminator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from vpil_data.errors import InputError
+from vpil_data.imitation import objectives
+from vpil_data.imitation.discriminator import DiscriminatorConfig, DiscriminatorTrainer
+from vpil_data.imitation.objectives import Objective
+from vpil_data.nn import ACTIVATIONS, NormalisedMLP, StackedNormalisedMLP
+
+@dataclass(frozen=True)
+class AIRLConfig:
+    """Settings of AIRL beyond the shared discriminator's.
+
+    Attributes:
+        state_only: the reward term is g(s) (the paper's state-only variant), not g(s, a).
+    """
+
+    state_only: bool = False
+
+
+LogPolicy = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+"""(K, n, obs_dim) raw observations and (K, n, act_dim) actions -> (K, n) log π(a|s), member by member."""
+
+
+def demonstration_rows(observations: np.ndarray, actions: np.ndarray, trajectories: np.ndarray) -> np.ndarray:
+    """concat(s, a, s', end) rows of a source's transitions (rows of one trajectory in order):
+    s' is the next row's state; the last row of each trajectory ends it (end = 1, s' = s)."""
+    last = np.append(trajectories[1:] != trajectories[:-1], True)
+    following = np.where(last[:, None], observations, np.roll(observations, -1, axis=0))
+    return np.concatenate([observations, actions, following, last[:, None]], axis=1).astype(np.float64)
+
+
+def policy_rows(observations: np.ndarray, actions: np.ndarray, next_observations: np.ndarray, ends: np.ndarray,
+                log_probs: np.ndarray) -> np.ndarray:
+    """concat(s, a, s', end, log π(a|s)) rows of the policy's rollout, per seed: (K, n, ·) inputs."""
+    following = np.where(ends[..., None] > 0, observations, next_observations)
+    return np.concatenate([observations, actions, following, ends[..., None], log_probs[..., None]], axis=-1)
+
+
+class ShapedReward(nn.Module):
+    """K stacked pairs (g, h): (K, n, row) -> f(s, a, s') = g + γ (1 − end) h(s') − h(s)."""
+
+    def __init__(self, g: Sequence[NormalisedMLP], h: Sequence[NormalisedMLP], obs_dim: int, act_dim: int,
+                 gamma: float, state_only: bool) -> None:
+        super().__init__()
+        self.g, self.h = StackedNormalisedMLP(g), StackedNormalisedMLP(h)
+        self.obs_dim, self.act_dim, self.gamma, self.state_only = obs_dim, act_dim, gamma, state_only
+
+    def forward(self, rows: torch.Tensor) -> torch.Tensor:
+        o, a = self.obs_dim, self.act_dim
+        state, action, following, end = rows[..., :o], rows[..., o:o + a], rows[..., o + a:2 * o + a], rows[..., 2 * o + a]
+        g = self.g(state if self.state_only else torch.cat([state, action], dim=-1))
+        return g + self.gamma * (1 - end) * self.h(following) - self.h(state)
+
+
+class AIRLDiscriminator(DiscriminatorTrainer):
+    """K AIRL discriminators; a :class:`DiscriminatorTrainer` whose logit is f − log π.
+
+    Args:
+        sources: ``{gamma_plus: demonstration_rows(...)}``.
+        trajectories, objective, config, seeds: as :class:`DiscriminatorTrainer`.
+        obs_dim, act_dim: the env's.
+        gamma: the discount of the shaping term (the policy learner's).
+        state_only: g(s) rather than g(s, a).
+    """
+
+    def __init__(self, sources: dict[str, np.ndarray], trajectories: dict[str, np.ndarray],
+                 objective: Objective | Sequence[Objective], config: DiscriminatorConfig, seeds: int | Sequence[int],
+                 obs_dim: int, act_dim: int, gamma: float, state_only: bool) -> None:
+        if config.gradient_penalty:
+            raise InputError("AIRL's discriminator takes no gradient penalty (its logit includes log π)")
+        self.obs_dim, self.act_dim, self.gamma, self.state_only = obs_dim, act_dim, gamma, state_only
+        self.log_policy: LogPolicy | None = None
+        super().__init__(sources, trajectories, objective, config, seeds)
+
+    def _network(self, data: np.ndarray, generators: list[torch.Generator]) -> nn.Module:
+        o, a = self.obs_dim, self.act_dim
+        states = data[:, :o]
+        g_inputs = states if self.state_only else data[:, :o + a]
+        stats = lambda x: (x.mean(0), x.std(0) + 1e-6) if self.config.normalize else (  # noqa: E731
+            np.zeros(x.shape[1]), np.ones(x.shape[1]))
+        layers, activation = self.config.hidden, ACTIVATIONS[self.config.activation]
+        # g first, then h, each member's from its own generator
+        pairs = [(NormalisedMLP(g_inputs.shape[1], layers, activation, *stats(g_inputs), generator),
+                  NormalisedMLP(o, layers, activation, *stats(states), generator)) for generator in generators]
+        return ShapedReward([g for g, _ in pairs], [h for _, h in pairs], o, a, self.gamma, self.state_only)
+
+    def _logits(self, source: str, rows: torch.Tensor) -> torch.Tensor:
+        if source == objectives.POLICY:  # log π rides with the policy's rows
+            log_pi = rows[..., -1]
+        else:
+            if self.log_policy is None:
+                raise RuntimeError("AIRL needs the policy's log-probabilities: set log_policy first")
+            o, a = self.obs_dim, self.act_dim
+            with torch.no_grad():
+                log_pi = self.log_policy(rows[..., :o].double(), rows[..., o:o + a])
+        return self.network(rows) - log_pi
