@@ -12,7 +12,7 @@ from test_train import Killed, kill_at
 from vpil_data import api
 from vpil_data.artifacts import Store
 from vpil_data.errors import InputError
-from vpil_data.imitation import noise_ranking, preferences
+from vpil_data.imitation import airl, noise_ranking, preferences, ssrr
 from vpil_data.imitation.adversarial import AdversarialConfig
 from vpil_data.imitation.noise_ranking import NoiseRankingConfig
 from vpil_data.imitation.preferences import PreferenceConfig, Ranked, RewardEnsemble
@@ -198,3 +198,51 @@ def test_compiler_e_km_estimates_alpha_with_the_kernel_mean_estimator(pipeline, 
     bbe = api.estimate_alpha(store, annotation=annotation, seed=1)
     with pytest.raises(InputError, match="kernel-mean"):
         api.train(store, annotation=annotation, method="compiler-e-km", alpha_estimate=bbe, steps=512, adversarial=TINY)
+
+
+# -- SSRR -------------------------------------------------------------------------------------------
+
+
+def test_ssrr_fits_the_noise_performance_sigmoid_of_synthetic_returns():
+    true = ssrr.Sigmoid(c=900.0, k=12.0, x0=0.45, b=-100.0)
+    levels = np.repeat(np.arange(0, 1.0, 0.05), 5)
+    returns = true(levels) + np.random.default_rng(0).normal(0, 30, len(levels))
+    fitted = ssrr.fit_sigmoid(levels, returns)
+    grid = np.linspace(0, 0.95, 50)
+    assert np.abs(fitted(grid) - true(grid)).max() < 60  # within two noise σ everywhere, on a range of 900
+    assert fitted.x0 == pytest.approx(0.45, abs=0.05) and fitted(0.0) > fitted(0.95)
+
+
+def test_ssrr_regression_fits_snippet_returns_to_their_share_of_the_curve():
+    rng = np.random.default_rng(1)
+    # each trajectory's states say its target: the regression must learn r(s) = s[0]
+    groups = [(float(10 * t), [np.full((50, 1), t / 50.0) + rng.normal(0, 0.01, (50, 1))]) for t in range(1, 6)]
+    ranked = Ranked.from_groups(groups)
+    config = dataclasses.replace(SMALL_REWARD, iterations=400, l2=0.0, learning_rate=3e-3, snippet_length=10)
+    ensemble = RewardEnsemble(1, np.zeros(1), np.ones(1), config, [0])
+    with threads(1):
+        ensemble.fit(ranked, regression=True)
+    for rank, (rows,) in groups:  # a whole trajectory's predicted return is its target
+        assert float(ensemble.rewards(rows[None]).mean(1).sum()) == pytest.approx(rank, rel=0.15)
+
+
+def test_ssrr_starts_from_an_airl_run_of_the_same_annotation(pipeline, annotation):
+    store, _, _ = pipeline
+    config = tiny(annotation, "ssrr", steps=512, eval_every=512)
+    result, = api.run_seeds(config, [0], store)
+    policy = result.artifact
+    initial = policy.input(train.Policy)
+    assert initial.config["method"] == "airl" and policy.config["initial_reward"] == initial.ref
+    assert initial.config["steps"] == policy.config["steps"]  # the same budget
+    m = policy.metrics
+    assert m["initial_reward"] == initial.ref and len(m["initial_returns"]) == 3 * 2
+    shaped = airl.load_reward(initial.reward_record())  # AIRL's f, kept with its policy
+    assert m["sigmoid"]["c"] != 0 and shaped.obs_dim == pool_obs_dim(annotation)
+    with pytest.raises(InputError, match="not an airl policy"):
+        train.run(dataclasses.replace(config, initial_reward=policy.ref), store)
+    with pytest.raises(InputError, match="keeps no learned reward"):
+        policy.reward_record()
+
+
+def pool_obs_dim(annotation):
+    return annotation.pool().env.describe().obs_dim

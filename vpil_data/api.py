@@ -87,9 +87,14 @@ def _ref(value: Input) -> str:
     return value.ref if isinstance(value, Artifact) else value
 
 
-def _with_alpha_estimate(config: TrainConfig, store: Store, progress: Progress) -> TrainConfig:
-    """A compiler-e config given no estimate, with one made first (with ``config.alpha_protocol``,
-    seeded by the config's seed): composition lives here, above the stages."""
+def _with_inputs(config: TrainConfig, store: Store, progress: Progress) -> TrainConfig:
+    """A config with the artifacts its method starts from made first, when not given:
+    composition lives here, above the stages.
+
+    - ``compiler-e`` / ``compiler-e-km``: an alpha-estimate with ``config.alpha_protocol``
+      (and the method's estimator), seeded by the config's seed;
+    - ``ssrr``: an ``airl`` policy of the same annotation, seed, budget and learner.
+    """
     config.validate()  # bad settings fail before any input is read or α estimated
     if config.method in _train.ESTIMATED and config.alpha_estimate is None:
         annotation = Annotation.resolve(store, config.annotation)
@@ -97,13 +102,24 @@ def _with_alpha_estimate(config: TrainConfig, store: Store, progress: Progress) 
                                                           estimator=_train.ESTIMATED[config.method])
         estimate = _estimate_alpha.run(estimate_config, store, progress).artifact
         config = dataclasses.replace(config, alpha_estimate=estimate.ref)
+    if config.method == "ssrr" and config.initial_reward is None:
+        initial = _train.run(airl_config(config), store, progress).artifact
+        config = dataclasses.replace(config, initial_reward=initial.ref)
     return config
+
+
+def airl_config(config: TrainConfig) -> TrainConfig:
+    """The ``airl`` run an ``ssrr`` config starts from when it names none: same annotation,
+    seed, budget, evaluation, learner, discriminator and AIRL settings."""
+    return TrainConfig(config.annotation, "airl", env_id=config.env_id, steps=config.steps, eval_every=config.eval_every,
+                       eval_episodes=config.eval_episodes, checkpoint_every=config.checkpoint_every,
+                       adversarial=config.adversarial, airl=config.airl, seed=config.seed)
 
 
 def _train_stage(config: TrainConfig, store: Store, progress: Progress = no_progress, force: bool = False,
                  resume: bool = False, resume_from: Path | None = None) -> StageResult[Policy]:
     """The train stage, estimating α first for a compiler-e run given no estimate."""
-    return _train.run(_with_alpha_estimate(config, store, progress), store, progress, force,
+    return _train.run(_with_inputs(config, store, progress), store, progress, force,
                       resume=resume, resume_from=resume_from)
 
 
@@ -124,7 +140,14 @@ def run_seeds(config: TrainConfig | DemonstratorsConfig, seeds: Sequence[int], s
     configs = [dataclasses.replace(config, seed=int(seed)) for seed in seeds]
     if isinstance(config, DemonstratorsConfig):
         return _demonstrators.run_seeds(configs, store, progress, force)
-    configs = [_with_alpha_estimate(c, store, progress) for c in configs]
+    if config.method == "ssrr" and config.initial_reward is None:  # the AIRL runs it starts from, seeds together too
+        initial = _train.run_seeds([airl_config(c) for c in configs], store, progress,
+                                   continue_saved=options.get("continue_saved", False))
+        for result in initial:
+            if isinstance(result, Diverged):
+                raise InputError(f"the airl run that ssrr starts from diverged: {result}")
+        configs = [dataclasses.replace(c, initial_reward=r.artifact.ref) for c, r in zip(configs, initial)]
+    configs = [_with_inputs(c, store, progress) for c in configs]
     return _train.run_seeds(configs, store, progress, force, **options)
 
 

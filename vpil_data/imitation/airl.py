@@ -35,7 +35,7 @@ from vpil_data.errors import InputError
 from vpil_data.imitation import objectives
 from vpil_data.imitation.discriminator import DiscriminatorConfig, DiscriminatorTrainer
 from vpil_data.imitation.objectives import Objective
-from vpil_data.nn import ACTIVATIONS, NormalisedMLP, StackedNormalisedMLP
+from vpil_data.nn import ACTIVATIONS, NormalisedMLP, StackedNormalisedMLP, member_state
 
 @dataclass(frozen=True)
 class AIRLConfig:
@@ -125,3 +125,39 @@ class AIRLDiscriminator(DiscriminatorTrainer):
             with torch.no_grad():
                 log_pi = self.log_policy(rows[..., :o].double(), rows[..., o:o + a])
         return self.network(rows) - log_pi
+
+
+REWARD_FORMAT = "vpil-airl-reward/1"
+
+
+def reward_record(discriminator: AIRLDiscriminator, k: int) -> dict:
+    """Seed ``k``'s learned f and what rebuilds it: what a policy artifact of AIRL keeps
+    (SSRR starts from it)."""
+    config = discriminator.config
+    return {"format": REWARD_FORMAT, "network": member_state(discriminator.network, k),
+            "obs_dim": discriminator.obs_dim, "act_dim": discriminator.act_dim, "gamma": discriminator.gamma,
+            "state_only": discriminator.state_only, "hidden": list(config.hidden), "activation": config.activation}
+
+
+def load_reward(record: dict) -> ShapedReward:
+    """The f of a :func:`reward_record`, as a one-member :class:`ShapedReward`.
+
+    Raises:
+        InputError: the record is not one.
+    """
+    if not isinstance(record, dict) or record.get("format") != REWARD_FORMAT:
+        raise InputError(f"not a {REWARD_FORMAT} record")
+    o, a, state_only = record["obs_dim"], record["act_dim"], record["state_only"]
+    layers, activation = tuple(record["hidden"]), ACTIVATIONS[record["activation"]]
+    blank = lambda n: NormalisedMLP(n, layers, activation, np.zeros(n), np.ones(n))  # noqa: E731
+    network = ShapedReward([blank(o if state_only else o + a)], [blank(o)], o, a, record["gamma"], state_only)
+    network.load_state_dict({key: value[None] for key, value in record["network"].items()})
+    return network
+
+
+@torch.no_grad()
+def episode_return(network: ShapedReward, observations: np.ndarray, actions: np.ndarray) -> float:
+    """Σ_t f(s_t, a_t, s_{t+1}) of one episode (its T + 1 states), the end absorbing as in training."""
+    rows = demonstration_rows(observations[:-1], actions, np.zeros(len(actions), dtype=np.int64))
+    rows[:, observations.shape[1] + actions.shape[1]:-1] = observations[1:]  # the true s' (masked at the end)
+    return float(network(torch.as_tensor(rows, dtype=torch.float32)[None]).sum())

@@ -73,10 +73,12 @@ class EpsilonGreedy:
 @dataclass(frozen=True)
 class LevelRollouts:
     """One noise level's rollouts: per rollout, the states in which an action was taken
-    (T, obs_dim), the actions the env executed (T, act_dim) and the env return."""
+    (T, obs_dim), the state after the last action (obs_dim), the actions the env executed
+    (T, act_dim) and the env return."""
 
     epsilon: float
     observations: list[np.ndarray]
+    last_observations: list[np.ndarray]
     actions: list[np.ndarray]
     returns: list[float]
 
@@ -111,7 +113,8 @@ def noisy_rollouts(policies: Sequence[Actor], seeds: Sequence[int], spec: EnvSpe
         rows = []
         for i, level in enumerate(config.levels):
             episodes = [found[s * levels + i][j] for j in range(config.rollouts_per_level)]
-            rows.append(LevelRollouts(level, [e.observations[:-1] for e in episodes], [e.actions for e in episodes],
+            rows.append(LevelRollouts(level, [e.observations[:-1] for e in episodes],
+                                      [e.observations[-1] for e in episodes], [e.actions for e in episodes],
                                       [e.total_return for e in episodes]))
         per_seed.append(rows)
     return per_seed

@@ -161,6 +161,12 @@ def snippet_pairs(ranked: Ranked, count: int, length: int, rng: np.random.Genera
     return rows, mask
 
 
+def snippet_targets(ranked: Ranked, rows: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(pairs, 2): each snippet's share of its trajectory's rank taken as a return (rank × L / T)."""
+    trajectory = np.searchsorted(ranked.starts, rows[..., 0], side="right") - 1
+    return (ranked.ranks[trajectory] * mask.sum(-1) / ranked.lengths[trajectory]).astype(np.float32)
+
+
 def bradley_terry_loss(worse: torch.Tensor, better: torch.Tensor) -> torch.Tensor:
     """−log P(better ≻ worse) under T-REX's eq. 1, from the snippets' predicted returns
     (elementwise: softplus(worse − better))."""
@@ -185,8 +191,8 @@ class RewardEnsemble:
                           torch.Generator().manual_seed(int(np.random.SeedSequence([seed, m, 0x7E1]).generate_state(1)[0])))
             for seed, m in self.keys])
 
-    def fit(self, ranked: Ranked | Sequence[Ranked], progress: Callable[[int], None] | None = None
-            ) -> list[dict[str, float]]:
+    def fit(self, ranked: Ranked | Sequence[Ranked], progress: Callable[[int], None] | None = None,
+            regression: bool = False) -> list[dict[str, float]]:
         """Train every member on its own pairs; returns each seed's held-out pair accuracy and
         last training loss (means over its members).
 
@@ -194,6 +200,9 @@ class RewardEnsemble:
             ranked: the trajectories, one :class:`Ranked` for every seed or one per seed
                 (D-REX ranks each seed's own rollouts).
             progress: called with the number of steps done, every 100 steps.
+            regression: fit each snippet's predicted return to its trajectory's rank taken as a
+                return, scaled by the snippet's share of the trajectory (SSRR's regression onto
+                the noise–performance curve), instead of T-REX's ranking loss; no label noise.
         """
         config, size = self.config, self.config.ensemble
         per_seed = [ranked] * len(self.seeds) if isinstance(ranked, Ranked) else list(ranked)
@@ -206,6 +215,7 @@ class RewardEnsemble:
         n_val = max(1, int(config.pairs * config.validation))
         rows = torch.as_tensor(np.stack([r + offsets[i // size] for i, (r, _) in enumerate(drawn)]))  # (members, pairs, 2, L)
         mask = torch.as_tensor(np.stack([m for _, m in drawn]))
+        targets = torch.as_tensor(np.stack([snippet_targets(per_seed[i // size], r, m) for i, (r, m) in enumerate(drawn)]))
         features = torch.as_tensor(np.concatenate([r.features for r in per_seed]))
         members = len(self.keys)
         weights = [p for name, p in self.network.named_parameters() if name.endswith("weight")]
@@ -215,10 +225,14 @@ class RewardEnsemble:
         for step in range(config.iterations):
             picks = np.stack([rng.choice(n_train, min(config.batch_size, n_train), replace=False) + n_val
                               for rng in rngs])
-            flips = torch.as_tensor(np.stack([rng.random(picks.shape[1]) < config.label_noise for rng in rngs]))
             worse, better = self._returns(features, rows, mask, torch.as_tensor(picks))
-            worse, better = torch.where(flips, better, worse), torch.where(flips, worse, better)
-            loss = bradley_terry_loss(worse, better).mean(-1)
+            if regression:
+                wanted = targets[torch.arange(members)[:, None], torch.as_tensor(picks)]  # (members, batch, 2)
+                loss = ((worse - wanted[..., 0]).pow(2) + (better - wanted[..., 1]).pow(2)).mean(-1) / 2
+            else:
+                flips = torch.as_tensor(np.stack([rng.random(picks.shape[1]) < config.label_noise for rng in rngs]))
+                worse, better = torch.where(flips, better, worse), torch.where(flips, worse, better)
+                loss = bradley_terry_loss(worse, better).mean(-1)
             penalty = sum(w.pow(2).flatten(1).sum(-1) for w in weights)
             optimiser.zero_grad()
             (loss + config.l2 * penalty).sum().backward()  # members share no parameter

@@ -6,8 +6,10 @@ import json
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from vpil_data.envs.spec import EnvSpec
+from vpil_data.errors import InputError
 from vpil_data.formats.tables import read_table, rows
 from vpil_data.kinds.annotation import Annotation
 from vpil_data.kinds.base import Kind
@@ -18,6 +20,7 @@ EVALUATION_FILE = "evaluation.json"
 CURVE_FILE = "curve.parquet"
 TRAINING_EPISODES_FILE = "training_episodes.parquet"
 CURVE_PLOT = "learning_curve.png"
+REWARD_FILE = "reward.pt"  # the learned reward, for methods that keep one (AIRL's f)
 
 
 def evaluation_seeds(seed: int, count: int) -> list[int]:
@@ -66,6 +69,23 @@ class Policy(Kind):
 
     def load(self) -> ActorCritic:
         return ActorCritic.load(self.file(POLICY_FILE))
+
+    def reward_record(self) -> dict:
+        """The learned reward the policy was trained on (AIRL's f; :func:`vpil_data.imitation.airl.load_reward`).
+
+        Raises:
+            InputError: the artifact keeps none, or the file is not a readable record.
+        """
+        path = self.path / REWARD_FILE
+        if not path.is_file():
+            raise InputError(f"policy {self.ref} keeps no learned reward ({REWARD_FILE}): only airl policies do")
+        try:
+            record = torch.load(path, weights_only=True)  # data only: loading a file must not run its code
+        except Exception as error:  # noqa: BLE001 - any unreadable file is bad input here
+            raise InputError(f"{path}: not a readable reward record ({error.__class__.__name__})") from None
+        if not isinstance(record, dict) or "format" not in record:
+            raise InputError(f"{path}: not a reward record")
+        return record
 
     def evaluation(self) -> dict:
         """The final evaluation record: seeds, reference, final returns."""

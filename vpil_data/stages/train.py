@@ -23,6 +23,11 @@ Methods:
 - ``drex``: D-REX (Brown, Goo & Niekum 2019): behaviour cloning on Γ+, rollouts of the clone
   at a schedule of ε-greedy noise ranked by their noise
   (:mod:`vpil_data.imitation.noise_ranking`), T-REX on those rankings, PPO on the result.
+- ``ssrr``: SSRR (Chen, Paleja & Gombolay 2020): from an ``airl`` policy of the same
+  annotation (``initial_reward``; :func:`vpil_data.api.train` trains one first with the same
+  budget when none is given), noise-injected rollouts of its policy scored by its reward,
+  a sigmoid fitted to score against noise, a reward regressed onto the curve, PPO on it
+  (:mod:`vpil_data.imitation.ssrr`).
 
 ``objective="reference"`` swaps eq. 8 for the reference code's coded loss (compiler
 methods only). Evaluation: the deterministic policy every ``eval_every`` env steps on
@@ -67,24 +72,27 @@ from vpil_data.errors import InputError
 from vpil_data.formats.tables import write_table
 from vpil_data.imitation import objectives
 from vpil_data.imitation.adversarial import AdversarialConfig, AdversarialTrainer
-from vpil_data.imitation.airl import AIRLConfig, demonstration_rows
+from vpil_data.imitation.airl import (AIRLConfig, AIRLDiscriminator, demonstration_rows, episode_return, load_reward,
+                                     reward_record)
 from vpil_data.imitation.bc import BCConfig, train_bc
 from vpil_data.imitation.noise_ranking import NoiseRankingConfig, noisy_rollouts, ranked_by_noise
+from vpil_data.imitation.ssrr import fit_sigmoid
 from vpil_data.imitation.preferences import LearnedReward, PreferenceConfig, Ranked, RewardEnsemble, split_rows
 from vpil_data.kinds import EXPERT, AlphaEstimate, Annotation, Policy, Pool, Reference, Transitions
 from vpil_data.nn import threads
-from vpil_data.kinds.policy import (CURVE_FILE, CURVE_PLOT, EVALUATION_FILE, POLICY_FILE, TRAINING_EPISODES_FILE,
+from vpil_data.kinds.policy import (CURVE_FILE, CURVE_PLOT, EVALUATION_FILE, POLICY_FILE, REWARD_FILE, TRAINING_EPISODES_FILE,
                                     evaluation_seeds)
 from vpil_data.report import plots
 from vpil_data.rl.rollout import Block, evaluate, evaluate_blocks
 from vpil_data.rl.vec_env import VecEnv
 from vpil_data.stages.base import Diverged, Progress, StageResult, config_dict, holding, no_progress
 
-METHODS = ("compiler", "compiler-e", "compiler-e-km", "gail", "gail-expert", "airl", "bc", "trex", "drex")
+METHODS = ("compiler", "compiler-e", "compiler-e-km", "gail", "gail-expert", "airl", "bc", "trex", "drex", "ssrr")
 ESTIMATED = {"compiler-e": None, "compiler-e-km": "km1"}
 """The methods that train on α̂, each with the estimator that makes it (None: the protocol's own)."""
-LEARNED_REWARD = ("trex", "drex")
-SETTINGS_USED = {"preference": LEARNED_REWARD, "noise_ranking": ("drex",), "airl": ("airl",)}
+LEARNED_REWARD = ("trex", "drex", "ssrr")
+SETTINGS_USED = {"preference": LEARNED_REWARD, "noise_ranking": ("drex", "ssrr"), "airl": ("airl", "ssrr"),
+                 "initial_reward": ("ssrr",)}
 """Settings that only some methods read; the others' fingerprints leave them out (so a new
 method's settings never change an existing artifact's identity)."""
 OBJECTIVES = ("paper", "reference")
@@ -102,8 +110,9 @@ class TrainConfig:
             (the skyline, the paper's GAIL_expert: as many of the pool's expert-tier episodes
             as Γ+ has trajectories, the one method that reads which are expert), ``airl``
             (AIRL on Γ+), ``bc``
-            (behaviour cloning on Γ+), ``trex`` (Γ+ ranked above Γ−) or ``drex`` (rollouts
-            of a clone ranked by injected noise).
+            (behaviour cloning on Γ+), ``trex`` (Γ+ ranked above Γ−), ``drex`` (rollouts
+            of a clone ranked by injected noise) or ``ssrr`` (a reward regressed onto the
+            noise–performance curve of an AIRL run).
         env_id: when given, must be the annotation's env (a guard against mix-ups).
         alpha: α for ``compiler`` (default: the annotation's configured α).
         alpha_estimate: ref of an ``alpha-estimate`` of the annotation, for ``compiler-e``
@@ -121,7 +130,8 @@ class TrainConfig:
         bc: behaviour cloning settings (``bc``, and ``drex``'s clone).
         preference: T-REX reward learning (``trex``, ``drex``).
         noise_ranking: D-REX's noise schedule (``drex``).
-        airl: AIRL's own settings (``airl``).
+        airl: AIRL's own settings (``airl``, and the AIRL run ``ssrr`` starts from).
+        initial_reward: ref of the ``airl`` policy of this annotation that ``ssrr`` starts from.
         seed: seeds the learner, the discriminator and the evaluation seeds.
         name: the artifact's name (default: the annotation's name ending in ``-<method>``).
     """
@@ -142,6 +152,7 @@ class TrainConfig:
     preference: PreferenceConfig = field(default_factory=PreferenceConfig)
     noise_ranking: NoiseRankingConfig = field(default_factory=NoiseRankingConfig)
     airl: AIRLConfig = field(default_factory=AIRLConfig)
+    initial_reward: str | None = None
     seed: int = 0
     name: str | None = None
 
@@ -156,6 +167,8 @@ class TrainConfig:
             raise InputError("--alpha applies to --method compiler only (compiler-e estimates it)")
         if self.alpha is not None and not 0 < self.alpha <= 1:
             raise InputError(f"--alpha must be in (0, 1], got {self.alpha}")
+        if self.initial_reward is not None and self.method != "ssrr":
+            raise InputError("--initial-reward applies to --method ssrr only")
         if self.alpha_estimate is not None and self.method not in ESTIMATED:
             raise InputError(f"--alpha-estimate applies to --method {' or '.join(ESTIMATED)} only")
         if min(self.steps, self.eval_every, self.eval_episodes, self.checkpoint_every) < 1:
@@ -237,6 +250,20 @@ def resolve_alpha(config: TrainConfig, annotation: Annotation, store: Store) -> 
     return estimated.alpha, estimated
 
 
+def resolve_initial_reward(config: TrainConfig, annotation: Annotation, store: Store) -> Policy | None:
+    """SSRR's starting point: an ``airl`` policy of the same annotation, or None for other methods."""
+    if config.method != "ssrr":
+        return None
+    if config.initial_reward is None:
+        raise InputError("ssrr needs an airl policy of the annotation: give --initial-reward, or train through "
+                         "vpil train / vpil_data.api.train, which trains AIRL first")
+    initial = Policy.resolve(store, config.initial_reward)
+    made_from = initial.annotation()
+    if initial.config.get("method") != "airl" or (made_from.name, made_from.version) != (annotation.name, annotation.version):
+        raise InputError(f"policy {initial.ref} is not an airl policy of annotation {annotation.ref}")
+    return initial
+
+
 def _alpha_provenance(estimate: AlphaEstimate | None) -> dict[str, Any]:
     """Which estimate-alpha setting made COMPILER-E's α̂, its interval and its warnings."""
     if estimate is None:
@@ -305,6 +332,7 @@ class _Run:
     objective: objectives.Objective | None
     alpha: float | None
     estimate: AlphaEstimate | None
+    initial: Policy | None  # ssrr's AIRL run
     fingerprint: str
     checkpoint: Path
     env_id: str
@@ -320,6 +348,7 @@ class _Trained:
     env_steps: int
     wall_time_s: float
     extra: dict[str, Any]
+    reward: dict[str, Any] | None = None  # the learned reward an artifact keeps (AIRL's f), if any
 
 
 def run(config: TrainConfig, store: Store, progress: Progress = no_progress, force: bool = False,
@@ -349,7 +378,7 @@ def run_seeds(configs: list[TrainConfig], store: Store, progress: Progress = no_
     """
     for config in configs:
         config.validate()
-    if len({dataclasses.replace(c, seed=0, alpha_estimate=None) for c in configs}) > 1:
+    if len({dataclasses.replace(c, seed=0, alpha_estimate=None, initial_reward=None) for c in configs}) > 1:
         raise InputError("seeds trained together must share every setting but the seed")
     if resume_from is not None and len(configs) > 1:
         raise InputError("--resume-from names one seed's checkpoint; use --resume for several seeds")
@@ -393,14 +422,17 @@ def _plan(config: TrainConfig, store: Store) -> _Run:
     alpha, estimate = resolve_alpha(config, annotation, store)
     adversarial = config.method not in ("bc", *LEARNED_REWARD)
     objective = make_objective(config.method, config.objective, alpha) if adversarial else None
-    inputs = [annotation] + ([estimate] if estimate else [])
+    initial = resolve_initial_reward(config, annotation, store)
+    inputs = [annotation] + ([estimate] if estimate else []) + ([initial] if initial else [])
     name = config.name or annotation.child_name(f"-{config.method}")
     unused = {key for key, methods in SETTINGS_USED.items() if config.method not in methods}
-    plain = {k: v for k, v in config_dict(config).items() if k not in unused} | {"annotation": annotation.ref, "name": name, "alpha_used": alpha,
-                                   "alpha_estimate": estimate.ref if estimate else None}
+    plain = {k: v for k, v in config_dict(config).items() if k not in unused} | {
+        "annotation": annotation.ref, "name": name, "alpha_used": alpha, "alpha_estimate": estimate.ref if estimate else None}
+    if initial is not None:
+        plain["initial_reward"] = initial.ref
     fingerprint = Store.fingerprint(Policy.KIND, plain, inputs)
-    return _Run(config, name, plain, inputs, objective, alpha, estimate, fingerprint, checkpoint_path(store, fingerprint),
-                spec.env_id)
+    return _Run(config, name, plain, inputs, objective, alpha, estimate, initial, fingerprint,
+                checkpoint_path(store, fingerprint), spec.env_id)
 
 
 def _train_and_write(runs: list[_Run], states: list[dict] | None, store: Store, progress: Progress
@@ -465,6 +497,8 @@ def _write_policy(draft: Draft, planned: _Run, trained: _Trained, seeds: list[in
     config, curve, episodes = planned.config, trained.curve, trained.episodes
     stochastic_mean, stochastic_std = final_stochastic
     trained.policy.save(draft.path / POLICY_FILE)
+    if trained.reward is not None:
+        torch.save(trained.reward, draft.path / REWARD_FILE)
     write_table(draft.path / CURVE_FILE, "learning-curve", {k: [row[k] for row in curve] for k in curve[0]})
     write_table(draft.path / TRAINING_EPISODES_FILE, "training-episodes", {
         "step": [e[0] for e in episodes], "return": [e[1] for e in episodes], "length": [e[2] for e in episodes]})
@@ -524,6 +558,25 @@ def _learned_reward(runs: list[_Run], info: EnvInfo, spec: EnvSpec, gamma, state
         ranked = Ranked.from_groups([(1.0, split_rows(rows(gamma.plus), gamma.plus.trajectories)),
                                      (0.0, split_rows(rows(gamma.minus), gamma.minus.trajectories))])
         fitted = ensemble.fit(ranked, lambda done: progress("reward", done, config.preference.iterations))
+    elif config.method == "ssrr":  # AIRL's policy and reward, noise, the fitted curve, regression
+        initial = [r.initial for r in runs]
+        rollouts = noisy_rollouts([p.load() for p in initial], seed_list, spec, config.noise_ranking,
+                                  config.adversarial.ppo.n_workers)
+        scored, curves = [], []
+        for policy, mine in zip(initial, rollouts):
+            shaped = load_reward(policy.reward_record())
+            levels = np.array([level.epsilon for level in mine for _ in level.returns])
+            returns = np.array([episode_return(shaped, np.vstack([o, last]), a) for level in mine
+                                for o, last, a in zip(level.observations, level.last_observations, level.actions)])
+            curve = fit_sigmoid(levels, returns)
+            curves.append({"noise_levels": [level.epsilon for level in mine], "initial_returns": returns.tolist(),
+                           "sigmoid": dataclasses.asdict(curve)})
+            features = [o if not include else np.concatenate([o, a], 1)
+                        for level in mine for o, a in zip(level.observations, level.actions)]
+            scored.append(Ranked.from_groups([(float(curve(level)), [f]) for level, f in zip(levels, features)]))
+        fitted = ensemble.fit(scored, lambda done: progress("reward", done, config.preference.iterations),
+                              regression=True)
+        fitted = [fit | curve | {"initial_reward": policy.ref} for fit, curve, policy in zip(fitted, curves, initial)]
     else:  # D-REX: clone Γ+, inject noise, rank by it
         clones = [train_bc(info, gamma.plus.observations, gamma.plus.actions, config.bc, seed) for seed in seed_list]
         rollouts = noisy_rollouts([policy for policy, _ in clones], seed_list, spec, config.noise_ranking,
@@ -596,5 +649,7 @@ def _train_policy(runs: list[_Run], trainer: AdversarialTrainer, spec: EnvSpec, 
                 next_checkpoint = learner.steps + config.checkpoint_every
         evaluate_all()
     return [Diverged(r.config.seed, learner.diverged[i]) if i in learner.diverged else
-            _Trained(learner.member(i), curves[i], learner.episodes[i], learner.steps, wall_before, extras[i])
+            _Trained(learner.member(i), curves[i], learner.episodes[i], learner.steps, wall_before, extras[i],
+                     reward_record(trainer.discriminator, i) if isinstance(trainer.discriminator, AIRLDiscriminator)
+                     else None)
             for i, r in enumerate(runs)]
