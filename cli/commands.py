@@ -265,6 +265,7 @@ def _sampling_help() -> str:
 @config_option(api.TrainConfig, "alpha", "--alpha", type=float)
 @config_option(api.TrainConfig, "alpha_estimate", "--alpha-estimate")
 @config_option(api.TrainConfig, "alpha_protocol", "--alpha-protocol", type=click.Choice(api.PROTOCOLS))
+@config_option(api.TrainConfig, "initial_reward", "--initial-reward")
 @config_option(api.TrainConfig, "objective", "--objective")
 @config_option(api.TrainConfig, "adversarial.reward", "--reward")
 @config_option(api.TrainConfig, "steps", "--steps")

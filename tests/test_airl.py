@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from conftest import TINY_PPO
-from vpil_data.imitation import airl, objectives
+from vpil_data.imitation import airl, cail, objectives
 from vpil_data.imitation.adversarial import AdversarialConfig, AdversarialTrainer
 from vpil_data.imitation.discriminator import DiscriminatorConfig
 from vpil_data.rl import ppo
@@ -103,3 +103,56 @@ def test_the_rollouts_rows_carry_next_states_ends_and_log_probabilities(pipeline
         assert np.array_equal(grid[-1, :, o + a:2 * o + a][rollout.dones[-1, k] == 0],
                               trainer.learner.obs[k][rollout.dones[-1, k] == 0])
     assert trainer.reward_kind == "logit"
+
+
+# -- CAIL ----------------------------------------------------------------------------------------------
+
+
+def test_cail_confidence_moves_toward_the_labelled_experts():
+    """Experts act at +1, the others at −1; two of each are labelled. The look-ahead ranking
+    loss lowers the confidence of the non-experts, unlabelled ones included."""
+    rng = np.random.default_rng(0)
+    n, length = 12, 20
+    expert = np.arange(n) < 6
+    observations = rng.normal(size=(n * length, OBS))
+    actions = np.repeat(np.where(expert, 0.8, -0.8), length)[:, None] * np.ones((1, ACT)) + rng.normal(0, 0.1, (n * length, ACT))
+    trajectories = np.repeat(np.arange(n), length)
+    rows = airl.demonstration_rows(observations, actions, trajectories)
+    labelled = {0: 100.0, 1: 90.0, 6: 10.0, 7: 5.0}
+    trainer = cail.CAILDiscriminator({objectives.DEMONSTRATIONS: rows}, {objectives.DEMONSTRATIONS: trajectories},
+                                     objectives.cail(), DiscriminatorConfig(hidden=(16,), learning_rate=1e-2), [0, 1],
+                                     OBS, ACT, GAMMA, False, [labelled, labelled], 0.05)
+    trainer.log_policy = lambda s, a: torch.zeros(s.shape[:2])
+    policy = airl.policy_rows(rng.normal(size=(2, 400, OBS)), rng.uniform(-1, 1, (2, 400, ACT)),
+                              rng.normal(size=(2, 400, OBS)), np.zeros((2, 400)), np.zeros((2, 400)))
+    for _ in range(15):
+        trainer.update(policy)
+    beta = trainer.confidence.detach().numpy()
+    unlabelled = np.array([t not in labelled for t in range(n)])
+    for k in range(2):
+        assert beta[k, expert & unlabelled].mean() > beta[k, ~expert & unlabelled].mean() + 0.2, beta[k]
+    assert trainer.summary(0)["labelled_trajectories"] == [0, 1, 6, 7]
+
+
+def test_cail_reads_the_truth_of_its_labelled_few_only(pipeline, monkeypatch):
+    from test_train import tiny_train  # noqa: PLC0415 - the stage's tiny config
+    from vpil_data.kinds import Pool
+    from vpil_data.stages import train
+
+    store, _, pool = pipeline
+    annotation = annotate.run(annotate.AnnotateConfig(pool.ref, 0.5, 6, seed=3, name="cail-ann"), store).artifact
+    first = train.run(tiny_train(annotation, "cail", name="cail-a"), store).artifact
+    labelled = first.metrics["labelled_trajectories"]
+    plus, minus = annotation.gamma_episodes()
+    drawn = {(plus + minus)[t] for t in labelled}
+    assert len(labelled) == 2 and first.metrics["confidence"]  # 5 % of 6, at least two; recorded
+    table = Pool.episodes
+
+    def without_the_rest(self):  # every other episode's return and tier blanked out
+        return [row if row["id"] in drawn else {**row, "return": float("nan"), "tier": "unknown"} for row in table(self)]
+
+    monkeypatch.setattr(Pool, "episodes", without_the_rest)
+    monkeypatch.setattr(train, "expert_transitions", lambda *a: pytest.fail("CAIL read the expert tier"))
+    again = train.run(tiny_train(annotation, "cail", name="cail-b"), store, force=True).artifact
+    for key in ("confidence", "labelled_trajectories", "final_return_mean", "train_return_last100"):
+        assert again.metrics[key] == first.metrics[key]

@@ -55,7 +55,7 @@ def test_objective_weights_and_rewards():
 # -- the stage ----------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("method", ["compiler", "gail", "gail-expert", "airl", "bc"])
+@pytest.mark.parametrize("method", ["compiler", "gail", "gail-expert", "airl", "cail", "bc"])
 def test_every_method_writes_a_policy(pipeline, annotation, method):
     store, _, _ = pipeline
     art = train.run(tiny_train(annotation, method), store).artifact

@@ -20,7 +20,8 @@ from vpil_data.formats.episode import state_action
 from vpil_data.errors import InputError
 from vpil_data.imitation.discriminator import DiscriminatorConfig, DiscriminatorTrainer
 from vpil_data.imitation.airl import AIRLDiscriminator, policy_rows
-from vpil_data.imitation.objectives import AIRL, Objective, REWARDS
+from vpil_data.imitation.cail import CAILDiscriminator
+from vpil_data.imitation.objectives import AIRL, CAIL, Objective, REWARDS
 from vpil_data.imitation.preferences import LEARNED, LearnedReward
 from vpil_data.imitation.sampling import rollout_weights
 from vpil_data.rl.ppo import PPO, PPOConfig, Rollout, preset
@@ -65,15 +66,18 @@ class AdversarialTrainer:
 
     def __init__(self, info: EnvInfo, sources: dict[str, np.ndarray], trajectories: dict[str, np.ndarray],
                  objective: Objective | Sequence[Objective], config: AdversarialConfig, total_steps: int,
-                 seeds: int | Sequence[int], state_only: bool = False) -> None:
+                 seeds: int | Sequence[int], state_only: bool = False,
+                 labelled: Sequence[dict[int, float]] | None = None, confidence_learning_rate: float = 1e-2) -> None:
         config.validate()
         first = objective if isinstance(objective, Objective) else objective[0]
         learner = PPO(info, config.ppo, total_steps, seeds)
         discriminator_seeds = [seed + 1 for seed in learner.seeds]
-        if first.name == AIRL:  # sources hold airl.demonstration_rows; the logit needs log π
-            discriminator = AIRLDiscriminator(sources, trajectories, objective, config.discriminator,
-                                              discriminator_seeds, info.obs_dim, info.act_dim, config.ppo.gamma,
-                                              state_only)
+        airl_form = (info.obs_dim, info.act_dim, config.ppo.gamma, state_only)
+        if first.name in (AIRL, CAIL):  # sources hold airl.demonstration_rows; the logit needs log π
+            discriminator = (AIRLDiscriminator(sources, trajectories, objective, config.discriminator,
+                                               discriminator_seeds, *airl_form) if first.name == AIRL else
+                             CAILDiscriminator(sources, trajectories, objective, config.discriminator,
+                                               discriminator_seeds, *airl_form, labelled, confidence_learning_rate))
             discriminator.log_policy = learner.log_probability
         else:
             discriminator = DiscriminatorTrainer(sources, trajectories, objective, config.discriminator,

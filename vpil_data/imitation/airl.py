@@ -115,7 +115,9 @@ class AIRLDiscriminator(DiscriminatorTrainer):
                   NormalisedMLP(o, layers, activation, *stats(states), generator)) for generator in generators]
         return ShapedReward([g for g, _ in pairs], [h for _, h in pairs], o, a, self.gamma, self.state_only)
 
-    def _logits(self, source: str, rows: torch.Tensor) -> torch.Tensor:
+    def _logits(self, source: str, rows: torch.Tensor, network: Callable[[torch.Tensor], torch.Tensor] | None = None
+                ) -> torch.Tensor:
+        """z = f − log π; ``network`` computes f in place of the trainer's own (CAIL's look-ahead)."""
         if source == objectives.POLICY:  # log π rides with the policy's rows
             log_pi = rows[..., -1]
         else:
@@ -124,7 +126,7 @@ class AIRLDiscriminator(DiscriminatorTrainer):
             o, a = self.obs_dim, self.act_dim
             with torch.no_grad():
                 log_pi = self.log_policy(rows[..., :o].double(), rows[..., o:o + a])
-        return self.network(rows) - log_pi
+        return (network or self.network)(rows) - log_pi
 
 
 REWARD_FORMAT = "vpil-airl-reward/1"

@@ -157,31 +157,50 @@ class DiscriminatorTrainer:
         policy_samplers = [SourceSampler.from_weights(w, policy.shape[1]) for w in weights]
         stats: list[dict[str, float]] = []
         for _ in range(self.config.updates):
-            batches = {}
+            batches, drawn = {}, {}
             for source in self.objective.sources:  # each generator draws the sources in this order
                 if source == objectives.POLICY:
                     rows = torch.stack([sampler.sample(self.config.batch_size, generator)
                                         for sampler, generator in zip(policy_samplers, self.generators)])
                     batches[source] = policy[self._members, rows]
                 else:
-                    batches[source] = self.sources[source][self._draw(self.samplers[source], self.config.batch_size)]
+                    drawn[source] = self._draw(self.samplers[source], self.config.batch_size)
+                    batches[source] = self.sources[source][drawn[source]]
             logits = {s: self._logits(s, x) for s, x in batches.items()}
-            loss = objectives.loss(self.objective, logits, term_weights=self.term_weights)
-            if self.config.entropy_coef:
-                z = torch.cat(list(logits.values()), dim=-1)
-                entropy = (F.softplus(z) - z * torch.sigmoid(z)).mean(-1)  # mean Bernoulli entropy of σ(z)
-                loss = loss - self.config.entropy_coef * entropy
-            if self.config.gradient_penalty:
-                loss = loss + self.config.gradient_penalty * self._penalty(batches)
+            loss = self._loss(logits, batches, self._row_weights(drawn))
             self.optimiser.zero_grad(set_to_none=True)
             loss.sum().backward()  # the members share no parameter: each gets its own gradient
             self.optimiser.step()
+            self._after_step(batches, drawn)
             with torch.no_grad():
                 correct = torch.stack([((logits[t.source] > 0).float() == t.label).float().mean(-1)
                                        for t in self.objective.terms]).mean(0)
                 stats = [{"discriminator_loss": l, "discriminator_accuracy": a}
                          for l, a in zip(loss.tolist(), correct.tolist())]
         return stats
+
+    def _loss(self, logits: dict[str, torch.Tensor], batches: dict[str, torch.Tensor],
+              weights: dict[str, torch.Tensor] | None) -> torch.Tensor:
+        """(K,) the members' losses on their batches: the objective, its entropy bonus and penalty."""
+        loss = objectives.loss(self.objective, logits, weights, term_weights=self.term_weights)
+        if self.config.entropy_coef:
+            z = torch.cat(list(logits.values()), dim=-1)
+            entropy = (F.softplus(z) - z * torch.sigmoid(z)).mean(-1)  # mean Bernoulli entropy of σ(z)
+            loss = loss - self.config.entropy_coef * entropy
+        if self.config.gradient_penalty:
+            loss = loss + self.config.gradient_penalty * self._penalty(batches)
+        return loss
+
+    def _row_weights(self, drawn: dict[str, torch.Tensor]) -> dict[str, torch.Tensor] | None:
+        """Per-row weights of the drawn source rows in the loss (None: every row the same)."""
+        return None
+
+    def _after_step(self, batches: dict[str, torch.Tensor], drawn: dict[str, torch.Tensor]) -> None:
+        """What a subclass does after each discriminator step (CAIL updates its confidence)."""
+
+    def summary(self, k: int) -> dict[str, object]:
+        """What member ``k``'s artifact records of this discriminator beyond its losses (none)."""
+        return {}
 
     def _penalty(self, batches: dict[str, torch.Tensor]) -> torch.Tensor:
         real = torch.cat([batches[t.source] for t in self.objective.terms if t.label == 1.0], dim=1)

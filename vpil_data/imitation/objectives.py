@@ -30,7 +30,8 @@ from torch.nn import functional as F
 from vpil_data.errors import InputError
 
 POLICY, GAMMA_PLUS, GAMMA_MINUS, EXPERT = "policy", "gamma_plus", "gamma_minus", "expert"
-AIRL = "airl"  # the objective whose discriminator has AIRL's form
+AIRL, CAIL = "airl", "cail"  # the objectives whose discriminator has AIRL's form
+DEMONSTRATIONS = "demonstrations"  # Γ+ and Γ− together: CAIL weighs them itself
 
 
 @dataclass(frozen=True)
@@ -79,6 +80,12 @@ def airl() -> Objective:
     """AIRL (Fu, Luo & Levine 2018): Γ+ against the policy, with the disentangled discriminator
     of :mod:`vpil_data.imitation.airl` (logit f − log π); reward f − log π."""
     return Objective(AIRL, (Term(GAMMA_PLUS, 1.0, 1.0), Term(POLICY, 0.0, 1.0)), "logit")
+
+
+def cail() -> Objective:
+    """CAIL (Zhang et al. 2021): every demonstration (Γ+ and Γ−) against the policy, each
+    weighted by its learned confidence (:mod:`vpil_data.imitation.cail`); AIRL's form and reward."""
+    return Objective(CAIL, (Term(DEMONSTRATIONS, 1.0, 1.0), Term(POLICY, 0.0, 1.0)), "logit")
 
 
 def _check_alpha(alpha: float) -> None:

@@ -304,6 +304,9 @@ class LearnedReward:
                 out[k, m] = np.clip(raw[k, m] / np.sqrt(rms.var[0] + 1e-8), -clip, clip)
         return out.mean(1)
 
+    def summary(self, k: int) -> dict[str, object]:
+        return {}
+
     def state(self, k: int = 0) -> dict[str, Any]:
         return {"networks": self.ensemble.member_states(k), "scales": [rms.state() for rms in self.scales[k]],
                 "fit": self.fitted[k]}

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from vpil_data.envs.spec import EnvSpec
+from vpil_data.errors import InputError
 from vpil_data.formats import pool_hdf5
 from vpil_data.formats.episode import state_action
 from vpil_data.formats.tables import read_table, rows
@@ -58,6 +59,14 @@ class Pool(Kind):
     def expert_ids(self) -> list[int]:
         """The episodes of the expert tier: ground truth, for the skyline and evaluation only."""
         return [row["id"] for row in self.episodes() if row["tier"] == EXPERT]
+
+    def episode_returns(self, episode_ids: list[int]) -> dict[int, float]:
+        """The env returns of these episodes alone: ground truth, for the few labels CAIL is given."""
+        wanted = set(int(i) for i in episode_ids)
+        found = {row["id"]: float(row["return"]) for row in self.episodes() if row["id"] in wanted}
+        if len(found) != len(wanted):
+            raise InputError(f"pool {self.ref} has no episode {min(wanted - set(found))}")
+        return found
 
     def transitions(self, episode_ids: list[int]) -> Transitions:
         """The (s, a) rows of these episodes, in this order (an id may repeat)."""

@@ -16,6 +16,10 @@ Methods:
 - ``airl``: AIRL (Fu, Luo & Levine 2018) on Γ+: the disentangled discriminator
   exp f / (exp f + π) with f = g + γh(s') − h(s), reward f − log π
   (:mod:`vpil_data.imitation.airl`).
+- ``cail``: CAIL (Zhang et al. 2021) on Γ+ and Γ− together, with 5 % of their trajectories
+  labelled with their true quality (the episode's return), drawn by the seed: the one
+  method besides ``gail-expert`` that reads ground truth, and only that
+  (:mod:`vpil_data.imitation.cail`).
 - ``bc``: behaviour cloning on Γ+.
 - ``trex``: T-REX (Brown et al. 2019) as the paper sets it: a reward learned from every Γ+
   trajectory ranked above every Γ− one (:mod:`vpil_data.imitation.preferences`), then PPO
@@ -75,6 +79,7 @@ from vpil_data.imitation.adversarial import AdversarialConfig, AdversarialTraine
 from vpil_data.imitation.airl import (AIRLConfig, AIRLDiscriminator, demonstration_rows, episode_return, load_reward,
                                      reward_record)
 from vpil_data.imitation.bc import BCConfig, train_bc
+from vpil_data.imitation.cail import CAILConfig
 from vpil_data.imitation.noise_ranking import NoiseRankingConfig, noisy_rollouts, ranked_by_noise
 from vpil_data.imitation.ssrr import fit_sigmoid
 from vpil_data.imitation.preferences import LearnedReward, PreferenceConfig, Ranked, RewardEnsemble, split_rows
@@ -87,12 +92,13 @@ from vpil_data.rl.rollout import Block, evaluate, evaluate_blocks
 from vpil_data.rl.vec_env import VecEnv
 from vpil_data.stages.base import Diverged, Progress, StageResult, config_dict, holding, no_progress
 
-METHODS = ("compiler", "compiler-e", "compiler-e-km", "gail", "gail-expert", "airl", "bc", "trex", "drex", "ssrr")
+METHODS = ("compiler", "compiler-e", "compiler-e-km", "gail", "gail-expert", "airl", "cail", "bc", "trex", "drex",
+           "ssrr")
 ESTIMATED = {"compiler-e": None, "compiler-e-km": "km1"}
 """The methods that train on α̂, each with the estimator that makes it (None: the protocol's own)."""
 LEARNED_REWARD = ("trex", "drex", "ssrr")
-SETTINGS_USED = {"preference": LEARNED_REWARD, "noise_ranking": ("drex", "ssrr"), "airl": ("airl", "ssrr"),
-                 "initial_reward": ("ssrr",)}
+SETTINGS_USED = {"preference": LEARNED_REWARD, "noise_ranking": ("drex", "ssrr"), "airl": ("airl", "ssrr", "cail"),
+                 "initial_reward": ("ssrr",), "cail": ("cail",)}
 """Settings that only some methods read; the others' fingerprints leave them out (so a new
 method's settings never change an existing artifact's identity)."""
 OBJECTIVES = ("paper", "reference")
@@ -109,7 +115,7 @@ class TrainConfig:
             ``compiler-e-km`` (by KM1), ``gail`` (Γ+ as the demonstrations), ``gail-expert``
             (the skyline, the paper's GAIL_expert: as many of the pool's expert-tier episodes
             as Γ+ has trajectories, the one method that reads which are expert), ``airl``
-            (AIRL on Γ+), ``bc``
+            (AIRL on Γ+), ``cail`` (confidence-weighted AIRL on Γ± with 5 % labels), ``bc``
             (behaviour cloning on Γ+), ``trex`` (Γ+ ranked above Γ−), ``drex`` (rollouts
             of a clone ranked by injected noise) or ``ssrr`` (a reward regressed onto the
             noise–performance curve of an AIRL run).
@@ -132,6 +138,7 @@ class TrainConfig:
         noise_ranking: D-REX's noise schedule (``drex``).
         airl: AIRL's own settings (``airl``, and the AIRL run ``ssrr`` starts from).
         initial_reward: ref of the ``airl`` policy of this annotation that ``ssrr`` starts from.
+        cail: CAIL's labels and confidence step (``cail``).
         seed: seeds the learner, the discriminator and the evaluation seeds.
         name: the artifact's name (default: the annotation's name ending in ``-<method>``).
     """
@@ -153,6 +160,7 @@ class TrainConfig:
     noise_ranking: NoiseRankingConfig = field(default_factory=NoiseRankingConfig)
     airl: AIRLConfig = field(default_factory=AIRLConfig)
     initial_reward: str | None = None
+    cail: CAILConfig = field(default_factory=CAILConfig)
     seed: int = 0
     name: str | None = None
 
@@ -179,6 +187,7 @@ class TrainConfig:
         self.bc.validate()
         self.preference.validate()
         self.noise_ranking.validate()
+        self.cail.validate()
 
 
 # -- evaluation ------------------------------------------------------------------------------
@@ -224,6 +233,32 @@ def expert_transitions(pool: Pool, count: int, seed: int) -> Transitions:
         raise InputError(f"pool {pool.ref} has no expert tier for gail-expert")
     drawn = np.random.default_rng([seed, 0x5C1]).choice(ids, min(count, len(ids)), replace=False)
     return pool.transitions(sorted(drawn.tolist()))
+
+
+def both_sides(gamma) -> Transitions:
+    """Γ+ and Γ− as one set of demonstrations (CAIL's): Γ−'s trajectories numbered after Γ+'s."""
+    plus, minus = gamma.plus, gamma.minus
+    offset = len(gamma.plus_episodes)
+    return Transitions(np.concatenate([plus.observations, minus.observations]),
+                       np.concatenate([plus.actions, minus.actions]),
+                       np.concatenate([plus.episode_ids, minus.episode_ids]), np.concatenate([plus.steps, minus.steps]),
+                       np.concatenate([plus.trajectories, minus.trajectories + offset]))
+
+
+def cail_labels(annotation: Annotation, fraction: float, seed: int) -> dict[int, float]:
+    """CAIL's labels: ``fraction`` of the Γ+ and Γ− trajectories (at least two), drawn by
+    ``seed``, each with its episode's true return. The only ground truth CAIL reads: the
+    pool's table is consulted for the drawn episodes alone.
+
+    Returns:
+        trajectory number (Γ+'s first, then Γ−'s, as :func:`both_sides` numbers them) -> return.
+    """
+    plus, minus = annotation.gamma_episodes()
+    episodes = plus + minus
+    count = min(len(episodes), max(2, round(fraction * len(episodes))))
+    drawn = sorted(np.random.default_rng([seed, 0xCA11]).choice(len(episodes), count, replace=False).tolist())
+    returns = annotation.pool().episode_returns([episodes[t] for t in drawn])
+    return {t: returns[episodes[t]] for t in drawn}
 
 
 def resolve_alpha(config: TrainConfig, annotation: Annotation, store: Store) -> tuple[float | None, AlphaEstimate | None]:
@@ -276,6 +311,8 @@ def make_objective(method: str, objective: str, alpha: float | None) -> objectiv
         return objectives.compiler(alpha) if objective == "paper" else objectives.compiler_reference(alpha)
     if method == "airl":
         return objectives.airl()
+    if method == "cail":
+        return objectives.cail()
     return objectives.gail(objectives.EXPERT if method == "gail-expert" else objectives.GAMMA_PLUS)
 
 
@@ -457,13 +494,18 @@ def _train_and_write(runs: list[_Run], states: list[dict] | None, store: Store, 
             trainer, extras = _learned_reward_trainer(runs, info, spec, gamma, states, progress)
         else:
             demonstrations = {objectives.GAMMA_PLUS: gamma.plus, objectives.GAMMA_MINUS: gamma.minus}
+            labelled = None
             if config.method == "gail-expert":  # trained one seed at a time (see run_seeds)
                 demonstrations = {objectives.EXPERT: expert_transitions(pool, len(gamma.plus_episodes), config.seed)}
+            if config.method == "cail":  # every demonstration, Γ− trajectories numbered after Γ+'s
+                demonstrations = {objectives.DEMONSTRATIONS: both_sides(gamma)}
+                labelled = [cail_labels(annotation, r.config.cail.labelled_fraction, r.config.seed) for r in runs]
             rows = ({key: demonstration_rows(v.observations, v.actions, v.trajectories) for key, v in demonstrations.items()}
-                    if config.method == "airl" else {key: v.features() for key, v in demonstrations.items()})
+                    if config.method in ("airl", "cail") else {key: v.features() for key, v in demonstrations.items()})
             trainer = AdversarialTrainer(info, rows, {key: v.trajectories for key, v in demonstrations.items()},
                                          [r.objective for r in runs], config.adversarial, config.steps,
-                                         [r.config.seed for r in runs], state_only=config.airl.state_only)
+                                         [r.config.seed for r in runs], state_only=config.airl.state_only,
+                                         labelled=labelled, confidence_learning_rate=config.cail.confidence_learning_rate)
             extras = [{"discriminator_sampling": config.adversarial.discriminator.sampling_for(runs[0].objective),
                        "demonstration_trajectories": {key: int(len(np.unique(v.trajectories)))
                                                       for key, v in demonstrations.items()}}] * len(runs)
@@ -649,7 +691,8 @@ def _train_policy(runs: list[_Run], trainer: AdversarialTrainer, spec: EnvSpec, 
                 next_checkpoint = learner.steps + config.checkpoint_every
         evaluate_all()
     return [Diverged(r.config.seed, learner.diverged[i]) if i in learner.diverged else
-            _Trained(learner.member(i), curves[i], learner.episodes[i], learner.steps, wall_before, extras[i],
+            _Trained(learner.member(i), curves[i], learner.episodes[i], learner.steps, wall_before,
+                     extras[i] | trainer.discriminator.summary(i),
                      reward_record(trainer.discriminator, i) if isinstance(trainer.discriminator, AIRLDiscriminator)
                      else None)
             for i, r in enumerate(runs)]

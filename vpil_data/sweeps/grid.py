@@ -24,6 +24,7 @@ from vpil_data.kinds import Demonstrators
 from vpil_data.stages.base import Diverged, no_progress
 from vpil_data.stages.estimate_alpha import DIRECTIONS, protocol_config
 from vpil_data.sweeps.spec import SweepSpec
+from vpil_data.sweeps.spec import train_config as spec_train_config
 
 STAGES = ("demonstrators", "pool", "annotation", "estimate", "train")
 
@@ -98,11 +99,10 @@ def expand(spec: SweepSpec) -> list[Task]:
 def train_config(spec: SweepSpec, task: Task, annotation: str) -> api.TrainConfig:
     """The :class:`TrainConfig` of a train task's seeds (the seed set per seed by run_seeds)."""
     steps = spec.steps_for(task.env_id)
-    options = spec.options_for(task.method)
     alpha = task.alpha + task.epsilon if task.method == "compiler" else None
     adversarial = AdversarialConfig(ppo=api.ppo_preset("default", **dict(spec.ppo)))
-    return api.TrainConfig(annotation, task.method, alpha=alpha, steps=steps, adversarial=adversarial,
-                           eval_every=max(1, steps // spec.eval_points), **options)
+    return spec_train_config(spec, annotation, task.method, steps, adversarial, alpha=alpha,
+                             eval_every=max(1, steps // spec.eval_points))
 
 
 def execute(task: Task, spec: SweepSpec, store: Store, parent: str | None) -> Outcome:

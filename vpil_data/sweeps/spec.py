@@ -44,6 +44,7 @@ from vpil_data.mpe import ESTIMATORS
 from vpil_data.rl.ppo import PPOConfig, preset
 from vpil_data.imitation.adversarial import AdversarialConfig
 from vpil_data.stages.annotate import MODES, AnnotateConfig
+from vpil_data.configs import build
 from vpil_data.stages.train import METHODS, TrainConfig
 
 # TrainConfig fields a spec may set per method (the rest the sweep sets itself).
@@ -165,7 +166,7 @@ class SweepSpec:
             if method not in self.methods:
                 raise InputError(f"sweep {self.name}: method_options names {method}, which is not among methods")
             for key, _ in options:
-                if key not in _TRAIN_OPTIONS:
+                if key.partition(".")[0] not in _TRAIN_OPTIONS:
                     raise InputError(f"sweep {self.name}: method_options.{method}.{key} is not a setting a sweep "
                                      f"may change (choose from {', '.join(sorted(_TRAIN_OPTIONS))})")
         # every cell's stage configs checked now, not after hours of upstream work
@@ -177,14 +178,13 @@ class SweepSpec:
         adversarial = AdversarialConfig(ppo=preset("default", **dict(self.ppo)))
         for method in self.methods:
             try:
-                TrainConfig("annotation", method, steps=self.steps, adversarial=adversarial,
-                            **self.options_for(method)).validate()
+                train_config(self, "annotation", method, self.steps, adversarial).validate()
             except TypeError as error:
                 raise InputError(f"sweep {self.name}: method_options.{method}: {error}") from None
             except InputError as error:
                 raise InputError(f"sweep {self.name}: {method}: {error}") from None
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> dict[str, Any]:  # noqa: D102 - its inverse is from_dict
         data = dataclasses.asdict(self)
         data["steps_per_env"] = dict(self.steps_per_env)
         data["method_options"] = {m: dict(o) for m, o in self.method_options}
@@ -221,7 +221,8 @@ def from_dict(data: dict[str, Any], origin: str = "spec") -> SweepSpec:
             steps_per_env=tuple(sorted((str(e), int(s)) for e, s in data.get("steps_per_env", {}).items())),
             estimators=_strings(figure3.get("estimators", [])),
             noise=_floats(figure4.get("noise", [])), noise_alphas=_floats(figure4.get("alphas", [])),
-            method_options=tuple(sorted((str(m), tuple(sorted(o.items()))) for m, o in data.get("method_options", {}).items())),
+            method_options=tuple(sorted((str(m), tuple(sorted(_dotted(o).items())))
+                                        for m, o in data.get("method_options", {}).items())),
             ppo=tuple(sorted(data.get("ppo", {}).items())),
             demonstrators=tuple(sorted((str(e), str(r)) for e, r in data.get("demonstrators", {}).items())),
         )
@@ -229,6 +230,25 @@ def from_dict(data: dict[str, Any], origin: str = "spec") -> SweepSpec:
         raise InputError(f"{origin}: {error}") from None
     spec.validate()
     return spec
+
+
+def train_config(spec: SweepSpec, annotation: str, method: str, steps: int, adversarial: AdversarialConfig,
+                 **settings: Any) -> TrainConfig:
+    """The :class:`TrainConfig` of one method's cells: the sweep's settings, then the method's
+    options (dotted paths into nested configs) on top."""
+    return build(TrainConfig, {"annotation": annotation, "method": method, "steps": steps, "adversarial": adversarial,
+                               **settings, **spec.options_for(method)})
+
+
+def _dotted(options: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested option tables as dotted field paths (``preference.iterations``), lists as tuples."""
+    flat: dict[str, Any] = {}
+    for key, value in options.items():
+        if isinstance(value, dict):
+            flat.update(_dotted(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = tuple(value) if isinstance(value, list) else value
+    return flat
 
 
 def load(path: str | Path) -> SweepSpec:

@@ -1,0 +1,150 @@
+"""CAIL: confidence-aware imitation learning (Zhang, Cao, Sadigh & Sui, NeurIPS 2021).
+
+CAIL imitates demonstrations of varying optimality, each weighted by a confidence β in
+[0, 1] that it learns together with the policy (its Algorithm 1):
+
+- inner level: AIRL (:mod:`vpil_data.imitation.airl`) on every demonstration, the
+  demonstration term of the discriminator's loss weighted by β;
+- outer level: β descends the ranking loss of the reward after one look-ahead step of the
+  inner loss, θ' = θ − μ ∇_θ L_in(θ, β), on a few demonstrations whose quality is labelled:
+  for labelled τ_i better than τ_j, −log σ(R_θ'(τ_i) − R_θ'(τ_j)) with R the sum of f over
+  the trajectory (CAIL's eq. 7-8, with T-REX's loss as the ranking loss).
+
+As the vague-feedback paper runs it: the demonstrations are Γ+ and Γ− together, and 5 %
+of their trajectories carry their true quality (the episode's env return), drawn by the
+seed; CAIL reads nothing else of the ground truth.
+
+Departures: one confidence per trajectory, not per (s, a) (the labels are per trajectory,
+and a trajectory's steps share its demonstrator); β starts at 1 (every demonstration
+trusted, plain AIRL) and takes Adam steps, clipped to [0, 1], after each discriminator
+step; μ is the discriminator's learning rate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch.func import functional_call
+
+from vpil_data.errors import InputError
+from vpil_data.imitation import objectives
+from vpil_data.imitation.airl import AIRLDiscriminator
+from vpil_data.imitation.discriminator import DiscriminatorConfig
+from vpil_data.imitation.objectives import Objective
+from vpil_data.imitation.preferences import bradley_terry_loss
+from vpil_data.nn import Adam, member_optimiser_state, stack_optimiser_states
+
+
+@dataclass(frozen=True)
+class CAILConfig:
+    """Settings of CAIL beyond AIRL's.
+
+    Attributes:
+        labelled_fraction: share of the trajectories whose true quality CAIL is given
+            (the vague-feedback paper's 5 %; at least two are labelled).
+        confidence_learning_rate: Adam's step size for the confidences.
+    """
+
+    labelled_fraction: float = 0.05
+    confidence_learning_rate: float = 1e-2
+
+    def validate(self) -> None:
+        if not 0 < self.labelled_fraction <= 1 or self.confidence_learning_rate <= 0:
+            raise InputError("CAIL needs labelled_fraction in (0, 1] and a positive confidence learning rate")
+
+
+class CAILDiscriminator(AIRLDiscriminator):
+    """K AIRL discriminators whose demonstrations are weighted by learned confidences.
+
+    Args:
+        sources: ``{demonstrations: airl.demonstration_rows(...)}`` of Γ+ and Γ− together.
+        trajectories: per source, each row's trajectory id.
+        labelled: per member (seed), trajectory id -> its true quality, for its labelled few.
+        confidence_learning_rate: Adam's step for β.
+        The others: as :class:`AIRLDiscriminator`.
+    """
+
+    def __init__(self, sources: dict[str, np.ndarray], trajectories: dict[str, np.ndarray],
+                 objective: Objective | Sequence[Objective], config: DiscriminatorConfig, seeds: int | Sequence[int],
+                 obs_dim: int, act_dim: int, gamma: float, state_only: bool, labelled: Sequence[dict[int, float]],
+                 confidence_learning_rate: float) -> None:
+        super().__init__(sources, trajectories, objective, config, seeds, obs_dim, act_dim, gamma, state_only)
+        ids, inverse = np.unique(trajectories[objectives.DEMONSTRATIONS], return_inverse=True)
+        self.trajectory_ids = ids
+        self.row_trajectory = torch.as_tensor(inverse)
+        self.confidence = torch.nn.Parameter(torch.ones(len(self.seeds), len(ids)))
+        self.confidence_optimiser = Adam([self.confidence], lr=confidence_learning_rate)
+        if len(labelled) != len(self.seeds):
+            raise InputError(f"CAIL needs one set of labels per seed: {len(labelled)} for {len(self.seeds)} seeds")
+        self._set_labels(self.sources[objectives.DEMONSTRATIONS], trajectories[objectives.DEMONSTRATIONS], labelled)
+
+    def _set_labels(self, rows: torch.Tensor, of_row: np.ndarray, labelled: Sequence[dict[int, float]]) -> None:
+        """Each member's labelled rows, which labelled trajectory each row is of, and its
+        (better, worse) pairs, padded to one shape: pad rows count in a spare slot, pad pairs
+        are masked out."""
+        self.labelled = [sorted(mine) for mine in labelled]
+        slots = max(len(mine) for mine in self.labelled)
+        chosen = [np.flatnonzero(np.isin(of_row, mine)) for mine in self.labelled]
+        width = max(len(c) for c in chosen)
+        self.labelled_rows = torch.zeros(len(self.seeds), width, rows.shape[1])
+        self.labelled_index = torch.full((len(self.seeds), width), slots, dtype=torch.long)
+        pairs = [[(i, j) for i, a in enumerate(mine) for j, b in enumerate(mine) if quality[a] > quality[b]]
+                 for mine, quality in zip(self.labelled, labelled)]  # (better, worse), every pair of two qualities
+        count = max(1, max(len(p) for p in pairs))
+        self.pairs = torch.zeros(len(self.seeds), count, 2, dtype=torch.long)
+        self.pair_mask = torch.zeros(len(self.seeds), count)
+        for k, (mine, rows_k, pairs_k) in enumerate(zip(self.labelled, chosen, pairs)):
+            self.labelled_rows[k, :len(rows_k)] = rows[rows_k]
+            self.labelled_index[k, :len(rows_k)] = torch.as_tensor(np.searchsorted(mine, of_row[rows_k]))
+            if pairs_k:
+                self.pairs[k, :len(pairs_k)] = torch.tensor(pairs_k)
+                self.pair_mask[k, :len(pairs_k)] = 1.0
+        self.slots = slots
+
+    def _weights(self, drawn: dict[str, torch.Tensor], confidence: torch.Tensor) -> dict[str, torch.Tensor]:
+        beta = confidence.clamp(0, 1)[self._members, self.row_trajectory[drawn[objectives.DEMONSTRATIONS]]]
+        ones = torch.ones(len(self.seeds), self.config.batch_size)
+        return {objectives.DEMONSTRATIONS: beta + 1e-6, objectives.POLICY: ones}  # + ε: a batch of β = 0 stays defined
+
+    def _row_weights(self, drawn: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        return self._weights(drawn, self.confidence.detach())
+
+    def _after_step(self, batches: dict[str, torch.Tensor], drawn: dict[str, torch.Tensor]) -> None:
+        """β's step: the ranking loss of f after a look-ahead step of the β-weighted inner loss."""
+        if not self.pair_mask.any():
+            return  # no seed's labels hold two qualities: nothing ranks the confidences
+        buffers = dict(self.network.named_buffers())
+        params = {name: p.detach().requires_grad_(True) for name, p in self.network.named_parameters()}
+        network = lambda given: lambda rows: functional_call(self.network, {**given, **buffers}, (rows,))  # noqa: E731
+        logits = {s: self._logits(s, x, network(params)) for s, x in batches.items()}
+        inner = self._loss(logits, batches, self._weights(drawn, self.confidence)).sum()
+        grads = torch.autograd.grad(inner, list(params.values()), create_graph=True)
+        ahead = {name: p - self.config.learning_rate * g for (name, p), g in zip(params.items(), grads)}
+        f = network(ahead)(self.labelled_rows)  # (K, labelled rows)
+        returns = torch.zeros(len(self.seeds), self.slots + 1).scatter_add(1, self.labelled_index, f)
+        better, worse = returns.gather(1, self.pairs[..., 0]), returns.gather(1, self.pairs[..., 1])
+        outer = (bradley_terry_loss(worse, better) * self.pair_mask).sum(-1) / self.pair_mask.sum(-1).clamp(min=1)
+        self.confidence_optimiser.zero_grad()
+        self.confidence.grad, = torch.autograd.grad(outer.sum(), [self.confidence])
+        self.confidence_optimiser.step()
+        with torch.no_grad():
+            self.confidence.clamp_(0, 1)
+
+    def summary(self, k: int) -> dict[str, object]:
+        """Seed ``k``'s confidences, by trajectory id, and the labels they were ranked by."""
+        return {"confidence": dict(zip(map(str, self.trajectory_ids.tolist()), self.confidence[k].tolist())),
+                "labelled_trajectories": [int(t) for t in self.labelled[k]]}
+
+    def state(self, k: int = 0) -> dict:
+        return {**super().state(k), "confidence": self.confidence[k].detach().clone(),
+                "confidence_optimiser": member_optimiser_state(self.confidence_optimiser, k)}
+
+    def load_state(self, states: dict | Sequence[dict]) -> None:
+        states = [states] if isinstance(states, dict) else list(states)
+        super().load_state(states)
+        with torch.no_grad():
+            self.confidence.copy_(torch.stack([s["confidence"] for s in states]))
+        self.confidence_optimiser.load_state_dict(stack_optimiser_states([s["confidence_optimiser"] for s in states]))
