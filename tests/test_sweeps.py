@@ -224,6 +224,9 @@ def test_report_of_a_sweep_from_the_store_alone(reported, tmp_path):
     expected = [store.resolve(ref, "policy").metrics["final_return_mean"]
                 for ref in report.outcomes["train InvertedPendulum-v5 α=0.5 compiler seeds=0,1"].refs.values()]
     assert compiler.mean == pytest.approx(np.mean(expected))
+    walls = [store.resolve(ref, "policy").metrics["wall_time_s"]
+             for ref in report.outcomes["train InvertedPendulum-v5 α=0.5 compiler seeds=0,1"].refs.values()]
+    assert compiler.wall_time_s in walls  # the two seeds trained together: their batch counts once
     assert sorted(report.estimates["InvertedPendulum-v5"]["bbe"]) == ["over", "under"]
     assert [e for e, _, _ in report.noise["InvertedPendulum-v5 α=0.25"]] == [0.0, 0.1]
     (_, at_0, one), (_, at_eps, fraction) = report.noise["InvertedPendulum-v5 α=0.25"]
@@ -232,6 +235,7 @@ def test_report_of_a_sweep_from_the_store_alone(reported, tmp_path):
     assert {"report.md", "report.html", "table1.csv", "table2.csv", "figure3.csv", "figure4.csv", "figure4.png",
             "figure3-invertedpendulum-v5.png", "curves-invertedpendulum-v5-alpha0.5.png"} <= names
     html = (folder / "report.html").read_text()
+    assert "Wall time per cell" in html and "Wall time per cell" in (folder / "report.md").read_text()
     assert html.count("data:image/png;base64,") == sum(n.endswith(".png") for n in names)
     with pytest.raises(InputError, match="already exists"):
         sweep_report.write(report, folder)

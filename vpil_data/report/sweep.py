@@ -68,6 +68,7 @@ class Cell:
     seeds_wanted: int
     paper: tuple[float, float] | None
     diverged: tuple[str, ...] = ()  # seeds that diverged (a result, not work left)
+    wall_time_s: float | None = None  # what training its seeds took, all batches together
 
     @property
     def mean(self) -> float:
@@ -138,7 +139,8 @@ def gather(store: Store, name: str) -> SweepReport:
         if not t.epsilon:
             value = paper["table2"].get(t.env_id, {}).get(t.method, {}).get(f"{t.alpha:g}")
             cells.append(Cell(t.env_id, t.alpha, t.method, [p.metrics["final_return_mean"] for p in found],
-                              len(t.seeds), tuple(value) if value else None, tuple(outcomes[t.key].errors)))
+                              len(t.seeds), tuple(value) if value else None, tuple(outcomes[t.key].errors),
+                              _wall_time(found)))
             if found:
                 tiers = {tier["tier"]: tier["deterministic_return_mean"] for tier in demonstrators[t.env_id].tiers()}
                 curves.setdefault((t.env_id, t.alpha), ({}, tiers))[0][t.method] = [p.curve() for p in found]
@@ -162,6 +164,26 @@ def gather(store: Store, name: str) -> SweepReport:
                 estimates.setdefault(t.env_id, {}).setdefault(t.estimator, {}).setdefault(direction, []).append(
                     (t.alpha, metrics[f"alpha_{direction}"]))
     return SweepReport(spec, tasks, outcomes, failures, table, cells, curves, estimates, fractions)
+
+
+def _wall_time(policies: list) -> float | None:
+    """Seconds that training ``policies`` took: seeds trained together share one batch's time
+    (each records it), so every batch counts once."""
+    batches = {tuple(p.metrics.get("seeds_together", [p.seed])): p.metrics.get("wall_time_s") for p in policies}
+    times = [t for t in batches.values() if t is not None]
+    return float(sum(times)) if times else None
+
+
+def wall_times(report: SweepReport) -> RowTable:
+    """Minutes of training per cell (all its seeds), per method and env × α: for planning."""
+    columns = [(e, a) for e in report.spec.envs for a in report.spec.alphas]
+    table = RowTable("Wall time per cell: minutes to train all its seeds (seeds trained together share one "
+                     "process); ssrr's excludes the airl run it starts from", ["method", *(f"{e} α={a:g}" for e, a in columns)])
+    index = {(c.env_id, c.alpha, c.method): c for c in report.cells}
+    for method in report.spec.methods:
+        times = [index[(e, a, method)].wall_time_s for e, a in columns]
+        table.rows.append([method, *("" if t is None else f"{t / 60:.1f}" for t in times)])
+    return table
 
 
 def _normalised(policies: list) -> float:
@@ -249,9 +271,10 @@ def _csvs(report: SweepReport, folder: Path) -> None:
 
     dump("table1.csv", report.table1.columns, report.table1.rows)
     dump("table2.csv", ["env", "alpha", "method", "seeds", "seeds_wanted", "return_mean", "return_std", "paper_mean",
-                        "paper_std"],
+                        "paper_std", "wall_time_s"],
          [[c.env_id, c.alpha, c.method, len(c.returns), c.seeds_wanted, c.mean if c.returns else "",
-           c.std if c.returns else "", *(c.paper or ("", ""))] for c in report.cells])
+           c.std if c.returns else "", *(c.paper or ("", "")), "" if c.wall_time_s is None else c.wall_time_s]
+          for c in report.cells])
     dump("figure3.csv", ["env", "estimator", "direction", "alpha", "alpha_hat"],
          [[env, est, d, a, h] for env, by in report.estimates.items() for est, dirs in by.items()
           for d, points in dirs.items() for a, h in sorted(points)])
@@ -276,7 +299,9 @@ def _documents(report: SweepReport, figures: list[tuple[str, str]], folder: Path
                   f"Bold: the best learner per column ({SKYLINE}, which reads the truth, is a skyline and never bold).")
     t2_md, t2_html = table2(report, lambda s: f"**{s}**"), table2(report, lambda s: f"<b>{escape(s)}</b>")
     open_tasks = [(k, f"failed: {e}") for k, e in report.failures.items()] + [(k, "not run yet") for k in report.missing]
-    md = [f"# Sweep report: {spec.name}", "", about, "", paper_note, "", _md_table(report.table1), "", _md_table(t2_md), ""]
+    times = wall_times(report)
+    md = [f"# Sweep report: {spec.name}", "", about, "", paper_note, "", _md_table(report.table1), "", _md_table(t2_md), "",
+          _md_table(times), ""]
     md += [f"![{caption}]({name})\n\n*{caption}*\n" for name, caption in figures]
     if open_tasks:
         md += ["## Missing", "", *(f"- `{k}`: {why}" for k, why in open_tasks), ""]
@@ -289,7 +314,8 @@ def _documents(report: SweepReport, figures: list[tuple[str, str]], folder: Path
             "<style>body{font-family:sans-serif;max-width:1200px;margin:auto;padding:1em}table{border-collapse:collapse;"
             "font-size:12px;margin:1em 0}td,th{border:1px solid #ccc;padding:3px 6px}img{max-width:100%}</style></head>"
             f"<body><h1>Sweep report: {escape(spec.name)}</h1><p>{_inline(about)}</p><p>{_inline(paper_note)}</p>"
-            f"{_html_table(report.table1)}{_html_table(t2_html, raw=True)}{images}{missing_html}</body></html>\n")
+            f"{_html_table(report.table1)}{_html_table(t2_html, raw=True)}{_html_table(times)}{images}{missing_html}"
+            "</body></html>\n")
     return "\n".join(md) + "\n", html
 
 
