@@ -11,7 +11,9 @@ from vpil_data.envs.spec import EnvSpec
 from vpil_data.formats.tables import read_table, rows
 from vpil_data.imitation import objectives
 from vpil_data.imitation.adversarial import AdversarialConfig, AdversarialTrainer
+from vpil_data.imitation.cail import CAILConfig
 from vpil_data.imitation.discriminator import DiscriminatorConfig, DiscriminatorTrainer
+from vpil_data.imitation.preferences import PreferenceConfig
 from vpil_data.kinds.policy import CURVE_FILE, POLICY_FILE, TRAINING_EPISODES_FILE
 from vpil_data.rl import ppo
 from vpil_data.rl.vec_env import VecEnv
@@ -115,6 +117,23 @@ def test_the_stage_writes_each_seed_as_its_solo_run_would(pipeline, batch_annota
     again = train.run_seeds([dataclasses.replace(config, seed=s) for s in (2, 0)], store)
     assert [r.reused for r in again] == [True, True]
     assert [r.artifact.ref for r in again] == [results[2].artifact.ref, results[0].artifact.ref]
+
+
+@pytest.mark.parametrize("method", ["airl", "cail", "trex"])
+def test_the_contenders_write_each_seed_as_its_solo_run_would(pipeline, method):
+    """AIRL's log π, CAIL's confidences (its seeds label different trajectories, of different
+    lengths) and T-REX's reward ensemble are stacked too: a seed among others is itself alone."""
+    store, _, pool = pipeline
+    annotation = annotate.run(annotate.AnnotateConfig(pool.ref, 0.5, 6, seed=5, name="contenders-ann"), store).artifact
+    config = tiny_train(annotation, method, name=f"batched-{method}",
+                        preference=PreferenceConfig(ensemble=2, hidden=(16,), pairs=40, iterations=20),
+                        cail=CAILConfig(labelled_fraction=0.5))
+    results = train.run_seeds([dataclasses.replace(config, seed=s) for s in (0, 1, 2)], store)
+    solo = train.run(dataclasses.replace(config, seed=1), store, force=True).artifact
+    if method == "cail":  # the seeds' labels differ, so their padding would if it followed them
+        labels = [r.artifact.metrics["labelled_trajectories"] for r in results]
+        assert len({tuple(x) for x in labels}) > 1
+    assert _same_state(_artifact_contents(solo), _artifact_contents(results[1].artifact))
 
 
 def test_a_killed_batch_resumes_every_seed_as_a_killed_solo_run_resumes(pipeline, batch_annotation):

@@ -246,3 +246,16 @@ def test_ssrr_starts_from_an_airl_run_of_the_same_annotation(pipeline, annotatio
 
 def pool_obs_dim(annotation):
     return annotation.pool().env.describe().obs_dim
+
+
+def test_ssrr_resumes_a_run_stopped_in_its_airl_phase(pipeline, annotation):
+    store, _, _ = pipeline
+    config = dict(steps=1536, eval_every=512, eval_episodes=2, checkpoint_every=512, adversarial=TINY,
+                  preference=SMALL_REWARD, noise_ranking=NoiseRankingConfig(levels=(0.0, 1.0), rollouts_per_level=2),
+                  seed=4, name="ssrr-stopped")
+    with pytest.raises(Killed):  # the first 'train' progress is AIRL's
+        api.train(store, annotation=annotation, method="ssrr", progress=kill_at(1024), **config)
+    assert not [p for p in store.list("policy") if p.config.get("method") == "airl" and p.config["seed"] == 4]
+    policy = api.train(store, annotation=annotation, method="ssrr", resume=True, **config)
+    initial = policy.input(train.Policy)
+    assert initial.metrics["env_steps"] == 1536 and policy.metrics["env_steps"] == 1536

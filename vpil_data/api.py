@@ -87,13 +87,14 @@ def _ref(value: Input) -> str:
     return value.ref if isinstance(value, Artifact) else value
 
 
-def _with_inputs(config: TrainConfig, store: Store, progress: Progress) -> TrainConfig:
+def _with_inputs(config: TrainConfig, store: Store, progress: Progress, continue_saved: bool = False) -> TrainConfig:
     """A config with the artifacts its method starts from made first, when not given:
     composition lives here, above the stages.
 
     - ``compiler-e`` / ``compiler-e-km``: an alpha-estimate with ``config.alpha_protocol``
       (and the method's estimator), seeded by the config's seed;
-    - ``ssrr``: an ``airl`` policy of the same annotation, seed, budget and learner.
+    - ``ssrr``: an ``airl`` policy of the same annotation, seed, budget and learner
+      (``continue_saved``: a stopped one continues from its checkpoint).
     """
     config.validate()  # bad settings fail before any input is read or α estimated
     if config.method in _train.ESTIMATED and config.alpha_estimate is None:
@@ -103,8 +104,10 @@ def _with_inputs(config: TrainConfig, store: Store, progress: Progress) -> Train
         estimate = _estimate_alpha.run(estimate_config, store, progress).artifact
         config = dataclasses.replace(config, alpha_estimate=estimate.ref)
     if config.method == "ssrr" and config.initial_reward is None:
-        initial = _train.run(airl_config(config), store, progress).artifact
-        config = dataclasses.replace(config, initial_reward=initial.ref)
+        initial, = _train.run_seeds([airl_config(config)], store, progress, continue_saved=continue_saved)
+        if isinstance(initial, Diverged):
+            raise InputError(f"the airl run that ssrr starts from diverged: {initial}")
+        config = dataclasses.replace(config, initial_reward=initial.artifact.ref)
     return config
 
 
@@ -118,9 +121,17 @@ def airl_config(config: TrainConfig) -> TrainConfig:
 
 def _train_stage(config: TrainConfig, store: Store, progress: Progress = no_progress, force: bool = False,
                  resume: bool = False, resume_from: Path | None = None) -> StageResult[Policy]:
-    """The train stage, estimating α first for a compiler-e run given no estimate."""
-    return _train.run(_with_inputs(config, store, progress), store, progress, force,
-                      resume=resume, resume_from=resume_from)
+    """The train stage, with the artifacts the method starts from made first (:func:`_with_inputs`).
+
+    ``resume`` on ``ssrr`` continues whichever phase was stopped: its AIRL run, or SSRR's own
+    (a run stopped in its AIRL phase has no SSRR checkpoint yet)."""
+    config = _with_inputs(config, store, progress, continue_saved=resume)
+    if resume and config.method == "ssrr":
+        result, = _train.run_seeds([config], store, progress, force, continue_saved=True)
+        if isinstance(result, Diverged):
+            raise result
+        return result
+    return _train.run(config, store, progress, force, resume=resume, resume_from=resume_from)
 
 
 def run_seeds(config: TrainConfig | DemonstratorsConfig, seeds: Sequence[int], store: StoreLike,
@@ -140,6 +151,8 @@ def run_seeds(config: TrainConfig | DemonstratorsConfig, seeds: Sequence[int], s
     configs = [dataclasses.replace(config, seed=int(seed)) for seed in seeds]
     if isinstance(config, DemonstratorsConfig):
         return _demonstrators.run_seeds(configs, store, progress, force)
+    if config.method == "ssrr" and options.pop("resume", False):  # as _train_stage: either phase may be the stopped one
+        options["continue_saved"] = True
     if config.method == "ssrr" and config.initial_reward is None:  # the AIRL runs it starts from, seeds together too
         initial = _train.run_seeds([airl_config(c) for c in configs], store, progress,
                                    continue_saved=options.get("continue_saved", False))

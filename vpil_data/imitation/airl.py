@@ -19,7 +19,9 @@ demonstrations' are computed at each update with ``log_policy``, which the loop 
 
 A row of a source is concat(s, a, s', end), and a policy row has log π(a|s) after it
 (:func:`demonstration_rows`, :func:`policy_rows`); a is clipped to the action bounds, as
-for every discriminator.
+for every discriminator, while the policy's log π is the density of the action it sampled
+(unclipped: a clipped action has no density under π). Demonstrations' actions are inside
+the bounds, so for them the two are the same action.
 """
 
 from __future__ import annotations

@@ -84,16 +84,21 @@ class CAILDiscriminator(AIRLDiscriminator):
     def _set_labels(self, rows: torch.Tensor, of_row: np.ndarray, labelled: Sequence[dict[int, float]]) -> None:
         """Each member's labelled rows, which labelled trajectory each row is of, and its
         (better, worse) pairs, padded to one shape: pad rows count in a spare slot, pad pairs
-        are masked out."""
+        are masked out.
+
+        The shape is fixed by the data and the label count alone (rows: the count times the
+        longest trajectory; pairs: every pair of the count), never by the other members'
+        labels: a member's sums then run over the same lengths whoever trains beside it, so
+        a seed's confidences are the same alone or among others, bit for bit."""
         self.labelled = [sorted(mine) for mine in labelled]
         slots = max(len(mine) for mine in self.labelled)
         chosen = [np.flatnonzero(np.isin(of_row, mine)) for mine in self.labelled]
-        width = max(len(c) for c in chosen)
+        width = slots * int(np.unique(of_row, return_counts=True)[1].max())
         self.labelled_rows = torch.zeros(len(self.seeds), width, rows.shape[1])
         self.labelled_index = torch.full((len(self.seeds), width), slots, dtype=torch.long)
         pairs = [[(i, j) for i, a in enumerate(mine) for j, b in enumerate(mine) if quality[a] > quality[b]]
                  for mine, quality in zip(self.labelled, labelled)]  # (better, worse), every pair of two qualities
-        count = max(1, max(len(p) for p in pairs))
+        count = max(1, slots * (slots - 1) // 2)
         self.pairs = torch.zeros(len(self.seeds), count, 2, dtype=torch.long)
         self.pair_mask = torch.zeros(len(self.seeds), count)
         for k, (mine, rows_k, pairs_k) in enumerate(zip(self.labelled, chosen, pairs)):

@@ -88,6 +88,8 @@ class PreferenceConfig:
             raise InputError("T-REX needs a positive ensemble, pairs, snippet length, iterations, batch size and layers")
         if not 0 < self.validation < 1 or not 0 <= self.label_noise < 0.5:
             raise InputError("T-REX needs validation in (0, 1) and label noise in [0, 0.5)")
+        if self.pairs - max(1, int(self.pairs * self.validation)) < 1:
+            raise InputError(f"T-REX's {self.pairs} pairs leave none to train on after the validation share")
         if self.l2 < 0 or self.learning_rate <= 0 or self.reward_clip <= 0:
             raise InputError("T-REX needs l2 >= 0 and a positive learning rate and reward clip")
 

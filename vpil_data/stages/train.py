@@ -175,6 +175,8 @@ class TrainConfig:
             raise InputError("--alpha applies to --method compiler only (compiler-e estimates it)")
         if self.alpha is not None and not 0 < self.alpha <= 1:
             raise InputError(f"--alpha must be in (0, 1], got {self.alpha}")
+        if self.method in LEARNED_REWARD and self.adversarial.reward is not None:
+            raise InputError(f"--reward applies to the discriminator's reward; {self.method} trains on its learned one")
         if self.initial_reward is not None and self.method != "ssrr":
             raise InputError("--initial-reward applies to --method ssrr only")
         if self.alpha_estimate is not None and self.method not in ESTIMATED:
