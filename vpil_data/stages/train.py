@@ -489,8 +489,9 @@ def _train_and_write(runs: list[_Run], states: list[dict] | None, store: Store, 
     # actions draw their noise per vector step); the seeds' blocks step together on every core.
     references = reference_returns(pool, spec, info, seeds)
     if config.method == "bc":
-        trained = [_train_bc(r.config, info, spec, gamma, s, reference)
-                   for r, s, reference in zip(runs, seeds, references)]
+        with threads(config.adversarial.ppo.torch_threads):  # the run's threads: idle ones spin on a busy machine
+            trained = [_train_bc(r.config, info, spec, gamma, s, reference)
+                       for r, s, reference in zip(runs, seeds, references)]
     else:
         if config.method in LEARNED_REWARD:
             trainer, extras = _learned_reward_trainer(runs, info, spec, gamma, states, progress)
