@@ -34,6 +34,7 @@ import torch
 from torch import nn
 
 from vpil_data.errors import InputError
+from vpil_data.formats.records import AIRL_REWARD_FORMAT as REWARD_FORMAT
 from vpil_data.imitation import objectives
 from vpil_data.imitation.discriminator import DiscriminatorConfig, DiscriminatorTrainer
 from vpil_data.imitation.objectives import Objective
@@ -131,7 +132,6 @@ class AIRLDiscriminator(DiscriminatorTrainer):
         return (network or self.network)(rows) - log_pi
 
 
-REWARD_FORMAT = "vpil-airl-reward/1"
 
 
 def reward_record(discriminator: AIRLDiscriminator, k: int) -> dict:
@@ -149,7 +149,7 @@ def load_reward(record: dict) -> ShapedReward:
     Raises:
         InputError: the record is not one.
     """
-    if not isinstance(record, dict) or record.get("format") != REWARD_FORMAT:
+    if not isinstance(record, dict) or record.get("format") != REWARD_FORMAT:  # Policy.reward_record checks it
         raise InputError(f"not a {REWARD_FORMAT} record")
     o, a, state_only = record["obs_dim"], record["act_dim"], record["state_only"]
     layers, activation = tuple(record["hidden"]), ACTIVATIONS[record["activation"]]

@@ -6,10 +6,10 @@ import json
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from vpil_data.envs.spec import EnvSpec
 from vpil_data.errors import InputError
+from vpil_data.formats.records import AIRL_REWARD_FORMAT, read_record
 from vpil_data.formats.tables import read_table, rows
 from vpil_data.kinds.annotation import Annotation
 from vpil_data.kinds.base import Kind
@@ -79,13 +79,7 @@ class Policy(Kind):
         path = self.path / REWARD_FILE
         if not path.is_file():
             raise InputError(f"policy {self.ref} keeps no learned reward ({REWARD_FILE}): only airl policies do")
-        try:
-            record = torch.load(path, weights_only=True)  # data only: loading a file must not run its code
-        except Exception as error:  # noqa: BLE001 - any unreadable file is bad input here
-            raise InputError(f"{path}: not a readable reward record ({error.__class__.__name__})") from None
-        if not isinstance(record, dict) or "format" not in record:
-            raise InputError(f"{path}: not a reward record")
-        return record
+        return read_record(path, AIRL_REWARD_FORMAT, "reward record")
 
     def evaluation(self) -> dict:
         """The final evaluation record: seeds, reference, final returns."""

@@ -73,6 +73,7 @@ from vpil_data.artifacts.hashing import strict_json
 from vpil_data.artifacts.store import Draft, Store
 from vpil_data.envs.spec import EnvInfo, EnvSpec, environment_versions
 from vpil_data.errors import InputError
+from vpil_data.formats.records import read_record
 from vpil_data.formats.tables import write_table
 from vpil_data.imitation import objectives
 from vpil_data.imitation.adversarial import AdversarialConfig, AdversarialTrainer
@@ -345,12 +346,7 @@ def load_checkpoint(path: Path, fingerprint: str, config: dict) -> dict:
     """A checkpoint of exactly this config, or a one-line error."""
     if not path.is_file():
         raise InputError(f"no checkpoint to resume at {path}")
-    try:
-        payload = torch.load(path, weights_only=True)  # data only: loading a file must not run its code
-    except Exception as error:  # noqa: BLE001 - any unreadable file is bad input here
-        raise InputError(f"{path}: not a readable training checkpoint ({error.__class__.__name__})") from None
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise InputError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint")
+    payload = read_record(path, CHECKPOINT_FORMAT, "training checkpoint")
     if payload["fingerprint"] != fingerprint:
         differ = sorted(k for k in set(config) | set(payload["config"]) if config.get(k) != payload["config"].get(k))
         raise InputError(f"{path} is a checkpoint of another config (differs in: {', '.join(differ) or 'inputs'})")
