@@ -5,7 +5,6 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from scipy.stats import spearmanr
 
 from conftest import TINY_PPO
 from test_train import Killed, kill_at
@@ -38,6 +37,12 @@ def tiny(annotation, method, **overrides):
 
 
 # -- T-REX ----------------------------------------------------------------------------------------
+
+
+def spearman(a, b) -> float:
+    """Spearman's rank correlation of two samples without ties: Pearson's on their ranks."""
+    ranks = lambda x: np.argsort(np.argsort(x)).astype(float)  # noqa: E731
+    return float(np.corrcoef(ranks(a), ranks(b))[0, 1])
 
 
 def test_bradley_terry_loss_of_a_pair_of_known_returns():
@@ -89,7 +94,7 @@ def test_trex_reward_ranks_held_out_pool_episodes_by_their_true_return(swimmer_p
     with threads(1):
         fit, = ensemble.fit(ranked)
     predicted = [float(ensemble.rewards(observations(i)[None]).mean(1).sum()) for i in held_out]
-    rho = spearmanr(predicted, [returns[i] for i in held_out]).statistic
+    rho = spearman(predicted, [returns[i] for i in held_out])
     # snippets of 40 steps are ranked by their whole episode's return, so many pairs are close calls
     assert fit["reward_validation_accuracy"] > 0.6
     assert rho >= 0.8, (rho, predicted, [returns[i] for i in held_out])
