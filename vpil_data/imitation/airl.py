@@ -162,6 +162,7 @@ def load_reward(record: dict) -> ShapedReward:
 @torch.no_grad()
 def episode_return(network: ShapedReward, observations: np.ndarray, actions: np.ndarray) -> float:
     """Σ_t f(s_t, a_t, s_{t+1}) of one episode (its T + 1 states), the end absorbing as in training."""
-    rows = demonstration_rows(observations[:-1], actions, np.zeros(len(actions), dtype=np.int64))
-    rows[:, observations.shape[1] + actions.shape[1]:-1] = observations[1:]  # the true s' (masked at the end)
+    ends = np.zeros((len(actions), 1))
+    ends[-1] = 1.0  # h(s') of the last step is masked, as in training
+    rows = np.concatenate([observations[:-1], actions, observations[1:], ends], axis=1)
     return float(network(torch.as_tensor(rows, dtype=torch.float32)[None]).sum())

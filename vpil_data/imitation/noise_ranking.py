@@ -82,6 +82,10 @@ class LevelRollouts:
     actions: list[np.ndarray]
     returns: list[float]
 
+    def features(self, include_action: bool) -> list[np.ndarray]:
+        """Each rollout's rows as a reward network scores them: s, or concat(s, a)."""
+        return [state_action(o, a) if include_action else o for o, a in zip(self.observations, self.actions)]
+
 
 def rollout_seeds(seed: int, count: int) -> list[int]:
     """Env seeds of a run's noise-injected rollouts: a stream apart from training's and evaluation's."""
@@ -122,6 +126,5 @@ def noisy_rollouts(policies: Sequence[Actor], seeds: Sequence[int], spec: EnvSpe
 
 def ranked_by_noise(rollouts: Sequence[LevelRollouts], config: NoiseRankingConfig, include_action: bool) -> Ranked:
     """One seed's rollouts (:func:`noisy_rollouts`) as T-REX's ranked trajectories: rank −ε."""
-    return Ranked.from_groups([(-level.epsilon, [state_action(o, a) if include_action else o
-                                                 for o, a in zip(level.observations, level.actions)])
-                               for level in rollouts], config.min_margin)
+    return Ranked.from_groups([(-level.epsilon, level.features(include_action)) for level in rollouts],
+                              config.min_margin)

@@ -217,7 +217,8 @@ class RewardEnsemble:
         n_val = max(1, int(config.pairs * config.validation))
         rows = torch.as_tensor(np.stack([r + offsets[i // size] for i, (r, _) in enumerate(drawn)]))  # (members, pairs, 2, L)
         mask = torch.as_tensor(np.stack([m for _, m in drawn]))
-        targets = torch.as_tensor(np.stack([snippet_targets(per_seed[i // size], r, m) for i, (r, m) in enumerate(drawn)]))
+        targets = (torch.as_tensor(np.stack([snippet_targets(per_seed[i // size], r, m) for i, (r, m) in enumerate(drawn)]))
+                   if regression else None)
         features = torch.as_tensor(np.concatenate([r.features for r in per_seed]))
         members = len(self.keys)
         weights = [p for name, p in self.network.named_parameters() if name.endswith("weight")]

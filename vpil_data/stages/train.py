@@ -612,8 +612,7 @@ def _learned_reward(runs: list[_Run], info: EnvInfo, spec: EnvSpec, gamma, state
             curve = fit_sigmoid(levels, returns)
             curves.append({"noise_levels": [level.epsilon for level in mine], "initial_returns": returns.tolist(),
                            "sigmoid": dataclasses.asdict(curve)})
-            features = [o if not include else np.concatenate([o, a], 1)
-                        for level in mine for o, a in zip(level.observations, level.actions)]
+            features = [f for level in mine for f in level.features(include)]
             scored.append(Ranked.from_groups([(float(curve(level)), [f]) for level, f in zip(levels, features)]))
         fitted = ensemble.fit(scored, lambda done: progress("reward", done, config.preference.iterations),
                               regression=True)
