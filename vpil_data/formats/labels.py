@@ -1,4 +1,4 @@
-"""Human label files: JSONL or CSV rows ``{left, right, verdict[, annotator]}``.
+"""Human label files: JSONL or CSV rows ``{left, right, verdict[, annotator][, time]}``.
 
 The row format is ``schemas/human-labels.schema.json``. :func:`read_labels` checks every
 row before anything is used and reports all offending lines at once, so a user fixes a
