@@ -187,6 +187,50 @@ def export_pairs_command(store: Store, pool_ref: str, n_pairs: int, alpha: float
         click.echo(json.dumps(pair))
 
 
+# -- label -------------------------------------------------------------------------------------
+
+
+def _size(ctx, param, value):
+    """``320x240`` as (width, height)."""
+    if isinstance(value, tuple):
+        return value
+    try:
+        width, height = (int(part) for part in str(value).lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"give WIDTHxHEIGHT, e.g. 320x240, not {value!r}") from None
+    return width, height
+
+
+@cli.group("label")
+def label_group() -> None:
+    """Vague labels from people: a page that plays two rollouts side by side."""
+
+
+@label_group.command("serve")
+@config_option(api.LabelServeConfig, "pool", "--pool", required=True, help="pool ref")
+@config_option(api.LabelServeConfig, "annotator", "--annotator", required=True)
+@config_option(api.LabelServeConfig, "out", "--out", type=click.Path(dir_okay=False))
+@config_option(api.LabelServeConfig, "pairs", "--pairs", type=click.Path(dir_okay=False))
+@config_option(api.LabelServeConfig, "n_pairs", "--n")
+@config_option(api.LabelServeConfig, "seed", "--seed")
+@config_option(api.LabelServeConfig, "alpha", "--alpha", type=float)
+@config_option(api.LabelServeConfig, "host", "--host")
+@config_option(api.LabelServeConfig, "port", "--port")
+@config_option(api.LabelServeConfig, "token", "--token")
+@click.option("--size", default="320x240", show_default=True, callback=_size, help="image size of the rendered episodes")
+@config_option(api.LabelServeConfig, "frames.fps", "--fps")
+@pass_store
+@handle_errors
+def label_serve(store: Store, size: tuple[int, int], **options) -> None:
+    """Serve a local page on which a person labels pairs of pool episodes (← → space, U to undo).
+
+    Every answer is appended to --out at once (fsynced), in the format annotate --labels reads;
+    restarting with the same --out resumes where the person stopped."""
+    config = config_from(api.LabelServeConfig, options, **{"frames.width": size[0], "frames.height": size[1]})
+    api.serve_labels(config, store, on_ready=lambda url: err.print(
+        f"labelling {config.pool} as {config.annotator} into {config.out_path}\nopen {url}\n(Ctrl-C stops; answers are kept)"))
+
+
 # -- occupancy ----------------------------------------------------------------------------------
 
 

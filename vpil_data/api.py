@@ -31,6 +31,8 @@ from vpil_data.artifacts.store import KINDS, Artifact, Store
 from vpil_data.errors import InputError
 from vpil_data.imitation import objectives as _objectives
 from vpil_data.kinds import AlphaEstimate, Annotation, Demonstrators, Occupancy, Policy, Pool
+from vpil_data.label.serve import LabelServeConfig
+from vpil_data.label.serve import serve as serve_labels
 from vpil_data.rl.ppo import PRESETS as _PRESETS
 from vpil_data.rl.ppo import preset as ppo_preset
 from vpil_data.stages import annotate as _annotate
@@ -58,7 +60,7 @@ __all__ = [
     "collect", "estimate_alpha", "evaluate", "export", "occupancy", "run", "train", "train_demonstrators",
     "run_seeds", "Diverged",
     "DIRECTIONS", "KINDS", "PPO_PRESETS", "PROTOCOLS", "default_samplings", "estimate_alpha_config",
-    "export_pairs", "parse_fractions", "ppo_preset", "protocol_value",
+    "export_pairs", "parse_fractions", "ppo_preset", "protocol_value", "LabelServeConfig", "serve_labels",
 ]
 
 PROTOCOLS = tuple(_PROTOCOLS)

@@ -21,6 +21,8 @@ from vpil_data.errors import InputError
 
 MAX_FILE_BYTES = 16 << 20
 """A label file larger than this is refused (100,000 pairs take about 6 MB)."""
+VERDICTS = ("left", "right", "tie")
+"""What a label may say: which episode of the pair is clearly better, or that they cannot be told apart."""
 MAX_PROBLEMS_LISTED = 20
 """Bad lines named in the error; the rest are counted."""
 

@@ -1,0 +1,295 @@
+"""vpil label: the answers file, the frame cache, the server's refusals, and the page in Chromium."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+pytest.importorskip("starlette", reason="the label tests need the label extra (pip install 'vpil[label]')")
+
+from starlette.testclient import TestClient  # noqa: E402
+
+from vpil_data.errors import InputError  # noqa: E402
+from vpil_data.formats.labels import read_labels  # noqa: E402
+from vpil_data.label.frames import FrameCache, FrameSettings, parse_header  # noqa: E402
+from vpil_data.label.serve import LabelServeConfig, open_session  # noqa: E402
+from vpil_data.label.server import create_app  # noqa: E402
+from vpil_data.stages import collect  # noqa: E402
+
+TOKEN = "test-token-123"
+SMALL = FrameSettings(width=48, height=32, fps=10)
+
+
+@pytest.fixture(scope="module")
+def label_pool(pipeline):
+    """The pipeline's demonstrators, 4 episodes per tier: 12 episodes, room for 6 pairs."""
+    store, trained, _ = pipeline
+    pool = collect.run(collect.CollectConfig(trained.ref, episodes=4, seed=9, n_envs=4, name="label-pool"), store).artifact
+    return store, pool
+
+
+def session_for(label_pool, out, n_pairs=5, annotator="ada", **settings):
+    store, pool = label_pool
+    config = LabelServeConfig(pool=pool.ref, annotator=annotator, out=str(out), n_pairs=n_pairs, seed=1, frames=SMALL,
+                              **settings)
+    return open_session(config, store)
+
+
+def client_for(label_pool, out, **kwargs):
+    session, cache = session_for(label_pool, out, **kwargs)
+    return TestClient(create_app(session, cache, TOKEN, prefetch=False), headers={"X-Vpil-Token": TOKEN}), session
+
+
+def answer(client, state, verdict):
+    pair = state["pair"]
+    return client.post("/api/answer", json={"pair": pair["index"], "left": pair["left"], "right": pair["right"],
+                                            "verdict": verdict})
+
+
+# -- the answers file --------------------------------------------------------------------
+
+
+def test_answers_are_appended_undone_and_resumed(label_pool, tmp_path):
+    out = tmp_path / "labels-ada.jsonl"
+    client, session = client_for(label_pool, out)
+    state = client.get("/api/state").json()
+    assert state["total"] == 5 and state["done"] == 0
+    for verdict in ("left", "right", "tie"):
+        state = answer(client, state, verdict).json()
+    assert state["done"] == 3 and len(out.read_text().splitlines()) == 3
+    state = client.post("/api/undo", json={}).json()
+    assert state["done"] == 2 and state["pair"]["index"] == 2
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [r["verdict"] for r in rows] == ["left", "right"]
+    assert all(r["annotator"] == "ada" and r["time"].endswith("Z") for r in rows)
+    assert [(r["left"], r["right"]) for r in rows] == [(p.left, p.right) for p in session.pairs[:2]]
+
+    # a restarted server resumes at pair 3, and its answers follow the kept ones
+    client, _ = client_for(label_pool, out)
+    state = client.get("/api/state").json()
+    assert state["done"] == 2 and state["pair"]["index"] == 2
+    for verdict in ("tie", "left", "right"):
+        state = answer(client, state, verdict).json()
+    assert state["pair"] is None and state["done"] == 5
+    store, pool = label_pool
+    labels = read_labels(out, [r["id"] for r in pool.episodes()])
+    assert [label.verdict for label in labels] == ["left", "right", "tie", "left", "right"]
+
+
+def test_a_file_for_other_pairs_or_another_person_is_not_resumed(label_pool, tmp_path):
+    out = tmp_path / "labels.jsonl"
+    client, _ = client_for(label_pool, out)
+    answer(client, client.get("/api/state").json(), "left")
+    with pytest.raises(InputError, match="made for other pairs or another person"):
+        session_for(label_pool, out, annotator="grace")
+    store, pool = label_pool
+    with pytest.raises(InputError, match="made for other pairs or another person"):
+        open_session(LabelServeConfig(pool=pool.ref, annotator="ada", out=str(out), n_pairs=5, seed=2, frames=SMALL),
+                     store)
+    out.write_bytes(out.read_bytes()[:-3])
+    with pytest.raises(InputError):
+        session_for(label_pool, out)
+
+
+def test_two_annotators_get_two_files_by_default(label_pool, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert LabelServeConfig(pool="p", annotator="Ada Lovelace").out_path.name == "labels-ada-lovelace.jsonl"
+    assert LabelServeConfig(pool="p", annotator="grace").out_path != LabelServeConfig(pool="p", annotator="ada").out_path
+
+
+def test_pairs_from_export_pairs_are_the_ones_shown(label_pool, tmp_path):
+    store, pool = label_pool
+    pairs = tmp_path / "pairs.jsonl"
+    exported = subprocess.run([sys.executable, "-m", "vpil_cli", "--store", str(store.root), "annotate", "export-pairs",
+                               "--pool", pool.ref, "--n", "3", "--seed", "5"], capture_output=True, text=True, check=True)
+    pairs.write_text(exported.stdout)
+    session, _ = open_session(LabelServeConfig(pool=pool.ref, annotator="ada", out=str(tmp_path / "a.jsonl"),
+                                               pairs=str(pairs), frames=SMALL), store)
+    assert [(p.left, p.right) for p in session.pairs] == [tuple(json.loads(r).values()) for r in exported.stdout.splitlines()]
+    pairs.write_text('{"left": 0, "right": 1}\n{"left": 1, "right": 2}\n')
+    with pytest.raises(InputError, match="episode 1 already used on line 1"):
+        open_session(LabelServeConfig(pool=pool.ref, annotator="ada", out=str(tmp_path / "b.jsonl"), pairs=str(pairs)),
+                     store)
+
+
+# -- the server's refusals: each a 4xx with a message, nothing written ----------------------
+
+
+@pytest.mark.parametrize("method, path, body, headers, status, words", [
+    ("get", "/api/state", None, {"X-Vpil-Token": "wrong"}, 403, "wrong or missing token"),
+    ("get", "/", None, {"X-Vpil-Token": ""}, 403, "wrong or missing token"),
+    ("post", "/api/answer", {"pair": 0, "left": 0, "right": 1, "verdict": "left"}, {"X-Vpil-Token": "x"}, 403, "token"),
+    ("get", "/api/frames/5/left", None, {}, 404, "no pair 5"),
+    ("get", "/api/frames/-1/left", None, {}, 404, "Not Found"),
+    ("get", "/api/frames/0/middle", None, {}, 404, "side must be left or right"),
+    ("post", "/api/answer", {"pair": 9, "left": 0, "right": 1, "verdict": "left"}, {}, 404, "no pair 9"),
+    ("post", "/api/answer", {"pair": 0, "left": 10_000, "right": 1, "verdict": "left"}, {}, 409, "reload the page"),
+    ("post", "/api/answer", "FORGED_CURRENT_RIGHT", {}, 409, "reload the page"),
+    ("post", "/api/answer", "not json", {}, 400, "not JSON"),
+    ("post", "/api/answer", [1, 2], {}, 400, "JSON object"),
+    ("post", "/api/answer", "CURRENT+extra", {}, 400, "exactly the fields"),
+    ("post", "/api/answer", "CURRENT:verdict=better", {}, 400, "verdict must be one of left, right, tie"),
+    ("post", "/api/answer", "CURRENT:pair=0.0", {}, 400, "integers"),
+    ("post", "/api/answer", "x" * 5000, {}, 413, "over 4096 bytes"),
+    ("post", "/api/undo", {}, {}, 409, "nothing to undo"),
+    ("get", "/api/frames/0/left/../../../trajectories.h5", None, {}, 404, "Not Found"),
+    ("get", "/api/frames/0/..%2F..%2Ftrajectories.h5", None, {}, 404, "Not Found"),
+    ("get", "/trajectories.h5", None, {}, 404, "Not Found"),
+    ("get", "/api/answer", None, {}, 405, "Method Not Allowed"),
+])
+def test_malformed_requests_are_refused_and_nothing_is_written(label_pool, tmp_path, method, path, body, headers,
+                                                                status, words):
+    out = tmp_path / "labels.jsonl"
+    client, session = client_for(label_pool, out)
+    current = session.pairs[0]
+    plain = {"pair": 0, "left": current.left, "right": current.right, "verdict": "left"}
+    if body == "FORGED_CURRENT_RIGHT":
+        body = plain | {"right": session.pairs[1].right}
+    elif body == "CURRENT+extra":
+        body = plain | {"tier": "expert"}
+    elif isinstance(body, str) and body.startswith("CURRENT:"):
+        key, value = body.removeprefix("CURRENT:").split("=")
+        body = plain | {key: float(value) if key == "pair" else value}
+    kwargs = {"headers": headers}
+    if isinstance(body, str):
+        kwargs["content"] = body.encode()
+    elif body is not None:
+        kwargs["json"] = body
+    response = getattr(client, method)(path, **kwargs)
+    assert response.status_code == status, response.text
+    assert words in response.json()["error"]
+    assert not out.exists() or out.read_bytes() == b""
+    assert client.get("/api/state").json()["done"] == 0
+
+
+def test_the_page_never_carries_ground_truth(label_pool, tmp_path):
+    client, _ = client_for(label_pool, tmp_path / "labels.jsonl")
+    state = client.get("/api/state").json()
+    assert set(state) == {"annotator", "total", "done", "pair", "fps_hint"} and set(state["pair"]) == {"index", "left", "right"}
+    header = parse_header(client.get("/api/frames/0/left").content)
+    assert not {"tier", "return", "demonstrator", "expert"} & set(header)
+    page = client.get("/").text.lower()
+    assert "expert" not in page and "tier" not in page
+
+
+# -- rendered frames ------------------------------------------------------------------------
+
+
+def test_frames_are_rendered_once_and_read_from_the_cache(label_pool, tmp_path):
+    store, pool = label_pool
+    cache = FrameCache(store, pool, SMALL)
+    episode = pool.episodes()[0]
+    frames = cache.get(episode["id"])
+    header = frames.header
+    assert header["episode"] == episode["id"] and header["pool"] == pool.ref and header["width"] == 48
+    assert header["steps"][0] == 0 and header["steps"][-1] == episode["length"]
+    assert header["stride"] == SMALL.stride(header["dt"]) and all(j[:2] == b"\xff\xd8" for j in frames.jpegs)
+    path = cache.path(episode["id"])
+    written = path.stat().st_mtime_ns
+    again = FrameCache(store, pool, SMALL).get(episode["id"])  # a new server: nothing rendered again
+    assert again.data == frames.data and path.stat().st_mtime_ns == written
+    # another size is another cache entry; a damaged file is rendered again
+    assert FrameCache(store, pool, FrameSettings(width=64, height=32, fps=10)).path(episode["id"]) != path
+    path.write_bytes(frames.data[:-10])
+    assert FrameCache(store, pool, SMALL).get(episode["id"]).jpegs == frames.jpegs
+    assert path.stat().st_size == len(frames.data) - len(str(header["render_s"])) + len(str(parse_header(path.read_bytes())["render_s"]))
+
+
+def test_inputs_are_checked_before_anything_is_served(label_pool, tmp_path):
+    store, pool = label_pool
+    with pytest.raises(InputError, match="inside the store"):
+        open_session(LabelServeConfig(pool=pool.ref, annotator="ada", out=str(store.root / "x.jsonl"), n_pairs=5), store)
+    with pytest.raises(InputError, match="--annotator"):
+        open_session(LabelServeConfig(pool=pool.ref, annotator="  ", out=str(tmp_path / "x.jsonl"), n_pairs=5), store)
+    with pytest.raises(InputError, match="--size"):
+        open_session(LabelServeConfig(pool=pool.ref, annotator="ada", out=str(tmp_path / "x.jsonl"),
+                                      n_pairs=5, frames=FrameSettings(width=4, height=4)), store)
+    with pytest.raises(InputError, match="the pool has 12"):
+        open_session(LabelServeConfig(pool=pool.ref, annotator="ada", out=str(tmp_path / "x.jsonl"), n_pairs=7), store)
+
+
+def test_bad_input_on_the_command_line_is_one_line_and_status_2(label_pool, tmp_path):
+    store, pool = label_pool
+    result = subprocess.run([sys.executable, "-m", "vpil_cli", "--store", str(store.root), "label", "serve",
+                             "--pool", "no-such-pool@1", "--annotator", "ada", "--out", str(tmp_path / "a.jsonl")],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert not (tmp_path / "a.jsonl").exists()
+
+
+# -- the page in a real browser ---------------------------------------------------------------
+
+
+def test_a_person_labels_five_pairs_in_chromium(label_pool, tmp_path):
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        pytest.skip("the browser test needs Debian's chromium (scripts/setup.sh test installs it where apt can)")
+    sync_api = pytest.importorskip("playwright.sync_api")
+    store, pool = label_pool
+    out = tmp_path / "labels-ada.jsonl"
+    server = subprocess.Popen(
+        [sys.executable, "-m", "vpil_cli", "--store", str(store.root), "label", "serve", "--pool", pool.ref,
+         "--annotator", "ada", "--out", str(out), "--n", "5", "--seed", "1", "--port", "0", "--size", "64x48"],
+        stderr=subprocess.PIPE, text=True, env=os.environ | {"MUJOCO_GL": "egl"})
+    try:
+        url = None
+        deadline = time.monotonic() + 120
+        while url is None and time.monotonic() < deadline:
+            line = server.stderr.readline()
+            assert line or server.poll() is None, "the server stopped before printing its URL"
+            if line.strip().startswith("open http"):
+                url = line.split()[-1]
+        assert url is not None and "token=" in url
+        with sync_api.sync_playwright() as playwright:
+            browser = playwright.chromium.launch(executable_path=chromium, args=["--no-sandbox"])
+            page = browser.new_page()
+
+            def ready(progress):  # the pair is shown and both films are loaded
+                page.wait_for_function(
+                    "p => document.body.dataset.ready === 'true' && document.getElementById('progress').textContent === p",
+                    arg=progress, timeout=60_000)
+
+            page.goto(url)
+            ready("pair 1 of 5")
+            page.click("#answer-left")
+            ready("pair 2 of 5")
+            page.keyboard.press("ArrowRight")
+            ready("pair 3 of 5")
+            page.keyboard.press(" ")
+            ready("pair 4 of 5")
+            page.reload()                       # a reloaded page resumes where the person stopped
+            ready("pair 4 of 5")
+            page.keyboard.press("u")            # undo the "can't tell" on pair 3
+            ready("pair 3 of 5")
+            page.click("#answer-right")
+            ready("pair 4 of 5")
+            page.click("#play")                 # paused: the answer keys still work
+            assert page.text_content("#play") == "Play"
+            page.select_option("#speed", "2")
+            page.keyboard.press("ArrowLeft")
+            ready("pair 5 of 5")
+            page.click("#answer-tie")
+            page.wait_for_selector("body[data-ready='done']")
+            assert "All 5 pairs answered" in page.text_content("#done")
+            page.screenshot(path=str(tmp_path / "page.png"))
+            browser.close()
+    finally:
+        server.send_signal(signal.SIGINT)
+        server.wait(timeout=30)
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [r["verdict"] for r in rows] == ["left", "right", "right", "left", "tie"]
+    assert all(r["annotator"] == "ada" for r in rows)
+    # and annotate builds Γ± from the file
+    annotated = subprocess.run([sys.executable, "-m", "vpil_cli", "--store", str(store.root), "annotate", "--pool",
+                                pool.ref, "--labels", str(out)], capture_output=True, text=True, timeout=300)
+    assert annotated.returncode == 0, annotated.stderr
+    shown = subprocess.run([sys.executable, "-m", "vpil_cli", "--store", str(store.root), "show",
+                            f"annotation/{annotated.stdout.strip().splitlines()[-1]}", "--json"],
+                           capture_output=True, text=True, check=True)
+    manifest = json.loads(shown.stdout)
+    assert manifest["metrics"]["source"] == "human"

@@ -1,0 +1,107 @@
+"""``vpil label serve``: check a labelling session's inputs, then serve its page.
+
+Everything a person could get wrong (the pool, the pairs file, the answers file, an env
+that cannot be drawn, a taken port) fails here with one line, before a socket opens. The
+web stack (Starlette and uvicorn, the ``vpil[label]`` extra) is imported only to serve.
+"""
+
+from __future__ import annotations
+
+import socket
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from vpil_data.artifacts.store import Store, slug
+from vpil_data.envs.replay import Replay
+from vpil_data.errors import InputError
+from vpil_data.kinds import Pool
+from vpil_data.label.frames import FrameCache, FrameSettings
+from vpil_data.label.session import LabelSession, read_pairs
+from vpil_data.stages.annotate import export_pairs
+
+
+@dataclass(frozen=True)
+class LabelServeConfig:
+    """Settings of ``vpil label serve``.
+
+    Attributes:
+        pool: ref of the pool whose episodes are shown.
+        annotator: the labeller's name, written on every answer.
+        out: the answers file (default ``labels-<annotator>.jsonl``, so two people keep
+            two files); an existing one is resumed.
+        pairs: a ``vpil annotate export-pairs`` file; without it ``n_pairs`` pairs are drawn
+            with ``seed`` (and ``alpha``), exactly as ``export-pairs`` draws them.
+        n_pairs, seed, alpha: the drawn pairs.
+        host: the address to listen on; 127.0.0.1 keeps the page on this machine.
+        port: the TCP port (0: any free one).
+        token: the secret of the URL (default: a fresh random one each start).
+        frames: image size, frame rate and quality of the rendered episodes.
+    """
+
+    pool: str
+    annotator: str
+    out: str | None = None
+    pairs: str | None = None
+    n_pairs: int = 50
+    seed: int = 0
+    alpha: float | None = None
+    host: str = "127.0.0.1"
+    port: int = 8765
+    token: str | None = None
+    frames: FrameSettings = field(default_factory=FrameSettings)
+
+    @property
+    def out_path(self) -> Path:
+        return Path(self.out or f"labels-{slug(self.annotator)}.jsonl")
+
+
+def open_session(config: LabelServeConfig, store: Store) -> tuple[LabelSession, FrameCache]:
+    """The session and frame cache of ``config``, every input checked before a socket opens."""
+    pool = Pool.resolve(store, config.pool)
+    ids = [row["id"] for row in pool.episodes()]
+    if config.pairs is not None:
+        pairs = read_pairs(Path(config.pairs), ids)
+    else:
+        pairs = [(p["left"], p["right"]) for p in export_pairs(pool, config.n_pairs, config.seed, config.alpha)]
+    out = config.out_path
+    store.refuse_output_inside(out, "the labels file")
+    if not out.parent.is_dir():
+        raise InputError(f"{out}: folder {out.parent} does not exist")
+    session = LabelSession(pairs, out, config.annotator, ids)
+    cache = FrameCache(store, pool, config.frames)
+    Replay(pool.env).close()  # a pool of an env that cannot be drawn fails here, not on the first page
+    return session, cache
+
+
+def serve(config: LabelServeConfig, store: Store, on_ready: Callable[[str], None] = print) -> None:
+    """Serve the labelling page until interrupted; ``on_ready`` gets the URL to open.
+
+    The socket is bound here, before uvicorn starts, so the URL printed has the real port
+    (``--port 0`` picks a free one) and a taken port is a one-line error.
+    """
+    try:
+        import uvicorn
+
+        from vpil_data.label.server import create_app, new_token
+    except ImportError as error:
+        raise InputError(f"vpil label serve needs the label extra ({error.name} is missing): "
+                         "pip install 'vpil[label]'") from None
+
+    session, cache = open_session(config, store)
+    token = config.token or new_token()
+    family = socket.AF_INET6 if ":" in config.host else socket.AF_INET
+    listener = socket.socket(family, socket.SOCK_STREAM)
+    try:
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        listener.bind((config.host, config.port))
+    except OSError as error:
+        listener.close()
+        raise InputError(f"cannot listen on {config.host}:{config.port}: {error.strerror or error}") from None
+    host = f"[{config.host}]" if family == socket.AF_INET6 else config.host
+    on_ready(f"http://{host}:{listener.getsockname()[1]}/?token={token}")
+    server = uvicorn.Server(uvicorn.Config(create_app(session, cache, token), log_level="warning"))
+    try:
+        server.run(sockets=[listener])
+    finally:
+        listener.close()

@@ -1,0 +1,168 @@
+"""The labelling page's web app (Starlette, served by uvicorn): ``vpil label serve``.
+
+Routes (every one needs the session's token, as ``?token=`` or the ``X-Vpil-Token`` header):
+
+* ``GET /`` the page;
+* ``GET /api/state`` who labels, how many pairs are done, the current pair's episode ids;
+* ``GET /api/frames/{pair}/{side}`` the rendered frames of the left or right episode of a
+  pair: the only way to a picture, by pair index and side, so no request names a file or
+  an episode and no path from a request reaches the file system;
+* ``POST /api/answer`` ``{"pair", "left", "right", "verdict"}``: the ids the page showed
+  must be the current pair's, so a stale tab cannot answer the wrong pair;
+* ``POST /api/undo`` removes the last answer.
+
+A wrong token is 403, an unknown pair or side 404, a body that is not a JSON object of
+exactly those fields 400, an answer for another pair than the current one 409, a body over
+4 KB 413; each with ``{"error": "..."}`` and nothing written. After each state request the
+current and the next pair's episodes are rendered in the background, so the next page
+finds its frames in the cache.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import secrets
+from concurrent.futures import ThreadPoolExecutor
+from importlib.resources import files
+
+from starlette.applications import Starlette
+from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException
+from starlette.requests import Request
+from starlette.responses import HTMLResponse, JSONResponse, Response
+from starlette.routing import Route
+
+from vpil_data.errors import InputError
+from vpil_data.label.frames import FrameCache
+from vpil_data.label.session import AnswerRejected, LabelSession
+
+MAX_BODY_BYTES = 4096
+SIDES = ("left", "right")
+_ANSWER_FIELDS = {"pair", "left", "right", "verdict"}
+
+
+def _error(status: int, message: str) -> JSONResponse:
+    return JSONResponse({"error": message}, status_code=status)
+
+
+def create_app(session: LabelSession, frames: FrameCache, token: str, prefetch: bool = True) -> Starlette:
+    """The ASGI app of one labelling session.
+
+    :param session: the pairs and the answers file.
+    :param frames: renders and caches the pool's episodes.
+    :param token: the secret every request must carry (see :func:`new_token`).
+    :param prefetch: render the current and next pair in the background after each state request.
+    """
+    page = files("vpil_data.label").joinpath("page.html").read_text(encoding="utf-8")
+    background = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vpil-render")
+
+    def authorised(request: Request) -> bool:
+        given = request.headers.get("x-vpil-token") or request.query_params.get("token") or ""
+        return secrets.compare_digest(given.encode(), token.encode())
+
+    def guarded(endpoint):
+        async def handle(request: Request) -> Response:
+            if not authorised(request):
+                return _error(403, "wrong or missing token: open the URL vpil label serve printed")
+            return await endpoint(request)
+        return handle
+
+    def warm_up() -> None:
+        current = session.current
+        if current is None:
+            return
+        for pair in session.pairs[current.index:current.index + 2]:
+            for episode in (pair.left, pair.right):
+                background.submit(frames.get, episode)
+
+    async def index(request: Request) -> Response:
+        return HTMLResponse(page, headers={"Cache-Control": "no-store"})
+
+    async def state(request: Request) -> Response:
+        if prefetch:
+            warm_up()
+        return JSONResponse(session.state() | {"fps_hint": frames.settings.fps})
+
+    async def episode_frames(request: Request) -> Response:
+        index, side = request.path_params["pair"], request.path_params["side"]
+        if not 0 <= index < len(session.pairs):
+            return _error(404, f"no pair {index}: the session has pairs 0 to {len(session.pairs) - 1}")
+        if side not in SIDES:
+            return _error(404, f"side must be left or right, got {side!r}")
+        pair = session.pairs[index]
+        try:
+            rendered = await run_in_threadpool(frames.get, pair.left if side == "left" else pair.right)
+        except InputError as error:  # an episode that does not replay: the pool's problem, said plainly
+            return _error(422, str(error))
+        return Response(rendered.data, media_type="application/octet-stream",
+                        headers={"Cache-Control": "private, max-age=86400"})
+
+    async def read_body(request: Request) -> dict | Response:
+        body = await request.body()
+        if len(body) > MAX_BODY_BYTES:
+            return _error(413, f"request body over {MAX_BODY_BYTES} bytes")
+        try:
+            document = json.loads(body or b"{}")
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            return _error(400, "the request body is not JSON")
+        if not isinstance(document, dict):
+            return _error(400, "the request body must be a JSON object")
+        return document
+
+    async def answer(request: Request) -> Response:
+        document = await read_body(request)
+        if isinstance(document, Response):
+            return document
+        if set(document) != _ANSWER_FIELDS:
+            return _error(400, f"an answer has exactly the fields {', '.join(sorted(_ANSWER_FIELDS))}")
+        if not all(type(document[k]) is int for k in ("pair", "left", "right")) or type(document["verdict"]) is not str:
+            return _error(400, "pair, left and right are integers and verdict a string")
+        index = document["pair"]
+        if not 0 <= index < len(session.pairs):
+            return _error(404, f"no pair {index}: the session has pairs 0 to {len(session.pairs) - 1}")
+        pair = session.pairs[index]
+        if (document["left"], document["right"]) != (pair.left, pair.right):
+            return _error(409, f"pair {index} is episodes ({pair.left}, {pair.right}), not "
+                               f"({document['left']}, {document['right']}); reload the page")
+        try:
+            return JSONResponse(session.answer(index, document["verdict"]))
+        except AnswerRejected as error:
+            status = 400 if "verdict" in str(error) else 409
+            return _error(status, str(error))
+
+    async def undo(request: Request) -> Response:
+        document = await read_body(request)
+        if isinstance(document, Response):
+            return document
+        if document:
+            return _error(400, "undo takes no fields")
+        try:
+            return JSONResponse(session.undo())
+        except AnswerRejected as error:
+            return _error(409, str(error))
+
+    routes = [
+        Route("/", guarded(index)),
+        Route("/api/state", guarded(state)),
+        Route("/api/frames/{pair:int}/{side:str}", guarded(episode_frames)),
+        Route("/api/answer", guarded(answer), methods=["POST"]),
+        Route("/api/undo", guarded(undo), methods=["POST"]),
+    ]
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: Starlette):
+        yield
+        background.shutdown(wait=False, cancel_futures=True)
+
+    async def http_error(request: Request, error: HTTPException) -> Response:
+        # Starlette's own 404/405 as the same one-line JSON as ours
+        return _error(error.status_code, f"{request.method} {request.url.path}: {error.detail}")
+
+    return Starlette(routes=routes, lifespan=lifespan, exception_handlers={HTTPException: http_error})
+
+
+def new_token() -> str:
+    """A fresh random token (as Jupyter prints one): 32 URL-safe characters."""
+    return secrets.token_urlsafe(24)
+
