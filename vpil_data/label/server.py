@@ -14,8 +14,8 @@ Routes (every one needs the session's token, as ``?token=`` or the ``X-Vpil-Toke
 A wrong token is 403, an unknown pair or side 404, a body that is not a JSON object of
 exactly those fields 400, an answer for another pair than the current one 409, a body over
 4 KB 413; each with ``{"error": "..."}`` and nothing written. After each state request the
-current and the next pair's episodes are rendered in the background, so the next page
-finds its frames in the cache.
+episodes of every pair not yet answered are rendered in the background, in order, so the
+next page usually finds its frames in the cache.
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ def create_app(session: LabelSession, frames: FrameCache, token: str, prefetch: 
     :param session: the pairs and the answers file.
     :param frames: renders and caches the pool's episodes.
     :param token: the secret every request must carry (see :func:`new_token`).
-    :param prefetch: render the current and next pair in the background after each state request.
+    :param prefetch: render the pairs not yet answered in the background after each state request.
     """
     page = files("vpil_data.label").joinpath("page.html").read_text(encoding="utf-8")
     background = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vpil-render")
@@ -68,13 +68,20 @@ def create_app(session: LabelSession, frames: FrameCache, token: str, prefetch: 
             return await endpoint(request)
         return handle
 
+    queued: set[int] = set()
+
     def warm_up() -> None:
+        # Every pair from the current one on, in order, on one thread: while a person watches a
+        # pair the next ones render, and a page request for an episode being rendered waits for
+        # it (FrameCache renders each episode once) instead of rendering it twice.
         current = session.current
         if current is None:
             return
-        for pair in session.pairs[current.index:current.index + 2]:
+        for pair in session.pairs[current.index:]:
             for episode in (pair.left, pair.right):
-                background.submit(frames.get, episode)
+                if episode not in queued:
+                    queued.add(episode)
+                    background.submit(frames.get, episode)
 
     async def index(request: Request) -> Response:
         return HTMLResponse(page, headers={"Cache-Control": "no-store"})
