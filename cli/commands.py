@@ -42,6 +42,11 @@ def _fractions(ctx, param, value):
     return api.parse_fractions(value) if isinstance(value, str) else value
 
 
+def _label_files(ctx, param, files: tuple[str, ...]) -> tuple[str, ...] | None:
+    """Repeated ``--labels`` as a tuple of files, or None when not given (the simulated annotator)."""
+    return tuple(files) or None
+
+
 
 def render(table: RowTable, to_stdout: bool = False) -> None:
     rich_table = Table(title=table.title, title_justify="left")
@@ -156,7 +161,7 @@ def export_command(store: Store, format_name: str, ref: str, directory: str) -> 
 @config_option(api.AnnotateConfig, "flip_rate", "--flip-rate")
 @config_option(api.AnnotateConfig, "non_expert_mix", "--non-expert-mix", type=str, callback=_fractions,
                help="weights of the non-expert tiers in the drawn pool, e.g. 1,1 (default equal)")
-@config_option(api.AnnotateConfig, "labels", "--labels", type=click.Path())
+@config_option(api.AnnotateConfig, "labels", "--labels", type=click.Path(), multiple=True, callback=_label_files)
 @config_option(api.AnnotateConfig, "seed", "--seed")
 @config_option(api.AnnotateConfig, "name", "--name")
 @click.option("--force", is_flag=True, help="make a new version even if this config was run before")
@@ -169,7 +174,8 @@ def annotate_group(ctx, force: bool, **options):
     if options["pool"] is None:
         raise InputError("annotate needs --pool REF")
     result = run_stage(api.run, config_from(api.AnnotateConfig, options), ctx.find_object(Store), force)
-    render(inspect_report.annotation_table(result.artifact))
+    for table in inspect_report.annotation_tables(result.artifact):
+        render(table)
     print_ref(result.artifact)
 
 

@@ -2,7 +2,8 @@
 
 The row format is ``schemas/human-labels.schema.json``. :func:`read_labels` checks every
 row before anything is used and reports all offending lines at once, so a user fixes a
-file in one pass.
+file in one pass. Several annotators' files of one pool are read with
+:func:`read_label_files` and merged into one set of pairs by :func:`combine_labels`.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ import csv
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Collection
+from typing import Collection, Sequence
 
 import jsonschema
 
@@ -23,6 +24,11 @@ MAX_FILE_BYTES = 16 << 20
 """A label file larger than this is refused (100,000 pairs take about 6 MB)."""
 MAX_PROBLEMS_LISTED = 20
 """Bad lines named in the error; the rest are counted."""
+VERDICTS = ("left", "right", "tie")
+"""The verdicts a row may give (the schema's enum), in the order agreement counts them."""
+ANNOTATOR_JOIN = "+"
+"""Joins the sorted annotators of a pair labelled in several files (``alice+bob``)."""
+_MIRRORED = {"left": "right", "right": "left", "tie": "tie"}
 
 
 def read_label_bytes(path: Path) -> bytes:
@@ -43,11 +49,22 @@ def read_label_bytes(path: Path) -> bytes:
 
 @dataclass(frozen=True)
 class Label:
+    """One verdict on a pair: its line in the file, the two episode ids, what was said, by whom."""
+
     line: int
     left: int
     right: int
     verdict: str  # "left", "right" or "tie"
     annotator: str = ""
+
+    @property
+    def pair(self) -> tuple[int, int]:
+        """The pair without its orientation: (smaller id, larger id)."""
+        return (min(self.left, self.right), max(self.left, self.right))
+
+    def verdict_with_left(self, left: int) -> str:
+        """The verdict as it reads with episode ``left`` on the left ("left" for (a, b) is "right" for (b, a))."""
+        return self.verdict if left == self.left else _MIRRORED[self.verdict]
 
 
 def _parse_lines(path: Path) -> list[tuple[int, object]]:
@@ -118,12 +135,149 @@ def read_labels(path: Path, episode_ids: Collection[int]) -> list[Label]:
         first_use.update({label.left: number, label.right: number})
         labels.append(label)
     if problems:
-        shown = " | ".join(problems[:MAX_PROBLEMS_LISTED])
-        more = len(problems) - MAX_PROBLEMS_LISTED
-        raise InputError(f"{path}: {len(problems):,} bad line(s): {shown}" + (f" | and {more:,} more" if more > 0 else ""))
+        raise InputError(f"{path}: {len(problems):,} bad line(s): {_listed(problems)}")
     if not labels:
         raise InputError(f"{path}: no labels")
     return labels
+
+
+def _listed(problems: list[str]) -> str:
+    """The first :data:`MAX_PROBLEMS_LISTED` problems joined, the rest counted."""
+    more = len(problems) - MAX_PROBLEMS_LISTED
+    return " | ".join(problems[:MAX_PROBLEMS_LISTED]) + (f" | and {more:,} more" if more > 0 else "")
+
+
+# -- several annotators' files -------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class LabelFile:
+    """One annotator's label file, read and checked.
+
+    Attributes:
+        path: the file.
+        annotator: who labelled it: the rows' ``annotator`` field, or the file name's stem
+            when no row has one.
+        labels: its rows, in file order.
+    """
+
+    path: Path
+    annotator: str
+    labels: list[Label]
+
+
+def file_annotator(path: Path, labels: Sequence[Label]) -> str:
+    """The one annotator of a label file that is combined with others.
+
+    Agreement is measured between files, so a file must be one person's work: every row
+    names the same ``annotator``, or none does and the file name's stem (``alice`` for
+    ``alice.jsonl``) names them. Raises :class:`InputError` for a file whose rows name
+    several annotators (or some rows one and others none), and for a name holding
+    :data:`ANNOTATOR_JOIN`, which joins the names of a shared pair.
+    """
+    first_line: dict[str, int] = {}
+    for label in labels:
+        first_line.setdefault(label.annotator, label.line)
+    if len(first_line) > 1:
+        named = ", ".join(f"{name!r} (line {line})" if name else f"none (line {line})"
+                          for name, line in first_line.items())
+        raise InputError(f"{path}: a label file combined with others must hold one annotator's labels, but its rows "
+                         f"name {named}; split it per annotator or make the annotator field agree")
+    annotator = next(iter(first_line)) or Path(path).stem
+    if ANNOTATOR_JOIN in annotator:
+        raise InputError(f"{path}: annotator name {annotator!r} holds {ANNOTATOR_JOIN!r}, which joins the names of "
+                         "a pair labelled in several files; rename it")
+    return annotator
+
+
+def read_label_files(paths: Sequence[Path], episode_ids: Collection[int]) -> list[LabelFile]:
+    """Read several annotators' label files of one pool, each checked fully as :func:`read_labels` does.
+
+    Across the files, the rule that each episode appears in one pair only must still hold:
+    a pair (in either orientation) labelled in several files is one pair, but an episode
+    in two *different* pairs is an error naming both files and lines. Each file is one
+    annotator (:func:`file_annotator`); two files naming the same annotator are an error.
+
+    :param paths: the label files, in the order their pairs are listed.
+    :param episode_ids: the pool's episode ids.
+    :return: one :class:`LabelFile` per path.
+    :raises InputError: a file given twice, a bad file (every bad file's message, joined),
+        an annotator named by two files, an episode paired differently by two files.
+    """
+    paths = [Path(p) for p in paths]
+    seen: set[Path] = set()
+    for path in paths:
+        if path.resolve() in seen:
+            raise InputError(f"label file {path} given twice")
+        seen.add(path.resolve())
+    files: list[LabelFile] = []
+    problems: list[str] = []
+    for path in paths:
+        try:
+            labels = read_labels(path, episode_ids)
+            files.append(LabelFile(path, file_annotator(path, labels), labels))
+        except InputError as error:
+            problems.append(str(error))
+    if problems:
+        raise InputError(" || ".join(problems))
+    named: dict[str, Path] = {}
+    for file in files:
+        if file.annotator in named:
+            raise InputError(f"{named[file.annotator]} and {file.path} both name annotator {file.annotator!r}; "
+                             "give each annotator one file (or distinct annotator fields)")
+        named[file.annotator] = file.path
+    _check_one_pair_per_episode(files)
+    return files
+
+
+def _check_one_pair_per_episode(files: Sequence[LabelFile]) -> None:
+    """An episode in two different pairs of two files is an error, all such episodes listed at once."""
+    first_use: dict[int, tuple[Label, Path]] = {}
+    problems: list[str] = []
+    for file in files:
+        for label in file.labels:
+            for episode in (label.left, label.right):
+                used, used_in = first_use.setdefault(episode, (label, file.path))
+                if used.pair != label.pair:
+                    problems.append(f"episode {episode} is in pair ({used.left}, {used.right}) on {used_in} line "
+                                    f"{used.line} but in pair ({label.left}, {label.right}) on {file.path} line "
+                                    f"{label.line}")
+    if problems:
+        raise InputError(f"the label files pair episodes differently ({len(problems):,} conflict(s); each episode "
+                         f"may appear in one pair only): {_listed(problems)}")
+
+
+def combine_labels(files: Sequence[LabelFile]) -> list[Label]:
+    """Several annotators' labels of one pool as one label per pair.
+
+    The rule: a pair is unordered, so (a, b) and (b, a) in two files are one pair, listed
+    once, in the orientation and at the place of its first appearance (files in the given
+    order, then lines). Its verdict is the one more than half of the annotators who
+    labelled it gave, each verdict read in that orientation ("left" for (b, a) is "right"
+    for (a, b)); a pair labelled in one file keeps that file's verdict. Without such a
+    majority (two annotators who disagree, or left/right/tie from three) the pair becomes
+    a tie: the annotators could not tell the two apart between them, which is what a tie
+    says in vague feedback, so it is split at random like any tie rather than decided by
+    a minority. Its ``annotator`` is the names of all who labelled it, sorted and joined
+    by :data:`ANNOTATOR_JOIN`.
+
+    :param files: files read by :func:`read_label_files` (so no episode is in two pairs).
+    :return: one :class:`Label` per distinct pair; ``line`` is its first appearance's.
+    """
+    votes: dict[tuple[int, int], list[tuple[Label, str]]] = {}
+    for file in files:
+        for label in file.labels:
+            votes.setdefault(label.pair, []).append((label, file.annotator))
+    combined = []
+    for given in votes.values():
+        first = given[0][0]
+        verdicts = [label.verdict_with_left(first.left) for label, _ in given]
+        counts = {verdict: verdicts.count(verdict) for verdict in VERDICTS}
+        winner = max(VERDICTS, key=counts.__getitem__)
+        verdict = winner if 2 * counts[winner] > len(verdicts) else "tie"
+        annotator = ANNOTATOR_JOIN.join(sorted(name for _, name in given))
+        combined.append(Label(first.line, first.left, first.right, verdict, annotator))
+    return combined
 
 
 def _describe(error: jsonschema.ValidationError) -> str:

@@ -73,10 +73,30 @@ def manifest_blocks(artifact: Artifact) -> list[Block]:
     metrics = RowTable("metrics", ["key", "value"], [[k, json.dumps(v)] for k, v in sorted(m["metrics"].items())])
     blocks: list[Block] = ["\n".join(lines), config, files, metrics]
     if artifact.kind == "annotation":
-        blocks.append(annotation_table(artifact))
+        blocks += annotation_tables(artifact)
     if artifact.kind == "alpha-estimate":
         blocks.append(alpha_table(artifact))
     return blocks
+
+
+def annotation_tables(annotation: Artifact) -> list[RowTable]:
+    """What ``vpil annotate`` and ``vpil show`` print of an annotation: Γ±, and the
+    annotators' agreement when several label files were combined."""
+    agreement = annotation.metrics.get("annotator_agreement")
+    return [annotation_table(annotation)] + ([agreement_table(agreement)] if agreement else [])
+
+
+def agreement_table(agreement: list[dict]) -> RowTable:
+    """Cohen's κ of every two annotators (the metrics' ``annotator_agreement``)."""
+    return RowTable("annotator agreement on the pairs both labelled (Cohen's κ)",
+                    ["annotators", "shared pairs", "observed p_o", "chance p_e", "κ"],
+                    [[" & ".join(a["annotators"]), a["shared_pairs"], _or_dash(a["observed_agreement"]),
+                      _or_dash(a["chance_agreement"]), _or_dash(a["kappa"])] for a in agreement])
+
+
+def _or_dash(value: float | None) -> str:
+    """A fraction to three decimals; "-" for None (two annotators who share no pair)."""
+    return "-" if value is None else f"{value:.3f}"
 
 
 def annotation_table(annotation: Artifact) -> RowTable:

@@ -18,7 +18,9 @@ once, and on both sides; each copy counts as a trajectory of its own downstream)
 side with the expected expert counts rounded (no trajectory repeats, but at N = 100 and
 α = 0.1 Γ− then holds no expert at all). Human labels (``labels``) replace
 the simulated verdicts: a decided pair sends the better episode to Γ+, a tie is split at
-random.
+random. Several annotators' files are combined into one verdict per pair
+(:func:`vpil_data.formats.labels.combine_labels`: the majority, else a tie) and their
+agreement (Cohen's κ, :mod:`vpil_data.agreement`) is recorded in the metrics.
 
 The artifact keeps Γ± and the pair records in ``gamma.parquet`` and ``pairs.parquet``, and
 the ground truth apart in ``truth.json``; :meth:`vpil_data.kinds.Annotation.gamma`, what
@@ -32,14 +34,16 @@ import math
 import json
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Collection, Sequence
 
 import numpy as np
 
 import vpil_schemas
+from vpil_data.agreement import Agreement, pairwise_agreement
 from vpil_data.artifacts.store import Draft, Store
 from vpil_data.errors import InputError
 from vpil_data.feedback import Pair, expected_fractions, expected_sample, expected_split, simulate_pairs
-from vpil_data.formats.labels import read_label_bytes, read_labels
+from vpil_data.formats.labels import Label, combine_labels, read_label_bytes, read_label_files, read_labels
 from vpil_data.formats.tables import write_table
 from vpil_data.kinds import EXPERT, Annotation, Pool
 from vpil_data.kinds.annotation import GAMMA_FILE, PAIRS_FILE, TRUTH_FILE
@@ -62,9 +66,11 @@ class AnnotateConfig:
             expected counts, each trajectory once).
         flip_rate: probability ε that the annotator gets a distinguishable pair wrong.
         non_expert_mix: weights of the non-expert tiers in the drawn pool (default equal).
-        labels: a human label file (JSONL or CSV); replaces the simulated annotator.
-        labels_sha256: content hash of ``labels`` (set by :func:`run`, so a changed file
-            is a new artifact).
+        labels: a human label file (JSONL or CSV), or several (``--labels`` repeated: one
+            per annotator, combined into one verdict per pair, the majority else a tie, and
+            Cohen's κ measured between them); replaces the simulated annotator.
+        labels_sha256: content hash of ``labels``, one per file (set by :func:`run`, so a
+            changed file is a new artifact).
         seed: seeds the draw, the pairing, the flips and the random split of ties.
         name: the artifact's name (default: the pool's name ending in ``-annotation``).
     """
@@ -75,15 +81,15 @@ class AnnotateConfig:
     mode: str = field(default="pairwise", metadata={"choices": MODES})
     flip_rate: float = 0.0
     non_expert_mix: tuple[float, ...] | None = None
-    labels: str | None = None
-    labels_sha256: str | None = None
+    labels: str | tuple[str, ...] | None = None
+    labels_sha256: str | tuple[str, ...] | None = None
     seed: int = 0
     name: str | None = None
 
     def validate(self) -> None:
         if self.seed < 0:
             raise InputError(f"--seed must be non-negative, got {self.seed}")
-        if self.labels is not None:
+        if label_paths(self.labels):
             if self.alpha is not None:
                 raise InputError("give either --alpha (simulated annotator) or --labels (human labels), not both")
             return
@@ -144,7 +150,40 @@ def draw_pool(episodes: list[dict], alpha: float, n: int, mix: tuple[float, ...]
     return experts, others
 
 
+def label_paths(labels: str | Sequence[str] | None) -> list[str]:
+    """The label files a config's ``labels`` names: none, one (a string) or several."""
+    if labels is None:
+        return []
+    return [labels] if isinstance(labels, str) else list(labels)
+
+
+def _one_or_all(values: list[str]) -> str | tuple[str, ...] | None:
+    """One file's value as a string, as the config held it before several files were
+    possible, so a one-file annotation keeps its config and fingerprint; none as None."""
+    if not values:
+        return None
+    return values[0] if len(values) == 1 else tuple(values)
+
+
+def human_labels(paths: Sequence[Path], episode_ids: Collection[int]) -> tuple[list[Label], list[Agreement]]:
+    """The labels of one file as they are, or of several files combined, and the annotators' agreement.
+
+    One file is read as it always was (its rows may name several annotators, none of whom
+    share a pair, so there is no agreement to measure). Several files are one annotator
+    each, combined by :func:`vpil_data.formats.labels.combine_labels`.
+
+    :param paths: the label files.
+    :param episode_ids: the pool's episode ids.
+    :return: the labels to turn into pairs, and Cohen's κ of every two files (none for one file).
+    """
+    if len(paths) == 1:
+        return read_labels(paths[0], episode_ids), []
+    files = read_label_files(paths, episode_ids)
+    return combine_labels(files), pairwise_agreement(files)
+
+
 def label_pairs(labels, rng: np.random.Generator) -> list[Pair]:
+    """Pairs from labels: a decided pair's better episode to Γ+, a tie's side drawn from ``rng``."""
     pairs = []
     for label in labels:
         if label.verdict == "tie":
@@ -162,15 +201,19 @@ def _file_sha256(path: Path) -> str:
 def run(config: AnnotateConfig, store: Store, progress: Progress = no_progress, force: bool = False) -> StageResult:
     """Annotate the pool; write an ``annotation`` artifact (Γ±, pairs, truth apart)."""
     if config.labels is not None:
-        config = replace(config, labels=str(Path(config.labels).resolve()),
-                         labels_sha256=_file_sha256(Path(config.labels)))
+        # sorted, so the order of --labels does not make a new artifact (combining is symmetric)
+        files = sorted((str(Path(path).resolve()), path) for path in label_paths(config.labels))
+        config = replace(config, labels=_one_or_all([resolved for resolved, _ in files]),
+                         labels_sha256=_one_or_all([_file_sha256(Path(path)) for _, path in files]))
     config.validate()
     pool = Pool.resolve(store, config.pool)
     episodes = pool.episodes()
     tier_of = {row["id"]: row["tier"] for row in episodes}
     rng = np.random.default_rng(config.seed)
+    agreement: list[Agreement] = []
     if config.labels is not None:
-        pairs = label_pairs(read_labels(Path(config.labels), tier_of), rng)
+        labels, agreement = human_labels([Path(p) for p in label_paths(config.labels)], tier_of)
+        pairs = label_pairs(labels, rng)
         plus, minus = [p.plus for p in pairs], [p.minus for p in pairs]
     else:
         experts, others = draw_pool(episodes, config.alpha, config.n_trajectories, config.non_expert_mix, rng)
@@ -200,6 +243,8 @@ def run(config: AnnotateConfig, store: Store, progress: Progress = no_progress, 
         draft.metrics.update({"gamma_plus": len(plus), "gamma_minus": len(minus), "pairs": len(pairs),
                               "decided_pairs": decided, "tied_pairs": len(pairs) - decided,
                               "source": "human" if config.labels else f"simulated ({config.mode})"})
+        if agreement:  # several label files; one file's metrics stay as they were
+            draft.metrics["annotator_agreement"] = [a.as_metrics() for a in agreement]
         progress("annotate", 1, 1)
 
     return find_or_create(store, Annotation, name, plain, [pool], write, force)
