@@ -22,12 +22,11 @@ from vpil_data.errors import InputError
 
 MAX_FILE_BYTES = 16 << 20
 """A label file larger than this is refused (100,000 pairs take about 6 MB)."""
-VERDICTS = ("left", "right", "tie")
-"""What a label may say: which episode of the pair is clearly better, or that they cannot be told apart."""
 MAX_PROBLEMS_LISTED = 20
 """Bad lines named in the error; the rest are counted."""
 VERDICTS = ("left", "right", "tie")
-"""The verdicts a row may give (the schema's enum), in the order agreement counts them."""
+"""The verdicts a row may give (the schema's enum: which episode of the pair is clearly better, or that
+they cannot be told apart), in the order agreement counts them."""
 ANNOTATOR_JOIN = "+"
 """Joins the sorted annotators of a pair labelled in several files (``alice+bob``)."""
 _MIRRORED = {"left": "right", "right": "left", "tie": "tie"}
@@ -78,7 +77,7 @@ def _parse_lines(path: Path) -> list[tuple[int, object]]:
     if path.suffix.lower() == ".csv":
         reader = csv.DictReader(text.splitlines())
         if reader.fieldnames is None or not {"left", "right", "verdict"} <= set(reader.fieldnames):
-            raise InputError(f"{path}: a CSV label file needs the header left,right,verdict[,annotator]")
+            raise InputError(f"{path}: a CSV label file needs the header left,right,verdict[,annotator][,time]")
         rows: list[tuple[int, object]] = []
         for record in reader:
             row: dict[str, object] = {k: v for k, v in record.items() if k is not None and v not in (None, "")}
