@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import json
 from pathlib import Path
+from typing import Callable
 
 import click
 from rich.table import Table
@@ -41,6 +42,24 @@ def _fractions(ctx, param, value):
     """``0.3,0.5`` (or the field's tuple default) as a tuple of floats."""
     return api.parse_fractions(value) if isinstance(value, str) else value
 
+
+
+MCAP_SCENE_FIELDS = ("poses", "frames", "frame_width", "frame_height", "frame_stride")
+
+
+def mcap_scene_options(config_class: type, prefix: str = "") -> Callable[[Callable], Callable]:
+    """``--mcap-poses``, ``--mcap-frames`` and the frames' size and stride, as options for the
+    McapScene fields under ``prefix`` of ``config_class`` (collect's and evaluate's are the same)."""
+    options = [config_option(config_class, prefix + name, "--mcap-" + name.replace("_", "-"),
+                             **({"type": int, "metavar": "STEPS"} if name == "frame_stride" else {}))
+               for name in MCAP_SCENE_FIELDS]
+
+    def decorate(command: Callable) -> Callable:
+        for option in reversed(options):
+            command = option(command)
+        return command
+
+    return decorate
 
 
 def render(table: RowTable, to_stdout: bool = False) -> None:
@@ -120,6 +139,7 @@ def demonstrators_list(store: Store) -> None:
 @config_option(api.CollectConfig, "seed", "--seed")
 @config_option(api.CollectConfig, "deterministic", "--deterministic/--sampled", default=None)
 @config_option(api.CollectConfig, "mcap", "--mcap")
+@mcap_scene_options(api.CollectConfig, "mcap_scene.")
 @config_option(api.CollectConfig, "name", "--name")
 @click.option("--force", is_flag=True, help="make a new version even if this config was run before")
 @pass_store
@@ -346,11 +366,13 @@ def _report_alpha(m: dict) -> None:
 @click.option("--stochastic", is_flag=True, help="sample actions instead of taking the mean")
 @click.option("--mcap", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="log the evaluation episodes to this new MCAP file")
+@mcap_scene_options(api.McapScene)
 @pass_store
 @handle_errors
-def evaluate_command(store: Store, policy_ref, episodes, seed, stochastic, mcap) -> None:
+def evaluate_command(store: Store, policy_ref, episodes, seed, stochastic, mcap, **scene) -> None:
     """Re-run the evaluation of a trained policy."""
-    result = api.evaluate(store, policy_ref, episodes=episodes, seed=seed, deterministic=not stochastic, mcap=mcap)
+    result = api.evaluate(store, policy_ref, episodes=episodes, seed=seed, deterministic=not stochastic, mcap=mcap,
+                          mcap_scene=config_from(api.McapScene, scene))
     table = RowTable(f"evaluation of {result.policy} on {result.env_id}",
                      ["episodes", "return", "normalised", "length", "mode"],
                      [[len(result.returns), f"{result.mean:.1f} ± {result.returns.std():.1f}",

@@ -73,3 +73,11 @@ def test_an_episode_from_another_env_or_seed_is_refused():
 def test_an_env_whose_observation_is_not_its_state_is_refused():
     with pytest.raises(InputError, match="cannot replay InvertedDoublePendulum-v5 episodes: its observation does not hold its state"):
         Replay(EnvSpec("InvertedDoublePendulum-v5"))
+
+
+def test_frames_larger_than_the_models_offscreen_buffer(monkeypatch):
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    episode, *_ = live_episode("InvertedPendulum-v5", seed=1, steps=1)
+    with Replay(EnvSpec("InvertedPendulum-v5"), width=800, height=520) as replay:  # gymnasium's XMLs: 640x480
+        shapes = [replay.frame().shape for _ in replay.play(episode)]
+    assert shapes == [(520, 800, 3)] * 2

@@ -9,7 +9,10 @@ import torch
 
 from conftest import TINY_PPO
 from test_cli import assert_bad_input, vpil
+from vpil_data import api
 from vpil_data.artifacts import Store
+from vpil_data.envs import replay
+from vpil_data.formats import mcap_log
 from vpil_data.errors import InputError
 from vpil_data.formats.tables import read_table, rows
 from vpil_data.imitation import objectives
@@ -188,7 +191,7 @@ def test_alpha_estimate_of_another_annotation(pipeline, annotation):
         train.run(tiny_train(annotation, "compiler-e", alpha_estimate=estimate.ref), store)
 
 
-def test_cli_train_evaluate_and_bad_input(pipeline, annotation, tmp_path):
+def test_cli_train_evaluate_and_bad_input(pipeline, annotation, tmp_path, monkeypatch):
     store, _, _ = pipeline
     result = vpil(store.root, "train", "--annotation", annotation.ref, "--method", "bc", "--eval-episodes", "2",
                   "--name", "cli-bc")
@@ -202,6 +205,21 @@ def test_cli_train_evaluate_and_bad_input(pipeline, annotation, tmp_path):
     episode_channel = next(line for line in inspected.stdout.splitlines() if "/episode" in line)
     assert inspected.returncode == 0 and "2 msgs" in episode_channel
     assert_bad_input(vpil(store.root, "evaluate", "cli-bc", "--mcap", str(log)), "already exists")
+    drawn = tmp_path / "drawn.mcap"
+    shown = vpil(store.root, "evaluate", "cli-bc", "--episodes", "1", "--mcap", str(drawn), "--mcap-poses",
+                 "--mcap-frames", "--mcap-frame-width", "64", "--mcap-frame-height", "48")
+    assert shown.returncode == 0, shown.stderr
+    steps = mcap_log.read_episode(drawn, 0).length
+    counts = {c["topic"]: (c["schema"], c["messages"]) for c in mcap_log.summarise(drawn)["channels"]}
+    # InvertedPendulum: bodies cart and pole; 25 steps a second, so a frame every step
+    assert counts["/tf"] == ("foxglove.FrameTransform", 2 * (steps + 1))
+    assert counts["/camera"] == ("foxglove.CompressedImage", steps + 1)
+    # an env that cannot be replayed is refused before the rollouts, and nothing is written
+    monkeypatch.delitem(replay._EXCLUDED_POSITIONS, "InvertedPendulumEnv")
+    monkeypatch.setattr(evaluate, "run_episodes", lambda *a, **k: pytest.fail("rolled out before refusing"))
+    with pytest.raises(InputError, match="cannot replay InvertedPendulum-v5 episodes"):
+        api.evaluate(store, "cli-bc", mcap=tmp_path / "refused.mcap", mcap_scene=api.McapScene(poses=True))
+    assert not (tmp_path / "refused.mcap").exists()
     assert_bad_input(vpil(store.root, "train", "--annotation", annotation.ref, "--method", "compiler",
                           "--alpha", "2"), "(0, 1]")
     assert_bad_input(vpil(store.root, "train", "--annotation", annotation.ref, "--method", "gail",

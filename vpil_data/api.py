@@ -29,6 +29,7 @@ from typing import Any, Callable, Sequence
 
 from vpil_data.artifacts.store import KINDS, Artifact, Store
 from vpil_data.errors import InputError
+from vpil_data.formats.mcap_scene import McapScene
 from vpil_data.imitation import objectives as _objectives
 from vpil_data.kinds import AlphaEstimate, Annotation, Demonstrators, Occupancy, Policy, Pool
 from vpil_data.rl.ppo import PRESETS as _PRESETS
@@ -54,7 +55,7 @@ from vpil_data.stages.train import TrainConfig
 
 __all__ = [
     "AlphaEstimate", "AnnotateConfig", "Annotation", "CollectConfig", "Demonstrators", "DemonstratorsConfig",
-    "EstimateAlphaConfig", "Occupancy", "OccupancyConfig", "Policy", "Pool", "Store", "TrainConfig", "annotate",
+    "EstimateAlphaConfig", "McapScene", "Occupancy", "OccupancyConfig", "Policy", "Pool", "Store", "TrainConfig", "annotate",
     "collect", "estimate_alpha", "evaluate", "export", "occupancy", "run", "train", "train_demonstrators",
     "run_seeds", "Diverged",
     "DIRECTIONS", "KINDS", "PPO_PRESETS", "PROTOCOLS", "default_samplings", "estimate_alpha_config",
@@ -239,11 +240,13 @@ def train(store: StoreLike, *, annotation: Input, progress: Progress | None = No
 
 
 def evaluate(store: StoreLike, policy: Input, episodes: int = _evaluate.EPISODES, seed: int | None = None,
-             deterministic: bool = True, mcap: str | os.PathLike | None = None) -> _evaluate.Evaluation:
+             deterministic: bool = True, mcap: str | os.PathLike | None = None,
+             mcap_scene: McapScene | None = None) -> _evaluate.Evaluation:
     """Re-run a policy's evaluation on ``episodes`` seeds (default: the training run's own stream),
-    optionally logged to a new MCAP file."""
+    optionally logged to a new MCAP file, with the body poses and frames ``mcap_scene`` asks for."""
     ref = _ref(policy) if isinstance(policy, str) else f"policy/{policy.ref}"
-    return _evaluate.run(ref, _store(store), episodes, seed, deterministic, Path(mcap) if mcap is not None else None)
+    return _evaluate.run(ref, _store(store), episodes, seed, deterministic, Path(mcap) if mcap is not None else None,
+                         mcap_scene)
 
 
 export_pairs = _annotate.export_pairs

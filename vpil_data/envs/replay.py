@@ -71,7 +71,11 @@ class Replay:
         self.excluded = excluded
         self.renderer: mujoco.Renderer | None = None
         if width is not None:
-            self.renderer = mujoco.Renderer(self.model, int(height or width), int(width))
+            width, height = int(width), int(height or width)
+            # the offscreen buffer is the model's (640x480 in gymnasium's XMLs); the renderer cannot draw past it
+            visual = self.model.vis.global_
+            visual.offwidth, visual.offheight = max(visual.offwidth, width), max(visual.offheight, height)
+            self.renderer = mujoco.Renderer(self.model, height, width)
             # Shadows and reflections cost 6x the rest of a frame on a software GL (Mesa's
             # llvmpipe, measured: 133 ms against 20 ms at 320x240) and say nothing about the gait.
             self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0

@@ -13,6 +13,11 @@ and episodes never overlap. Four channels, one JSON message per step each:
 * ``/episode`` (``mcap-episode``): one message per episode, at its last observation:
   seed, tier, demonstrator, length and return.
 
+On request (:class:`~vpil_data.formats.mcap_scene.McapScene`) two more, for Foxglove to draw
+the robot: ``/tf`` (``foxglove.FrameTransform``), every body's pose at every step, and
+``/camera`` (``foxglove.CompressedImage``), rendered frames; :mod:`~vpil_data.formats.mcap_scene`
+describes them.
+
 Why this layout: Foxglove decodes channels whose schema encoding is ``jsonschema`` and
 message encoding ``json`` without plugins, and plots any numeric field
 (``/observation.observation[3]``) against log time. The schema documents registered are
@@ -31,8 +36,8 @@ import os
 import secrets
 import struct
 import zlib
-from collections.abc import Iterable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager, nullcontext
 from datetime import datetime, timezone
 from importlib.resources import files
 from pathlib import Path
@@ -49,8 +54,12 @@ from mcap.writer import CompressionType, Writer
 
 import vpil_data
 import vpil_schemas
+from vpil_data.envs.replay import Replay
+from vpil_data.envs.spec import EnvSpec
 from vpil_data.errors import InputError
+from vpil_data.formats import mcap_scene
 from vpil_data.formats.episode import Episode
+from vpil_data.formats.mcap_scene import McapScene
 
 TOPICS: dict[str, str] = {
     "/observation": "mcap-observation",
@@ -91,6 +100,9 @@ def write_episodes(
     env_id: str,
     dt: float,
     metadata: dict[str, str] | None = None,
+    scene: McapScene | None = None,
+    env: EnvSpec | None = None,
+    progress: Callable[[int], None] | None = None,
 ) -> int:
     """
     Write episodes to a new MCAP file, atomically.
@@ -104,8 +116,18 @@ def write_episodes(
     :param env_id: the Gymnasium id of the env, stored in the ``vpil`` metadata record.
     :param dt: seconds between two steps (the env's control period), > 0.
     :param metadata: more string key-value pairs for the ``vpil`` metadata record.
+    :param scene: body poses and rendered frames to add (:mod:`~vpil_data.formats.mcap_scene`);
+        default none.
+    :param env: the env the episodes were recorded in, needed with ``scene``'s poses or
+        frames (its id must be ``env_id``); they are made by replaying each episode in it.
+    :param progress: called with the number of episodes written so far, after each one.
     :return: the number of messages written.
+    :raises InputError: for bad input, among it episodes of an env that cannot be replayed
+        (before the file is created).
     """
+    scene = scene or McapScene()
+    if scene.drawn and (env is None or env.env_id != env_id):
+        raise ValueError(f"poses and frames need the EnvSpec of {env_id} as env, got {env!r}")
     path = Path(path)
     if path.exists():
         raise InputError(f"{path}: already exists; refusing to overwrite it")
@@ -116,37 +138,41 @@ def write_episodes(
     record = {"env_id": env_id, **(metadata or {})}
     if not all(isinstance(k, str) and isinstance(v, str) for k, v in record.items()):
         raise InputError(f"{path}: metadata keys and values must be strings")
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
-    try:
-        stream = tmp.open("xb")
-    except FileNotFoundError:
-        raise InputError(f"{path}: folder {path.parent} does not exist") from None
-    except OSError as exc:
-        raise InputError(f"{path}: cannot write it ({exc.strerror or exc})") from None
-    try:
-        with stream:
-            count = _write(stream, episodes, path, step_ns=round(dt * 1e9), record=record)
-            stream.flush()
-            os.fsync(stream.fileno())
-        if path.exists():
-            raise InputError(f"{path}: created by someone else while writing; not replaced")
-        os.replace(tmp, path)
-    except BaseException as exc:
-        tmp.unlink(missing_ok=True)
-        if isinstance(exc, OSError):  # a full disk, a folder made read-only meanwhile: bad input, nothing left
+    # the replay opens before the file: an env that cannot be replayed leaves nothing behind
+    with scene.replay(env) if scene.drawn else nullcontext() as replay:
+        tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+        try:
+            stream = tmp.open("xb")
+        except FileNotFoundError:
+            raise InputError(f"{path}: folder {path.parent} does not exist") from None
+        except OSError as exc:
             raise InputError(f"{path}: cannot write it ({exc.strerror or exc})") from None
-        raise
+        try:
+            with stream:
+                count = _write(stream, episodes, path, step_ns=round(dt * 1e9), record=record,
+                               scene=scene, replay=replay, stride=scene.stride(dt), progress=progress)
+                stream.flush()
+                os.fsync(stream.fileno())
+            if path.exists():
+                raise InputError(f"{path}: created by someone else while writing; not replaced")
+            os.replace(tmp, path)
+        except BaseException as exc:
+            tmp.unlink(missing_ok=True)
+            if isinstance(exc, OSError):  # a full disk, a folder made read-only meanwhile: bad input, nothing left
+                raise InputError(f"{path}: cannot write it ({exc.strerror or exc})") from None
+            raise
     return count
 
 
 def _write(
     stream: IO[bytes], episodes: Iterable[Episode], path: Path, *, step_ns: int,
-    record: dict[str, str],
+    record: dict[str, str], scene: McapScene, replay: Replay | None, stride: int,
+    progress: Callable[[int], None] | None,
 ) -> int:
     writer = Writer(stream, compression=_COMPRESSION)
     writer.start(profile="", library=f"vpil {vpil_data.__version__}")
     channels: dict[str, int] = {}
-    for topic, name in TOPICS.items():
+    for topic, name in {**TOPICS, **scene.topics}.items():
         schema_id = writer.register_schema(
             name=vpil_schemas.load(name)["title"],
             encoding=SchemaEncoding.JSONSchema,
@@ -154,41 +180,52 @@ def _write(
         )
         channels[topic] = writer.register_channel(topic, MessageEncoding.JSON, schema_id)
     writer.add_metadata(METADATA_NAME, record)
+    frames = mcap_scene.body_frames(replay.model) if replay is not None else []
     count, start, seen = 0, 0, set[int]()
-    for episode in episodes:
+    for done, episode in enumerate(episodes, start=1):
         obs, actions = _checked(episode, path, seen)
         steps = episode.length
-        for t in range(steps + 1):
-            messages = [("/observation", {"observation": obs[t].tolist()})]
-            if t < steps:
-                messages += [
-                    ("/action", {"action": actions[t].tolist()}),
-                    ("/reward", {
-                        "reward": float(episode.rewards[t]),
-                        "terminated": bool(episode.terminations[t]),
-                        "truncated": bool(episode.truncations[t]),
-                    }),
-                ]
-            else:
-                messages.append(("/episode", {
-                    "seed": int(episode.seed),
-                    "tier": str(episode.tier),
-                    "demonstrator": str(episode.demonstrator),
-                    "length": steps,
-                    "return": episode.total_return,
-                }))
+        # the replay sets the sim to the state of each step in turn, so its poses and frames are the step's
+        for t in replay.play(episode) if replay is not None else range(steps + 1):
+            log_time = start + t * step_ns
+            messages = list(_step_messages(episode, obs, actions, t))
+            if replay is not None:
+                messages += mcap_scene.step_messages(replay, scene, frames, t, log_time, stride)
             for topic, body in messages:
-                head: dict[str, Any] = {"episode_id": int(episode.episode_id)}
-                if topic != "/episode":
-                    head["t"] = t
-                data = json.dumps({**head, **body}, allow_nan=False, separators=(",", ":"))
-                log_time = start + t * step_ns
+                data = json.dumps(body, allow_nan=False, separators=(",", ":"))
                 writer.add_message(channels[topic], log_time=log_time, data=data.encode(),
                                    publish_time=log_time)
                 count += 1
         start += (steps + 1) * step_ns
+        if progress is not None:
+            progress(done)
     writer.finish()
     return count
+
+
+def _step_messages(episode: Episode, obs: np.ndarray, actions: np.ndarray, t: int
+                   ) -> Iterator[tuple[str, dict[str, Any]]]:
+    """The vpil messages of step ``t`` (``/observation``, then ``/action`` and ``/reward`` or ``/episode``)."""
+    steps = episode.length
+    head: dict[str, Any] = {"episode_id": int(episode.episode_id), "t": t}
+    yield "/observation", {**head, "observation": obs[t].tolist()}
+    if t < steps:
+        yield "/action", {**head, "action": actions[t].tolist()}
+        yield "/reward", {
+            **head,
+            "reward": float(episode.rewards[t]),
+            "terminated": bool(episode.terminations[t]),
+            "truncated": bool(episode.truncations[t]),
+        }
+    else:
+        yield "/episode", {
+            "episode_id": int(episode.episode_id),
+            "seed": int(episode.seed),
+            "tier": str(episode.tier),
+            "demonstrator": str(episode.demonstrator),
+            "length": steps,
+            "return": episode.total_return,
+        }
 
 
 def _checked(episode: Episode, path: Path, seen: set[int]) -> tuple[np.ndarray, np.ndarray]:

@@ -13,7 +13,7 @@ import numpy as np
 
 from vpil_data.artifacts.store import Artifact, Store
 from vpil_data.errors import InputError
-from vpil_data.formats import mcap_log, pool_hdf5
+from vpil_data.formats import mcap_log, mcap_scene, pool_hdf5
 from vpil_data.formats.episode import Episode
 from vpil_data.kinds import AlphaEstimate, Annotation, Pool
 from vpil_data.report.tables import RowTable, mean_std
@@ -33,7 +33,11 @@ def inspect(target: str, store: Store, episode: int | None = None, max_steps: in
     if path.is_file():
         suffix = path.suffix.lower()
         if suffix == ".mcap":
-            blocks: list[Block] = [mcap_log.format_summary(mcap_log.summarise(path))]
+            summary = mcap_log.summarise(path)
+            blocks: list[Block] = [mcap_log.format_summary(summary)]
+            drawn = scene_table(summary)
+            if drawn.rows:
+                blocks.append(drawn)
             if episode is not None:
                 blocks.append(episode_table(mcap_log.read_episode(path, episode), max_steps))
             return blocks
@@ -43,6 +47,20 @@ def inspect(target: str, store: Store, episode: int | None = None, max_steps: in
     if path.suffix.lower() in (".mcap", ".h5", ".hdf5"):
         raise InputError(f"no such file {path}")
     return _artifact_blocks(store.resolve(target), episode, max_steps)
+
+
+def scene_table(summary: dict) -> RowTable:
+    """The channels of an MCAP log that Foxglove draws the robot from (body poses, frames), each
+    with its schema, message count and meaning; no rows when the log has none.
+
+    :param summary: :func:`~vpil_data.formats.mcap_log.summarise` of the log.
+    """
+    table = RowTable("robot for Foxglove", ["topic", "schema", "messages", "meaning"])
+    for channel in summary["channels"]:
+        if mcap_scene.TOPICS.get(channel["topic"]) == channel["schema"]:
+            table.rows.append([channel["topic"], channel["schema"], f"{channel['messages']:,}",
+                               mcap_scene.MEANINGS[channel["topic"]]])
+    return table
 
 
 def _artifact_at(folder: Path) -> Artifact:

@@ -8,6 +8,7 @@ from typing import Any, Callable, Generic, Iterator, Protocol, TypeVar
 
 from vpil_data.artifacts.hashing import plain
 from vpil_data.artifacts.store import Artifact, Draft, NotInStore, Store
+from vpil_data.configs import describe
 from vpil_data.envs.spec import environment_versions
 from vpil_data.kinds import Kind
 
@@ -38,9 +39,27 @@ class Diverged(RuntimeError):
         self.seed, self.reason = seed, reason
 
 
-def config_dict(config: Any) -> dict[str, Any]:
-    """A frozen config dataclass as plain JSON types (tuples become lists), for the manifest."""
-    return plain(config)
+def config_dict(config: Any, left_out_when_default: tuple[str, ...] = ()) -> dict[str, Any]:
+    """
+    A frozen config dataclass as plain JSON types (tuples become lists), for the manifest.
+
+    :param config: the config.
+    :param left_out_when_default: fields that stay out of the dict while they hold their default
+        (a nested config: only its settings that differ from its default are kept, and none
+        leaves the field out), so that a field added later keeps the config, and therefore the
+        fingerprint, of every artifact made without it.
+    :return: the config as a dict of plain JSON types.
+    """
+    document = plain(config)
+    for name in left_out_when_default:
+        value, default = document[name], plain(describe(type(config), name).default)
+        if isinstance(value, dict) and isinstance(default, dict):
+            value = {key: setting for key, setting in value.items() if default.get(key) != setting}
+        if value == default or value == {}:
+            del document[name]
+        else:
+            document[name] = value
+    return document
 
 
 @contextlib.contextmanager

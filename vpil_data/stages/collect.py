@@ -8,13 +8,14 @@ on its own recorded seed, with raw observations and the actions the env executed
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from vpil_data.artifacts.store import Draft, Store
 from vpil_data.errors import InputError
 from vpil_data.formats import mcap_log, pool_hdf5
+from vpil_data.formats.mcap_scene import McapScene
 from vpil_data.formats.tables import write_table
 from vpil_data.rl.rollout import run_episodes
 from vpil_data.rl.vec_env import VecEnv
@@ -36,6 +37,10 @@ class CollectConfig:
         mcap: also write ``trajectories.mcap`` for Foxglove.
         n_envs: envs stepped in parallel per tier.
         name: the artifact's name (default: the demonstrators' name ending in ``-pool``).
+        mcap_scene: the robot in ``trajectories.mcap``: body poses and rendered frames
+            (:class:`~vpil_data.formats.mcap_scene.McapScene`; they need ``mcap``). Its settings
+            enter the manifest and the fingerprint only where they differ from the defaults, so a
+            pool collected before they existed is found again.
     """
 
     demonstrators: str
@@ -45,6 +50,7 @@ class CollectConfig:
     mcap: bool = False
     n_envs: int = 8
     name: str | None = None
+    mcap_scene: McapScene = field(default_factory=McapScene)
 
     def validate(self) -> None:
         if self.episodes < 1:
@@ -53,6 +59,7 @@ class CollectConfig:
             raise InputError(f"--seed must be non-negative, got {self.seed}")
         if self.n_envs < 1:
             raise InputError(f"n_envs must be positive, got {self.n_envs}")
+        self.mcap_scene.validate(logged=self.mcap)
 
 
 def episode_seed(seed: int, episode_id: int) -> int:
@@ -70,10 +77,11 @@ def run(config: CollectConfig, store: Store, progress: Progress = no_progress, f
     config.validate()
     source = Demonstrators.resolve(store, config.demonstrators)
     env = source.env
+    config.mcap_scene.check(env)  # an env whose episodes cannot be replayed fails before the rollouts
     tiers = source.tiers()
     name = config.name or source.child_name(Pool.SUFFIX)
     deterministic = bool(source.config.get("deterministic", False)) if config.deterministic is None else config.deterministic
-    plain = config_dict(config) | {"demonstrators": source.ref, "name": name, "env_id": env.env_id,
+    plain = config_dict(config, left_out_when_default=("mcap_scene",)) | {"demonstrators": source.ref, "name": name, "env_id": env.env_id,
                                    "env_kwargs": dict(env.kwargs), "deterministic": deterministic}
     total = config.episodes * len(tiers)
 
@@ -104,7 +112,9 @@ def run(config: CollectConfig, store: Store, progress: Progress = no_progress, f
         write_table(draft.path / EPISODES_FILE, "episodes", table)
         if config.mcap:
             mcap_log.write_episodes(draft.path / MCAP_FILE, pool_hdf5.iter_episodes(draft.path / TRAJECTORIES_FILE),
-                                    env_id=env.env_id, dt=env.describe().dt, metadata={"pool": name})
+                                    env_id=env.env_id, dt=env.describe().dt, metadata={"pool": name},
+                                    scene=config.mcap_scene, env=env,
+                                    progress=lambda done: progress("mcap", done, total))
         returns = np.asarray(table["return"])
         tier_column = np.asarray(table["tier"])
         draft.metrics.update({
