@@ -69,7 +69,8 @@ def test_poses_are_mujocos_xpos_and_xquat_at_the_same_step(logged):
     names = body_names(env_id)
     by_time = defaultdict(dict)
     for _, _, log_time, message in topics["/tf"]:
-        assert message["parent_frame_id"] == "world" and stamp(message) == log_time
+        assert message["parent_frame_id"] == "world"
+        assert stamp(message) == log_time
         by_time[log_time][message["child_frame_id"]] = message
     assert sorted(by_time) == [observed_at[t] for t in range(episode.length + 1)]
     for t in range(episode.length + 1):

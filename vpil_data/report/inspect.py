@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Union
+from typing import Any, Union
 
 import numpy as np
 
@@ -49,7 +49,7 @@ def inspect(target: str, store: Store, episode: int | None = None, max_steps: in
     return _artifact_blocks(store.resolve(target), episode, max_steps)
 
 
-def scene_table(summary: dict) -> RowTable:
+def scene_table(summary: dict[str, Any]) -> RowTable:
     """The channels of an MCAP log that Foxglove draws the robot from (body poses, frames), each
     with its schema, message count and meaning; no rows when the log has none.
 
