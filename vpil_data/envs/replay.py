@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from types import TracebackType
+from typing import Protocol
 
 import gymnasium as gym
 import mujoco
@@ -33,7 +34,19 @@ import numpy as np
 
 from vpil_data.envs.spec import EnvSpec
 from vpil_data.errors import InputError
-from vpil_data.formats.episode import Episode
+
+
+class RecordedEpisode(Protocol):
+    """What a replay reads of an episode (a :class:`vpil_data.formats.episode.Episode` has it).
+
+    Structural, so that the formats that write episodes can replay them (the MCAP log's
+    body poses and frames) without this floor importing theirs.
+    """
+
+    episode_id: int
+    seed: int
+    observations: np.ndarray
+    actions: np.ndarray
 
 # How many leading qpos entries each env leaves out of its observation when
 # exclude_current_positions_from_observation is on (gymnasium v5's defaults).
@@ -83,7 +96,7 @@ class Replay:
             self.camera = _tracking_camera(self.model, getattr(unwrapped.mujoco_renderer, "default_cam_config", None))
 
     # -- the states of an episode -------------------------------------------------------
-    def play(self, episode: Episode) -> Iterator[int]:
+    def play(self, episode: RecordedEpisode) -> Iterator[int]:
         """Set the sim to the state of each observation ``t = 0 … T`` in turn, yielding ``t``.
 
         :raises InputError: when the env's reset with the episode's seed does not give its first

@@ -118,9 +118,7 @@ class McapScene:
         :return: ``frame_stride`` when set, else ``max(1, round(1 / (30 * dt)))``: Hopper's
             0.008 s gives 4 (31 frames per second), HalfCheetah's 0.05 s gives 1 (20).
         """
-        if self.frame_stride is not None:
-            return self.frame_stride
-        return max(1, round(1 / (FRAME_RATE_HZ * dt)))
+        return self.frame_stride if self.frame_stride is not None else frame_stride(dt)
 
     def replay(self, spec: EnvSpec) -> Replay:
         """
@@ -181,13 +179,26 @@ def step_messages(replay: Replay, scene: McapScene, frames: list[str], t: int, l
                              "data": base64.b64encode(jpeg(replay.frame())).decode("ascii")}
 
 
-def jpeg(image: np.ndarray) -> bytes:
+def frame_stride(dt: float, fps: float = FRAME_RATE_HZ) -> int:
     """
-    An RGB image as JPEG bytes.
+    Steps between two drawn frames for about ``fps`` frames per second of the env's time.
+
+    The one rule for every drawn episode (these logs and the labelling page's frames).
+
+    :param dt: seconds between two env steps.
+    :return: the whole number of steps nearest to ``1 / (fps * dt)``, at least 1.
+    """
+    return max(1, round(1 / (fps * dt)))
+
+
+def jpeg(image: np.ndarray, quality: int = JPEG_QUALITY) -> bytes:
+    """
+    An RGB image as JPEG bytes (Pillow's encoder), for every drawn episode.
 
     :param image: ``(height, width, 3)`` uint8 array.
-    :return: the JPEG file's bytes, at quality ``JPEG_QUALITY``.
+    :param quality: Pillow's JPEG quality, 1-95.
+    :return: the JPEG file's bytes.
     """
     buffer = io.BytesIO()
-    Image.fromarray(image).save(buffer, format="JPEG", quality=JPEG_QUALITY)
+    Image.fromarray(image).save(buffer, format="JPEG", quality=quality)
     return buffer.getvalue()

@@ -20,7 +20,6 @@ temporary name and renamed; a file that does not parse is rendered again.
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import os
 import secrets
@@ -32,13 +31,13 @@ from pathlib import Path
 
 import jsonschema
 import numpy as np
-from PIL import Image
 
 import vpil_schemas
 from vpil_data.artifacts.store import Store
 from vpil_data.envs.replay import Replay
 from vpil_data.errors import InputError
 from vpil_data.formats import pool_hdf5
+from vpil_data.formats.mcap_scene import frame_stride, jpeg
 from vpil_data.kinds import Pool
 
 MAGIC = b"VPILFRM1"
@@ -71,7 +70,7 @@ class FrameSettings:
             raise InputError(f"jpeg quality must be between 1 and 95, got {self.jpeg_quality}")
 
     def stride(self, dt: float) -> int:
-        return max(1, round(1.0 / (self.fps * dt)))
+        return frame_stride(dt, self.fps)
 
 
 @dataclass(frozen=True)
@@ -130,9 +129,7 @@ class FrameCache:
         with Replay(self.pool.env, self.settings.width, self.settings.height) as replay:
             for t in replay.play(episode):
                 if t % stride == 0 or t == episode.length:
-                    buffer = io.BytesIO()
-                    Image.fromarray(replay.frame()).save(buffer, format="JPEG", quality=self.settings.jpeg_quality)
-                    jpegs.append(buffer.getvalue())
+                    jpegs.append(jpeg(replay.frame(), self.settings.jpeg_quality))
                     steps.append(t)
         offsets = np.concatenate([[0], np.cumsum([len(j) for j in jpegs])[:-1]]).astype(int)
         header = {
