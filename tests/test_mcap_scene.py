@@ -7,6 +7,7 @@ import io
 import json
 from collections import defaultdict
 from importlib.resources import files
+from types import SimpleNamespace
 
 import jsonschema
 import mujoco
@@ -167,11 +168,21 @@ def test_collect_with_poses_and_frames_end_to_end(pipeline):
     (["--mcap", "--mcap-frames", "--mcap-frame-stride", "0"], ["--mcap-frame-stride must be positive"]),
 ])
 def test_contradicting_scene_options_are_refused(pipeline, args, words):
+    from click.testing import CliRunner
+
+    from vpil_cli import commands  # noqa: F401  (registers the commands)
+    from vpil_cli.main import cli
+
     store, trained, _ = pipeline
-    assert_bad_input(vpil(store.root, "collect", "--demonstrators", f"demonstrators/{trained.ref}", *args), *words)
+
+    def run(*command):  # in process: twelve interpreter starts would cost a minute of the suite
+        result = CliRunner().invoke(cli, ["--store", str(store.root), *command])
+        return SimpleNamespace(returncode=result.exit_code, stderr=result.stderr)
+
+    assert_bad_input(run("collect", "--demonstrators", f"demonstrators/{trained.ref}", *args), *words)
     # evaluate's --mcap names the file; its checks come before the policy is looked up
     evaluate_args = [part for arg in args for part in (["--mcap", "x.mcap"] if arg == "--mcap" else [arg])]
-    assert_bad_input(vpil(store.root, "evaluate", "no-such-policy", *evaluate_args), *words)
+    assert_bad_input(run("evaluate", "no-such-policy", *evaluate_args), *words)
 
 
 def test_collect_refuses_an_env_it_cannot_replay_before_the_rollouts(pipeline, monkeypatch):
