@@ -291,5 +291,6 @@ def test_a_person_labels_five_pairs_in_chromium(label_pool, tmp_path):
     shown = subprocess.run([sys.executable, "-m", "vpil_cli", "--store", str(store.root), "show",
                             f"annotation/{annotated.stdout.strip().splitlines()[-1]}", "--json"],
                            capture_output=True, text=True, check=True)
-    manifest = json.loads(shown.stdout)
-    assert manifest["metrics"]["source"] == "human"
+    metrics = json.loads(shown.stdout)["metrics"]
+    assert metrics["source"] == "human" and (metrics["pairs"], metrics["decided_pairs"], metrics["tied_pairs"]) == (5, 4, 1)
+    assert metrics["gamma_plus"] == metrics["gamma_minus"] == 5  # each pair sends one episode to each side
