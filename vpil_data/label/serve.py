@@ -32,7 +32,10 @@ class LabelServeConfig:
             two files); an existing one is resumed.
         pairs: a ``vpil annotate export-pairs`` file; without it ``n_pairs`` pairs are drawn
             with ``seed`` (and ``alpha``), exactly as ``export-pairs`` draws them.
-        n_pairs, seed, alpha: the drawn pairs.
+        n_pairs: how many pairs are drawn (each episode in one pair at most).
+        seed: seeds the draw of the pairs.
+        alpha: draw the episodes with this expert ratio, as ``export-pairs --alpha`` does
+            (default: uniformly from the pool).
         host: the address to listen on; 127.0.0.1 keeps the page on this machine.
         port: the TCP port (0: any free one).
         token: the secret of the URL (default: a fresh random one each start).
