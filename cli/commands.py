@@ -237,7 +237,7 @@ def label_group() -> None:
 @config_option(api.LabelServeConfig, "annotator", "--annotator", required=True)
 @config_option(api.LabelServeConfig, "out", "--out", type=click.Path(dir_okay=False))
 @config_option(api.LabelServeConfig, "pairs", "--pairs", type=click.Path(dir_okay=False))
-@config_option(api.LabelServeConfig, "n_pairs", "--n")
+@config_option(api.LabelServeConfig, "n_pairs", "--n", type=int)
 @config_option(api.LabelServeConfig, "seed", "--seed")
 @config_option(api.LabelServeConfig, "alpha", "--alpha", type=float)
 @config_option(api.LabelServeConfig, "host", "--host")
@@ -248,12 +248,12 @@ def label_group() -> None:
 @pass_store
 @handle_errors
 def label_serve(store: Store, size: tuple[int, int], **options) -> None:
-    """Serve a local page on which a person labels pairs of pool episodes (← → space, U to undo).
+    """Serve a local page on which a person labels pairs of pool episodes (← → space, U undoes).
 
     Every answer is appended to --out at once (fsynced), in the format annotate --labels reads;
     restarting with the same --out resumes where the person stopped."""
     config = config_from(api.LabelServeConfig, options, **{"frames.width": size[0], "frames.height": size[1]})
-    api.serve_labels(config, store, on_ready=lambda url: err.print(
+    api.serve_labels(config, store, on_stop=err.print, on_ready=lambda url: err.print(
         f"labelling {config.pool} as {config.annotator} into {config.out_path}\nopen {url}\n(Ctrl-C stops; answers are kept)"))
 
 

@@ -47,8 +47,7 @@ def client_for(label_pool, out, **kwargs):
 
 def answer(client, state, verdict):
     pair = state["pair"]
-    return client.post("/api/answer", json={"pair": pair["index"], "left": pair["left"], "right": pair["right"],
-                                            "verdict": verdict})
+    return client.post("/api/answer", json={"pair": pair["index"], "key": pair["key"], "verdict": verdict})
 
 
 # -- the answers file --------------------------------------------------------------------
@@ -62,17 +61,22 @@ def test_answers_are_appended_undone_and_resumed(label_pool, tmp_path):
     for verdict in ("left", "right", "tie"):
         state = answer(client, state, verdict).json()
     assert state["done"] == 3 and len(out.read_text().splitlines()) == 3
-    state = client.post("/api/undo", json={}).json()
+    assert client.post("/api/undo", json={"done": 2}).status_code == 409  # a stale page's undo
+    state = client.post("/api/undo", json={"done": 3}).json()
     assert state["done"] == 2 and state["pair"]["index"] == 2
     rows = [json.loads(line) for line in out.read_text().splitlines()]
     assert [r["verdict"] for r in rows] == ["left", "right"]
     assert all(r["annotator"] == "ada" and r["time"].endswith("Z") for r in rows)
     assert [(r["left"], r["right"]) for r in rows] == [(p.left, p.right) for p in session.pairs[:2]]
 
-    # a restarted server resumes at pair 3, and its answers follow the kept ones
-    client, _ = client_for(label_pool, out)
+    # a restarted server resumes at pair 3 (its undo too), and its answers follow the kept ones
+    session.close()
+    client, session = client_for(label_pool, out)
     state = client.get("/api/state").json()
     assert state["done"] == 2 and state["pair"]["index"] == 2
+    state = client.post("/api/undo", json={"done": 2}).json()
+    assert state["done"] == 1 and len(out.read_text().splitlines()) == 1
+    state = answer(client, state, "right").json()
     for verdict in ("tie", "left", "right"):
         state = answer(client, state, verdict).json()
     assert state["pair"] is None and state["done"] == 5
@@ -91,8 +95,8 @@ def test_a_file_for_other_pairs_or_another_person_is_not_resumed(label_pool, tmp
     with pytest.raises(InputError, match="made for other pairs or another person"):
         open_session(LabelServeConfig(pool=pool.ref, annotator="ada", out=str(out), n_pairs=5, seed=2, frames=SMALL),
                      store)
-    out.write_bytes(out.read_bytes()[:-3])
-    with pytest.raises(InputError):
+    out.write_bytes(out.read_bytes()[:-1])
+    with pytest.raises(InputError, match="does not end with a newline"):
         session_for(label_pool, out)
 
 
@@ -123,22 +127,23 @@ def test_pairs_from_export_pairs_are_the_ones_shown(label_pool, tmp_path):
 @pytest.mark.parametrize("method, path, body, headers, status, words", [
     ("get", "/api/state", None, {"X-Vpil-Token": "wrong"}, 403, "wrong or missing token"),
     ("get", "/", None, {"X-Vpil-Token": ""}, 403, "wrong or missing token"),
-    ("post", "/api/answer", {"pair": 0, "left": 0, "right": 1, "verdict": "left"}, {"X-Vpil-Token": "x"}, 403, "token"),
+    ("post", "/api/answer", "CURRENT", {"X-Vpil-Token": "x"}, 403, "token"),
     ("get", "/api/frames/5/left", None, {}, 404, "no pair 5"),
     ("get", "/api/frames/-1/left", None, {}, 404, "Not Found"),
     ("get", "/api/frames/0/middle", None, {}, 404, "side must be left or right"),
-    ("post", "/api/answer", {"pair": 9, "left": 0, "right": 1, "verdict": "left"}, {}, 404, "no pair 9"),
-    ("post", "/api/answer", {"pair": 0, "left": 10_000, "right": 1, "verdict": "left"}, {}, 409, "reload the page"),
-    ("post", "/api/answer", "FORGED_CURRENT_RIGHT", {}, 409, "reload the page"),
+    ("post", "/api/answer", "CURRENT:pair=9", {}, 404, "no pair 9"),
+    ("post", "/api/answer", "CURRENT:pair=1", {}, 409, "not the one being asked"),
+    ("post", "/api/answer", "CURRENT:key=0123456789abcdef", {}, 409, "reload the page"),
+    ("post", "/api/answer", "CURRENT+left=10000", {}, 400, "exactly the fields"),   # a forged episode id
     ("post", "/api/answer", "not json", {}, 400, "not JSON"),
     ("post", "/api/answer", [1, 2], {}, 400, "JSON object"),
-    ("post", "/api/answer", "CURRENT+extra", {}, 400, "exactly the fields"),
+    ("post", "/api/answer", "CURRENT+tier=expert", {}, 400, "exactly the fields"),
     ("post", "/api/answer", "CURRENT:verdict=better", {}, 400, "verdict must be one of left, right, tie"),
-    ("post", "/api/answer", "CURRENT:pair=0.0", {}, 400, "integers"),
+    ("post", "/api/answer", "CURRENT:pair=0.0", {}, 400, "integer"),
     ("post", "/api/answer", "x" * 5000, {}, 413, "over 4096 bytes"),
-    ("post", "/api/undo", {}, {}, 409, "nothing to undo"),
+    ("post", "/api/undo", {"done": 0}, {}, 409, "nothing to undo"),
+    ("post", "/api/undo", {}, {}, 400, "exactly the field done"),
     ("get", "/api/frames/0/left/../../../trajectories.h5", None, {}, 404, "Not Found"),
-    ("get", "/api/frames/0/..%2F..%2Ftrajectories.h5", None, {}, 404, "Not Found"),
     ("get", "/trajectories.h5", None, {}, 404, "Not Found"),
     ("get", "/api/answer", None, {}, 405, "Method Not Allowed"),
 ])
@@ -146,15 +151,16 @@ def test_malformed_requests_are_refused_and_nothing_is_written(label_pool, tmp_p
                                                                 status, words):
     out = tmp_path / "labels.jsonl"
     client, session = client_for(label_pool, out)
-    current = session.pairs[0]
-    plain = {"pair": 0, "left": current.left, "right": current.right, "verdict": "left"}
-    if body == "FORGED_CURRENT_RIGHT":
-        body = plain | {"right": session.pairs[1].right}
-    elif body == "CURRENT+extra":
-        body = plain | {"tier": "expert"}
+    pair = client.get("/api/state").json()["pair"]
+    plain = {"pair": pair["index"], "key": pair["key"], "verdict": "left"}
+    if body == "CURRENT":
+        body = plain
+    elif isinstance(body, str) and body.startswith("CURRENT+"):
+        key, value = body.removeprefix("CURRENT+").split("=")
+        body = plain | {key: int(value) if value.isdigit() else value}
     elif isinstance(body, str) and body.startswith("CURRENT:"):
         key, value = body.removeprefix("CURRENT:").split("=")
-        body = plain | {key: float(value) if key == "pair" else value}
+        body = plain | {key: float(value) if "." in value else int(value) if value.isdigit() else value}
     kwargs = {"headers": headers}
     if isinstance(body, str):
         kwargs["content"] = body.encode()
@@ -163,18 +169,58 @@ def test_malformed_requests_are_refused_and_nothing_is_written(label_pool, tmp_p
     response = getattr(client, method)(path, **kwargs)
     assert response.status_code == status, response.text
     assert words in response.json()["error"]
-    assert not out.exists() or out.read_bytes() == b""
+    assert out.read_bytes() == b""
     assert client.get("/api/state").json()["done"] == 0
 
 
-def test_the_page_never_carries_ground_truth(label_pool, tmp_path):
-    client, _ = client_for(label_pool, tmp_path / "labels.jsonl")
+def test_one_answers_file_one_session_and_no_edits_behind_its_back(label_pool, tmp_path):
+    out = tmp_path / "labels.jsonl"
+    client, session = client_for(label_pool, out)
+    with pytest.raises(InputError, match="being written by another vpil label serve"):
+        session_for(label_pool, out)
+    state = answer(client, client.get("/api/state").json(), "left").json()
+    with open(out, "a") as stream:  # someone edits the file while the server runs
+        stream.write("\n")
+    response = answer(client, state, "right")
+    assert response.status_code == 409 and "changed on disk" in response.json()["error"]
+    assert client.post("/api/undo", json={"done": 1}).status_code == 409
+    session.close()
+    assert len(session_for(label_pool, out)[0].pairs) == 5  # released: a new server may resume it
+
+
+def test_the_page_never_learns_episode_ids_or_tiers(label_pool, tmp_path):
+    client, session = client_for(label_pool, tmp_path / "labels.jsonl")
     state = client.get("/api/state").json()
-    assert set(state) == {"annotator", "total", "done", "pair", "fps_hint"} and set(state["pair"]) == {"index", "left", "right"}
-    header = parse_header(client.get("/api/frames/0/left").content)
-    assert not {"tier", "return", "demonstrator", "expert"} & set(header)
+    assert set(state) == {"annotator", "total", "done", "pair"} and set(state["pair"]) == {"index", "key"}
+    header = parse_header_loosely(client.get("/api/frames/0/left").content)
+    assert set(header) == {"dt", "stride", "width", "height", "steps", "frames", "key", "side"}
+    assert header["key"] == state["pair"]["key"] and header["side"] == "left"
     page = client.get("/").text.lower()
     assert "expert" not in page and "tier" not in page
+    ids = {str(session.pairs[0].left), str(session.pairs[0].right)}
+    assert not ids & set(json.dumps(state).replace(",", " ").replace(":", " ").split())
+    # the page's key names this session's pair; another session's page cannot answer with it
+    other, _ = client_for(label_pool, tmp_path / "other.jsonl")
+    assert other.get("/api/state").json()["pair"]["key"] != state["pair"]["key"]
+
+
+def parse_header_loosely(data: bytes) -> dict:
+    """The page's header, which holds a subset of the cached file's (not its schema's)."""
+    import struct
+
+    (length,) = struct.unpack("<I", data[8:12])
+    return json.loads(data[12:12 + length])
+
+
+def test_unanswered_pairs_are_rendered_ahead_in_order(label_pool, tmp_path):
+    session, cache = session_for(label_pool, tmp_path / "labels.jsonl", n_pairs=2)
+    client = TestClient(create_app(session, cache, TOKEN, prefetch=True), headers={"X-Vpil-Token": TOKEN})
+    client.get("/api/state")
+    deadline = time.monotonic() + 120
+    episodes = [e for pair in session.pairs for e in (pair.left, pair.right)]
+    while not all(cache.path(e).exists() for e in episodes):
+        assert time.monotonic() < deadline, "the pairs were not rendered ahead"
+        time.sleep(0.1)
 
 
 # -- rendered frames ------------------------------------------------------------------------

@@ -28,7 +28,6 @@ from collections.abc import Iterator
 from types import TracebackType
 from typing import Protocol
 
-import gymnasium as gym
 import mujoco
 import numpy as np
 
@@ -66,14 +65,17 @@ class Replay:
     """
 
     def __init__(self, spec: EnvSpec, width: int | None = None, height: int | None = None) -> None:
+        self.env = spec.make()
         try:
-            self.env = gym.make(spec.env_id, disable_env_checker=True, **dict(spec.kwargs))
-        except gym.error.Error as error:
-            raise InputError(f"cannot replay env {spec.env_id!r}: {str(error).splitlines()[0]}") from None
+            self._open(spec, width, height)
+        except BaseException:
+            self.env.close()
+            raise
+
+    def _open(self, spec: EnvSpec, width: int | None, height: int | None) -> None:
         unwrapped = self.env.unwrapped
         kind = type(unwrapped).__name__
         if kind not in _EXCLUDED_POSITIONS:
-            self.env.close()
             raise InputError(f"cannot replay {spec.env_id} episodes: its observation does not hold its state "
                              f"(replayable: {', '.join(sorted(n.removesuffix('Env') for n in _EXCLUDED_POSITIONS))})")
         self.spec = spec
@@ -88,7 +90,11 @@ class Replay:
             # the offscreen buffer is the model's (640x480 in gymnasium's XMLs); the renderer cannot draw past it
             visual = self.model.vis.global_
             visual.offwidth, visual.offheight = max(visual.offwidth, width), max(visual.offheight, height)
-            self.renderer = mujoco.Renderer(self.model, height, width)
+            try:
+                self.renderer = mujoco.Renderer(self.model, height, width)
+            except (mujoco.FatalError, RuntimeError, ValueError) as error:
+                raise InputError(f"cannot draw {spec.env_id} offscreen ({str(error).splitlines()[0]}); on a machine "
+                                 "without a display set MUJOCO_GL=egl (or osmesa)") from None
             # Shadows and reflections cost 6x the rest of a frame on a software GL (Mesa's
             # llvmpipe, measured: 133 ms against 20 ms at 320x240) and say nothing about the gait.
             self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0

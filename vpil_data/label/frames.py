@@ -30,6 +30,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import jsonschema
+import mujoco
 import numpy as np
 
 import vpil_schemas
@@ -42,6 +43,8 @@ from vpil_data.kinds import Pool
 
 MAGIC = b"VPILFRM1"
 FORMAT = "vpil-label-frames/1"
+PAGE_FIELDS = ("dt", "stride", "width", "height", "steps", "frames")
+"""The header fields the page plays the frames by."""
 
 
 @dataclass(frozen=True)
@@ -85,6 +88,16 @@ class Frames:
         start = _body_start(self.data)
         return [self.data[start + offset:start + offset + length] for offset, length in self.header["frames"]]
 
+    def for_page(self, **fields: object) -> bytes:
+        """The same file with only what the page plays by (and ``fields``) in its header.
+
+        The cached header names the pool, the episode and the render time; the page gets
+        none of them, so nothing it receives tells one episode's tier from another's.
+        """
+        header = {key: self.header[key] for key in PAGE_FIELDS} | fields
+        text = json.dumps(header, separators=(",", ":")).encode()
+        return MAGIC + struct.pack("<I", len(text)) + text + self.data[_body_start(self.data):]
+
 
 class FrameCache:
     """The rendered episodes of one pool, made on first use and kept in the store.
@@ -98,16 +111,16 @@ class FrameCache:
         settings.validate()
         self.pool, self.settings = pool, settings
         self.dt = pool.env.describe().dt
-        key = hashlib.sha256(json.dumps([FORMAT, pool.manifest_sha256, asdict(settings)]).encode()).hexdigest()[:16]
+        # MuJoCo's version too: another renderer draws other pictures from the same states
+        key = hashlib.sha256(json.dumps([FORMAT, pool.manifest_sha256, asdict(settings), mujoco.__version__]).encode())
+        key = key.hexdigest()[:16]
         self.folder = store.root / "cache" / "frames" / pool.name / str(pool.version) / key
         self._locks: dict[int, threading.Lock] = {}
         self._guard = threading.Lock()
+        self.stopping = threading.Event()  # set by the server on shutdown: a render under way gives up
 
     def path(self, episode_id: int) -> Path:
         return self.folder / f"episode-{int(episode_id)}.frames"
-
-    def cached(self, episode_id: int) -> bool:
-        return self._read(episode_id) is not None
 
     def get(self, episode_id: int) -> Frames:
         """The episode's frames, rendered now unless a valid cached file exists."""
@@ -128,6 +141,8 @@ class FrameCache:
         jpegs, steps = [], []
         with Replay(self.pool.env, self.settings.width, self.settings.height) as replay:
             for t in replay.play(episode):
+                if self.stopping.is_set():
+                    raise RenderStopped(f"episode {episode_id}: the server is stopping")
                 if t % stride == 0 or t == episode.length:
                     jpegs.append(jpeg(replay.frame(), self.settings.jpeg_quality))
                     steps.append(t)
@@ -145,13 +160,16 @@ class FrameCache:
     # -- the file -------------------------------------------------------------------------
     def _write(self, episode_id: int, data: bytes) -> None:
         path = self.path(episode_id)
+        staged = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            staged = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
             with open(staged, "xb") as stream:
                 stream.write(data)
+                stream.flush()
+                os.fsync(stream.fileno())
             os.replace(staged, path)
         except OSError as error:
+            staged.unlink(missing_ok=True)
             raise InputError(f"cannot cache rendered frames in {path.parent}: {error.strerror or error}") from None
 
     def _read(self, episode_id: int) -> Frames | None:
@@ -169,6 +187,10 @@ class FrameCache:
         if any(header.get(k) != v for k, v in expected.items()):
             return None
         return Frames(header, data)
+
+
+class RenderStopped(RuntimeError):
+    """A render given up because the server is stopping; nothing is cached."""
 
 
 def parse_header(data: bytes) -> dict:

@@ -7,10 +7,13 @@ web stack (Starlette and uvicorn, the ``vpil[label]`` extra) is imported only to
 
 from __future__ import annotations
 
+import signal
 import socket
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from urllib.parse import quote
 
 from vpil_data.artifacts.store import Store, slug
 from vpil_data.envs.replay import Replay
@@ -19,6 +22,10 @@ from vpil_data.kinds import Pool
 from vpil_data.label.frames import FrameCache, FrameSettings
 from vpil_data.label.session import LabelSession, read_pairs
 from vpil_data.stages.annotate import export_pairs
+
+
+DEFAULT_PAIRS = 50
+"""Pairs drawn when neither ``n_pairs`` nor a pairs file is given."""
 
 
 @dataclass(frozen=True)
@@ -32,10 +39,11 @@ class LabelServeConfig:
             two files); an existing one is resumed.
         pairs: a ``vpil annotate export-pairs`` file; without it ``n_pairs`` pairs are drawn
             with ``seed`` (and ``alpha``), exactly as ``export-pairs`` draws them.
-        n_pairs: how many pairs are drawn (each episode in one pair at most).
+        n_pairs: how many pairs are drawn (each episode in one pair at most; default
+            :data:`DEFAULT_PAIRS`); not with ``pairs``.
         seed: seeds the draw of the pairs.
         alpha: draw the episodes with this expert ratio, as ``export-pairs --alpha`` does
-            (default: uniformly from the pool).
+            (default: uniformly from the pool); not with ``pairs``.
         host: the address to listen on; 127.0.0.1 keeps the page on this machine.
         port: the TCP port (0: any free one).
         token: the secret of the URL (default: a fresh random one each start).
@@ -46,7 +54,7 @@ class LabelServeConfig:
     annotator: str
     out: str | None = None
     pairs: str | None = None
-    n_pairs: int = 50
+    n_pairs: int | None = None
     seed: int = 0
     alpha: float | None = None
     host: str = "127.0.0.1"
@@ -60,25 +68,34 @@ class LabelServeConfig:
 
 
 def open_session(config: LabelServeConfig, store: Store) -> tuple[LabelSession, FrameCache]:
-    """The session and frame cache of ``config``, every input checked before a socket opens."""
+    """The session and frame cache of ``config``, every input checked before a socket opens.
+
+    The answers file is opened (and locked) last, so a refused input leaves no file behind.
+    """
+    if not 0 <= config.port <= 65535:
+        raise InputError(f"--port must be 0 to 65535, got {config.port}")
     pool = Pool.resolve(store, config.pool)
     ids = [row["id"] for row in pool.episodes()]
     if config.pairs is not None:
+        if config.n_pairs is not None or config.alpha is not None:
+            raise InputError("--pairs gives the pairs; --n and --alpha draw them: give one or the other")
         pairs = read_pairs(Path(config.pairs), ids)
     else:
-        pairs = [(p["left"], p["right"]) for p in export_pairs(pool, config.n_pairs, config.seed, config.alpha)]
+        drawn = export_pairs(pool, config.n_pairs or DEFAULT_PAIRS, config.seed, config.alpha)
+        pairs = [(p["left"], p["right"]) for p in drawn]
     out = config.out_path
     store.refuse_output_inside(out, "the labels file")
     if not out.parent.is_dir():
         raise InputError(f"{out}: folder {out.parent} does not exist")
-    session = LabelSession(pairs, out, config.annotator, ids)
     cache = FrameCache(store, pool, config.frames)
-    Replay(pool.env).close()  # a pool of an env that cannot be drawn fails here, not on the first page
-    return session, cache
+    # an env that cannot be drawn, or no OpenGL to draw with, fails here, not on the first page
+    Replay(pool.env, 16, 16).close()
+    return LabelSession(pairs, out, config.annotator, ids), cache
 
-
-def serve(config: LabelServeConfig, store: Store, on_ready: Callable[[str], None] = print) -> None:
-    """Serve the labelling page until interrupted; ``on_ready`` gets the URL to open.
+def serve(config: LabelServeConfig, store: Store, on_ready: Callable[[str], None] = print,
+          on_stop: Callable[[str], None] = print) -> None:
+    """Serve the labelling page until interrupted; ``on_ready`` gets the URL to open, ``on_stop``
+    what was kept.
 
     The socket is bound here, before uvicorn starts, so the URL printed has the real port
     (``--port 0`` picks a free one) and a taken port is a one-line error.
@@ -100,11 +117,27 @@ def serve(config: LabelServeConfig, store: Store, on_ready: Callable[[str], None
         listener.bind((config.host, config.port))
     except OSError as error:
         listener.close()
+        session.close()
         raise InputError(f"cannot listen on {config.host}:{config.port}: {error.strerror or error}") from None
     host = f"[{config.host}]" if family == socket.AF_INET6 else config.host
-    on_ready(f"http://{host}:{listener.getsockname()[1]}/?token={token}")
+    on_ready(f"http://{host}:{listener.getsockname()[1]}/?token={quote(token, safe='')}")
     server = uvicorn.Server(uvicorn.Config(create_app(session, cache, token), log_level="warning"))
+    # uvicorn catches Ctrl-C and SIGTERM itself, shuts down, then re-raises the signal to the
+    # handlers it found: with the CLI's (which raise KeyboardInterrupt to unwind a stage) that
+    # lands inside its event loop. Nothing here needs unwinding (every answer is on disk),
+    # so while it serves the handlers it finds do nothing.
+    quiet = threading.current_thread() is threading.main_thread()
+    handlers = {number: signal.signal(number, _ignore)
+                for number in (signal.SIGINT, signal.SIGTERM)} if quiet else {}
     try:
         server.run(sockets=[listener])
     finally:
+        for number, handler in handlers.items():
+            signal.signal(number, handler)
         listener.close()
+        session.close()
+    on_stop(f"stopped: {session.done} of {len(session.pairs)} pairs answered in {session.out}")
+
+
+def _ignore(number: int, frame: object) -> None:
+    """A signal handler that does nothing: uvicorn has handled the signal by the time it calls this."""

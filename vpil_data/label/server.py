@@ -7,15 +7,18 @@ Routes (every one needs the session's token, as ``?token=`` or the ``X-Vpil-Toke
 * ``GET /api/frames/{pair}/{side}`` the rendered frames of the left or right episode of a
   pair: the only way to a picture, by pair index and side, so no request names a file or
   an episode and no path from a request reaches the file system;
-* ``POST /api/answer`` ``{"pair", "left", "right", "verdict"}``: the ids the page showed
-  must be the current pair's, so a stale tab cannot answer the wrong pair;
-* ``POST /api/undo`` removes the last answer.
+* ``POST /api/answer`` ``{"pair", "key", "verdict"}``: ``key`` is the opaque name
+  ``/api/state`` gave the current pair, so a stale tab cannot answer the wrong pair and the
+  page never learns episode ids (a pool numbers its episodes tier by tier);
+* ``POST /api/undo`` ``{"done"}`` removes the last answer, if the page has seen ``done`` answers.
 
 A wrong token is 403, an unknown pair or side 404, a body that is not a JSON object of
-exactly those fields 400, an answer for another pair than the current one 409, a body over
-4 KB 413; each with ``{"error": "..."}`` and nothing written. After each state request the
-episodes of every pair not yet answered are rendered in the background, in order, so the
-next page usually finds its frames in the cache.
+exactly those fields 400, an answer for another pair than the current one (or a stale
+undo) 409, a body over 4 KB 413, a disk that cannot take the answer 500; each with
+``{"error": "..."}`` and nothing written. Frames are sent with only what the page plays
+them by, and never cached by the browser (their URL names a pair of this session, not an
+episode). After each state request the episodes of every pair not yet answered are rendered
+in the background, in order, so the next page usually finds its frames in the cache.
 """
 
 from __future__ import annotations
@@ -35,11 +38,11 @@ from starlette.routing import Route
 
 from vpil_data.errors import InputError
 from vpil_data.label.frames import FrameCache
-from vpil_data.label.session import AnswerRejected, LabelSession
+from vpil_data.label.session import AnswerRejected, AnswersFileError, LabelSession
 
 MAX_BODY_BYTES = 4096
 SIDES = ("left", "right")
-_ANSWER_FIELDS = {"pair", "left", "right", "verdict"}
+_ANSWER_FIELDS = {"pair", "key", "verdict"}
 
 
 def _error(status: int, message: str) -> JSONResponse:
@@ -89,7 +92,7 @@ def create_app(session: LabelSession, frames: FrameCache, token: str, prefetch: 
     async def state(request: Request) -> Response:
         if prefetch:
             warm_up()
-        return JSONResponse(session.state() | {"fps_hint": frames.settings.fps})
+        return JSONResponse(session.state())
 
     async def episode_frames(request: Request) -> Response:
         index, side = request.path_params["pair"], request.path_params["side"]
@@ -102,10 +105,13 @@ def create_app(session: LabelSession, frames: FrameCache, token: str, prefetch: 
             rendered = await run_in_threadpool(frames.get, pair.left if side == "left" else pair.right)
         except InputError as error:  # an episode that does not replay: the pool's problem, said plainly
             return _error(422, str(error))
-        return Response(rendered.data, media_type="application/octet-stream",
-                        headers={"Cache-Control": "private, max-age=86400"})
+        return Response(rendered.for_page(key=session.key(pair), side=side), media_type="application/octet-stream",
+                        headers={"Cache-Control": "no-store"})
 
     async def read_body(request: Request) -> dict | Response:
+        declared = request.headers.get("content-length", "0")
+        if not declared.isdigit() or int(declared) > MAX_BODY_BYTES:
+            return _error(413, f"request body over {MAX_BODY_BYTES} bytes")
         body = await request.body()
         if len(body) > MAX_BODY_BYTES:
             return _error(413, f"request body over {MAX_BODY_BYTES} bytes")
@@ -117,37 +123,37 @@ def create_app(session: LabelSession, frames: FrameCache, token: str, prefetch: 
             return _error(400, "the request body must be a JSON object")
         return document
 
+    def refused(error: AnswerRejected | AnswersFileError) -> Response:
+        if isinstance(error, AnswersFileError):
+            return _error(500, str(error))
+        return _error(409 if error.conflict else 400, str(error))
+
     async def answer(request: Request) -> Response:
         document = await read_body(request)
         if isinstance(document, Response):
             return document
         if set(document) != _ANSWER_FIELDS:
             return _error(400, f"an answer has exactly the fields {', '.join(sorted(_ANSWER_FIELDS))}")
-        if not all(type(document[k]) is int for k in ("pair", "left", "right")) or type(document["verdict"]) is not str:
-            return _error(400, "pair, left and right are integers and verdict a string")
+        if type(document["pair"]) is not int or not all(type(document[k]) is str for k in ("key", "verdict")):
+            return _error(400, "pair is an integer, key and verdict are strings")
         index = document["pair"]
         if not 0 <= index < len(session.pairs):
             return _error(404, f"no pair {index}: the session has pairs 0 to {len(session.pairs) - 1}")
-        pair = session.pairs[index]
-        if (document["left"], document["right"]) != (pair.left, pair.right):
-            return _error(409, f"pair {index} is episodes ({pair.left}, {pair.right}), not "
-                               f"({document['left']}, {document['right']}); reload the page")
         try:
-            return JSONResponse(session.answer(index, document["verdict"]))
-        except AnswerRejected as error:
-            status = 400 if "verdict" in str(error) else 409
-            return _error(status, str(error))
+            return JSONResponse(session.answer(index, document["key"], document["verdict"]))
+        except (AnswerRejected, AnswersFileError) as error:
+            return refused(error)
 
     async def undo(request: Request) -> Response:
         document = await read_body(request)
         if isinstance(document, Response):
             return document
-        if document:
-            return _error(400, "undo takes no fields")
+        if set(document) != {"done"} or type(document["done"]) is not int:
+            return _error(400, "undo takes exactly the field done, an integer: the answers the page has seen")
         try:
-            return JSONResponse(session.undo())
-        except AnswerRejected as error:
-            return _error(409, str(error))
+            return JSONResponse(session.undo(document["done"]))
+        except (AnswerRejected, AnswersFileError) as error:
+            return refused(error)
 
     routes = [
         Route("/", guarded(index)),
@@ -160,6 +166,7 @@ def create_app(session: LabelSession, frames: FrameCache, token: str, prefetch: 
     @contextlib.asynccontextmanager
     async def lifespan(app: Starlette):
         yield
+        frames.stopping.set()  # a render under way stops at its next frame
         background.shutdown(wait=False, cancel_futures=True)
 
     async def http_error(request: Request, error: HTTPException) -> Response:

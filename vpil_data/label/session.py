@@ -14,8 +14,11 @@ their rendered frames. Tiers and returns, the ground truth, never leave the pool
 
 from __future__ import annotations
 
+import fcntl
+import hashlib
 import json
 import os
+import secrets
 import threading
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -23,7 +26,7 @@ from pathlib import Path
 from typing import Collection
 
 from vpil_data.errors import InputError
-from vpil_data.formats.labels import VERDICTS, read_labels
+from vpil_data.formats.labels import ANNOTATOR_JOIN, VERDICTS, read_labels
 
 ANNOTATOR_MAX = 100  # the schema's maxLength
 
@@ -38,30 +41,57 @@ class LabelPair:
 
 
 class AnswerRejected(ValueError):
-    """An answer the session refuses (not the current pair, a verdict not offered); nothing written."""
+    """An answer or undo the session refuses; nothing written.
+
+    ``conflict`` marks one that is well formed but does not fit the session's state (another
+    pair, a stale page, a file changed on disk), as opposed to a malformed one.
+    """
+
+    def __init__(self, message: str, conflict: bool = True) -> None:
+        super().__init__(message)
+        self.conflict = conflict
 
 
 class LabelSession:
     """The pairs one annotator is asked about and the answers file they go to.
 
+    The file stays open and locked (``flock``) while the session lives, so a second server on
+    the same file is refused, and its size is checked before every append and undo, so an
+    edit behind the session's back is refused rather than truncated over. Call :meth:`close`
+    (or use the session as a context manager) to release it.
+
     :param pairs: ``(left, right)`` episode ids, in the order they are shown.
     :param out: the answers file (JSONL); created when missing, resumed when present.
     :param annotator: the person's name, written on every line.
     :param episode_ids: the pool's episode ids, against which ``out`` is checked.
-    :raises InputError: for an empty annotator name, pairs that reuse an episode, or an
-        existing ``out`` that is not a prefix of these pairs' answers by this annotator.
+    :raises InputError: for a bad annotator name, an ``out`` that is not ``.jsonl``, is locked
+        by another session, or is not a prefix of these pairs' answers by this annotator.
     """
 
     def __init__(self, pairs: list[tuple[int, int]], out: Path, annotator: str, episode_ids: Collection[int]) -> None:
         annotator = annotator.strip()
-        if not annotator or len(annotator) > ANNOTATOR_MAX:
-            raise InputError(f"--annotator must be a name of 1 to {ANNOTATOR_MAX} characters")
+        if not annotator or len(annotator) > ANNOTATOR_MAX or ANNOTATOR_JOIN in annotator:
+            raise InputError(f"--annotator must be a name of 1 to {ANNOTATOR_MAX} characters without "
+                             f"{ANNOTATOR_JOIN!r} (it joins names when annotate combines files)")
         self.pairs = [LabelPair(i, int(left), int(right)) for i, (left, right) in enumerate(pairs)]
         self.out, self.annotator = Path(out), annotator
+        if self.out.suffix.lower() != ".jsonl":
+            raise InputError(f"--out {self.out}: the answers file is JSONL; name it *.jsonl")
+        self._secret = secrets.token_bytes(16)
         self._lock = threading.Lock()
         self._line_starts: list[int] = []
         if self.out.exists() and self.out.stat().st_size > 0:
             self._resume(episode_ids)
+        try:
+            self._descriptor = os.open(self.out, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o644)
+        except OSError as error:
+            raise InputError(f"cannot write the answers file {self.out}: {error.strerror}") from None
+        try:
+            fcntl.flock(self._descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(self._descriptor)
+            raise InputError(f"{self.out} is being written by another vpil label serve; use another --out") from None
+        self._end = os.fstat(self._descriptor).st_size
 
     def _resume(self, episode_ids: Collection[int]) -> None:
         labels = read_labels(self.out, episode_ids)
@@ -76,7 +106,9 @@ class LabelSession:
         if not data.endswith(b"\n"):
             raise InputError(f"{self.out} does not end with a newline: its last line is cut; mend it or use another --out")
         starts = [0] + [i + 1 for i, byte in enumerate(data) if byte == 0x0A][:-1]
-        self._line_starts = [s for s in starts if data[s:s + 1].strip()]  # blank lines are not answers
+        # blank lines are not answers (read_labels skips them too)
+        self._line_starts = [s for s in starts if data[s:data.index(b"\n", s)].strip()]
+        assert len(self._line_starts) == len(labels)
 
     # -- state ----------------------------------------------------------------------------
     @property
@@ -88,63 +120,101 @@ class LabelSession:
         """The pair to answer next, None when every pair is answered."""
         return self.pairs[self.done] if self.done < len(self.pairs) else None
 
+    def key(self, pair: LabelPair) -> str:
+        """What the page calls ``pair``: opaque, so the page never learns episode ids (a pool
+        numbers its episodes tier by tier, so an id would tell the tier)."""
+        digest = hashlib.sha256(self._secret + f"{pair.index}:{pair.left}:{pair.right}".encode())
+        return digest.hexdigest()[:16]
+
     def state(self) -> dict:
         current = self.current
         return {"annotator": self.annotator, "total": len(self.pairs), "done": self.done,
-                "pair": None if current is None else {"index": current.index, "left": current.left, "right": current.right}}
+                "pair": None if current is None else {"index": current.index, "key": self.key(current)}}
 
     # -- answers --------------------------------------------------------------------------
-    def answer(self, index: int, verdict: str) -> dict:
-        """Record ``verdict`` on pair ``index`` (which must be the current one); durable on return.
+    def answer(self, index: int, key: str, verdict: str) -> dict:
+        """Record ``verdict`` on pair ``index`` (the current one, named by its :meth:`key`); durable on return.
 
-        :raises AnswerRejected: for another pair than the current one or a verdict not in
-            ``left``, ``right``, ``tie``.
+        :raises AnswerRejected: for a verdict not in ``left``, ``right``, ``tie``, another pair
+            than the current one, a key that is not that pair's (a stale page), or an answers
+            file changed on disk.
         """
         if verdict not in VERDICTS:
-            raise AnswerRejected(f"verdict must be one of {', '.join(VERDICTS)}, got {verdict!r}")
+            raise AnswerRejected(f"verdict must be one of {', '.join(VERDICTS)}, got {verdict!r}", conflict=False)
         with self._lock:
             current = self.current
             if current is None:
                 raise AnswerRejected(f"all {len(self.pairs)} pairs are answered")
             if index != current.index:
-                raise AnswerRejected(f"pair {index} is not the one being asked (pair {current.index})")
+                raise AnswerRejected(f"pair {index} is not the one being asked (pair {current.index}); reload the page")
+            if key != self.key(current):
+                raise AnswerRejected(f"pair {index} is not the pair this page shows; reload the page")
             row = {"left": current.left, "right": current.right, "verdict": verdict, "annotator": self.annotator,
                    "time": datetime.now(timezone.utc).isoformat(timespec="seconds").replace("+00:00", "Z")}
-            start = self._append((json.dumps(row) + "\n").encode())
-            self._line_starts.append(start)
+            self._append((json.dumps(row) + "\n").encode())
             return self.state()
 
-    def undo(self) -> dict:
+    def undo(self, done: int) -> dict:
         """Remove the last answer (its line, truncated away and fsynced).
 
-        :raises AnswerRejected: when there is nothing to undo.
+        :param done: how many answers the page believes there are, so that a stale page
+            cannot undo an answer it never showed.
+        :raises AnswerRejected: when there is nothing to undo, ``done`` is not the count, or the
+            answers file changed on disk.
         """
         with self._lock:
+            if done != self.done:
+                raise AnswerRejected(f"the page shows {done} answers, the file has {self.done}; reload the page")
             if not self._line_starts:
                 raise AnswerRejected("nothing to undo")
+            self._check_unchanged()
             start = self._line_starts[-1]
-            with open(self.out, "r+b") as stream:
-                stream.truncate(start)
-                os.fsync(stream.fileno())
+            os.ftruncate(self._descriptor, start)
+            os.fsync(self._descriptor)
             self._line_starts.pop()
+            self._end = start
             return self.state()
 
-    def _append(self, line: bytes) -> int:
-        created = not self.out.exists()
-        descriptor = os.open(self.out, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    def _check_unchanged(self) -> None:
+        if os.fstat(self._descriptor).st_size != self._end or not self.out.exists():
+            raise AnswerRejected(f"{self.out} changed on disk while this session wrote it; restart vpil label serve")
+
+    def _append(self, line: bytes) -> None:
+        self._check_unchanged()
+        start = self._end
         try:
-            start = os.lseek(descriptor, 0, os.SEEK_END)
-            os.write(descriptor, line)
-            os.fsync(descriptor)
-        finally:
-            os.close(descriptor)
-        if created:  # the new name must survive a crash too
+            written = os.write(self._descriptor, line)
+            if written != len(line):
+                raise OSError(f"wrote {written} of {len(line)} bytes")
+            os.fsync(self._descriptor)
+        except OSError as error:  # a full disk: leave the file as it was, say so
+            os.ftruncate(self._descriptor, start)
+            raise AnswersFileError(f"cannot write to {self.out}: {getattr(error, 'strerror', None) or error}") from None
+        if start == 0:  # the new name must survive a crash too
             folder = os.open(self.out.parent, os.O_RDONLY)
             try:
                 os.fsync(folder)
             finally:
                 os.close(folder)
-        return start
+        self._line_starts.append(start)
+        self._end = start + len(line)
+
+    # -- lifetime --------------------------------------------------------------------------
+    def close(self) -> None:
+        """Release the answers file (its lock and descriptor); idempotent."""
+        if self._descriptor >= 0:
+            os.close(self._descriptor)
+            self._descriptor = -1
+
+    def __enter__(self) -> "LabelSession":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class AnswersFileError(RuntimeError):
+    """The answers file could not be written (the disk, not the answer); nothing was kept."""
 
 
 def read_pairs(path: Path, episode_ids: Collection[int]) -> list[tuple[int, int]]:
