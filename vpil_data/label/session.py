@@ -8,8 +8,9 @@ answered in order: the file's lines are the first pairs of the list, which is ho
 server finds where the person stopped (and how it refuses a file made for other pairs).
 Undo removes the last line by truncating the file to where it began (fsynced too).
 
-What the page may learn is limited to what a labeller needs: the pair's two episode ids and
-their rendered frames. Tiers and returns, the ground truth, never leave the pool.
+What the page may learn is limited to what a labeller needs: an opaque key per pair and the
+rendered frames. Tiers and returns, the ground truth, never leave the pool, and neither do
+episode ids, which a pool hands out tier by tier.
 """
 
 from __future__ import annotations
