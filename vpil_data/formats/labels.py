@@ -142,6 +142,32 @@ def read_labels(path: Path, episode_ids: Collection[int]) -> list[Label]:
     return labels
 
 
+def read_pairs(path: Path, episode_ids: Collection[int]) -> list[tuple[int, int]]:
+    """The pairs of a ``vpil annotate export-pairs`` file (``{"left", "right"}`` rows, no verdict), checked.
+
+    Read as label files are (:func:`_parse_lines`: the size limit, JSONL or CSV), each row's
+    ids checked against the pool and for an episode used twice.
+
+    :raises InputError: naming the line of a malformed row, an unknown id or an episode used twice.
+    """
+    known, seen, pairs = set(int(i) for i in episode_ids), {}, []
+    for number, row in _parse_lines(Path(path)):
+        if isinstance(row, str):
+            raise InputError(f"{path} line {number}: {row}")
+        if not (isinstance(row, dict) and all(type(row.get(k)) is int for k in ("left", "right"))):
+            raise InputError(f"{path} line {number}: a pair is {{\"left\": id, \"right\": id}}, got {str(row)[:80]}")
+        for episode in (row["left"], row["right"]):
+            if episode not in known:
+                raise InputError(f"{path} line {number}: unknown episode id {episode}")
+            if episode in seen:
+                raise InputError(f"{path} line {number}: episode {episode} already used on line {seen[episode]}")
+            seen[episode] = number
+        pairs.append((row["left"], row["right"]))
+    if not pairs:
+        raise InputError(f"{path}: no pairs")
+    return pairs
+
+
 def _listed(problems: list[str]) -> str:
     """The first :data:`MAX_PROBLEMS_LISTED` problems joined, the rest counted."""
     more = len(problems) - MAX_PROBLEMS_LISTED

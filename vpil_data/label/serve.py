@@ -20,7 +20,8 @@ from vpil_data.envs.replay import Replay
 from vpil_data.errors import InputError
 from vpil_data.kinds import Pool
 from vpil_data.label.frames import FrameCache, FrameSettings
-from vpil_data.label.session import LabelSession, read_pairs
+from vpil_data.formats.labels import read_pairs
+from vpil_data.label.session import LabelSession
 from vpil_data.stages.annotate import export_pairs
 
 

@@ -216,34 +216,3 @@ class LabelSession:
 
 class AnswersFileError(RuntimeError):
     """The answers file could not be written (the disk, not the answer); nothing was kept."""
-
-
-def read_pairs(path: Path, episode_ids: Collection[int]) -> list[tuple[int, int]]:
-    """The pairs of a ``vpil annotate export-pairs`` file (JSONL ``{"left", "right"}``), checked.
-
-    :raises InputError: naming the line of a malformed row, an unknown id or an episode used twice.
-    """
-    known, seen, pairs = set(int(i) for i in episode_ids), {}, []
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as error:
-        raise InputError(f"cannot read pairs file {path}: {getattr(error, 'strerror', None) or error}") from None
-    for number, line in enumerate(text.splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError as error:
-            raise InputError(f"{path} line {number}: not JSON ({error.msg})") from None
-        if not (isinstance(row, dict) and all(type(row.get(k)) is int for k in ("left", "right"))):
-            raise InputError(f"{path} line {number}: a pair is {{\"left\": id, \"right\": id}}, got {line.strip()[:80]}")
-        for episode in (row["left"], row["right"]):
-            if episode not in known:
-                raise InputError(f"{path} line {number}: unknown episode id {episode}")
-            if episode in seen:
-                raise InputError(f"{path} line {number}: episode {episode} already used on line {seen[episode]}")
-            seen[episode] = number
-        pairs.append((row["left"], row["right"]))
-    if not pairs:
-        raise InputError(f"{path}: no pairs")
-    return pairs
