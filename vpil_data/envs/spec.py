@@ -8,6 +8,7 @@ define the dynamics.
 from __future__ import annotations
 
 import importlib.metadata
+import logging
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -15,6 +16,29 @@ import gymnasium as gym
 import numpy as np
 
 from vpil_data.errors import InputError
+
+_mujoco_log = logging.getLogger("vpil.mujoco")
+_mujoco_warnings_seen: set[str] = set()
+
+
+def _log_mujoco_warning_once(text: str) -> None:
+    if text not in _mujoco_warnings_seen:
+        _mujoco_warnings_seen.add(text)
+        _mujoco_log.warning("MuJoCo: %s", text)
+
+
+def _route_mujoco_warnings() -> None:
+    """Send MuJoCo's warnings to :mod:`logging`, each text once per process.
+
+    MuJoCo's own handler prints every warning to standard output and appends it to
+    ``MUJOCO_LOG.TXT`` in the working directory. HalfCheetah-v5's model warns (its deprecated
+    ``settotalmass``) at every load, so each env made, in every worker, added two lines to the
+    output and to a file the user never asked for. A handler someone else installed is kept.
+    """
+    import mujoco
+
+    if mujoco.get_mju_user_warning() is None:
+        mujoco.set_mju_user_warning(_log_mujoco_warning_once)
 
 
 @dataclass(frozen=True)
@@ -31,6 +55,7 @@ class EnvSpec:
 
     def make(self) -> gym.Env:
         """Build the env; raise :class:`InputError` for an unknown id or a non-Box action space."""
+        _route_mujoco_warnings()
         try:
             env = gym.make(self.env_id, disable_env_checker=True, **dict(self.kwargs))
         except gym.error.Error as error:
