@@ -9,6 +9,7 @@ from vpil_data.imitation import airl, cail, objectives
 from vpil_data.imitation.adversarial import AdversarialConfig, AdversarialTrainer
 from vpil_data.imitation.discriminator import DiscriminatorConfig
 from vpil_data.rl import ppo
+from vpil_data.rl.policy import ActorCritic, PolicyConfig, StackedActorCritic
 from vpil_data.rl.vec_env import VecEnv
 from vpil_data.stages import annotate
 
@@ -80,7 +81,35 @@ def test_airl_refuses_a_gradient_penalty():
                                GAMMA, False)
 
 
-def test_the_rollouts_rows_carry_next_states_ends_and_log_probabilities(pipeline):
+def test_the_clipped_log_probability_is_a_distribution_over_the_bounded_actions():
+    policy = StackedActorCritic([ActorCritic(1, 1, PolicyConfig(), generator=torch.Generator().manual_seed(0))])
+    low, high = np.array([-1.0]), np.array([1.0])
+    inside = torch.linspace(-1, 1, 20_001, dtype=torch.float64)[1:-1]
+    for mean, log_std in [(0.0, -1.0), (0.3, 0.0), (-0.8, 1.5), (2.0, 0.5)]:
+        policy.log_std.data.fill_(log_std)
+        at = lambda actions: policy.clipped_log_prob(torch.full((1, len(actions), 1), mean, dtype=torch.float64),  # noqa: E731
+                                                     torch.as_tensor(actions, dtype=torch.float64).reshape(1, -1, 1),
+                                                     low, high)[0]
+        density = at(inside).detach().exp()
+        mass_at_bounds = at([-1.0, 1.0]).detach().exp()
+        # the density inside integrates with the masses at the bounds to one
+        assert float(torch.trapezoid(density, inside) + mass_at_bounds.sum()) == pytest.approx(1.0, abs=1e-4)
+        normal = torch.distributions.Normal(mean, float(np.exp(log_std)))
+        assert torch.allclose(mass_at_bounds, torch.stack([normal.cdf(torch.tensor(-1.0)), 1 - normal.cdf(torch.tensor(1.0))]
+                                                          ).double(), atol=1e-6)
+        assert torch.allclose(at(inside[::1000]).detach(), normal.log_prob(inside[::1000]).double(), atol=1e-6)
+    # past the bounds a wider Gaussian earns no more −log π: what made sampled-density AIRL widen
+    policy.log_std.data.fill_(3.0)
+    samples = torch.randn(1, 10_000, 1, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * np.exp(3.0)
+    bonus = lambda log_pi: float(-log_pi.detach().mean())  # noqa: E731
+    zeros = torch.zeros_like(samples)
+    clipped = bonus(policy.clipped_log_prob(zeros, samples.clamp(-1, 1), low, high))
+    unclipped = bonus(policy.log_prob(zeros, samples))
+    assert clipped < 2 * np.log(2) < unclipped - 2
+
+
+@pytest.mark.parametrize("log_probability", ["clipped", "sampled"])
+def test_the_rollouts_rows_carry_next_states_ends_and_log_probabilities(pipeline, log_probability):
     store, _, pool = pipeline
     annotation = annotate.run(annotate.AnnotateConfig(pool.ref, 0.5, 4, seed=2, name="airl-ann"), store).artifact
     gamma, spec = annotation.gamma(), pool.env
@@ -88,15 +117,28 @@ def test_the_rollouts_rows_carry_next_states_ends_and_log_probabilities(pipeline
     rows = airl.demonstration_rows(gamma.plus.observations, gamma.plus.actions, gamma.plus.trajectories)
     config = AdversarialConfig(ppo=ppo.preset("default", **TINY_PPO))
     trainer = AdversarialTrainer(info, {objectives.GAMMA_PLUS: rows}, {objectives.GAMMA_PLUS: gamma.plus.trajectories},
-                                 objectives.airl(), config, 10_000, [0, 1])
+                                 objectives.airl(), config, 10_000, [0, 1],
+                                 airl=airl.AIRLConfig(log_probability=log_probability))
+    trainer.learner.policy.log_std.data.fill_(np.log(4 * info.action_high.max()))  # so that many samples are clipped
     with VecEnv(spec, 2 * config.ppo.n_envs, 1) as envs:
         trainer.learner.start(envs)
         rollout = trainer.learner.collect(envs)
     samples = trainer._policy_samples(rollout)  # (K, n_steps * n_envs, ·), time-major per seed
     n_steps, n_envs, o, a = config.ppo.n_steps, config.ppo.n_envs, info.obs_dim, info.act_dim
+    observations, actions = rollout.transitions()
+    clipped = np.clip(actions, info.action_low, info.action_high)
+    assert (clipped != actions).any(axis=-1).mean() > 0.3
+    with torch.no_grad():  # the demonstrations' log π: the same function, on their (clipped) actions
+        of_clipped = trainer.discriminator.log_policy(torch.as_tensor(observations), torch.as_tensor(clipped)).numpy()
+        assert np.allclose(of_clipped, trainer.learner.log_probability(
+            torch.as_tensor(observations), torch.as_tensor(clipped), clipped=log_probability == "clipped").numpy())
     for k in range(2):
         grid = samples[k].reshape(n_steps, n_envs, -1)
-        assert np.array_equal(grid[..., -1], rollout.log_probs[:, k])
+        if log_probability == "sampled":  # the density PPO drew the sample with
+            assert np.array_equal(grid[..., -1], rollout.log_probs[:, k])
+        else:  # of the action the env ran, as the demonstrations' is
+            assert np.allclose(samples[k, :, -1], of_clipped[k], atol=1e-5)
+            assert not np.allclose(grid[..., -1], rollout.log_probs[:, k], atol=1e-3)
         assert np.array_equal(grid[..., 2 * o + a], rollout.dones[:, k])
         going = rollout.dones[:-1, k] == 0
         assert np.array_equal(grid[:-1, :, o + a:2 * o + a][going], rollout.raw_obs[1:, k][going])

@@ -10,16 +10,18 @@ the only thing the methods change (:mod:`vpil_data.imitation.objectives`).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
+import torch
 
 from vpil_data.envs.spec import EnvInfo
 from vpil_data.formats.episode import state_action
 from vpil_data.errors import InputError
 from vpil_data.imitation.discriminator import DiscriminatorConfig, DiscriminatorTrainer
-from vpil_data.imitation.airl import AIRLDiscriminator, policy_rows
+from vpil_data.imitation.airl import AIRLConfig, AIRLDiscriminator, policy_rows
 from vpil_data.imitation.cail import CAILDiscriminator
 from vpil_data.imitation.objectives import AIRL, CAIL, Objective, REWARDS
 from vpil_data.imitation.preferences import LEARNED, LearnedReward
@@ -66,23 +68,25 @@ class AdversarialTrainer:
 
     def __init__(self, info: EnvInfo, sources: dict[str, np.ndarray], trajectories: dict[str, np.ndarray],
                  objective: Objective | Sequence[Objective], config: AdversarialConfig, total_steps: int,
-                 seeds: int | Sequence[int], state_only: bool = False,
+                 seeds: int | Sequence[int], airl: AIRLConfig = AIRLConfig(),
                  labelled: Sequence[dict[int, float]] | None = None, confidence_learning_rate: float = 1e-2) -> None:
         config.validate()
         first = objective if isinstance(objective, Objective) else objective[0]
         learner = PPO(info, config.ppo, total_steps, seeds)
         discriminator_seeds = [seed + 1 for seed in learner.seeds]
-        airl_form = (info.obs_dim, info.act_dim, config.ppo.gamma, state_only)
+        airl_form = (info.obs_dim, info.act_dim, config.ppo.gamma, airl.state_only)
         if first.name in (AIRL, CAIL):  # sources hold airl.demonstration_rows; the logit needs log π
             discriminator = (AIRLDiscriminator(sources, trajectories, objective, config.discriminator,
                                                discriminator_seeds, *airl_form) if first.name == AIRL else
                              CAILDiscriminator(sources, trajectories, objective, config.discriminator,
                                                discriminator_seeds, *airl_form, labelled, confidence_learning_rate))
-            discriminator.log_policy = learner.log_probability
+            discriminator.log_policy = functools.partial(learner.log_probability,
+                                                         clipped=airl.log_probability == "clipped")
         else:
             discriminator = DiscriminatorTrainer(sources, trajectories, objective, config.discriminator,
                                                  discriminator_seeds)
         self._setup(info, config, learner, discriminator, config.reward or first.reward)
+        self.airl = airl
 
     @classmethod
     def on_learned_reward(cls, info: EnvInfo, reward: LearnedReward, config: AdversarialConfig, total_steps: int,
@@ -129,8 +133,12 @@ class AdversarialTrainer:
                                 ).reshape(*observations.shape[:2], -1)
         following = np.concatenate([rollout.raw_obs[1:], self.learner.obs[None]])  # s' (n_steps, K, n_envs, obs)
         per_seed = lambda x: np.swapaxes(x, 0, 1).reshape(x.shape[1], -1, *x.shape[3:])  # noqa: E731
-        return policy_rows(observations, clipped, per_seed(following), per_seed(rollout.dones),
-                           per_seed(rollout.log_probs))
+        if self.airl.log_probability == "clipped":  # log π of the action the env ran
+            with torch.no_grad():
+                log_probs = self.discriminator.log_policy(torch.as_tensor(observations), torch.as_tensor(clipped)).numpy()
+        else:  # of the sample before clipping, as PPO drew it
+            log_probs = per_seed(rollout.log_probs)
+        return policy_rows(observations, clipped, per_seed(following), per_seed(rollout.dones), log_probs)
 
     def state(self, k: int = 0) -> dict:
         """Seed ``k``'s learner and discriminator: the dict a solo trainer of that seed saves."""

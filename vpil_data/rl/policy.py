@@ -241,6 +241,24 @@ class StackedActorCritic(nn.Module):
         z = (actions - mean) * torch.exp(-log_std)
         return (-0.5 * z.pow(2) - log_std - _HALF_LOG_2PI).sum(-1)
 
+    def clipped_log_prob(self, mean: torch.Tensor, actions: torch.Tensor, low: np.ndarray, high: np.ndarray
+                         ) -> torch.Tensor:
+        """(K, n) log-likelihoods of ``actions`` as the env ran them, clipped to [low, high]
+        (Fujita & Maeda 2018, "Clipped Action Policy Gradient"): a dimension inside the bounds
+        has the Gaussian's log density, one at a bound the log of the Gaussian's mass beyond it.
+
+        Unlike the density of the sample before clipping, this stays bounded as the std grows:
+        past the bounds a wider Gaussian only moves mass onto them, which the env cannot tell
+        from a narrower one that reaches them.
+        """
+        log_std = self.log_std[:, None]
+        inverse_std = torch.exp(-log_std)
+        low, high = (torch.as_tensor(b, dtype=actions.dtype) for b in (low, high))
+        inside = -0.5 * ((actions - mean) * inverse_std).pow(2) - log_std - _HALF_LOG_2PI
+        below = torch.special.log_ndtr((low - mean) * inverse_std)  # log P(sample <= low)
+        above = torch.special.log_ndtr((mean - high) * inverse_std)  # log P(sample >= high)
+        return torch.where(actions <= low, below, torch.where(actions >= high, above, inside)).sum(-1)
+
     def entropy(self) -> torch.Tensor:
         """(K,) entropies of the members' Gaussians."""
         return (0.5 + _HALF_LOG_2PI + self.log_std).sum(-1)

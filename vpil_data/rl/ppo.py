@@ -297,10 +297,15 @@ class PPO:
         return r
 
     @torch.no_grad()
-    def log_probability(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    def log_probability(self, observations: torch.Tensor, actions: torch.Tensor, clipped: bool = False
+                        ) -> torch.Tensor:
         """(K, n) log π_k(a|s) of each seed's current policy, on its (K, n, obs_dim) raw
-        observations, normalised as the last rollout's were (AIRL's discriminator needs it)."""
+        observations, normalised as the last rollout's were (AIRL's discriminator needs it).
+        ``clipped``: of the action as the env ran it, clipped to the action bounds
+        (:meth:`~vpil_data.rl.policy.StackedActorCritic.clipped_log_prob`)."""
         mean, _ = self.policy(self.policy.normalise(observations))
+        if clipped:
+            return self.policy.clipped_log_prob(mean, actions, self.info.action_low, self.info.action_high)
         return self.policy.log_prob(mean, actions)
 
     def learn(self, rollout: Rollout, rewards: np.ndarray | None = None) -> list[dict[str, float]]:

@@ -191,6 +191,7 @@ class TrainConfig:
         self.preference.validate()
         self.noise_ranking.validate()
         self.cail.validate()
+        self.airl.validate()
 
 
 # -- evaluation ------------------------------------------------------------------------------
@@ -503,7 +504,7 @@ def _train_and_write(runs: list[_Run], states: list[dict] | None, store: Store, 
                     if config.method in ("airl", "cail") else {key: v.features() for key, v in demonstrations.items()})
             trainer = AdversarialTrainer(info, rows, {key: v.trajectories for key, v in demonstrations.items()},
                                          [r.objective for r in runs], config.adversarial, config.steps,
-                                         [r.config.seed for r in runs], state_only=config.airl.state_only,
+                                         [r.config.seed for r in runs], airl=config.airl,
                                          labelled=labelled, confidence_learning_rate=config.cail.confidence_learning_rate)
             extras = [{"discriminator_sampling": config.adversarial.discriminator.sampling_for(runs[0].objective),
                        "demonstration_trajectories": {key: int(len(np.unique(v.trajectories)))
