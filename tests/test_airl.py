@@ -11,7 +11,7 @@ from vpil_data.imitation.discriminator import DiscriminatorConfig
 from vpil_data.rl import ppo
 from vpil_data.rl.policy import ActorCritic, PolicyConfig, StackedActorCritic
 from vpil_data.rl.vec_env import VecEnv
-from vpil_data.stages import annotate
+from vpil_data.stages import annotate, train
 
 OBS, ACT, GAMMA = 3, 2, 0.9
 
@@ -145,6 +145,21 @@ def test_the_rollouts_rows_carry_next_states_ends_and_log_probabilities(pipeline
         assert np.array_equal(grid[-1, :, o + a:2 * o + a][rollout.dones[-1, k] == 0],
                               trainer.learner.obs[k][rollout.dones[-1, k] == 0])
     assert trainer.reward_kind == "logit"
+
+
+def test_the_log_probability_setting_stays_out_of_the_fingerprint_at_its_default(pipeline):
+    store, _, pool = pipeline
+    annotation = annotate.run(annotate.AnnotateConfig(pool.ref, 0.5, 4, seed=2, name="airl-ann"), store).artifact
+
+    def plan(**settings):
+        return train._plan(train.TrainConfig(annotation.ref, method="airl", airl=airl.AIRLConfig(**settings)), store)
+
+    default, clipped = plan(), plan(log_probability="clipped")
+    assert default.plain["airl"] == {"state_only": False}  # the config AIRL runs had before the setting
+    assert clipped.plain["airl"] == {"state_only": False, "log_probability": "clipped"}
+    assert default.fingerprint != clipped.fingerprint
+    with pytest.raises(Exception, match="log_probability must be one of sampled, clipped"):
+        train.TrainConfig(annotation.ref, method="airl", airl=airl.AIRLConfig(log_probability="exact")).validate()
 
 
 # -- CAIL ----------------------------------------------------------------------------------------------

@@ -13,12 +13,12 @@ every method the same discriminator); h(s') counts 0 past the end of an episode 
 absorbing state), for the demonstrations and the policy alike: a pool keeps no state after
 a time limit, and treating both sides the same keeps the end from telling them apart.
 
-log π(a|s) is the current policy's: the policy's own rows carry it, computed when the loop
-builds them (the policy has not changed since, in the loop's round); the demonstrations'
-are computed at each update with ``log_policy``, which the loop sets. Both are of the
-action as the discriminator sees it, clipped to the action bounds
-(:attr:`AIRLConfig.log_probability`, ``clipped``); ``sampled`` keeps the density of the
-policy's unclipped sample, the paper's letter.
+log π(a|s) is the current policy's: the policy's own rows carry it (the policy has not
+changed since, in the loop's round); the demonstrations' are computed at each update with
+``log_policy``, which the loop sets. By default, as the paper writes it, the policy's rows
+carry the density of their sample before the env clipped it; ``clipped``
+(:attr:`AIRLConfig.log_probability`) takes both sides' log π of the action as the
+discriminator sees it, clipped to the bounds.
 
 A row of a source is concat(s, a, s', end), and a policy row has log π(a|s) after it
 (:func:`demonstration_rows`, :func:`policy_rows`); a is clipped to the action bounds, as
@@ -41,7 +41,7 @@ from vpil_data.imitation.discriminator import DiscriminatorConfig, Discriminator
 from vpil_data.imitation.objectives import Objective
 from vpil_data.nn import ACTIVATIONS, NormalisedMLP, StackedNormalisedMLP, member_state
 
-LOG_PROBABILITIES = ("clipped", "sampled")
+LOG_PROBABILITIES = ("sampled", "clipped")
 
 
 @dataclass(frozen=True)
@@ -51,20 +51,20 @@ class AIRLConfig:
     Attributes:
         state_only: the reward term is g(s) (the paper's state-only variant), not g(s, a).
         log_probability: which log π(a|s) enters the logit f − log π, and so the reward.
-            ``clipped`` (the default, a departure from AIRL's paper): of the action the env
-            ran, clipped to the action bounds (the Gaussian's density inside them, its mass
-            beyond a bound at it; Fujita & Maeda 2018), for the policy's rows and the
-            demonstrations' alike. ``sampled``: the density of the policy's sample before
-            clipping, as AIRL writes it for an unbounded action space. With bounds, its
-            −log π grows with the policy's std without limit while the env sees only
-            saturated actions, so the reward pays the policy to widen: measured on Hopper and
-            HalfCheetah, every ``sampled`` run's log std rose to +0.5..+1.9 (GAIL's fell below
-            0) and most of them ended no better than a random policy (docs/benchmarks.md,
-            "The paper's other contenders").
+            ``sampled`` (the default, AIRL's letter): the density of the policy's sample
+            before the env clips it to the action bounds. ``clipped``: of the action the env
+            ran, for the policy's rows and the demonstrations' alike (the Gaussian's density
+            inside the bounds, its mass beyond a bound at that bound; Fujita & Maeda 2018).
+            With bounded actions the sampled −log π grows with the policy's std without limit
+            while the env sees only saturated actions, so the reward pays the policy to widen;
+            the clipped one stays bounded. Measured (docs/benchmarks.md, "The paper's other
+            contenders"): on HalfCheetah ``clipped`` kept the log std near 0.1 (``sampled``:
+            0.5) and raised AIRL's return; on Hopper both fall at once, where the signed
+            reward makes ending the episode pay.
     """
 
     state_only: bool = False
-    log_probability: str = field(default="clipped", metadata={"choices": LOG_PROBABILITIES})
+    log_probability: str = field(default="sampled", metadata={"choices": LOG_PROBABILITIES})
 
     def validate(self) -> None:
         if self.log_probability not in LOG_PROBABILITIES:

@@ -44,21 +44,26 @@ def config_dict(config: Any, left_out_when_default: tuple[str, ...] = ()) -> dic
     A frozen config dataclass as plain JSON types (tuples become lists), for the manifest.
 
     :param config: the config.
-    :param left_out_when_default: fields that stay out of the dict while they hold their default
-        (a nested config: only its settings that differ from its default are kept, and none
-        leaves the field out), so that a field added later keeps the config, and therefore the
-        fingerprint, of every artifact made without it.
+    :param left_out_when_default: fields (or field paths, ``"airl.log_probability"``) that
+        stay out of the dict while they hold their default (a nested config: only its settings
+        that differ from its default are kept, and none leaves the field out), so that a field
+        added later keeps the config, and therefore the fingerprint, of every artifact made
+        without it.
     :return: the config as a dict of plain JSON types.
     """
     document = plain(config)
     for name in left_out_when_default:
-        value, default = document[name], plain(describe(type(config), name).default)
+        *parents, leaf = name.split(".")
+        holder = document
+        for parent in parents:
+            holder = holder[parent]
+        value, default = holder[leaf], plain(describe(type(config), name).default)
         if isinstance(value, dict) and isinstance(default, dict):
             value = {key: setting for key, setting in value.items() if default.get(key) != setting}
         if value == default or value == {}:
-            del document[name]
+            del holder[leaf]
         else:
-            document[name] = value
+            holder[leaf] = value
     return document
 
 

@@ -462,7 +462,9 @@ def _plan(config: TrainConfig, store: Store) -> _Run:
     inputs = [annotation] + ([estimate] if estimate else []) + ([initial] if initial else [])
     name = config.name or annotation.child_name(f"-{config.method}")
     unused = {key for key, methods in SETTINGS_USED.items() if config.method not in methods}
-    plain = {k: v for k, v in config_dict(config).items() if k not in unused} | {
+    # AIRL's log_probability came later: at its default, its runs keep their fingerprints
+    plain = {k: v for k, v in config_dict(config, left_out_when_default=("airl.log_probability",)).items()
+             if k not in unused} | {
         "annotation": annotation.ref, "name": name, "alpha_used": alpha, "alpha_estimate": estimate.ref if estimate else None}
     if initial is not None:
         plain["initial_reward"] = initial.ref
