@@ -30,6 +30,13 @@ err = Console(stderr=True, highlight=False, markup=False, width=None if sys.stde
 
 def fail(message: str, status: int) -> None:
     """One line on standard error (library messages may carry newlines), then exit."""
+    if status == 130:  # stopped by a signal, and the stage has unwound: nothing is left to stop
+        # A second SIGINT or SIGTERM from here on would end the process by that signal (status
+        # −2) rather than with this status: raised by the handler, it replaces the exit as the
+        # stack unwinds; later, it meets the default handler Python restores as it shuts down
+        # (seen once in a test run under load). Python leaves an ignored signal ignored.
+        for number in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(number, signal.SIG_IGN)
     err.print(Text("error: ", style="bold red") + Text(" ".join(message.split())), soft_wrap=True)
     sys.exit(status)
 

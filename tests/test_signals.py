@@ -29,6 +29,24 @@ def alive(pid: int) -> bool:
         return stat.read().split(")")[-1].split()[0] != "Z"
 
 
+SECOND_SIGNAL_WHILE_EXITING = textwrap.dedent("""
+    import os, signal
+    from vpil_cli import main
+    signal.signal(signal.SIGINT, main._stop)
+    try:
+        main.fail("interrupted; nothing was committed", 130)
+    finally:
+        os.kill(os.getpid(), signal.SIGINT)  # a second Ctrl-C while the process exits
+""")
+
+
+def test_a_second_signal_while_exiting_keeps_the_status_and_the_line():
+    done = subprocess.run([sys.executable, "-c", SECOND_SIGNAL_WHILE_EXITING], capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 130, done.stderr
+    assert done.stderr.strip() == "error: interrupted; nothing was committed"
+
+
 @pytest.mark.parametrize("signal_number", [signal.SIGKILL, signal.SIGTERM])
 def test_env_workers_exit_when_their_parent_is_killed(signal_number):
     parent = subprocess.Popen([sys.executable, "-c", HOLD_WORKERS], stdout=subprocess.PIPE, text=True,
