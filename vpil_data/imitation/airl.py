@@ -58,9 +58,10 @@ class AIRLConfig:
             With bounded actions the sampled −log π grows with the policy's std without limit
             while the env sees only saturated actions, so the reward pays the policy to widen;
             the clipped one stays bounded. Measured (docs/benchmarks.md, "The paper's other
-            contenders"): on HalfCheetah ``clipped`` kept the log std near 0.1 (``sampled``:
-            0.5) and raised AIRL's return; on Hopper both fall at once, where the signed
-            reward makes ending the episode pay.
+            contenders"): ``clipped`` ended every run at a log std of +0.07..+0.37
+            (``sampled``: +0.43..+1.87), but returns did not improve at 150k steps: Hopper
+            falls at once with either form (the signed reward makes ending the episode pay),
+            and on HalfCheetah the means moved both ways within the seeds' spread.
     """
 
     state_only: bool = False
