@@ -160,12 +160,14 @@ def collect_command(store: Store, force: bool, **options) -> None:
 @click.argument("format_name", type=click.Choice(["minari", "mcap"]))
 @click.argument("ref")
 @click.argument("directory", type=click.Path(file_okay=False))
+@mcap_scene_options(api.McapScene)
 @pass_store
 @handle_errors
-def export_command(store: Store, format_name: str, ref: str, directory: str) -> None:
-    """Export a pool: a Minari dataset (load with minari.load_dataset) or an MCAP log."""
+def export_command(store: Store, format_name: str, ref: str, directory: str, **scene) -> None:
+    """Export a pool: a Minari dataset (load with minari.load_dataset) or an MCAP log (with the
+    robot's poses and frames for Foxglove, if asked)."""
     pool = Pool.resolve(store, ref)
-    path = api.export(store, pool, format_name, directory)
+    path = api.export(store, pool, format_name, directory, mcap_scene=config_from(api.McapScene, scene))
     err.print(f"exported {pool.ref} as {format_name} to {path}")
     out.print(str(path))
 

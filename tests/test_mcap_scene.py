@@ -159,6 +159,20 @@ def test_collect_with_poses_and_frames_end_to_end(pipeline):
     assert "robot for Foxglove" in shown.stdout and "3D panel" in shown.stdout and "Image panel" in shown.stdout
 
 
+def test_export_puts_the_scene_in_its_mcap_log_and_refuses_it_for_minari(pipeline, tmp_path):
+    store, _, pool = pipeline
+    result = vpil(store.root, "export", "mcap", f"pool/{pool.ref}", str(tmp_path / "logs"), "--mcap-poses")
+    assert result.returncode == 0, result.stderr
+    lengths = [row["length"] for row in Pool.of(pool).episodes()]
+    shown = vpil(store.root, "inspect", result.stdout.strip())
+    assert shown.returncode == 0, shown.stderr
+    tf = next(line for line in shown.stdout.splitlines() if "/tf" in line and "msgs" in line)
+    assert f"{2 * sum(n + 1 for n in lengths)} msgs" in tf  # InvertedPendulum: cart and pole, every state
+    refused = vpil(store.root, "export", "minari", f"pool/{pool.ref}", str(tmp_path / "dataset"), "--mcap-frames")
+    assert_bad_input(refused, "--mcap-frames needs the mcap format")
+    assert not (tmp_path / "dataset").exists()
+
+
 @pytest.mark.parametrize("args, words", [
     (["--mcap-poses"], ["--mcap-poses needs --mcap"]),
     (["--mcap-frames"], ["--mcap-frames needs --mcap"]),

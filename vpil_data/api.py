@@ -254,7 +254,9 @@ def evaluate(store: StoreLike, policy: Input, episodes: int = _evaluate.EPISODES
 export_pairs = _annotate.export_pairs
 
 
-def export(store: StoreLike, pool: Input, format_name: str, directory: str | os.PathLike) -> Path:
-    """Write a pool outside the store as a Minari dataset (``minari``) or an MCAP log (``mcap``)."""
+def export(store: StoreLike, pool: Input, format_name: str, directory: str | os.PathLike,
+           mcap_scene: McapScene | None = None) -> Path:
+    """Write a pool outside the store as a Minari dataset (``minari``) or an MCAP log (``mcap``),
+    the latter with the body poses and frames ``mcap_scene`` asks for."""
     chosen = Pool.resolve(_store(store), pool) if isinstance(pool, str) else Pool.of(pool)
-    return _export.export(chosen, format_name, Path(directory))
+    return _export.export(chosen, format_name, Path(directory), mcap_scene)

@@ -62,10 +62,10 @@ class McapScene:
     """What an MCAP log carries besides the episodes' data, so that Foxglove draws the robot.
 
     Attributes:
-        poses: in the MCAP log (needs ``--mcap``), each step's body poses as
-            ``foxglove.FrameTransform`` messages on ``/tf``, for Foxglove's 3D panel.
-        frames: in the MCAP log (needs ``--mcap``), rendered frames as ``foxglove.CompressedImage``
-            JPEGs on ``/camera``, for Foxglove's Image panel.
+        poses: in the MCAP log (of collect and evaluate: with ``--mcap``), each step's body
+            poses as ``foxglove.FrameTransform`` messages on ``/tf``, for Foxglove's 3D panel.
+        frames: in the MCAP log (of collect and evaluate: with ``--mcap``), rendered frames as
+            ``foxglove.CompressedImage`` JPEGs on ``/camera``, for Foxglove's Image panel.
         frame_width: frame width in pixels (with ``--mcap-frames``).
         frame_height: frame height in pixels (with ``--mcap-frames``).
         frame_stride: a frame every this many steps (default: about 30 frames per second of the
@@ -89,16 +89,17 @@ class McapScene:
         return {topic: name for topic, name in TOPICS.items()
                 if (self.poses if topic == POSES_TOPIC else self.frames)}
 
-    def validate(self, logged: bool) -> None:
+    def validate(self, logged: bool, log_option: str = "--mcap (the MCAP log it goes into)") -> None:
         """
         Refuse contradicting or out-of-range settings.
 
         :param logged: whether an MCAP log is written at all (``--mcap``).
+        :param log_option: what a user gives to have it written, for the message.
         :raises InputError: naming the option at fault.
         """
         for flag, given in (("--mcap-poses", self.poses), ("--mcap-frames", self.frames)):
             if given and not logged:
-                raise InputError(f"{flag} needs --mcap (the MCAP log it goes into)")
+                raise InputError(f"{flag} needs {log_option}")
         defaults = McapScene()
         for flag, name in (("--mcap-frame-width", "frame_width"), ("--mcap-frame-height", "frame_height"),
                            ("--mcap-frame-stride", "frame_stride")):
