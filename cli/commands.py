@@ -14,7 +14,7 @@ from typing import Callable
 import click
 from rich.table import Table
 
-from vpil_cli.main import (RichProgress, cli, config_from, config_option, describe_help, err, fail, handle_errors, out,
+from vpil_cli.main import (INTERRUPTED, RichProgress, cli, config_from, config_option, describe_help, err, fail, handle_errors, out,
                            parameter_option, pass_store, print_ref, run_stage, seed_list)
 from vpil_data import api
 from vpil_data.artifacts.store import Store
@@ -378,7 +378,7 @@ def train_command(store: Store, force: bool, resume: bool, resume_from: Path | N
     except KeyboardInterrupt as stop:
         kept = getattr(stop, "checkpoint", None)  # where --resume would continue, if a checkpoint was written
         fail("interrupted; nothing was committed; " + (f"the last checkpoint is kept ({kept}): add --resume to continue"
-                                                       if kept else "no checkpoint was written yet"), 130)
+                                                       if kept else "no checkpoint was written yet"), INTERRUPTED)
     _report_alpha(result.artifact.metrics)
     render(inspect_report.policy_table([result.artifact]))
     print_ref(result.artifact)
@@ -586,7 +586,7 @@ def sweep_command(store: Store, spec_file: str | None, example_name: str | None,
             result = sweep_runner.run(spec, store, runner, progress)
     except KeyboardInterrupt:
         fail(f"interrupted: the finished tasks are in the store (journal {store.root / 'sweeps' / spec.name}); "
-             "run the sweep again to continue", 130)
+             "run the sweep again to continue", INTERRUPTED)
     render(plan_table(result.tasks, result.outcomes))
     if result.failed:
         render(tasks_table(result.tasks, result.outcomes, only_open=True))

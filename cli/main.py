@@ -28,9 +28,13 @@ out = Console(highlight=False, markup=False, soft_wrap=True, width=None if sys.s
 err = Console(stderr=True, highlight=False, markup=False, width=None if sys.stderr.isatty() else 140)
 
 
+INTERRUPTED = 130
+"""The exit status of a command stopped by SIGINT or SIGTERM (128 + SIGINT, as shells report it)."""
+
+
 def fail(message: str, status: int) -> None:
     """One line on standard error (library messages may carry newlines), then exit."""
-    if status == 130:  # stopped by a signal, and the stage has unwound: nothing is left to stop
+    if status == INTERRUPTED:  # stopped by a signal, and the stage has unwound: nothing is left to stop
         # A second SIGINT or SIGTERM from here on would end the process by that signal (status
         # −2) rather than with this status: raised by the handler, it replaces the exit as the
         # stack unwinds; later, it meets the default handler Python restores as it shuts down
@@ -51,7 +55,7 @@ def handle_errors(command: Callable) -> Callable:
         except InputError as error:
             fail(str(error), 2)
         except KeyboardInterrupt:
-            fail("interrupted; nothing was committed to the store", 130)
+            fail("interrupted; nothing was committed to the store", INTERRUPTED)
         except Exception as error:  # noqa: BLE001 - the CLI's last line of defence
             if os.environ.get("VPIL_DEBUG"):
                 raise

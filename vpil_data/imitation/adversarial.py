@@ -75,18 +75,18 @@ class AdversarialTrainer:
         learner = PPO(info, config.ppo, total_steps, seeds)
         discriminator_seeds = [seed + 1 for seed in learner.seeds]
         airl_form = (info.obs_dim, info.act_dim, config.ppo.gamma, airl.state_only)
+        clipped_log_probability = airl.log_probability == "clipped"
         if first.name in (AIRL, CAIL):  # sources hold airl.demonstration_rows; the logit needs log π
             discriminator = (AIRLDiscriminator(sources, trajectories, objective, config.discriminator,
                                                discriminator_seeds, *airl_form) if first.name == AIRL else
                              CAILDiscriminator(sources, trajectories, objective, config.discriminator,
                                                discriminator_seeds, *airl_form, labelled, confidence_learning_rate))
-            discriminator.log_policy = functools.partial(learner.log_probability,
-                                                         clipped=airl.log_probability == "clipped")
+            discriminator.log_policy = functools.partial(learner.log_probability, clipped=clipped_log_probability)
         else:
             discriminator = DiscriminatorTrainer(sources, trajectories, objective, config.discriminator,
                                                  discriminator_seeds)
         self._setup(info, config, learner, discriminator, config.reward or first.reward)
-        self.airl = airl
+        self.clipped_log_probability = clipped_log_probability  # AIRL's policy rows: log π of the clipped action
 
     @classmethod
     def on_learned_reward(cls, info: EnvInfo, reward: LearnedReward, config: AdversarialConfig, total_steps: int,
@@ -133,7 +133,7 @@ class AdversarialTrainer:
                                 ).reshape(*observations.shape[:2], -1)
         following = np.concatenate([rollout.raw_obs[1:], self.learner.obs[None]])  # s' (n_steps, K, n_envs, obs)
         per_seed = lambda x: np.swapaxes(x, 0, 1).reshape(x.shape[1], -1, *x.shape[3:])  # noqa: E731
-        if self.airl.log_probability == "clipped":  # log π of the action the env ran
+        if self.clipped_log_probability:  # log π of the action the env ran
             with torch.no_grad():
                 log_probs = self.discriminator.log_policy(torch.as_tensor(observations), torch.as_tensor(clipped)).numpy()
         else:  # of the sample before clipping, as PPO drew it
