@@ -38,7 +38,7 @@ def cells(store: Store, sweep: str, log_probability: str) -> list[dict]:
         found.append({"env": task.env_id, "alpha": task.alpha, "method": task.method,
                       "log_probability": log_probability if task.method in ("airl", "cail") else None,
                       "refs": [p.ref for p in policies],
-                      "returns": [p.metrics["final_return_mean"] for p in policies],
+                      "returns": [p.metrics.final_return_mean for p in policies],
                       "log_std": [float(p.load().log_std.detach().mean()) for p in policies]})
     return found
 

@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from vpil_data.artifacts.store import Store
+from vpil_data.mpe import algorithm1
 from vpil_data.stages import annotate, collect, estimate_alpha
 from vpil_data.stages.base import config_dict
 from vpil_data.kinds import Annotation
@@ -58,12 +59,12 @@ def main() -> None:
     parser.add_argument("--alphas", type=float, nargs="+", default=[0.1, 0.2, 0.3, 0.4, 0.5])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--estimators", nargs="+", default=["bbe", "km1"])
-    parser.add_argument("--directions", nargs="+", choices=estimate_alpha.DIRECTIONS,
-                        default=list(estimate_alpha.DIRECTIONS))
+    parser.add_argument("--directions", nargs="+", choices=algorithm1.DIRECTIONS,
+                        default=list(algorithm1.DIRECTIONS))
     parser.add_argument("--mode", choices=annotate.MODES, default="pairwise", help="annotation mode")
     parser.add_argument("--protocol", choices=list(estimate_alpha.PROTOCOLS), default="measured",
                         help="estimate-alpha's named setting; --score-level and --iterations override it")
-    parser.add_argument("--score-level", choices=estimate_alpha.SCORE_LEVELS, default=None)
+    parser.add_argument("--score-level", choices=algorithm1.SCORE_LEVELS, default=None)
     parser.add_argument("--iterations", type=int, default=None)
     parser.add_argument("--out", help="results file (default: results/alpha_end_to_end[_MODE][_episode][_iI][_nN]"
                                       ".json: MODE unless pairwise, I unless 1 per episode or 3 per transition, "
@@ -110,9 +111,8 @@ def main() -> None:
                 m = result.artifact.metrics
                 run = {"alpha": alpha, "seed": seed, "estimator": estimator, "annotation": annotation.ref,
                        "implied_alpha": implied_alpha(truth),
-                       **{f"alpha_{d}": m[f"alpha_{d}"] for d in args.directions}, "seconds": m["wall_time_s"],
-                       "alpha_interval": m.get("alpha_interval"), "held_out_auc": m.get("held_out_auc"),
-                       "flags": m.get("flags", []),
+                       **{f"alpha_{d}": m.alpha_of(d) for d in args.directions}, "seconds": m.wall_time_s,
+                       "alpha_interval": m.alpha_interval, "held_out_auc": m.held_out_auc, "flags": m.flags,
                        "reused": result.reused, "wall_s": round(seconds, 1)}
                 runs.append(run)
                 print(json.dumps(run), flush=True)
@@ -136,7 +136,7 @@ def main() -> None:
 def summarise(runs: list[dict]) -> list[dict]:
     """Per estimator, direction and α: mean α̂ and mean |α̂ − α|; per estimator and direction
     (α "all"): mean |α̂ − α| and mean |α̂ − the α the realised Γ± imply|."""
-    directions = [d for d in estimate_alpha.DIRECTIONS if f"alpha_{d}" in runs[0]]
+    directions = [d for d in algorithm1.DIRECTIONS if f"alpha_{d}" in runs[0]]
     summary = []
     for estimator in dict.fromkeys(r["estimator"] for r in runs):
         mine = [r for r in runs if r["estimator"] == estimator]
@@ -182,7 +182,7 @@ def markdown(results: dict) -> str:
             held_implied = np.mean([lo <= r["implied_alpha"] <= hi for r in mine for lo, hi in [r["alpha_interval"]]])
             width = np.mean([hi - lo for r in mine for lo, hi in [r["alpha_interval"]]])
             # the flags of today's rule on the first direction (the stored ones may be of an earlier rule)
-            flagged = np.mean([bool(estimate_alpha.alpha_flags([{
+            flagged = np.mean([bool(algorithm1.alpha_flags([{
                 "direction": first_direction, "alpha": r[f"alpha_{first_direction}"],
                 "clipped": False, "alpha_interval": r["alpha_interval"], "interval_level": 0.95,
                 "trace": [{"held_out_auc": r["held_out_auc"]}]}])) for r in mine])

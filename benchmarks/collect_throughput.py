@@ -77,15 +77,15 @@ def main() -> None:
         start = time.perf_counter()
         pool = collect.run(collect.CollectConfig(trained.ref, episodes=args.episodes), store).artifact
         stage_wall = time.perf_counter() - start
-        steps = pool.metrics["total_steps"]
+        steps = pool.metrics.total_steps
         vpil_rate = steps / stage_wall
         raw_rate = raw_gym(args.env, min(steps, 30_000))
         policy_rate = gym_with_policy(args.env, expert, min(steps, 30_000))
     result = {
-        "benchmark": "collect_throughput", "env": args.env, "pool_steps": steps, "pool_episodes": pool.metrics["episodes"],
+        "benchmark": "collect_throughput", "env": args.env, "pool_steps": steps, "pool_episodes": pool.metrics.episodes,
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
         "env_steps_per_s": {"raw_gymnasium": raw_rate, "gymnasium_with_policy": policy_rate,
-                            "vpil_collect_stage": vpil_rate, "vpil_rollout_only": pool.metrics["collect_steps_per_s"]},
+                            "vpil_collect_stage": vpil_rate, "vpil_rollout_only": pool.metrics.collect_steps_per_s},
         "ratio_vpil_stage_vs_raw_gymnasium": vpil_rate / raw_rate,
         "ratio_vpil_stage_vs_gymnasium_with_policy": vpil_rate / policy_rate,
     }

@@ -41,16 +41,16 @@ def main() -> None:
         plot.unlink(missing_ok=True)  # redrawn from the store
         start = time.perf_counter()
         summary = run(DemoConfig(env_id=args.env, alpha=args.alpha, steps=args.steps, seed=seed, plot=str(plot)), store)
-        policies = {a.metrics["method"]: a for a in summary.artifacts if a.kind == "policy"}
-        tiers = summary.artifacts[0].metrics["tiers"]  # the demonstrators': {tier: {return_mean, ...}}
+        policies = {a.metrics.method: a for a in summary.artifacts if a.kind == "policy"}
+        tiers = summary.artifacts[0].metrics.tiers  # the demonstrators': {tier: TierSummary}
         estimate = next(a for a in summary.artifacts if a.kind == "alpha-estimate")
         record = {
-            "alpha_hat": estimate.metrics["alpha"],
-            "final_return_mean_action": {m: p.metrics["final_return_mean"] for m, p in policies.items()},
-            "final_normalised": {m: p.metrics["final_normalised_return"] for m, p in policies.items()},
-            "wall_time_s": {m: p.metrics.get("wall_time_s") for m, p in policies.items()},
+            "alpha_hat": estimate.metrics.alpha,
+            "final_return_mean_action": {m: p.metrics.final_return_mean for m, p in policies.items()},
+            "final_normalised": {m: p.metrics.final_normalised_return for m, p in policies.items()},
+            "wall_time_s": {m: p.metrics.wall_time_s for m, p in policies.items()},
             "compiler_e_nearest_the_expert": summary.compiler_e_nearest,
-            "tiers_sampled_actions": {t: v["return_mean"] for t, v in tiers.items()},
+            "tiers_sampled_actions": {t: v.return_mean for t, v in tiers.items()},
             "plot": plot.name,
         }
         record["run_s"] = round(time.perf_counter() - start, 1)

@@ -173,7 +173,7 @@ def main() -> None:
         "batched_wall_s": round(batch_wall, 1), "batched_steps_per_s": round(batched),
         "batched_over_solo": round(batched / solo, 2), "batched_cores_busy": round(batch_cpu / batch_wall, 2),
         "batched_over_solo_ceiling_all_cores_busy": round(ceiling, 2), "batched_time_split": parts,
-        "final_returns": {r.artifact.config["seed"]: r.artifact.metrics["final_return_mean"] for r in results
+        "final_returns": {r.artifact.config["seed"]: r.artifact.metrics.final_return_mean for r in results
                           if not isinstance(r, Exception)},
     }
     args.out.write_text(json.dumps(record, indent=1) + "\n")

@@ -65,14 +65,14 @@ def main() -> None:
         results = api.run_seeds(config, args.seeds, store, Reporter(f"α={alpha} batch"))
         policies = [r.artifact for r in results if not isinstance(r, Exception)]
         first = first or (config, policies[0])
-        finals = [p.metrics["final_return_mean"] for p in policies]
+        finals = [p.metrics.final_return_mean for p in policies]
         record["alphas"][str(alpha)] = {
-            "runs": [{"seed": p.config["seed"], "policy": p.ref, "final_return_mean": p.metrics["final_return_mean"],
-                      "final_normalised_return": p.metrics["final_normalised_return"],
-                      "train_return_last100": p.metrics["train_return_last100"], "wall_time_s": p.metrics["wall_time_s"],
-                      "seeds_together": p.metrics.get("seeds_together")} for p in policies],
+            "runs": [{"seed": p.config["seed"], "policy": p.ref, "final_return_mean": p.metrics.final_return_mean,
+                      "final_normalised_return": p.metrics.final_normalised_return,
+                      "train_return_last100": p.metrics.train_return_last100, "wall_time_s": p.metrics.wall_time_s,
+                      "seeds_together": p.metrics.seeds_together} for p in policies],
             "final_return_mean": float(np.mean(finals)), "final_return_std": float(np.std(finals)),
-            "final_normalised_mean": float(np.mean([p.metrics["final_normalised_return"] for p in policies])),
+            "final_normalised_mean": float(np.mean([p.metrics.final_normalised_return for p in policies])),
             "diverged": [str(r) for r in results if isinstance(r, Exception)],
         }
         print(f"α={alpha}: final returns {[round(f) for f in finals]}", flush=True)
@@ -81,10 +81,10 @@ def main() -> None:
     solo = api.run(solo_config, store, Reporter("solo")).artifact
     record["solo_check"] = {"batched": batched.ref, "solo": solo.ref,
                             "same_policy_file": sha256(batched.file(POLICY_FILE)) == sha256(solo.file(POLICY_FILE)),
-                            "batched_final_return": batched.metrics["final_return_mean"],
-                            "solo_final_return": solo.metrics["final_return_mean"],
-                            "batched_wall_time_s": batched.metrics["wall_time_s"],
-                            "solo_wall_time_s": solo.metrics["wall_time_s"]}
+                            "batched_final_return": batched.metrics.final_return_mean,
+                            "solo_final_return": solo.metrics.final_return_mean,
+                            "batched_wall_time_s": batched.metrics.wall_time_s,
+                            "solo_wall_time_s": solo.metrics.wall_time_s}
     print(record["solo_check"], flush=True)
     args.out.write_text(json.dumps(record, indent=1) + "\n")
     print(f"wrote {args.out}")

@@ -105,15 +105,15 @@ def main() -> None:
                 m = result.artifact.metrics
                 curve = rows(read_table(result.artifact.file(CURVE_FILE), "learning-curve"))
                 run = {"alpha": alpha, "seed": seed, "method": method, "policy": result.artifact.ref,
-                       "alpha_used": m["alpha"], "final_return": m["final_return_mean"],
-                       "final_normalised": m["final_normalised_return"], "last100": m["train_return_last100"],
-                       "last100_normalised": m["train_normalised_last100"], "env_steps": m["env_steps"],
-                       "wall_time_s": m["wall_time_s"], "random_return": m["random_return"],
-                       "expert_return_deterministic": m["expert_return_deterministic"],
-                       "expert_return_stochastic": m["expert_return_stochastic"],
-                       "final_stochastic_return": m["final_stochastic_return_mean"],
-                       "final_stochastic_normalised": m["final_stochastic_normalised_return"],
-                       "sampling": m.get("discriminator_sampling"),
+                       "alpha_used": m.alpha, "final_return": m.final_return_mean,
+                       "final_normalised": m.final_normalised_return, "last100": m.train_return_last100,
+                       "last100_normalised": m.train_normalised_last100, "env_steps": m.env_steps,
+                       "wall_time_s": m.wall_time_s, "random_return": m.random_return,
+                       "expert_return_deterministic": m.expert_return_deterministic,
+                       "expert_return_stochastic": m.expert_return_stochastic,
+                       "final_stochastic_return": m.final_stochastic_return_mean,
+                       "final_stochastic_normalised": m.final_stochastic_normalised_return,
+                       "sampling": m.discriminator_sampling,
                        "curve": [(r["step"], r["eval_return_mean"], r["train_return_last100"]) for r in curve]}
                 runs = [r for r in runs if (r["alpha"], r["seed"], r["method"]) != (alpha, seed, method)] + [run]
                 print(json.dumps({k: v for k, v in run.items() if k != "curve"}), flush=True)

@@ -17,14 +17,14 @@ from rich.table import Table
 from vpil_cli.main import (INTERRUPTED, RichProgress, cli, config_from, config_option, describe_help, err, fail, handle_errors, out,
                            parameter_option, pass_store, print_ref, run_stage, seed_list)
 from vpil_data import api
-from vpil_data.artifacts.store import Store
+from vpil_data.artifacts.store import Artifact, Store
 from vpil_data.demo import DemoConfig
 from vpil_data.demo import run as run_demo
 from vpil_data.errors import InputError
-from vpil_data.kinds import Demonstrators, Pool
+from vpil_data.kinds import Demonstrators, Policy, Pool
 from vpil_data.report import inspect as inspect_report
-from vpil_data.report import sweep as sweep_report
-from vpil_data.report.sweep import plan_table, tasks_table
+from vpil_data.sweeps import report as sweep_report
+from vpil_data.sweeps.report import plan_table, tasks_table
 from vpil_data.report.tables import RowTable, artifacts_table, demonstrators_table, table1, tier_detail_table
 from vpil_data.sweeps import runner as sweep_runner
 from vpil_data.sweeps import spec as sweep_spec
@@ -274,8 +274,8 @@ def occupancy_command(store: Store, force: bool, **options) -> None:
     """Occupancy measures of Γ+ and Γ−, normalisation statistics, and Theorem 2's recovery plot."""
     result = run_stage(api.run, config_from(api.OccupancyConfig, options), store, force)
     m = result.artifact.metrics
-    err.print(f"TV distance to the true expert occupancy (2-D PCA histogram): recovered {m['tv_recovered_vs_true_expert']:.3f}, "
-              f"Γ+ alone {m['tv_gamma_plus_vs_true_expert']:.3f}; plot: {result.artifact.path / 'recovery.png'}")
+    err.print(f"TV distance to the true expert occupancy (2-D PCA histogram): recovered {m.tv_recovered_vs_true_expert:.3f}, "
+              f"Γ+ alone {m.tv_gamma_plus_vs_true_expert:.3f}; plot: {result.artifact.path / 'recovery.png'}")
     print_ref(result.artifact)
 
 
@@ -379,7 +379,7 @@ def train_command(store: Store, force: bool, resume: bool, resume_from: Path | N
         kept = getattr(stop, "checkpoint", None)  # where --resume would continue, if a checkpoint was written
         fail("interrupted; nothing was committed; " + (f"the last checkpoint is kept ({kept}): add --resume to continue"
                                                        if kept else "no checkpoint was written yet"), INTERRUPTED)
-    _report_alpha(result.artifact.metrics)
+    _report_alpha(result.artifact)
     render(inspect_report.policy_table([result.artifact]))
     print_ref(result.artifact)
 
@@ -392,7 +392,7 @@ def _run_seeds(config, seeds: list[int], store: Store, force: bool, table, **opt
     for result in written:
         verb = "found existing" if result.reused else "wrote"
         err.print(f"{verb} {result.artifact.kind} {result.artifact.ref} (seed {result.artifact.config['seed']})")
-        _report_alpha(result.artifact.metrics)
+        _report_alpha(result.artifact)
     if written:
         render(table([r.artifact for r in written]))
     for result in written:
@@ -402,12 +402,14 @@ def _run_seeds(config, seeds: list[int], store: Store, force: bool, table, **opt
         fail("; ".join(str(f) for f in failed), 1)
 
 
-def _report_alpha(m: dict) -> None:
-    if m.get("alpha_protocol"):
-        interval = m.get("alpha_interval")
+def _report_alpha(artifact: Artifact) -> None:
+    """α̂ a policy was trained on, with its interval and warnings (nothing for other kinds, or a given α)."""
+    m = artifact.metrics if isinstance(artifact, Policy) else None
+    if m is not None and m.alpha_protocol:
+        interval = m.alpha_interval
         shown = f" (95 % interval {interval[0]:.3f}–{interval[1]:.3f})" if interval else ""
-        err.print(f"α̂ = {m['alpha']:.3f}{shown}, estimated with estimate-alpha's {m['alpha_protocol']} protocol")
-        for flag in m.get("alpha_flags", []):
+        err.print(f"α̂ = {m.alpha:.3f}{shown}, estimated with estimate-alpha's {m.alpha_protocol} protocol")
+        for flag in m.alpha_flags:
             err.print(f"warning: {flag}", soft_wrap=True)  # one line each, for grep
 
 

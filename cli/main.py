@@ -12,7 +12,7 @@ import os
 import shlex
 import signal
 import sys
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import click
 from rich.console import Console
@@ -116,13 +116,32 @@ def print_ref(artifact) -> None:
     out.print(artifact.store.display_ref(artifact))
 
 
+class LiveChoice(click.Choice):
+    """A choice among values read when the command runs, not when the CLI is imported (the
+    registered training methods: a method registered after import is a choice too)."""
+
+    def __init__(self, choices: Callable[[], Sequence[str]]) -> None:
+        self._live = choices
+        super().__init__(tuple(choices()))
+
+    @property
+    def choices(self) -> tuple[str, ...]:
+        return tuple(self._live())
+
+    @choices.setter
+    def choices(self, value: Sequence[str]) -> None:  # click.Choice sets its list; ours is read each time
+        pass
+
+
 def config_option(config_class: type, path: str, *declarations: str, **overrides: Any) -> Callable:
     """A click option for the config field ``path``: its default, help and choices come from
     the dataclass (:func:`vpil_data.configs.describe`); ``overrides`` add what a field cannot
     say (a type for an optional number, a conversion)."""
     info = describe(config_class, path)
     settings: dict[str, Any] = {"default": info.default, "show_default": info.default is not None, "help": info.help}
-    if info.choices is not None:
+    if info.live_choices is not None:
+        settings["type"] = LiveChoice(info.live_choices)
+    elif info.choices is not None:
         settings["type"] = click.Choice(info.choices)
     elif isinstance(info.default, bool):
         settings["is_flag"] = True

@@ -35,3 +35,17 @@ def pipeline(tmp_path_factory):
     trained = demonstrators.run(tiny_demonstrators_config(), store).artifact
     pool = collect.run(collect.CollectConfig(trained.ref, episodes=3, seed=4, mcap=True, n_envs=3), store).artifact
     return store, trained, pool
+
+
+def discriminator_trainer(info, sources, trajectories, objective, config, total_steps, seeds):
+    """An AdversarialTrainer on a GAIL-form discriminator over given (s, a) rows (the build of
+    GAIL and COMPILER without an annotation: synthetic sources in tests)."""
+    from vpil_data.imitation.adversarial import AdversarialTrainer
+    from vpil_data.imitation.discriminator import DiscriminatorTrainer
+    from vpil_data.rl.ppo import PPO
+
+    learner = PPO(info, config.ppo, total_steps, seeds)
+    discriminator = DiscriminatorTrainer(sources, trajectories, objective, config.discriminator,
+                                         [seed + 1 for seed in learner.seeds])
+    first = objective if hasattr(objective, "reward") else objective[0]
+    return AdversarialTrainer(learner, discriminator, config, first.reward)

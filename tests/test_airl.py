@@ -116,20 +116,23 @@ def test_the_rollouts_rows_carry_next_states_ends_and_log_probabilities(pipeline
     info = spec.describe()
     rows = airl.demonstration_rows(gamma.plus.observations, gamma.plus.actions, gamma.plus.trajectories)
     config = AdversarialConfig(ppo=ppo.preset("default", **TINY_PPO))
-    trainer = AdversarialTrainer(info, {objectives.GAMMA_PLUS: rows}, {objectives.GAMMA_PLUS: gamma.plus.trajectories},
-                                 objectives.airl(), config, 10_000, [0, 1],
-                                 airl=airl.AIRLConfig(log_probability=log_probability))
+    learner = ppo.PPO(info, config.ppo, 10_000, [0, 1])
+    discriminator = airl.AIRLDiscriminator({objectives.GAMMA_PLUS: rows}, {objectives.GAMMA_PLUS: gamma.plus.trajectories},
+                                           objectives.airl(), config.discriminator, [1, 2], info.obs_dim, info.act_dim,
+                                           config.ppo.gamma, False)
+    discriminator.follow(learner, clipped_log_probability=log_probability == "clipped")
+    trainer = AdversarialTrainer(learner, discriminator, config, objectives.airl().reward)
     trainer.learner.policy.log_std.data.fill_(np.log(4 * info.action_high.max()))  # so that many samples are clipped
     with VecEnv(spec, 2 * config.ppo.n_envs, 1) as envs:
         trainer.learner.start(envs)
         rollout = trainer.learner.collect(envs)
-    samples = trainer._policy_samples(rollout)  # (K, n_steps * n_envs, ·), time-major per seed
+    samples = trainer.source.policy_samples(rollout, trainer.learner)  # (K, n_steps * n_envs, ·), time-major per seed
     n_steps, n_envs, o, a = config.ppo.n_steps, config.ppo.n_envs, info.obs_dim, info.act_dim
     observations, actions = rollout.transitions()
     clipped = np.clip(actions, info.action_low, info.action_high)
     assert (clipped != actions).any(axis=-1).mean() > 0.3
     with torch.no_grad():  # the demonstrations' log π: the same function, on their (clipped) actions
-        of_clipped = trainer.discriminator.log_policy(torch.as_tensor(observations), torch.as_tensor(clipped)).numpy()
+        of_clipped = trainer.source.log_policy(torch.as_tensor(observations), torch.as_tensor(clipped)).numpy()
         assert np.allclose(of_clipped, trainer.learner.log_probability(
             torch.as_tensor(observations), torch.as_tensor(clipped), clipped=log_probability == "clipped").numpy())
     for k in range(2):
@@ -193,23 +196,24 @@ def test_cail_confidence_moves_toward_the_labelled_experts():
 
 def test_cail_reads_the_truth_of_its_labelled_few_only(pipeline, monkeypatch):
     from test_train import tiny_train  # noqa: PLC0415 - the stage's tiny config
+    from vpil_data.imitation.method import MethodData
     from vpil_data.kinds import Pool
     from vpil_data.stages import train
 
     store, _, pool = pipeline
     annotation = annotate.run(annotate.AnnotateConfig(pool.ref, 0.5, 6, seed=3, name="cail-ann"), store).artifact
     first = train.run(tiny_train(annotation, "cail", name="cail-a"), store).artifact
-    labelled = first.metrics["labelled_trajectories"]
+    labelled = first.metrics.extra["labelled_trajectories"]
     plus, minus = annotation.gamma_episodes()
     drawn = {(plus + minus)[t] for t in labelled}
-    assert len(labelled) == 2 and first.metrics["confidence"]  # 5 % of 6, at least two; recorded
+    assert len(labelled) == 2 and first.metrics.extra["confidence"]  # 5 % of 6, at least two; recorded
     table = Pool.episodes
 
     def without_the_rest(self):  # every other episode's return and tier blanked out
         return [row if row["id"] in drawn else {**row, "return": float("nan"), "tier": "unknown"} for row in table(self)]
 
     monkeypatch.setattr(Pool, "episodes", without_the_rest)
-    monkeypatch.setattr(train, "expert_transitions", lambda *a: pytest.fail("CAIL read the expert tier"))
+    monkeypatch.setattr(MethodData, "expert_episodes", lambda *a: pytest.fail("CAIL read the expert tier"))
     again = train.run(tiny_train(annotation, "cail", name="cail-b"), store, force=True).artifact
     for key in ("confidence", "labelled_trajectories", "final_return_mean", "train_return_last100"):
-        assert again.metrics[key] == first.metrics[key]
+        assert again.manifest["metrics"][key] == first.manifest["metrics"][key]

@@ -243,7 +243,7 @@ def test_human_label_round_trip(pipeline, tmp_path):
     art = annotate.run(annotate.AnnotateConfig(pool.ref, labels=str(path), seed=0, name="human"), store).artifact
     plus, minus = Annotation.of(art).gamma_episodes()
     assert plus[0] == pairs[0]["left"] and plus[1] == pairs[1]["right"] and minus[3] == pairs[3]["right"]
-    assert art.metrics["tied_pairs"] == 1 and art.metrics["source"] == "human"
+    assert art.metrics.tied_pairs == 1 and art.metrics.source == "human"
     path.write_text(path.read_text().replace('"tie"', '"dunno"'))
     with pytest.raises(InputError, match="line 3"):
         annotate.run(annotate.AnnotateConfig(pool.ref, labels=str(path), name="human2"), store)

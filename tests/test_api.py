@@ -47,7 +47,7 @@ def test_compiler_e_without_an_estimate_is_composed_above_the_stage(pipeline):
     policy = api.train(store, annotation=annotation, **settings)
     estimate = policy.input(api.AlphaEstimate)
     assert estimate.annotation() == annotation and estimate.protocol == "measured"
-    assert policy.metrics["alpha"] == estimate.alpha and policy.metrics["alpha_protocol"] == "measured"
+    assert policy.metrics.alpha == estimate.alpha and policy.metrics.alpha_protocol == "measured"
     assert api.train(store, annotation=annotation, **settings) == policy  # reused, estimate included
 
 

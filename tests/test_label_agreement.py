@@ -10,6 +10,7 @@ from vpil_data.agreement import cohen_kappa, pairwise_agreement
 from vpil_data.errors import InputError
 from vpil_data.formats.labels import combine_labels, read_label_files, read_labels
 from vpil_data.formats.tables import read_table, rows
+from vpil_data.kinds import Annotation
 from vpil_data.kinds.annotation import PAIRS_FILE
 from vpil_data.stages import annotate
 
@@ -167,11 +168,11 @@ def test_two_files_make_one_annotation_with_kappa(pipeline, tmp_path):
                 "--name", "two-annotators")
     assert made.returncode == 0, made.stderr
     assert "κ" in made.stderr and "0.500" in made.stderr  # the annotate command prints the agreement too
-    art = store.resolve("annotation/two-annotators")
-    assert art.metrics["annotator_agreement"] == [{"annotators": ["alice", "bob"], "shared_pairs": 3,
+    art = Annotation.resolve(store, "two-annotators")
+    assert art.metrics.annotator_agreement == [{"annotators": ["alice", "bob"], "shared_pairs": 3,
                                                    "observed_agreement": 2 / 3, "chance_agreement": 1 / 3,
                                                    "kappa": 0.5}]
-    assert art.metrics["pairs"] == 4 and art.metrics["tied_pairs"] == 2
+    assert art.metrics.pairs == 4 and art.metrics.tied_pairs == 2
     assert art.config["labels"] == [str(alice), str(bob)]  # sorted: the order of --labels does not matter
     table = [(r["left"], r["right"], r["verdict"], r["annotator"]) for r in rows(read_table(art.path / PAIRS_FILE,
                                                                                           "pairs"))]
@@ -211,7 +212,7 @@ def test_one_file_keeps_the_config_and_fingerprint_it_had(pipeline, tmp_path):
         canonical = json.dumps({"kind": "annotation", "config": expected, "inputs": [pool.manifest_sha256]},
                                sort_keys=True, separators=(",", ":"))
         assert art.manifest["fingerprint"] == hashlib.sha256(canonical.encode()).hexdigest()
-        assert set(art.metrics) == {"gamma_plus", "gamma_minus", "pairs", "decided_pairs", "tied_pairs", "source"}
+        assert set(art.manifest["metrics"]) == {"gamma_plus", "gamma_minus", "pairs", "decided_pairs", "tied_pairs", "source"}
         assert art.version == 1  # the second spelling found the first's artifact
     table = rows(read_table(art.path / PAIRS_FILE, "pairs"))
     assert [(r["left"], r["right"], r["verdict"], r["annotator"]) for r in table] == [

@@ -5,12 +5,13 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import discriminator_trainer
 from test_cli import vpil
 from test_train import Killed, kill_at, tiny_train
 from vpil_data.envs.spec import EnvSpec
 from vpil_data.formats.tables import read_table, rows
 from vpil_data.imitation import objectives
-from vpil_data.imitation.adversarial import AdversarialConfig, AdversarialTrainer
+from vpil_data.imitation.adversarial import AdversarialConfig
 from vpil_data.imitation.cail import CAILConfig
 from vpil_data.imitation.discriminator import DiscriminatorConfig, DiscriminatorTrainer
 from vpil_data.imitation.preferences import PreferenceConfig
@@ -36,7 +37,7 @@ def _hopper_trainer(seeds, objective=None, rounds=3):
     width = info.obs_dim + info.act_dim
     sources = {objectives.GAMMA_PLUS: rng.normal(size=(500, width)), objectives.GAMMA_MINUS: rng.normal(size=(400, width))}
     trajectories = {k: np.arange(len(v)) // 50 for k, v in sources.items()}
-    trainer = AdversarialTrainer(info, sources, trajectories, objective or objectives.compiler(0.3), SMALL, 10**6, seeds)
+    trainer = discriminator_trainer(info, sources, trajectories, objective or objectives.compiler(0.3), SMALL, 10**6, seeds)
     with VecEnv(HOPPER, SMALL.ppo.n_envs * len(trainer.learner.seeds), 2) as envs:
         trainer.learner.start(envs)
         stats = [trainer.round(envs) for _ in range(rounds)]
@@ -99,7 +100,7 @@ def _artifact_contents(artifact):
     policy = torch.load(artifact.file(POLICY_FILE), weights_only=True)["state_dict"]
     curve = rows(read_table(artifact.file(CURVE_FILE), "learning-curve"))
     episodes = rows(read_table(artifact.file(TRAINING_EPISODES_FILE), "training-episodes"))
-    metrics = {k: v for k, v in artifact.metrics.items() if k not in ("wall_time_s", "seeds_together")}
+    metrics = {k: v for k, v in artifact.manifest["metrics"].items() if k not in ("wall_time_s", "seeds_together")}
     return policy, curve, episodes, metrics
 
 
@@ -108,10 +109,10 @@ def test_the_stage_writes_each_seed_as_its_solo_run_would(pipeline, batch_annota
     config = tiny_train(batch_annotation, "compiler", name="batched")
     results = train.run_seeds([dataclasses.replace(config, seed=s) for s in (0, 1, 2)], store)
     assert [r.artifact.config["seed"] for r in results] == [0, 1, 2] and not any(r.reused for r in results)
-    assert all(r.artifact.metrics["seeds_together"] == [0, 1, 2] for r in results)
+    assert all(r.artifact.metrics.seeds_together == [0, 1, 2] for r in results)
     solo = train.run(dataclasses.replace(config, seed=1), store, force=True).artifact
     assert solo.manifest["fingerprint"] == results[1].artifact.manifest["fingerprint"]
-    assert "seeds_together" not in solo.metrics
+    assert solo.metrics.seeds_together is None
     assert _same_state(_artifact_contents(solo), _artifact_contents(results[1].artifact))
     # asked again, every seed is found, none retrained
     again = train.run_seeds([dataclasses.replace(config, seed=s) for s in (2, 0)], store)
@@ -131,7 +132,7 @@ def test_the_contenders_write_each_seed_as_its_solo_run_would(pipeline, method):
     results = train.run_seeds([dataclasses.replace(config, seed=s) for s in (0, 1, 2)], store)
     solo = train.run(dataclasses.replace(config, seed=1), store, force=True).artifact
     if method == "cail":  # the seeds' labels differ, so their padding would if it followed them
-        labels = [r.artifact.metrics["labelled_trajectories"] for r in results]
+        labels = [r.artifact.metrics.extra["labelled_trajectories"] for r in results]
         assert len({tuple(x) for x in labels}) > 1
     assert _same_state(_artifact_contents(solo), _artifact_contents(results[1].artifact))
 
@@ -148,7 +149,7 @@ def test_a_killed_batch_resumes_every_seed_as_a_killed_solo_run_resumes(pipeline
     with pytest.raises(Killed):
         train.run(solo_config, store, progress=kill_at(1536))
     solo = train.run(solo_config, store, resume=True).artifact
-    assert [r.artifact.metrics["env_steps"] for r in resumed] == [2048, 2048]
+    assert [r.artifact.metrics.env_steps for r in resumed] == [2048, 2048]
     ours, theirs = _artifact_contents(resumed[1].artifact), _artifact_contents(solo)
     assert _same_state(ours[:3], theirs[:3])
 
@@ -162,7 +163,7 @@ def test_continue_saved_resumes_the_stopped_seeds_and_starts_the_new_ones(pipeli
     results = train.run_seeds([dataclasses.replace(config, seed=s) for s in (5, 6, 7)], store,
                               progress=lambda task, completed, total, **_: seen.append(completed) if task == "train" else None,
                               continue_saved=True)
-    assert [r.artifact.metrics["env_steps"] for r in results] == [2048, 2048, 2048]
+    assert [r.artifact.metrics.env_steps for r in results] == [2048, 2048, 2048]
     # seeds 5 and 6 went on from their checkpoint (at 1,536 steps from the start), seed 7 started at 0
     assert seen[0] >= 1536 and min(seen) <= 512
     fresh = train.run(dataclasses.replace(config, seed=7, name="continued-solo"), store).artifact
@@ -174,7 +175,7 @@ def test_gail_expert_seeds_train_one_at_a_time(pipeline, batch_annotation):
     config = tiny_train(batch_annotation, "gail-expert", name="expert-seeds")
     results = train.run_seeds([dataclasses.replace(config, seed=s) for s in (0, 1)], store)
     assert [r.artifact.config["seed"] for r in results] == [0, 1]
-    assert all("seeds_together" not in r.artifact.metrics for r in results)
+    assert all(r.artifact.metrics.seeds_together is None for r in results)
 
 
 def test_seeds_must_share_every_other_setting(pipeline, batch_annotation):
@@ -209,7 +210,7 @@ def test_demonstrators_of_several_seeds_are_their_solo_runs(store, algo):
     together = demonstrators.run_seeds([dataclasses.replace(config, seed=s) for s in (1, 2)], store)
     solo = demonstrators.run(dataclasses.replace(config, seed=2), store, force=True).artifact
     batched = together[1].artifact
-    assert batched.manifest["fingerprint"] == solo.manifest["fingerprint"] and batched.metrics["seeds_together"] == [1, 2]
+    assert batched.manifest["fingerprint"] == solo.manifest["fingerprint"] and batched.metrics.seeds_together == [1, 2]
     assert _same_state(batched.tiers(), solo.tiers())
     for tier in ("expert", "non-expert-1"):
         ours = torch.load(batched.file(f"policies/{tier}.pt"), weights_only=True)

@@ -164,7 +164,7 @@ def test_learned_reward_methods_train_evaluate_and_resume(pipeline, annotation, 
     store, _, _ = pipeline
     config = tiny(annotation, method, steps=1536, name=f"{method}-whole")
     art = train.run(config, store).artifact
-    m = art.metrics
+    m = art.manifest["metrics"]
     assert m["method"] == method and m["env_steps"] == 1536 and 0 <= m["reward_validation_accuracy"] <= 1
     gamma = annotation.gamma()
     assert m["demonstration_trajectories"] == {"gamma_plus": len(gamma.plus_episodes),
@@ -176,11 +176,11 @@ def test_learned_reward_methods_train_evaluate_and_resume(pipeline, annotation, 
     with pytest.raises(Killed):
         train.run(stopped, store, progress=kill_at(1024))
     monkeypatch.setattr(RewardEnsemble, "fit", lambda *a, **k: pytest.fail("the reward was learned again"))
-    monkeypatch.setattr(train, "train_bc", lambda *a, **k: pytest.fail("the clone was trained again"))
+    monkeypatch.setattr(noise_ranking, "train_bc", lambda *a, **k: pytest.fail("the clone was trained again"))
     resumed = train.run(stopped, store, resume=True).artifact
-    assert resumed.metrics["env_steps"] == 1536
+    assert resumed.metrics.env_steps == 1536
     for key in ("reward_validation_accuracy", "reward_train_loss", "noise_returns_mean"):
-        assert resumed.metrics.get(key) == m.get(key)
+        assert resumed.metrics.extra.get(key) == m.get(key)
 
 
 def test_settings_a_method_does_not_read_stay_out_of_its_fingerprint(pipeline, annotation):
@@ -199,9 +199,9 @@ def test_compiler_e_km_estimates_alpha_with_the_kernel_mean_estimator(pipeline, 
     policy = api.train(store, annotation=annotation, method="compiler-e-km", steps=512, eval_every=512,
                        eval_episodes=2, adversarial=TINY)
     estimate = AlphaEstimate.resolve(store, policy.config["alpha_estimate"])
-    assert estimate.config["estimator"] == "km1" and policy.metrics["alpha"] == estimate.alpha
+    assert estimate.config["estimator"] == "km1" and policy.metrics.alpha == estimate.alpha
     bbe = api.estimate_alpha(store, annotation=annotation, seed=1)
-    with pytest.raises(InputError, match="kernel-mean"):
+    with pytest.raises(InputError, match="made by km1 or km2"):
         api.train(store, annotation=annotation, method="compiler-e-km", alpha_estimate=bbe, steps=512, adversarial=TINY)
 
 
@@ -239,14 +239,36 @@ def test_ssrr_starts_from_an_airl_run_of_the_same_annotation(pipeline, annotatio
     initial = policy.input(train.Policy)
     assert initial.config["method"] == "airl" and policy.config["initial_reward"] == initial.ref
     assert initial.config["steps"] == policy.config["steps"]  # the same budget
-    m = policy.metrics
+    m = policy.metrics.extra
     assert m["initial_reward"] == initial.ref and len(m["initial_returns"]) == 3 * 2
     shaped = airl.load_reward(initial.reward_record())  # AIRL's f, kept with its policy
     assert m["sigmoid"]["c"] != 0 and shaped.obs_dim == pool_obs_dim(annotation)
-    with pytest.raises(InputError, match="not an airl policy"):
+    with pytest.raises(InputError, match="not trained by airl"):
         train.run(dataclasses.replace(config, initial_reward=policy.ref), store)
     with pytest.raises(InputError, match="keeps no learned reward"):
         policy.reward_record()
+
+
+def test_ssrr_records_the_sigmoid_of_its_own_points_and_it_falls_with_the_noise(pipeline, annotation, monkeypatch):
+    store, _, _ = pipeline
+    scored = []
+
+    def calm(shaped, observations, actions):  # a stand-in initial reward: calmer actions score higher
+        scored.append(-float(np.abs(actions).mean()))
+        return scored[-1]
+
+    monkeypatch.setattr(ssrr, "episode_return", calm)
+    levels = (0.0, 0.25, 0.5, 0.75, 1.0)
+    config = tiny(annotation, "ssrr", steps=512, eval_every=512, seed=7, name="ssrr-sigmoid",
+                  noise_ranking=NoiseRankingConfig(levels=levels, rollouts_per_level=3))
+    result, = api.run_seeds(config, [7], store)
+    m = result.artifact.metrics.extra
+    assert m["noise_levels"] == list(levels) and m["initial_returns"] == scored  # the points are the rollouts' scores
+    noise, returns = np.repeat(levels, 3), np.array(m["initial_returns"])
+    curve = ssrr.Sigmoid(**m["sigmoid"])
+    assert np.mean((returns - curve(noise)) ** 2) < 0.25 * np.var(returns)  # it fits the points it records
+    grid = curve(np.linspace(0, 1, 21))
+    assert grid[0] > grid[-1] and np.all(np.diff(grid) <= 1e-9)  # and falls as the noise grows
 
 
 def pool_obs_dim(annotation):
@@ -263,4 +285,4 @@ def test_ssrr_resumes_a_run_stopped_in_its_airl_phase(pipeline, annotation):
     assert not [p for p in store.list("policy") if p.config.get("method") == "airl" and p.config["seed"] == 4]
     policy = api.train(store, annotation=annotation, method="ssrr", resume=True, **config)
     initial = policy.input(train.Policy)
-    assert initial.metrics["env_steps"] == 1536 and policy.metrics["env_steps"] == 1536
+    assert initial.metrics.env_steps == 1536 and policy.metrics.env_steps == 1536

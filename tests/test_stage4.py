@@ -9,22 +9,39 @@ import pytest
 
 from vpil_data.artifacts import Store
 from vpil_data.errors import InputError
+from vpil_data.mpe import algorithm1
 from vpil_data.mpe.classifier import ClassifierConfig
 from vpil_data.stages import annotate, estimate_alpha, occupancy
 from vpil_data import feedback
 from vpil_data.kinds import Transitions
 from vpil_data.kinds.annotation import TRUTH_FILE
 from vpil_data.kinds import Gamma
-from vpil_data.kinds import Annotation
+from vpil_data.kinds import AlphaEstimate, Annotation
 
 SMALL_CLASSIFIER = ClassifierConfig(hidden=(32, 16), max_epochs=5, batch_size=256)
 FITTED_CLASSIFIER = dataclasses.replace(SMALL_CLASSIFIER, batch_size=64, max_epochs=20)  # fitted, not just started
 
 
+def estimate_gamma(gamma, config):
+    """Algorithm 1 on Γ± of kinds, converted as the stage converts them."""
+    return algorithm1.estimate(*estimate_alpha.gamma_sides(gamma), config.settings())
+
+
+def test_algorithm_1_sits_below_kinds_stages_and_artifacts():
+    """mpe is a floor below the kinds: Algorithm 1 reads arrays and imports none of them."""
+    import ast
+
+    tree = ast.parse(open(algorithm1.__file__, encoding="utf-8").read())
+    imported = {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.module}
+    imported |= {a.name for node in ast.walk(tree) if isinstance(node, ast.Import) for a in node.names}
+    above = ("vpil_data.kinds", "vpil_data.stages", "vpil_data.artifacts", "vpil_data.report")
+    assert not [m for m in imported if m.startswith(above)], imported
+
+
 @pytest.mark.parametrize("alpha", [0.1, 0.3, 0.5, 0.9])
 def test_alpha_from_beta_inverts_both_directions(alpha):
-    assert estimate_alpha.alpha_from_beta((1 - alpha) / (1 + alpha), "under") == pytest.approx(alpha)
-    assert estimate_alpha.alpha_from_beta(alpha / (2 - alpha), "over") == pytest.approx(alpha)
+    assert algorithm1.alpha_from_beta((1 - alpha) / (1 + alpha), "under") == pytest.approx(alpha)
+    assert algorithm1.alpha_from_beta(alpha / (2 - alpha), "over") == pytest.approx(alpha)
 
 
 def test_transition_weights():
@@ -71,14 +88,14 @@ def test_occupancy_artifact(pipeline, annotation):
     store, _, _ = pipeline
     art = occupancy.run(occupancy.OccupancyConfig(annotation.ref, gamma=0.99, bins=10), store).artifact
     assert {"weights.parquet", "normalisation.json", "recovery.png"} <= set(art.manifest["files"])
-    m = art.metrics
+    m = art.manifest["metrics"]
     assert m["alpha"] == pytest.approx(1 / 3)
     assert m["tv_recovered_vs_true_expert"] != pytest.approx(m["tv_gamma_plus_vs_true_expert"])
     # at α = 1 Theorem 2's recovery is p+ itself: the two distances must then agree exactly
     whole = occupancy.run(occupancy.OccupancyConfig(annotation.ref, gamma=0.99, alpha=1.0, bins=10), store).artifact
-    assert whole.metrics["tv_recovered_vs_true_expert"] == pytest.approx(whole.metrics["tv_gamma_plus_vs_true_expert"],
+    assert whole.metrics.tv_recovered_vs_true_expert == pytest.approx(whole.metrics.tv_gamma_plus_vs_true_expert,
                                                                          abs=1e-12)
-    assert whole.metrics["recovered_negative_mass"] == 0.0
+    assert whole.metrics.recovered_negative_mass == 0.0
     with pytest.raises(InputError, match="--gamma"):
         occupancy.run(occupancy.OccupancyConfig(annotation.ref, gamma=0), store)
 
@@ -90,22 +107,22 @@ def test_estimate_alpha_artifact_and_blindness(pipeline, annotation, tmp_path):
     art = estimate_alpha.run(config, store).artifact
     results = {r["direction"]: r for r in json.loads(art.file("estimate.json").read_text())}
     for direction in ("under", "over"):  # the metrics report the last iteration's eq. 7 of β̂
-        assert art.metrics[f"alpha_{direction}"] == results[direction]["alpha"]
+        assert art.metrics.alpha_of(direction) == results[direction]["alpha"]
         if not results[direction]["clipped"]:
             assert results[direction]["alpha"] == pytest.approx(
-                estimate_alpha.alpha_from_beta(results[direction]["beta"], direction))
-    assert art.metrics["alpha"] == art.metrics["alpha_under"]
-    assert art.metrics["alpha_interval"] == results["under"]["alpha_interval"]
-    assert art.metrics["held_out_auc"] == results["under"]["trace"][0]["held_out_auc"]
-    assert art.metrics["protocol"] == art.manifest["config"]["protocol"] == "measured"
-    assert art.metrics["flags"] == estimate_alpha.alpha_flags(list(results.values()))
+                algorithm1.alpha_from_beta(results[direction]["beta"], direction))
+    assert art.metrics.alpha == art.metrics.alpha_under
+    assert art.metrics.alpha_interval == results["under"]["alpha_interval"]
+    assert art.metrics.held_out_auc == results["under"]["trace"][0]["held_out_auc"]
+    assert art.metrics.extra["protocol"] == art.manifest["config"]["protocol"] == "measured"
+    assert art.metrics.flags == algorithm1.alpha_flags(list(results.values()))
     assert {"estimate.json", "trace.parquet", "alpha.png"} <= set(art.manifest["files"])
     # The truth file removed, the estimate is the same: the estimator never reads it.
     copy = Store(tmp_path / "copy")
     shutil.copytree(store.root, copy.root)
     (copy.resolve(f"annotation/{annotation.ref}").path / TRUTH_FILE).unlink()
     blind = estimate_alpha.run(config, copy, force=True).artifact
-    assert blind.metrics["alpha_under"] == art.metrics["alpha_under"]
+    assert blind.metrics.alpha_under == art.metrics.alpha_under
     assert blind.manifest["files"]["estimate.json"]["sha256"] == art.manifest["files"]["estimate.json"]["sha256"]
 
 
@@ -160,9 +177,9 @@ def test_equal_weight_per_episode_recovers_the_trajectory_level_ratio():
     gamma = synthetic_gamma()
     config = estimate_alpha.EstimateAlphaConfig("unused", iterations=1, per_episode=50, score_level="transition",
                                                 classifier=SMALL_CLASSIFIER)
-    balanced = estimate_alpha.estimate(gamma, config)[0]
+    balanced = estimate_gamma(gamma, config)[0]
     assert balanced["alpha"] == pytest.approx(alpha, abs=0.05)
-    per_transition = estimate_alpha.estimate(gamma, dataclasses.replace(config, per_episode=0))[0]
+    per_transition = estimate_gamma(gamma, dataclasses.replace(config, per_episode=0))[0]
     assert per_transition["alpha"] > alpha + 0.2
 
 
@@ -176,7 +193,7 @@ def test_episode_scores_recover_alpha_where_transitions_overlap():
     for seed in range(3):
         gamma = synthetic_gamma(expert_length=40, other_length=40, separation=1.0, shared_steps=20, seed=seed)
         for level in errors:
-            estimate = estimate_alpha.estimate(gamma, dataclasses.replace(config, score_level=level))[0]
+            estimate = estimate_gamma(gamma, dataclasses.replace(config, score_level=level))[0]
             errors[level].append(alpha - estimate["alpha"])
     assert abs(np.mean(errors["episode"])) < 0.04
     assert np.mean(errors["transition"]) > 0.08
@@ -191,8 +208,8 @@ def test_directions_share_iteration_one_and_do_not_depend_on_each_other(score_le
     config = estimate_alpha.EstimateAlphaConfig("unused", directions=directions, iterations=2, per_episode=20,
                                                 score_level=score_level, selection=selection,
                                                 classifier=SMALL_CLASSIFIER)
-    both = estimate_alpha.estimate(gamma, config)
-    alone = [estimate_alpha.estimate(gamma, dataclasses.replace(config, directions=(d,)))[0] for d in directions]
+    both = estimate_gamma(gamma, config)
+    alone = [estimate_gamma(gamma, dataclasses.replace(config, directions=(d,)))[0] for d in directions]
     as_json = lambda results: json.dumps(results, sort_keys=True, default=float)  # noqa: E731
     assert as_json(both) == as_json(alone)
     assert [result["direction"] for result in both] == list(directions)
@@ -207,25 +224,25 @@ def test_directions_share_iteration_one_and_do_not_depend_on_each_other(score_le
 
 def test_trajectory_means_and_whole_trajectory_selection():
     ids = np.array([4, 4, 9, 9, 9, 2])
-    means = estimate_alpha.trajectory_means(np.array([0.0, 1.0, 0.3, 0.3, 0.6, 0.8]), ids)
+    means = algorithm1.trajectory_means(np.array([0.0, 1.0, 0.3, 0.3, 0.6, 0.8]), ids)
     np.testing.assert_allclose(means, [0.5, 0.5, 0.4, 0.4, 0.4, 0.8])
     gamma = synthetic_gamma(expert_length=20)
     config = estimate_alpha.EstimateAlphaConfig("unused", iterations=2, per_episode=20, score_level="episode",
                                                 classifier=SMALL_CLASSIFIER)
-    trace = estimate_alpha.estimate(gamma, config)[0]["trace"]
+    trace = estimate_gamma(gamma, config)[0]["trace"]
     assert trace[1]["train_plus"] % 20 == 0 and trace[1]["train_minus"] % 20 == 0  # whole episodes only
 
 
 def test_balanced_rows_draws_the_same_count_from_every_episode():
     ids = np.repeat([3, 7, 9], [5, 300, 40])
-    rows = estimate_alpha.balanced_rows(ids, 50, np.random.default_rng(0))
+    rows = algorithm1.balanced_rows(ids, 50, np.random.default_rng(0))
     assert np.bincount(ids[rows], minlength=10)[[3, 7, 9]].tolist() == [50, 50, 50]
     assert len(np.unique(rows[ids[rows] == 7])) == 50  # long episodes: without replacement
 
 
 def test_episode_folds_keep_episodes_whole_and_balanced():
     ids = np.repeat(np.arange(11), 4)
-    folds = estimate_alpha.episode_folds(ids, 3, np.random.default_rng(0))
+    folds = algorithm1.episode_folds(ids, 3, np.random.default_rng(0))
     for episode in range(11):
         assert len(set(folds[ids == episode].tolist())) == 1
     assert sorted(np.bincount(folds[::4]).tolist()) == [3, 4, 4]
@@ -235,7 +252,7 @@ def test_reference_selection_swaps_the_scheduled_fractions():
     gamma = synthetic_gamma(expert_length=20)
     config = estimate_alpha.EstimateAlphaConfig("unused", iterations=3, selection="reference", per_episode=20,
                                                 score_level="transition", classifier=SMALL_CLASSIFIER)
-    trace = estimate_alpha.estimate(gamma, config)[0]["trace"]
+    trace = estimate_gamma(gamma, config)[0]["trace"]
     n = 40 * 20
     assert (trace[0]["train_plus"], trace[0]["train_minus"]) == (n, n)
     for step, thrown in zip(trace[1:], (0.1, 0.3)):  # chosen after iterations 1 and 2
@@ -259,7 +276,7 @@ def test_paper_selection_makes_d_plus_more_expert_and_d_minus_less(score_level):
     experts = list(range(20)) + list(range(40, 44))
     config = estimate_alpha.EstimateAlphaConfig("unused", iterations=3, per_episode=20, score_level=score_level,
                                                 classifier=FITTED_CLASSIFIER, bootstrap_resamples=0)
-    result = estimate_alpha.estimate(gamma, config)[0]
+    result = estimate_gamma(gamma, config)[0]
     plus, minus = result["trajectories"]["plus"], result["trajectories"]["minus"]
     gamma_plus = expert_share(plus["drawn_rows"], plus["episode_id"], experts)
     gamma_minus = expert_share(minus["drawn_rows"], minus["episode_id"], experts)
@@ -284,7 +301,7 @@ def test_a_trajectory_drawn_twice_weighs_twice():
     gamma = Gamma(doubled, gamma.minus, gamma.plus_episodes + list(range(10)), gamma.minus_episodes)
     config = estimate_alpha.EstimateAlphaConfig("unused", per_episode=20, classifier=FITTED_CLASSIFIER,
                                                 bootstrap_resamples=0)
-    result = estimate_alpha.estimate(gamma, config)[0]
+    result = estimate_gamma(gamma, config)[0]
     described = result["trajectories"]["plus"]
     assert len(described["episode_id"]) == 40 and described["episode_id"][:2] == [0, 0]
     assert described["drawn_rows"] == [20] * 40
@@ -295,9 +312,9 @@ def test_a_trajectory_drawn_twice_weighs_twice():
 
 def test_copies_of_an_episode_share_a_fold():
     ids = np.array([5, 5, 8, 8, 5, 5, 3, 3])  # episode 5 drawn twice
-    trajectories = estimate_alpha.trajectory_units(ids, np.array([0, 0, 1, 1, 2, 2, 3, 3]))
+    trajectories = algorithm1.trajectory_units(ids, np.array([0, 0, 1, 1, 2, 2, 3, 3]))
     assert trajectories.tolist() == [1, 1, 3, 3, 2, 2, 0, 0]  # ranked by (episode id, trajectory)
-    folds = estimate_alpha.episode_folds(ids, 2, np.random.default_rng(0))
+    folds = algorithm1.episode_folds(ids, 2, np.random.default_rng(0))
     assert folds[0] == folds[4]
 
 
@@ -319,9 +336,10 @@ def test_an_episode_on_both_sides_is_never_scored_by_a_classifier_that_saw_it():
     gamma = Gamma(side(plus_ids), side(minus_ids), plus_ids.tolist(), minus_ids.tolist())
     config = estimate_alpha.EstimateAlphaConfig("unused", per_episode=30, bootstrap_resamples=0,
                                                 classifier=ClassifierConfig(hidden=(256, 256), max_epochs=60, patience=5))
-    auc = estimate_alpha.estimate(gamma, config)[0]["trace"][0]["held_out_auc"]
+    auc = estimate_gamma(gamma, config)[0]["trace"][0]["held_out_auc"]
     assert abs(auc - 0.5) < 0.1, auc  # folded per side, it is 0.33
-    folds = estimate_alpha.shared_folds(np.array([1, 2, 3]), np.array([0, 1, 0]), np.array([3, 4, 2]), np.array([1, 1, 0]))
+    folds = algorithm1.shared_folds(np.array([1, 2, 3]), np.array([0, 1, 0]),
+                                    np.array([3, 4, 2]), np.array([1, 1, 0]))
     assert folds.tolist() == [0, 1, 1]  # 3 and 2 take their Γ+ folds, 4 (Γ− only) keeps its own
 
 
@@ -374,7 +392,7 @@ def test_bbe_reference_reads_the_lower_bound_in_the_over_direction():
     config = estimate_alpha.EstimateAlphaConfig("unused", "bbe-reference", ("under", "over"), per_episode=20,
                                                 score_level="transition", classifier=SMALL_CLASSIFIER,
                                                 bootstrap_resamples=0)
-    under, over = (r["trace"][0] for r in estimate_alpha.estimate(gamma, config))
+    under, over = (r["trace"][0] for r in estimate_gamma(gamma, config))
     assert under["raw_beta"] == under["estimator_details"]["upper_bound"]
     assert over["raw_beta"] == over["estimator_details"]["lower_bound"]
 
@@ -385,21 +403,21 @@ def test_well_separated_gamma_gives_a_narrow_interval_around_alpha():
     gamma = synthetic_gamma(experts_plus=100, experts_minus=20, per_side=200, expert_length=10, other_length=10,
                             separation=3.0)
     config = estimate_alpha.EstimateAlphaConfig("unused", per_episode=10, classifier=SMALL_CLASSIFIER)
-    results = estimate_alpha.estimate(gamma, config)
+    results = estimate_gamma(gamma, config)
     low, high = results[0]["alpha_interval"]
-    assert low < alpha < high and high - low < estimate_alpha.MAX_INTERVAL_WIDTH
+    assert low < alpha < high and high - low < algorithm1.MAX_INTERVAL_WIDTH
     assert results[0]["bootstrap_resamples"] == 200 and results[0]["bootstrap_failures"] == 0
-    assert estimate_alpha.alpha_flags(results) == []
-    fewer = estimate_alpha.estimate(gamma, dataclasses.replace(config, bootstrap_resamples=50))[0]
+    assert algorithm1.alpha_flags(results) == []
+    fewer = estimate_gamma(gamma, dataclasses.replace(config, bootstrap_resamples=50))[0]
     assert fewer["alpha"] == results[0]["alpha"]  # the bootstrap draws on a stream of its own
 
 
 def test_overlapping_gamma_is_flagged():
     gamma = synthetic_gamma(expert_length=20, separation=0.0)
     config = estimate_alpha.EstimateAlphaConfig("unused", per_episode=20, classifier=SMALL_CLASSIFIER)
-    results = estimate_alpha.estimate(gamma, config)
-    assert results[0]["trace"][0]["held_out_auc"] < estimate_alpha.MIN_SEPARATING_AUC
-    flags = estimate_alpha.alpha_flags(results)
+    results = estimate_gamma(gamma, config)
+    assert results[0]["trace"][0]["held_out_auc"] < algorithm1.MIN_SEPARATING_AUC
+    flags = algorithm1.alpha_flags(results)
     assert any("barely separate" in flag and "more trajectories" in flag for flag in flags)
 
 
@@ -413,16 +431,16 @@ def test_cli_protocol_with_a_flag_over_it_and_warnings_on_stderr(pipeline, annot
     small_paper = {**estimate_alpha.PROTOCOLS["paper"],
                    "classifier": dataclasses.replace(estimate_alpha.PAPER_CLASSIFIER, hidden=(32, 16), max_epochs=3)}
     monkeypatch.setitem(estimate_alpha.PROTOCOLS, "paper", small_paper)
-    monkeypatch.setattr(estimate_alpha, "MIN_SEPARATING_AUC", 1.01)  # so that a flag is raised whatever the scores
+    monkeypatch.setattr(algorithm1, "MIN_SEPARATING_AUC", 1.01)  # so that a flag is raised whatever the scores
     result = CliRunner().invoke(cli, ["--store", str(store.root), "estimate-alpha", "--annotation", annotation.ref,
                                       "--protocol", "paper", "--iterations", "1", "--name", "cli-paper"])
     assert result.exit_code == 0, result.output
-    art = store.resolve("alpha-estimate/cli-paper")
+    art = AlphaEstimate.resolve(store, "cli-paper")
     config = art.manifest["config"]
     assert (config["protocol"], config["iterations"], config["score_level"]) == ("paper", 1, "transition")
-    assert config["classifier"]["optimizer"] == "sgd-paper" and art.metrics["protocol"] == "paper"
+    assert config["classifier"]["optimizer"] == "sgd-paper" and art.metrics.extra["protocol"] == "paper"
     warnings = [line[len("warning: "):] for line in result.stderr.splitlines() if line.startswith("warning: ")]
-    assert art.metrics["flags"] and warnings == art.metrics["flags"]
+    assert art.metrics.flags and warnings == art.metrics.flags
     assert "interval" in result.stderr and "protocol paper" in result.stderr
 
 
@@ -431,7 +449,7 @@ def test_an_interval_is_flagged_only_when_wide_absolutely_and_relative_to_alpha(
         return {"direction": "under", "alpha": alpha, "clipped": False, "alpha_interval": [low, high],
                 "interval_level": 0.95, "trace": [{"held_out_auc": 0.8}]}
 
-    assert estimate_alpha.alpha_flags([result(0.5, 0.37, 0.67)]) == []  # ±30 % at α = 0.5: known well enough
-    assert estimate_alpha.alpha_flags([result(0.1, 0.05, 0.2)]) == []  # narrower than 0.2
-    flags = estimate_alpha.alpha_flags([result(0.046, 0.0, 0.429)])  # the overlapping InvertedPendulum tiers
+    assert algorithm1.alpha_flags([result(0.5, 0.37, 0.67)]) == []  # ±30 % at α = 0.5: known well enough
+    assert algorithm1.alpha_flags([result(0.1, 0.05, 0.2)]) == []  # narrower than 0.2
+    flags = algorithm1.alpha_flags([result(0.046, 0.0, 0.429)])  # the overlapping InvertedPendulum tiers
     assert len(flags) == 1 and "[0.000, 0.429]" in flags[0] and "more trajectories" in flags[0]

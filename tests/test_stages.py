@@ -132,7 +132,7 @@ def test_rerun_finds_existing_artifact(pipeline):
 def test_mcap_log_matches_pool(pipeline):
     _, _, pool = pipeline
     summary = mcap_log.summarise(pool.file("trajectories.mcap"))
-    steps = pool.metrics["total_steps"]
+    steps = pool.metrics.total_steps
     counts = {c["topic"]: c["messages"] for c in summary["channels"]}
     assert counts == {"/observation": steps + 9, "/action": steps, "/reward": steps, "/episode": 9}
     for episode_id in (0, 8):
@@ -148,7 +148,7 @@ def test_export_minari_and_mcap(pipeline, tmp_path, monkeypatch):
     folder = export.export(pool, "minari", tmp_path / "datasets")
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
     dataset = minari.load_dataset(str(folder.relative_to(tmp_path / "datasets")))
-    assert dataset.total_episodes == 9 and dataset.total_steps == pool.metrics["total_steps"]
+    assert dataset.total_episodes == 9 and dataset.total_steps == pool.metrics.total_steps
     for exported in dataset.iterate_episodes():
         source = pool_hdf5.read_episode(pool.file("trajectories.h5"), exported.id)
         assert np.array_equal(exported.observations, source.observations)

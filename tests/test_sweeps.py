@@ -16,7 +16,7 @@ import pytest
 from test_cli import assert_bad_input, vpil
 from vpil_data.artifacts.store import NotInStore
 from vpil_data.errors import InputError
-from vpil_data.report import sweep as sweep_report
+from vpil_data.sweeps import report as sweep_report
 from vpil_data.sweeps import grid, runner
 from vpil_data.sweeps import spec as sweep_spec
 from vpil_data.stages import collect

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import TINY_PPO
+from conftest import TINY_PPO, discriminator_trainer
 from test_cli import assert_bad_input, vpil
 from vpil_data import api
 from vpil_data.artifacts import Store
@@ -15,7 +15,8 @@ from vpil_data.envs import replay
 from vpil_data.formats import mcap_log
 from vpil_data.errors import InputError
 from vpil_data.formats.tables import read_table, rows
-from vpil_data.imitation import objectives
+from vpil_data.imitation import objectives, registry
+from vpil_data.imitation.method import MethodData
 from vpil_data.imitation.adversarial import AdversarialConfig
 from vpil_data.mpe.classifier import ClassifierConfig
 from vpil_data.rl import ppo
@@ -62,7 +63,7 @@ def test_objective_weights_and_rewards():
 def test_every_method_writes_a_policy(pipeline, annotation, method):
     store, _, _ = pipeline
     art = train.run(tiny_train(annotation, method), store).artifact
-    m = art.metrics
+    m = art.manifest["metrics"]
     assert {"policy.pt", "curve.parquet", "training_episodes.parquet", "learning_curve.png", "evaluation.json"} \
         <= set(art.manifest["files"])
     assert m["env_steps"] == (0 if method == "bc" else 1024)
@@ -96,12 +97,12 @@ def test_compiler_e_never_reads_the_truth(pipeline, annotation, tmp_path):
         annotation.ref, iterations=1, classifier=ClassifierConfig(hidden=(16,), max_epochs=2)), store).artifact
     config = tiny_train(annotation, "compiler-e", alpha_estimate=estimate.ref)
     art = train.run(config, store).artifact
-    assert art.metrics["alpha"] == estimate.metrics["alpha"]
+    assert art.metrics.alpha == estimate.metrics.alpha
     assert estimate.ref in [i["ref"] for i in art.manifest["inputs"]]
     # the policy records which estimate-alpha setting made its α̂, and how sure that was
-    assert art.metrics["alpha_protocol"] == "measured"
-    assert art.metrics["alpha_interval"] == estimate.metrics["alpha_interval"]
-    assert art.metrics["alpha_flags"] == estimate.metrics["flags"]
+    assert art.metrics.alpha_protocol == "measured"
+    assert art.metrics.alpha_interval == estimate.metrics.alpha_interval
+    assert art.metrics.alpha_flags == estimate.metrics.flags
     copy = Store(tmp_path / "copy")
     shutil.copytree(store.root, copy.root)
     (copy.resolve(f"annotation/{annotation.ref}").path / TRUTH_FILE).unlink()
@@ -115,14 +116,18 @@ def test_gail_expert_learns_from_the_pools_expert_tier(pipeline, annotation):
     store, _, pool = pipeline
     n_plus = len(Annotation.of(annotation).gamma_episodes()[0])
     tiers = {e["id"]: e["tier"] for e in rows(read_table(pool.file("episodes.parquet"), "episodes"))}
-    drawn = train.expert_transitions(pool, n_plus, seed=0)
+    skyline = registry.get("gail-expert")
+    data = MethodData(Annotation.of(annotation), skyline.reads, skyline.name)
+    drawn = data.expert_episodes(n_plus, seed=0)
     assert len(np.unique(drawn.trajectories)) == n_plus
     assert {tiers[i] for i in drawn.episode_ids.tolist()} == {"expert"}
-    assert not np.array_equal(np.unique(train.expert_transitions(pool, n_plus, seed=1).episode_ids),
-                              np.unique(drawn.episode_ids))
+    assert not np.array_equal(np.unique(data.expert_episodes(n_plus, seed=1).episode_ids), np.unique(drawn.episode_ids))
+    # a method that has not declared the expert tier cannot read it
+    with pytest.raises(InputError, match="expert_tier"):
+        MethodData(Annotation.of(annotation), registry.get("gail").reads, "gail").expert_episodes(n_plus, seed=0)
     art = train.run(tiny_train(annotation, "gail-expert"), store).artifact
-    assert art.metrics["demonstration_trajectories"] == {"expert": n_plus}
-    assert art.metrics["discriminator_sampling"] == "transition"
+    assert art.metrics.extra["demonstration_trajectories"] == {"expert": n_plus}
+    assert art.metrics.discriminator_sampling == "transition"
 
 
 class Killed(Exception):
@@ -148,7 +153,7 @@ def test_resume_continues_a_killed_run(pipeline, annotation):
     seen = []
     art = train.run(config, store, resume=True,
                     progress=lambda task, completed, total, **f: seen.append(completed)).artifact
-    assert art.metrics["env_steps"] == 2048
+    assert art.metrics.env_steps == 2048
     # killed in the round that reached 1,536, before its checkpoint: it goes on from 1,024
     assert [s for s in seen] == [1536, 2048]
     curve_steps = [row["step"] for row in rows(read_table(art.file("curve.parquet"), "learning-curve"))]
@@ -237,7 +242,7 @@ def test_demo_outcome_table(pipeline, annotation):
                              "non-expert-2 (mean / sampled)", "non-expert-1 (mean / sampled)"]
     row = table.rows[0]
     assert row[:2] == ["0.50", "0.420"]
-    assert row[2].startswith(f"{policies[0].metrics['final_return_mean']:.1f}")
+    assert row[2].startswith(f"{policies[0].metrics.final_return_mean:.1f}")
     # the tiers in the learners' action mode (the mean action), not the sampled mode the pool was collected in
     expert = next(t for t in tiers if t["tier"] == "expert")
     assert row[5] == f"{expert['deterministic_return_mean']:.1f} / {expert['stochastic_return_mean']:.1f}"
@@ -255,7 +260,8 @@ def test_demo_verdict_compares_each_learner_with_the_expert_tier_in_the_same_mod
 
     def learner(method: str, final: float):  # a policy artifact whose final return is set
         return replace(policies[0], manifest={**policies[0].manifest,
-                                              "metrics": {"method": method, "final_return_mean": final}})
+                                              "metrics": {**policies[0].manifest["metrics"], "method": method,
+                                                          "final_return_mean": final}})
 
     near, far = expert - 1.0, expert - 10.0
     assert demo.nearest_is_compiler_e([learner("compiler-e", near), learner("gail", far), learner("bc", far)], tiers)
@@ -326,10 +332,10 @@ def test_d_sampling_overrides_the_methods_own(pipeline, annotation):
 
     store, _, _ = pipeline
     balanced = train.run(tiny_train(annotation, "compiler"), store).artifact
-    assert balanced.metrics["discriminator_sampling"] == "episode"
+    assert balanced.metrics.discriminator_sampling == "episode"
     uniform = train.run(tiny_train(annotation, "compiler", name="uniform", adversarial=AdversarialConfig(
         ppo=TINY.ppo, discriminator=DiscriminatorConfig(sampling="transition"))), store).artifact
-    assert uniform.metrics["discriminator_sampling"] == "transition"
+    assert uniform.metrics.discriminator_sampling == "transition"
     assert uniform.manifest["files"]["policy.pt"]["sha256"] != balanced.manifest["files"]["policy.pt"]["sha256"]
     result = vpil(store.root, "train", "--annotation", annotation.ref, "--method", "gail", "--d-sampling", "nope")
     assert result.returncode == 2 and "nope" in result.stderr
@@ -360,11 +366,10 @@ def test_an_adversarial_round_weights_the_policys_episodes(pipeline, annotation,
     gamma = Annotation.of(annotation).gamma()
     pairs = {objectives.GAMMA_PLUS: gamma.plus.features(), objectives.GAMMA_MINUS: gamma.minus.features()}
     trajectories = {objectives.GAMMA_PLUS: gamma.plus.trajectories, objectives.GAMMA_MINUS: gamma.minus.trajectories}
-    trainer = adversarial.AdversarialTrainer(spec.describe(), pairs, trajectories, objectives.compiler(0.5), TINY,
-                                             total_steps=2048, seeds=0)
+    trainer = discriminator_trainer(spec.describe(), pairs, trajectories, objectives.compiler(0.5), TINY, 2048, 0)
     seen = {}
-    update = trainer.discriminator.update
-    monkeypatch.setattr(trainer.discriminator, "update",
+    update = trainer.source.update
+    monkeypatch.setattr(trainer.source, "update",
                         lambda samples, weights=None: seen.setdefault("weights", weights) is None or update(samples, weights))
     collect_rollout = trainer.learner.collect
     monkeypatch.setattr(trainer.learner, "collect", lambda envs: seen.setdefault("rollout", collect_rollout(envs)))
@@ -402,10 +407,9 @@ def test_the_policys_samples_carry_the_actions_the_env_executed(pipeline, annota
     gamma = Annotation.of(annotation).gamma()
     pairs = {objectives.GAMMA_PLUS: gamma.plus.features(), objectives.GAMMA_MINUS: gamma.minus.features()}
     trajectories = {objectives.GAMMA_PLUS: gamma.plus.trajectories, objectives.GAMMA_MINUS: gamma.minus.trajectories}
-    trainer = adversarial.AdversarialTrainer(info, pairs, trajectories, objectives.compiler(0.5), TINY,
-                                             total_steps=2048, seeds=0)
+    trainer = discriminator_trainer(info, pairs, trajectories, objectives.compiler(0.5), TINY, 2048, 0)
     seen = {}
-    monkeypatch.setattr(trainer.discriminator, "update",
+    monkeypatch.setattr(trainer.source, "update",
                         lambda samples, weights=None: seen.setdefault("samples", samples) is None or [{}])
     collect_rollout = trainer.learner.collect
     monkeypatch.setattr(trainer.learner, "collect", lambda envs: seen.setdefault("rollout", collect_rollout(envs)))

@@ -10,7 +10,7 @@ The command line is a thin layer over this module. A whole chain, as ``vpil demo
     annotation = vpil.annotate(store, pool=pool, alpha=0.2)
     estimate = vpil.estimate_alpha(store, annotation=annotation)
     policy = vpil.train(store, annotation=annotation, method="compiler-e", alpha_estimate=estimate)
-    print(estimate.alpha, policy.metrics["final_normalised_return"])
+    print(estimate.alpha, policy.metrics.final_normalised_return)
 
 Every keyword beyond ``store``, ``progress`` and ``force`` is a field of the stage's config
 dataclass (:class:`CollectConfig`, :class:`AnnotateConfig`, …), with the default and the
@@ -27,13 +27,19 @@ import os
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from vpil_data.artifacts.store import KINDS, Artifact, Store
+from vpil_data import builtin
+from vpil_data.artifacts.store import KINDS, Artifact, Store, slug
 from vpil_data.errors import InputError
 from vpil_data.formats.mcap_scene import McapScene
 from vpil_data.imitation import objectives as _objectives
-from vpil_data.kinds import AlphaEstimate, Annotation, Demonstrators, Occupancy, Policy, Pool
+from vpil_data.imitation import registry as _registry
+from vpil_data.imitation.method import ESTIMATED as _ESTIMATED
+from vpil_data.imitation.method import Method
+from vpil_data.imitation.registry import register as register_method
+from vpil_data.kinds import AlphaEstimate, Annotation, Demonstrators, Occupancy, Policy, PolicyMetrics, Pool
 from vpil_data.label.serve import LabelServeConfig
 from vpil_data.label.serve import serve as serve_labels
+from vpil_data.mpe.algorithm1 import DIRECTIONS
 from vpil_data.rl.ppo import PRESETS as _PRESETS
 from vpil_data.rl.ppo import preset as ppo_preset
 from vpil_data.stages import annotate as _annotate
@@ -48,7 +54,7 @@ from vpil_data.stages.annotate import AnnotateConfig
 from vpil_data.stages.base import Progress, StageResult, no_progress
 from vpil_data.stages.collect import CollectConfig
 from vpil_data.stages.demonstrators import DemonstratorsConfig, parse_fractions
-from vpil_data.stages.estimate_alpha import DIRECTIONS, EstimateAlphaConfig, protocol_value
+from vpil_data.stages.estimate_alpha import EstimateAlphaConfig, protocol_value
 from vpil_data.stages.estimate_alpha import PROTOCOLS as _PROTOCOLS
 from vpil_data.stages.estimate_alpha import protocol_config as estimate_alpha_config
 from vpil_data.stages.occupancy import OccupancyConfig
@@ -57,11 +63,12 @@ from vpil_data.stages.train import TrainConfig
 
 __all__ = [
     "AlphaEstimate", "AnnotateConfig", "Annotation", "CollectConfig", "Demonstrators", "DemonstratorsConfig",
-    "EstimateAlphaConfig", "McapScene", "Occupancy", "OccupancyConfig", "Policy", "Pool", "Store", "TrainConfig", "annotate",
+    "EstimateAlphaConfig", "McapScene", "Occupancy", "OccupancyConfig", "Policy", "PolicyMetrics", "Pool", "Store", "TrainConfig", "annotate",
     "collect", "estimate_alpha", "evaluate", "export", "occupancy", "run", "train", "train_demonstrators",
     "run_seeds", "Diverged",
     "DIRECTIONS", "KINDS", "PPO_PRESETS", "PROTOCOLS", "default_samplings", "estimate_alpha_config",
     "export_pairs", "parse_fractions", "ppo_preset", "protocol_value", "LabelServeConfig", "serve_labels",
+    "demonstrators_for", "Method", "method", "methods", "register_method",
 ]
 
 PROTOCOLS = tuple(_PROTOCOLS)
@@ -72,9 +79,24 @@ PPO_PRESETS = tuple(sorted(_PRESETS))
 
 
 def default_samplings() -> dict[str, str]:
-    """How the discriminator draws its samples by default, per method (each objective names its own)."""
-    return {"compiler and compiler-e": _objectives.compiler(0.5).sampling, "gail and gail-expert": _objectives.gail().sampling,
-            "--objective reference": _objectives.compiler_reference(0.5).sampling}
+    """How the discriminator draws its samples by default, per group of methods (each objective
+    names its own), and under ``--objective reference``."""
+    groups: dict[str, list[str]] = {}
+    for method in _registry.methods():
+        if method.default_sampling is not None:
+            groups.setdefault(method.default_sampling, []).append(method.name)
+    return {", ".join(names): sampling for sampling, names in groups.items()} | {
+        "--objective reference": _objectives.compiler_reference(0.5).sampling}
+
+
+def methods() -> tuple[Method, ...]:
+    """Every training method ``train`` accepts (vpil's own and those registered), each one's record."""
+    return _registry.methods()
+
+
+def method(name: str) -> Method:
+    """The record of training method ``name`` (a one-line error naming the choices if there is none)."""
+    return _registry.get(name)
 
 
 StoreLike = Store | str | os.PathLike
@@ -91,45 +113,53 @@ def _ref(value: Input) -> str:
 
 
 def _with_inputs(config: TrainConfig, store: Store, progress: Progress, continue_saved: bool = False) -> TrainConfig:
-    """A config with the artifacts its method starts from made first, when not given:
+    """A config with the artifacts its method's record asks for made first, when not given:
     composition lives here, above the stages.
 
-    - ``compiler-e`` / ``compiler-e-km``: an alpha-estimate with ``config.alpha_protocol``
-      (and the method's estimator), seeded by the config's seed;
-    - ``ssrr``: an ``airl`` policy of the same annotation, seed, budget and learner
-      (``continue_saved``: a stopped one continues from its checkpoint).
+    - α estimated: an alpha-estimate with ``config.alpha_protocol`` (and the method's
+      estimator), seeded by the config's seed;
+    - a method that starts from another's run (SSRR: AIRL): that run, of the same annotation,
+      seed, budget and learner (:func:`prerequisite_config`; ``continue_saved``: a stopped one
+      continues from its checkpoint).
     """
     config.validate()  # bad settings fail before any input is read or α estimated
-    if config.method in _train.ESTIMATED and config.alpha_estimate is None:
+    method = _registry.get(config.method)
+    if method.alpha == _ESTIMATED and config.alpha_estimate is None:
         annotation = Annotation.resolve(store, config.annotation)
         estimate_config = _estimate_alpha.protocol_config(config.alpha_protocol, annotation.ref, seed=config.seed,
-                                                          estimator=_train.ESTIMATED[config.method])
+                                                          estimator=method.estimators[0] if method.estimators else None)
         estimate = _estimate_alpha.run(estimate_config, store, progress).artifact
         config = dataclasses.replace(config, alpha_estimate=estimate.ref)
-    if config.method == "ssrr" and config.initial_reward is None:
-        initial, = _train.run_seeds([airl_config(config)], store, progress, continue_saved=continue_saved)
-        if isinstance(initial, Diverged):
-            raise InputError(f"the airl run that ssrr starts from diverged: {initial}")
-        config = dataclasses.replace(config, initial_reward=initial.artifact.ref)
+    if method.starts_from is not None and config.initial_reward is None:
+        initial, = _train.run_seeds([prerequisite_config(config)], store, progress, continue_saved=continue_saved)
+        config = dataclasses.replace(config, initial_reward=_prerequisite_ref(config, initial))
     return config
 
 
-def airl_config(config: TrainConfig) -> TrainConfig:
-    """The ``airl`` run an ``ssrr`` config starts from when it names none: same annotation,
-    seed, budget, evaluation, learner, discriminator and AIRL settings."""
-    return TrainConfig(config.annotation, "airl", env_id=config.env_id, steps=config.steps, eval_every=config.eval_every,
-                       eval_episodes=config.eval_episodes, checkpoint_every=config.checkpoint_every,
-                       adversarial=config.adversarial, airl=config.airl, seed=config.seed)
+def prerequisite_config(config: TrainConfig) -> TrainConfig:
+    """The run a config's method starts from (SSRR: AIRL) when it names none: the same
+    annotation, seed, budget, evaluation, learner and discriminator, and of the config's
+    optional settings those the first method reads (AIRL's own); the rest at their defaults."""
+    first = _registry.get(_registry.get(config.method).starts_from)
+    shared = ("env_id", "steps", "eval_every", "eval_episodes", "checkpoint_every", "adversarial", "seed", *first.settings)
+    return TrainConfig(config.annotation, first.name, **{key: getattr(config, key) for key in shared})
+
+
+def _prerequisite_ref(config: TrainConfig, result: StageResult | Diverged) -> str:
+    if isinstance(result, Diverged):
+        raise InputError(f"the {_registry.get(config.method).starts_from} run that {config.method} starts from "
+                         f"diverged: {result}")
+    return result.artifact.ref
 
 
 def _train_stage(config: TrainConfig, store: Store, progress: Progress = no_progress, force: bool = False,
                  resume: bool = False, resume_from: Path | None = None) -> StageResult[Policy]:
     """The train stage, with the artifacts the method starts from made first (:func:`_with_inputs`).
 
-    ``resume`` on ``ssrr`` continues whichever phase was stopped: its AIRL run, or SSRR's own
-    (a run stopped in its AIRL phase has no SSRR checkpoint yet)."""
+    ``resume`` on a method that starts from another's run (SSRR) continues whichever phase was
+    stopped: the first run, or its own (a run stopped in the first phase has no checkpoint of its own yet)."""
     config = _with_inputs(config, store, progress, continue_saved=resume)
-    if resume and config.method == "ssrr":
+    if resume and _registry.get(config.method).starts_from is not None:
         result, = _train.run_seeds([config], store, progress, force, continue_saved=True)
         if isinstance(result, Diverged):
             raise result
@@ -154,15 +184,13 @@ def run_seeds(config: TrainConfig | DemonstratorsConfig, seeds: Sequence[int], s
     configs = [dataclasses.replace(config, seed=int(seed)) for seed in seeds]
     if isinstance(config, DemonstratorsConfig):
         return _demonstrators.run_seeds(configs, store, progress, force)
-    if config.method == "ssrr" and options.pop("resume", False):  # as _train_stage: either phase may be the stopped one
+    starts_from = _registry.get(config.method).starts_from
+    if starts_from is not None and options.pop("resume", False):  # as _train_stage: either phase may be the stopped one
         options["continue_saved"] = True
-    if config.method == "ssrr" and config.initial_reward is None:  # the AIRL runs it starts from, seeds together too
-        initial = _train.run_seeds([airl_config(c) for c in configs], store, progress,
+    if starts_from is not None and config.initial_reward is None:  # the runs it starts from, seeds together too
+        initial = _train.run_seeds([prerequisite_config(c) for c in configs], store, progress,
                                    continue_saved=options.get("continue_saved", False))
-        for result in initial:
-            if isinstance(result, Diverged):
-                raise InputError(f"the airl run that ssrr starts from diverged: {result}")
-        configs = [dataclasses.replace(c, initial_reward=r.artifact.ref) for c, r in zip(configs, initial)]
+        configs = [dataclasses.replace(c, initial_reward=_prerequisite_ref(c, r)) for c, r in zip(configs, initial)]
     configs = [_with_inputs(c, store, progress) for c in configs]
     return _train.run_seeds(configs, store, progress, force, **options)
 
@@ -196,6 +224,16 @@ def train_demonstrators(store: StoreLike, *, env_id: str, progress: Progress | N
                         **settings: Any) -> Demonstrators:
     """Train an RL agent and keep an expert and non-expert tiers (settings: :class:`DemonstratorsConfig`)."""
     return _artifact(DemonstratorsConfig(env_id=env_id, **settings), store, progress, force)
+
+
+def demonstrators_for(env_id: str, steps: int, seed: int, store: Store, progress: Progress) -> StageResult[Demonstrators]:
+    """The shipped demonstrators of ``env_id``, or (for an env none ship for) small PPO ones
+    trained with ``steps`` (the demo's and the sweeps' demonstrators, shared by name)."""
+    shipped = builtin.ref_for(env_id)
+    if shipped is not None:
+        return StageResult(Demonstrators.resolve(store, shipped), reused=True)
+    return run(DemonstratorsConfig(env_id=env_id, steps=steps, seed=seed, n_checkpoints=30, screen_episodes=8,
+                                   eval_episodes=10, name=f"demo-{slug(env_id)}"), store, progress)
 
 
 def collect(store: StoreLike, *, demonstrators: Input, progress: Progress | None = None, force: bool = False,

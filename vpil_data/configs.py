@@ -14,7 +14,7 @@ import dataclasses
 import inspect
 import re
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable, Sequence
 
 _ENTRY = re.compile(r"^(?P<names>[a-z_][a-z0-9_]*(?:, [a-z_][a-z0-9_]*)*):\s*(?P<text>.*)$")
 
@@ -55,6 +55,7 @@ class FieldInfo:
     default: Any
     help: str
     choices: tuple[str, ...] | None
+    live_choices: Callable[[], Sequence[str]] | None = None  # choices that grow at run time (registered methods)
 
 
 def _owner(cls: type, path: str) -> tuple[type, dataclasses.Field]:
@@ -84,7 +85,10 @@ def describe(cls: type, path: str) -> FieldInfo:
     owner, f = _owner(cls, path)
     text = field_help(owner).get(f.name, "")
     choices = f.metadata.get("choices")
-    return FieldInfo(path, _default(f), text, tuple(choices) if choices is not None else None)
+    live = choices if callable(choices) else None
+    if live is not None:
+        choices = live()
+    return FieldInfo(path, _default(f), text, tuple(choices) if choices is not None else None, live)
 
 
 def build(cls: type, values: dict[str, Any], base: Any = None) -> Any:

@@ -23,18 +23,21 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from vpil_data import api, builtin
+from vpil_data import api
 from vpil_data.artifacts.store import Artifact, Store, slug
 from vpil_data.errors import InputError
-from vpil_data.kinds import Demonstrators
+from vpil_data.imitation.method import ESTIMATED
+from vpil_data.kinds import Policy
+from vpil_data.mpe.algorithm1 import DIRECTIONS
 from vpil_data.report import plots
 from vpil_data.report.inspect import annotation_table, policy_table, pool_returns_table
 from vpil_data.report.tables import RowTable, demonstrators_table
 from vpil_data.stages.base import Progress, no_progress
-from vpil_data.stages.estimate_alpha import DIRECTIONS, protocol_config
+from vpil_data.stages.estimate_alpha import protocol_config
 
 DEFAULT_ENV = "HalfCheetah-v5"
-DEMO_METHODS = ("compiler-e", "gail", "bc")
+HEADLINE = "compiler-e"  # the method the demo shows, beside the two baselines
+DEMO_METHODS = (HEADLINE, "gail", "bc")
 
 
 @dataclass(frozen=True)
@@ -105,19 +108,9 @@ class DemoSummary:
         return self.artifacts[-1]
 
 
-def demonstrators_for(env_id: str, steps: int, seed: int, store: Store, progress: Progress) -> api.StageResult:
-    """The shipped demonstrators of ``env_id``, or (for an env none ship for) small PPO ones
-    trained with ``steps`` (the demo's and the sweeps' demonstrators, shared by name)."""
-    shipped = builtin.ref_for(env_id)
-    if shipped is not None:
-        return api.StageResult(Demonstrators.resolve(store, shipped), reused=True)
-    return api.run(api.DemonstratorsConfig(env_id=env_id, steps=steps, seed=seed, n_checkpoints=30, screen_episodes=8,
-                                           eval_episodes=10, name=f"demo-{slug(env_id)}"), store, progress)
-
-
 def demonstrators(config: DemoConfig, store: Store, progress: Progress) -> api.StageResult:
-    """The demo's demonstrators: :func:`demonstrators_for` its env, budget and seed."""
-    return demonstrators_for(config.env_id, config.budget.demonstrator_steps, config.seed, store, progress)
+    """The demo's demonstrators: :func:`vpil_data.api.demonstrators_for` its env, budget and seed."""
+    return api.demonstrators_for(config.env_id, config.budget.demonstrator_steps, config.seed, store, progress)
 
 
 def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> DemoSummary:
@@ -135,7 +128,8 @@ def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> D
                                         max_train_per_side=2_000), store, progress)  # the paper's network, less data
     policies = [api.run(api.TrainConfig(annotated.artifact.ref, method, steps=steps,
                                         eval_every=max(1, steps // 10), seed=config.seed,
-                                        alpha_estimate=estimated.artifact.ref if method == "compiler-e" else None),
+                                        alpha_estimate=estimated.artifact.ref if api.method(method).alpha == ESTIMATED
+                                        else None),
                         store, progress) for method in DEMO_METHODS]
     results = (trained, pool, annotated, occupied, estimated, *policies)
     tiers = trained.artifact.tiers()
@@ -146,24 +140,24 @@ def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> D
     summary.tables.append(annotation_table(annotated.artifact))
     truth = annotated.artifact.truth()  # evaluation: the estimate never saw this
     m = estimated.artifact.metrics
-    low, high = estimated.artifact.interval
+    low, high = m.alpha_interval
     summary.tables.append(RowTable("expert ratio", ["true α", "realised α", "α̂ under (BBE)", "95 % interval",
                                                     "α̂ over (BBE)"],
-                                   [[f"{config.alpha:.3f}", f"{truth['realised_alpha']:.3f}", f"{m['alpha_under']:.3f}",
-                                     f"{low:.3f}–{high:.3f}", f"{m['alpha_over']:.3f}"]]))
+                                   [[f"{config.alpha:.3f}", f"{truth['realised_alpha']:.3f}", f"{m.alpha_under:.3f}",
+                                     f"{low:.3f}–{high:.3f}", f"{m.alpha_over:.3f}"]]))
     summary.lines += [f"warning: {flag}" for flag in estimated.artifact.flags]
     summary.tables.append(policy_table(learned))
     summary.tables.append(outcome_table(config.alpha, estimated.artifact.alpha, learned, tiers))
     o = occupied.artifact.metrics
     summary.lines.append(f"Theorem 2 on a 2-D projection: TV(recovered p_E, true expert) = "
-                         f"{o['tv_recovered_vs_true_expert']:.3f} vs TV(p+, true expert) = {o['tv_gamma_plus_vs_true_expert']:.3f}"
+                         f"{o.tv_recovered_vs_true_expert:.3f} vs TV(p+, true expert) = {o.tv_gamma_plus_vs_true_expert:.3f}"
                          f"  ({occupied.artifact.path / 'recovery.png'})")
     for result in results:
         verb = "reused" if result.reused else "wrote"
         summary.lines.append(f"{verb} {result.artifact.kind:<14} {store.display_ref(result.artifact):<36} "
                              f"{result.artifact.path}")
     staged = config.plot_path.with_name(f".{config.plot_path.name}.{os.getpid()}.png")  # whole or not at all
-    plots.methods_curves(staged, {p.metrics["method"]: p.curve() for p in learned},
+    plots.methods_curves(staged, {p.metrics.method: p.curve() for p in learned},
                          {t["tier"]: t["deterministic_return_mean"] for t in tiers},
                          f"{config.env_id}, α = {config.alpha:g} (α̂ = {estimated.artifact.alpha:.3f}), seed {config.seed}")
     os.replace(staged, config.plot_path)
@@ -176,22 +170,22 @@ def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> D
     return summary
 
 
-def nearest_is_compiler_e(policies: list[Artifact], tiers: list[dict]) -> bool:
+def nearest_is_compiler_e(policies: list[Policy], tiers: list[dict]) -> bool:
     """Whether COMPILER-E's final mean-action return is nearer the expert tier's (same mode)
     than every other learner's."""
     expert = next(t for t in tiers if t["tier"] == "expert")["deterministic_return_mean"]
-    gaps = {p.metrics["method"]: abs(expert - p.metrics["final_return_mean"]) for p in policies}
-    return all(gaps["compiler-e"] < gap for method, gap in gaps.items() if method != "compiler-e")
+    gaps = {p.metrics.method: abs(expert - p.metrics.final_return_mean) for p in policies}
+    return all(gaps[HEADLINE] < gap for method, gap in gaps.items() if method != HEADLINE)
 
 
-def outcome_table(alpha: float, alpha_hat: float, policies: list[Artifact], tiers: list[dict]) -> RowTable:
+def outcome_table(alpha: float, alpha_hat: float, policies: list[Policy], tiers: list[dict]) -> RowTable:
     """The demo's last word: α, α̂, each learner's return with the mean action, and the
     demonstrator tiers' returns with the mean action and, after the slash, with sampled actions
     (the mode their pool was collected in; on easy tasks only that mode tells the tiers apart)."""
-    learners = [p.metrics["method"] for p in policies]
+    learners = [p.metrics.method for p in policies]
     tier_names = [f"{t['tier']} (mean / sampled)" for t in reversed(tiers)]  # expert first
     row = [f"{alpha:.2f}", f"{alpha_hat:.3f}"]
-    row += [f"{p.metrics['final_return_mean']:.1f} ({p.metrics['final_normalised_return']:.2f})" for p in policies]
+    row += [f"{p.metrics.final_return_mean:.1f} ({p.metrics.final_normalised_return:.2f})" for p in policies]
     row += [f"{t['deterministic_return_mean']:.1f} / {t['stochastic_return_mean']:.1f}" for t in reversed(tiers)]
     return RowTable("outcome: returns with the mean action (normalised: random 0, the expert tier on the "
                     "evaluation seeds 1)", ["true α", "α̂", *learners, *tier_names], [row])

@@ -27,6 +27,7 @@ for every discriminator.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
@@ -37,9 +38,13 @@ from torch import nn
 from vpil_data.errors import InputError
 from vpil_data.formats.records import AIRL_REWARD_FORMAT as REWARD_FORMAT
 from vpil_data.imitation import objectives
-from vpil_data.imitation.discriminator import DiscriminatorConfig, DiscriminatorTrainer
+from vpil_data.imitation.discriminator import (DiscriminatorConfig, DiscriminatorTrainer, clipped_actions,
+                                              demonstration_record)
+from vpil_data.imitation.method import Batch, Online
 from vpil_data.imitation.objectives import Objective
+from vpil_data.kinds import Transitions
 from vpil_data.nn import ACTIVATIONS, NormalisedMLP, StackedNormalisedMLP, member_state
+from vpil_data.rl.ppo import PPO, Rollout
 
 LOG_PROBABILITIES = ("sampled", "clipped")
 
@@ -126,7 +131,28 @@ class AIRLDiscriminator(DiscriminatorTrainer):
             raise InputError("AIRL's discriminator takes no gradient penalty (its logit includes log π)")
         self.obs_dim, self.act_dim, self.gamma, self.state_only = obs_dim, act_dim, gamma, state_only
         self.log_policy: LogPolicy | None = None
+        self.clipped_log_probability = False  # log π of the action the env ran, not of PPO's sample
         super().__init__(sources, trajectories, objective, config, seeds)
+
+    def follow(self, learner: PPO, clipped_log_probability: bool) -> None:
+        """Score demonstrations with ``learner``'s log π (of the clipped action when asked)."""
+        self.log_policy = functools.partial(learner.log_probability, clipped=clipped_log_probability)
+        self.clipped_log_probability = clipped_log_probability
+
+    def policy_samples(self, rollout: Rollout, learner: PPO) -> np.ndarray:
+        """(K, n, policy_rows) of each member's rollout: (s, a, s', end, log π)."""
+        observations, clipped = clipped_actions(rollout, learner)
+        following = np.concatenate([rollout.raw_obs[1:], learner.obs[None]])  # s' (n_steps, K, n_envs, obs)
+        per_seed = lambda x: np.swapaxes(x, 0, 1).reshape(x.shape[1], -1, *x.shape[3:])  # noqa: E731
+        if self.clipped_log_probability:  # log π of the action the env ran
+            with torch.no_grad():
+                log_probs = self.log_policy(torch.as_tensor(observations), torch.as_tensor(clipped)).numpy()
+        else:  # of the sample before clipping, as PPO drew it
+            log_probs = per_seed(rollout.log_probs)
+        return policy_rows(observations, clipped, per_seed(following), per_seed(rollout.dones), log_probs)
+
+    def record(self, k: int) -> dict:
+        return reward_record(self, k)
 
     def _network(self, data: np.ndarray, generators: list[torch.Generator]) -> nn.Module:
         o, a = self.obs_dim, self.act_dim
@@ -188,3 +214,28 @@ def episode_return(network: ShapedReward, observations: np.ndarray, actions: np.
     ends[-1] = 1.0  # h(s') of the last step is masked, as in training
     rows = np.concatenate([observations[:-1], actions, observations[1:], ends], axis=1)
     return float(network(torch.as_tensor(rows, dtype=torch.float32)[None]).sum())
+
+
+def discriminator_sources(demonstrations: dict[str, Transitions]) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Each demonstration source as AIRL's rows, and each row's trajectory."""
+    return ({key: demonstration_rows(v.observations, v.actions, v.trajectories) for key, v in demonstrations.items()},
+            {key: v.trajectories for key, v in demonstrations.items()})
+
+
+def follow_learner(discriminator: AIRLDiscriminator, batch: Batch, trajectories: dict[str, np.ndarray]) -> Online:
+    """An AIRL-form discriminator scoring with the batch's learner, as the loop's reward source."""
+    config = batch.config
+    discriminator.follow(batch.learner, config.airl.log_probability == "clipped")
+    record = demonstration_record(config.adversarial.discriminator, batch.objectives[0], trajectories)
+    return Online(discriminator, batch.objectives[0].reward, [record] * len(batch.configs))
+
+
+def build(batch: Batch) -> Online:
+    """AIRL on Γ+: its discriminator over the annotation's Γ+ and Γ− rows (the objective uses Γ+)."""
+    config, learner = batch.config, batch.learner
+    sources, trajectories = discriminator_sources({objectives.GAMMA_PLUS: batch.data.plus,
+                                                   objectives.GAMMA_MINUS: batch.data.minus})
+    discriminator = AIRLDiscriminator(sources, trajectories, batch.objectives, config.adversarial.discriminator,
+                                      [seed + 1 for seed in learner.seeds], batch.info.obs_dim, batch.info.act_dim,
+                                      config.adversarial.ppo.gamma, config.airl.state_only)
+    return follow_learner(discriminator, batch, trajectories)

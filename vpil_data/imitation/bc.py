@@ -9,6 +9,7 @@ import torch
 
 from vpil_data.envs.spec import EnvInfo
 from vpil_data.errors import InputError
+from vpil_data.imitation.method import Batch, Offline
 from vpil_data.nn import fit_keeping_best
 from vpil_data.rl.policy import ActorCritic, PolicyConfig, RunningMeanStd
 
@@ -67,3 +68,10 @@ def train_bc(info: EnvInfo, observations: np.ndarray, actions: np.ndarray, confi
         raise InputError(f"behaviour cloning diverged: the held-out NLL was never finite "
                          f"(learning rate {config.learning_rate})")
     return policy, {"validation_nll": fit.best_loss, "transitions": len(x)}
+
+
+def build(batch: Batch) -> Offline:
+    """Behaviour cloning on Γ+, one clone per member."""
+    plus = batch.data.plus
+    clones = [train_bc(batch.info, plus.observations, plus.actions, c.bc, c.seed) for c in batch.configs]
+    return Offline([policy for policy, _ in clones], [fit for _, fit in clones])

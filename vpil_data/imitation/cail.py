@@ -31,9 +31,11 @@ from torch.func import functional_call
 
 from vpil_data.errors import InputError
 from vpil_data.imitation import objectives
-from vpil_data.imitation.airl import AIRLDiscriminator
+from vpil_data.imitation.airl import AIRLDiscriminator, discriminator_sources, follow_learner
 from vpil_data.imitation.discriminator import DiscriminatorConfig
+from vpil_data.imitation.method import Batch, MethodData, Online
 from vpil_data.imitation.objectives import Objective
+from vpil_data.kinds import Transitions
 from vpil_data.imitation.preferences import bradley_terry_loss
 from vpil_data.nn import Adam, member_optimiser_state, stack_optimiser_states
 
@@ -153,3 +155,40 @@ class CAILDiscriminator(AIRLDiscriminator):
         with torch.no_grad():
             self.confidence.copy_(torch.stack([s["confidence"] for s in states]))
         self.confidence_optimiser.load_state_dict(stack_optimiser_states([s["confidence_optimiser"] for s in states]))
+
+
+def both_sides(data: MethodData) -> Transitions:
+    """Γ+ and Γ− as one set of demonstrations: Γ−'s trajectories numbered after Γ+'s."""
+    plus, minus = data.plus, data.minus
+    offset = data.plus_count
+    return Transitions(np.concatenate([plus.observations, minus.observations]),
+                       np.concatenate([plus.actions, minus.actions]),
+                       np.concatenate([plus.episode_ids, minus.episode_ids]), np.concatenate([plus.steps, minus.steps]),
+                       np.concatenate([plus.trajectories, minus.trajectories + offset]))
+
+
+def labels(data: MethodData, fraction: float, seed: int) -> dict[int, float]:
+    """CAIL's labels: ``fraction`` of the Γ+ and Γ− trajectories (at least two), drawn by
+    ``seed``, each with its episode's true return. The only ground truth CAIL reads: the
+    pool's table is consulted for the drawn episodes alone.
+
+    Returns:
+        trajectory number (Γ+'s first, then Γ−'s, as :func:`both_sides` numbers them) -> return.
+    """
+    episodes = data.gamma.plus_episodes + data.gamma.minus_episodes
+    count = min(len(episodes), max(2, round(fraction * len(episodes))))
+    drawn = sorted(np.random.default_rng([seed, 0xCA11]).choice(len(episodes), count, replace=False).tolist())
+    returns = data.episode_returns([episodes[t] for t in drawn])
+    return {t: returns[episodes[t]] for t in drawn}
+
+
+def build(batch: Batch) -> Online:
+    """CAIL on Γ+ and Γ− together, each member with its own labelled few."""
+    config, learner = batch.config, batch.learner
+    sources, trajectories = discriminator_sources({objectives.DEMONSTRATIONS: both_sides(batch.data)})
+    labelled = [labels(batch.data, c.cail.labelled_fraction, c.seed) for c in batch.configs]
+    discriminator = CAILDiscriminator(sources, trajectories, batch.objectives, config.adversarial.discriminator,
+                                      [seed + 1 for seed in learner.seeds], batch.info.obs_dim, batch.info.act_dim,
+                                      config.adversarial.ppo.gamma, config.airl.state_only, labelled,
+                                      config.cail.confidence_learning_rate)
+    return follow_learner(discriminator, batch, trajectories)

@@ -4,18 +4,22 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
 from torch.nn import functional as F
 
 from vpil_data.errors import InputError
+from vpil_data.formats.episode import state_action
 from vpil_data.imitation import objectives
+from vpil_data.imitation.method import Batch, Online
 from vpil_data.imitation.objectives import Objective
 from vpil_data.imitation.sampling import SAMPLINGS, SourceSampler, check_sampling
+from vpil_data.kinds import Transitions
 from vpil_data.nn import (ACTIVATIONS, Adam, NormalisedMLP, StackedNormalisedMLP, member_optimiser_state,
                            member_state, stack_optimiser_states)
+from vpil_data.rl.ppo import PPO, Rollout
 
 
 @dataclass(frozen=True)
@@ -212,6 +216,14 @@ class DiscriminatorTrainer:
         gradient, = torch.autograd.grad(self.network(points).sum(), points, create_graph=True)
         return (gradient.norm(dim=-1) - 1).pow(2).mean(-1)
 
+    def policy_samples(self, rollout: Rollout, learner: PPO) -> np.ndarray:
+        """(K, n_steps * n_envs, obs + act): each member's concat(s, a), the action as the env ran it."""
+        return policy_state_actions(rollout, learner)
+
+    def record(self, k: int) -> dict | None:
+        """A GAIL discriminator is not kept in the artifact."""
+        return None
+
     @torch.no_grad()
     def reward(self, samples: np.ndarray, kind: str) -> np.ndarray:
         """(K, n): each member's policy reward for its (K, n, dim) rows."""
@@ -232,3 +244,39 @@ class DiscriminatorTrainer:
         self.optimiser.load_state_dict(stack_optimiser_states([s["optimiser"] for s in states]))
         for generator, state in zip(self.generators, states):
             generator.set_state(state["generator"])
+
+
+def clipped_actions(rollout: Rollout, learner: PPO) -> tuple[np.ndarray, np.ndarray]:
+    """The rollout's (K, n, ·) observations and actions, each action clipped to the env's bounds as it ran."""
+    observations, actions = rollout.transitions()
+    return observations, np.clip(actions, learner.info.action_low, learner.info.action_high)
+
+
+def policy_state_actions(rollout: Rollout, learner: PPO) -> np.ndarray:
+    """(K, n_steps * n_envs, obs + act) concat(s, a) rows of each member's rollout."""
+    observations, clipped = clipped_actions(rollout, learner)
+    return state_action(observations.reshape(-1, observations.shape[-1]), clipped.reshape(-1, clipped.shape[-1])
+                        ).reshape(*observations.shape[:2], -1)
+
+
+def demonstration_record(config: DiscriminatorConfig, objective: Objective, trajectories: dict[str, np.ndarray]
+                         ) -> dict[str, object]:
+    """What a policy artifact records of its discriminator's data: the sampling and each source's trajectories."""
+    return {"discriminator_sampling": config.sampling_for(objective),
+            "demonstration_trajectories": {key: int(len(np.unique(v))) for key, v in trajectories.items()}}
+
+
+def on_demonstrations(demonstrations: Callable[[Batch], dict[str, Transitions]]) -> Callable[[Batch], Online]:
+    """The build of a GAIL-form method (GAIL, GAIL_expert, COMPILER, COMPILER-E): a discriminator
+    on (s, a) rows of the demonstrations ``demonstrations`` picks, under the batch's objectives."""
+
+    def build(batch: Batch) -> Online:
+        chosen = demonstrations(batch)
+        trajectories = {key: v.trajectories for key, v in chosen.items()}
+        discriminator = DiscriminatorTrainer({key: v.features() for key, v in chosen.items()}, trajectories,
+                                             batch.objectives, batch.config.adversarial.discriminator,
+                                             [seed + 1 for seed in batch.learner.seeds])
+        record = demonstration_record(batch.config.adversarial.discriminator, batch.objectives[0], trajectories)
+        return Online(discriminator, batch.objectives[0].reward, [record] * len(batch.configs))
+
+    return build

@@ -25,7 +25,9 @@ import torch
 from vpil_data.envs.spec import EnvSpec
 from vpil_data.errors import InputError
 from vpil_data.formats.episode import state_action
-from vpil_data.imitation.preferences import Ranked
+from vpil_data.imitation.bc import train_bc
+from vpil_data.imitation.method import Batch, Online
+from vpil_data.imitation.preferences import Ranked, RewardEnsemble, learned_reward, reward_progress
 from vpil_data.rl.policy import Actor
 from vpil_data.rl.rollout import Block, EpisodeRecord, run_blocks
 
@@ -128,3 +130,24 @@ def ranked_by_noise(rollouts: Sequence[LevelRollouts], config: NoiseRankingConfi
     """One seed's rollouts (:func:`noisy_rollouts`) as T-REX's ranked trajectories: rank −ε."""
     return Ranked.from_groups([(-level.epsilon, level.features(include_action)) for level in rollouts],
                               config.min_margin)
+
+
+def build_drex(batch: Batch) -> Online:
+    """D-REX: clone Γ+ (one clone per member), roll the clones out at the noise schedule, rank
+    the rollouts by their noise, learn T-REX's reward from that ranking."""
+    config, seeds = batch.config, batch.seeds
+
+    def fit(ensemble: RewardEnsemble, rows) -> list[dict]:
+        plus = batch.data.plus
+        clones = [train_bc(batch.info, plus.observations, plus.actions, config.bc, seed) for seed in seeds]
+        rollouts = noisy_rollouts([policy for policy, _ in clones], seeds, batch.spec, config.noise_ranking,
+                                  config.adversarial.ppo.n_workers)
+        include = config.preference.include_action
+        fitted = ensemble.fit([ranked_by_noise(r, config.noise_ranking, include) for r in rollouts],
+                              reward_progress(batch))
+        return [fit | {"bc_validation_nll": clone_fit["validation_nll"],
+                       "noise_levels": [level.epsilon for level in mine],
+                       "noise_returns_mean": [float(np.mean(level.returns)) for level in mine]}
+                for fit, (_, clone_fit), mine in zip(fitted, clones, rollouts)]
+
+    return learned_reward(batch, fit)

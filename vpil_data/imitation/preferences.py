@@ -39,8 +39,12 @@ import torch
 from torch.nn import functional as F
 
 from vpil_data.errors import InputError
-from vpil_data.nn import ACTIVATIONS, Adam, NormalisedMLP, StackedNormalisedMLP, member_state
+from vpil_data.imitation.discriminator import policy_state_actions
+from vpil_data.imitation.method import Batch, Online
+from vpil_data.kinds import Transitions
+from vpil_data.nn import ACTIVATIONS, Adam, NormalisedMLP, StackedNormalisedMLP, member_state, threads
 from vpil_data.rl.policy import RunningMeanStd
+from vpil_data.rl.ppo import PPO, Rollout
 
 LEARNED = "learned"
 """The reward kind of a learned (fixed) reward: it has one form, its own."""
@@ -291,8 +295,15 @@ class LearnedReward:
         """What the networks score of the loop's concat(s, a) rows: s alone unless ``include_action``."""
         return samples if self.ensemble.config.include_action else samples[..., :self.obs_dim]
 
+    def policy_samples(self, rollout: Rollout, learner: PPO) -> np.ndarray:
+        """(K, n, obs + act) concat(s, a) of each member's rollout; :meth:`inputs` keeps what the networks score."""
+        return policy_state_actions(rollout, learner)
+
     def update(self, samples: np.ndarray, weights=None) -> list[dict[str, float]]:
         return [{} for _ in self.ensemble.seeds]
+
+    def record(self, k: int) -> None:
+        return None  # the networks are in the checkpoint; the artifact keeps the policy and the fit
 
     def reward(self, samples: np.ndarray, kind: str = LEARNED) -> np.ndarray:
         """(K, n): each seed's normalised, clipped ensemble-mean reward of its (K, n, dim) rows."""
@@ -324,3 +335,43 @@ class LearnedReward:
                         value[k * size + m].copy_(state["networks"][m][key])
         self.scales = [[RunningMeanStd.from_state(saved) for saved in state["scales"]] for state in states]
         self.fitted = [state["fit"] for state in states]
+
+
+Fit = Callable[[RewardEnsemble, Callable[[Transitions], np.ndarray]], list[dict[str, Any]]]
+"""A method's reward learning: fits the ensemble (one network set per member), returns each member's record."""
+
+
+def learned_reward(batch: Batch, fit: Fit) -> Online:
+    """A reward learned by ``fit`` (or taken from the members' checkpoints), as the loop's
+    fixed reward source; the ensemble's inputs are standardised by the demonstrations' (Γ±)."""
+    config, data = batch.config, batch.data
+    with threads(config.adversarial.ppo.torch_threads):  # the run's thread count, as PPO's updates have
+        include = config.preference.include_action
+        rows = lambda t: t.features() if include else t.observations  # noqa: E731
+        inputs = np.concatenate([rows(data.plus), rows(data.minus)])
+        ensemble = RewardEnsemble(inputs.shape[1], inputs.mean(0), inputs.std(0) + 1e-6, config.preference, batch.seeds)
+        if batch.states is not None:  # the networks come from the checkpoints
+            fitted = [s["trainer"]["discriminator"]["fit"] for s in batch.states]
+        else:
+            fitted = fit(ensemble, rows)
+        source = LearnedReward(ensemble, batch.info.obs_dim, fitted)
+    trajectories = {"gamma_plus": len(np.unique(data.plus.trajectories)),
+                    "gamma_minus": len(np.unique(data.minus.trajectories))}
+    return Online(source, LEARNED, [f | {"demonstration_trajectories": trajectories} for f in fitted])
+
+
+def reward_progress(batch: Batch) -> Callable[[int], None]:
+    """Reward learning's steps, reported as the ``reward`` task."""
+    return lambda done: batch.progress("reward", done, batch.config.preference.iterations)
+
+
+def build_trex(batch: Batch) -> Online:
+    """T-REX as the paper sets it: every Γ+ trajectory is preferred to every Γ− one."""
+
+    def fit(ensemble: RewardEnsemble, rows: Callable[[Transitions], np.ndarray]) -> list[dict[str, Any]]:
+        plus, minus = batch.data.plus, batch.data.minus
+        ranked = Ranked.from_groups([(1.0, split_rows(rows(plus), plus.trajectories)),
+                                     (0.0, split_rows(rows(minus), minus.trajectories))])
+        return ensemble.fit(ranked, reward_progress(batch))
+
+    return learned_reward(batch, fit)

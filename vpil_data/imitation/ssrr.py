@@ -16,10 +16,16 @@ PPO trains on it with T-REX's normalisation.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+
+from vpil_data.imitation.airl import episode_return, load_reward
+from vpil_data.imitation.method import Batch, Online
+from vpil_data.imitation.noise_ranking import noisy_rollouts
+from vpil_data.imitation.preferences import Ranked, RewardEnsemble, learned_reward, reward_progress
 
 
 @dataclass(frozen=True)
@@ -57,3 +63,29 @@ def fit_sigmoid(noise: np.ndarray, returns: np.ndarray, steps: int = 500) -> Sig
     optimiser.step(closure)
     c, k, x0, b = params.detach().tolist()
     return Sigmoid(c * scale, k, x0, b * scale + low)
+
+
+def build(batch: Batch) -> Online:
+    """SSRR from each member's AIRL run (``batch.starts_from``): its policy's noisy rollouts
+    scored by its reward, the sigmoid fitted to score against noise, a reward regressed onto it."""
+    config, seeds, initial = batch.config, batch.seeds, batch.starts_from
+
+    def fit(ensemble: RewardEnsemble, rows) -> list[dict]:
+        rollouts = noisy_rollouts([p.load() for p in initial], seeds, batch.spec, config.noise_ranking,
+                                  config.adversarial.ppo.n_workers)
+        include = config.preference.include_action
+        scored, curves = [], []
+        for policy, mine in zip(initial, rollouts):
+            shaped = load_reward(policy.reward_record())
+            levels = np.array([level.epsilon for level in mine for _ in level.returns])
+            returns = np.array([episode_return(shaped, np.vstack([o, last]), a) for level in mine
+                                for o, last, a in zip(level.observations, level.last_observations, level.actions)])
+            curve = fit_sigmoid(levels, returns)  # the noise-performance curve (section 4.2)
+            curves.append({"noise_levels": [level.epsilon for level in mine], "initial_returns": returns.tolist(),
+                           "sigmoid": dataclasses.asdict(curve)})
+            features = [f for level in mine for f in level.features(include)]
+            scored.append(Ranked.from_groups([(float(curve(level)), [f]) for level, f in zip(levels, features)]))
+        fitted = ensemble.fit(scored, reward_progress(batch), regression=True)
+        return [fit | curve | {"initial_reward": policy.ref} for fit, curve, policy in zip(fitted, curves, initial)]
+
+    return learned_reward(batch, fit)

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 from vpil_data.errors import InputError
 from vpil_data.formats.tables import read_table, rows
-from vpil_data.kinds.base import Kind
+from vpil_data.kinds.base import Kind, Metrics
 from vpil_data.kinds.pool import Pool, Transitions
 
 GAMMA_FILE = "gamma.parquet"
@@ -26,9 +26,27 @@ class Gamma:
 
 
 @dataclass(frozen=True)
-class Annotation(Kind):
+class AnnotationMetrics(Metrics):
+    """What annotate records: the sizes of Γ±, the pairs decided and tied, who labelled them.
+
+    ``annotator_agreement`` (Cohen's κ of every two annotators, :mod:`vpil_data.agreement`) is
+    there only where several human label files were combined.
+    """
+
+    gamma_plus: int
+    gamma_minus: int
+    pairs: int
+    decided_pairs: int
+    tied_pairs: int
+    source: str
+    annotator_agreement: list[dict] | None = None
+
+
+@dataclass(frozen=True)
+class Annotation(Kind[AnnotationMetrics]):
     KIND = "annotation"
     SUFFIX = "-annotation"
+    METRICS = AnnotationMetrics
     WITHHOLDABLE = (TRUTH_FILE,)
 
     @property

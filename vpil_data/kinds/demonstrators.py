@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Mapping
 
 from vpil_data.envs.spec import EnvSpec
 from vpil_data.errors import InputError
 from vpil_data.formats.tables import read_table, rows
-from vpil_data.kinds.base import Kind
+from vpil_data.kinds.base import Kind, TieredMetrics, TierSummary
 from vpil_data.rl.policy import Actor, load_policy
 
 EXPERT = "expert"
@@ -26,8 +27,22 @@ def tier_names(n_non_experts: int) -> list[str]:
 
 
 @dataclass(frozen=True)
-class Demonstrators(Kind):
+class DemonstratorsMetrics(TieredMetrics):
+    """What training demonstrators records: the env's dimensions, each tier's screened return, the cost."""
+
+    obs_dim: int
+    act_dim: int
+    tiers: Mapping[str, TierSummary]
+    env_steps: int | None = None
+    train_wall_time_s: float | None = None
+    train_steps_per_s: float | None = None
+    seeds_together: list[int] | None = None
+
+
+@dataclass(frozen=True)
+class Demonstrators(Kind[DemonstratorsMetrics]):
     KIND = "demonstrators"
+    METRICS = DemonstratorsMetrics
 
     @property
     def env(self) -> EnvSpec:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 
@@ -12,7 +13,7 @@ from vpil_data.errors import InputError
 from vpil_data.formats.records import AIRL_REWARD_FORMAT, read_record
 from vpil_data.formats.tables import read_table, rows
 from vpil_data.kinds.annotation import Annotation
-from vpil_data.kinds.base import Kind
+from vpil_data.kinds.base import Kind, Metrics
 from vpil_data.rl.policy import ActorCritic
 
 POLICY_FILE = "policy.pt"
@@ -52,8 +53,41 @@ class Reference:
 
 
 @dataclass(frozen=True)
-class Policy(Kind):
+class PolicyMetrics(Metrics):
+    """What the train stage records of a policy: its method, α, final evaluation and cost.
+
+    Returns are with the mean action unless named stochastic; normalised ones put a uniform
+    random policy at 0 and the pool's expert tier in the same action mode at 1. Fields with a
+    default are absent from policies trained before they were recorded.
+    """
+
+    method: str
+    final_return_mean: float
+    final_return_std: float
+    final_normalised_return: float
+    env_steps: int
+    wall_time_s: float
+    objective: str | None = None
+    alpha: float | None = None
+    alpha_protocol: str | None = None
+    alpha_interval: list[float] | None = None
+    alpha_flags: list[str] = dataclasses.field(default_factory=list)
+    final_stochastic_return_mean: float | None = None
+    final_stochastic_return_std: float | None = None
+    final_stochastic_normalised_return: float | None = None
+    train_return_last100: float | None = None
+    train_normalised_last100: float | None = None
+    random_return: float | None = None
+    expert_return_deterministic: float | None = None
+    expert_return_stochastic: float | None = None
+    discriminator_sampling: str | None = None
+    seeds_together: list[int] | None = None
+
+
+@dataclass(frozen=True)
+class Policy(Kind[PolicyMetrics]):
     KIND = "policy"
+    METRICS = PolicyMetrics
 
     @property
     def seed(self) -> int:

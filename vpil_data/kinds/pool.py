@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Mapping
 
 import numpy as np
 
@@ -12,7 +13,7 @@ from vpil_data.errors import InputError
 from vpil_data.formats import pool_hdf5
 from vpil_data.formats.episode import state_action
 from vpil_data.formats.tables import read_table, rows
-from vpil_data.kinds.base import Kind
+from vpil_data.kinds.base import Kind, TieredMetrics, TierSummary
 from vpil_data.kinds.demonstrators import EXPERT, Demonstrators
 
 TRAJECTORIES_FILE = "trajectories.h5"
@@ -36,9 +37,21 @@ class Transitions:
 
 
 @dataclass(frozen=True)
-class Pool(Kind):
+class PoolMetrics(TieredMetrics):
+    """What collect records of a pool: its size, each tier's episodes and returns, its speed."""
+
+    episodes: int
+    total_steps: int
+    tiers: Mapping[str, TierSummary]
+    collect_wall_time_s: float | None = None
+    collect_steps_per_s: float | None = None
+
+
+@dataclass(frozen=True)
+class Pool(Kind[PoolMetrics]):
     KIND = "pool"
     SUFFIX = "-pool"
+    METRICS = PoolMetrics
 
     @property
     def env(self) -> EnvSpec:

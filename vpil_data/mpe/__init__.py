@@ -12,6 +12,9 @@ clipped). :data:`ESTIMATORS` maps the names used in configs to them, with defaul
 * ``km1`` / ``km2`` — Ramaswamy et al.'s kernel-mean estimator with the gradient rule (b)
   and the 1/√n rule (a), the names of the authors' demo, :func:`km1`, :func:`km2`;
 * ``en`` — Elkan–Noto, :func:`elkan_noto` (scores in [0, 1]).
+
+The paper's Algorithm 1, which estimates α with the classifier (:mod:`vpil_data.mpe.classifier`)
+and these estimators, is :mod:`vpil_data.mpe.algorithm1` (not imported here: it needs torch).
 """
 
 from functools import partial

@@ -15,7 +15,7 @@ from vpil_data.artifacts.store import Artifact, Store
 from vpil_data.errors import InputError
 from vpil_data.formats import mcap_log, mcap_scene, pool_hdf5
 from vpil_data.formats.episode import Episode
-from vpil_data.kinds import AlphaEstimate, Annotation, Pool
+from vpil_data.kinds import AlphaEstimate, Annotation, Policy, Pool
 from vpil_data.report.tables import RowTable, mean_std
 
 Block = Union[str, RowTable]
@@ -100,7 +100,7 @@ def manifest_blocks(artifact: Artifact) -> list[Block]:
 def annotation_tables(annotation: Artifact) -> list[RowTable]:
     """What ``vpil annotate`` and ``vpil show`` print of an annotation: Γ±, and the
     annotators' agreement when several label files were combined."""
-    agreement = annotation.metrics.get("annotator_agreement")
+    agreement = Annotation.of(annotation).metrics.annotator_agreement
     return [annotation_table(annotation)] + ([agreement_table(agreement)] if agreement else [])
 
 
@@ -119,14 +119,15 @@ def _or_dash(value: float | None) -> str:
 
 def annotation_table(annotation: Artifact) -> RowTable:
     """Γ± sizes and their realised expert fractions next to the expected ones (reads the truth)."""
-    truth = Annotation.of(annotation).truth()
+    annotation = Annotation.of(annotation)
+    truth = annotation.truth()
     expected = truth.get("expected_expert_fraction", {})
     m = annotation.metrics
-    table = RowTable(f"annotation {annotation.ref}: {m['source']}, {m['pairs']} pairs "
-                     f"({m['decided_pairs']} decided, {m['tied_pairs']} ties), realised α {truth['realised_alpha']:.3f}",
+    table = RowTable(f"annotation {annotation.ref}: {m.source}, {m.pairs} pairs "
+                     f"({m.decided_pairs} decided, {m.tied_pairs} ties), realised α {truth['realised_alpha']:.3f}",
                      ["set", "episodes", "expert fraction", "expected (i.i.d. pairs)"])
-    for side, label in (("gamma_plus", "Γ+"), ("gamma_minus", "Γ−")):
-        table.rows.append([label, m[side], f"{truth['realised_expert_fraction'][side]:.3f}",
+    for side, label, episodes in (("gamma_plus", "Γ+", m.gamma_plus), ("gamma_minus", "Γ−", m.gamma_minus)):
+        table.rows.append([label, episodes, f"{truth['realised_expert_fraction'][side]:.3f}",
                            f"{expected[side]:.3f}" if side in expected else "-"])
     return table
 
@@ -169,8 +170,8 @@ def _vector(values: np.ndarray) -> str:
 
 def pool_returns_table(pool: Artifact) -> RowTable:
     table = RowTable(f"pool {pool.ref}", ["tier", "episodes", "return"])
-    for tier, v in pool.metrics["tiers"].items():
-        table.rows.append([tier, v["episodes"], mean_std(v["return_mean"], v["return_std"])])
+    for tier, v in Pool.of(pool).metrics.tiers.items():
+        table.rows.append([tier, v.episodes, mean_std(v.return_mean, v.return_std)])
     return table
 
 
@@ -213,14 +214,13 @@ def policy_table(policies: list[Artifact]) -> RowTable:
             (f" [{normalised:.2f}]" if normalised is not None else "")
 
     for p in policies:
-        m = p.metrics
-        alpha = "—" if m.get("alpha") is None else f"{m['alpha']:.3f}"
+        m = Policy.of(p).metrics
+        alpha = "—" if m.alpha is None else f"{m.alpha:.3f}"
         table.rows.append([
-            p.ref, m["method"] + (" (reference)" if m.get("objective") == "compiler-reference" else ""), alpha,
-            m.get("discriminator_sampling", "—"),
-            cell(m["final_return_mean"], m["final_normalised_return"], m["final_return_std"]),
-            cell(m.get("final_stochastic_return_mean"), m.get("final_stochastic_normalised_return"),
-                 m.get("final_stochastic_return_std")),
-            cell(m.get("train_return_last100"), m.get("train_normalised_last100")),
-            f"{m['env_steps']:,}", m["wall_time_s"]])
+            p.ref, m.method + (" (reference)" if m.objective == "compiler-reference" else ""), alpha,
+            m.discriminator_sampling or "—",
+            cell(m.final_return_mean, m.final_normalised_return, m.final_return_std),
+            cell(m.final_stochastic_return_mean, m.final_stochastic_normalised_return, m.final_stochastic_return_std),
+            cell(m.train_return_last100, m.train_normalised_last100),
+            f"{m.env_steps:,}", m.wall_time_s])
     return table

@@ -60,9 +60,11 @@ def alpha_trace(path: Path, results: list[dict], estimator: str) -> None:
     _save(fig, path, 100)
 
 
-def occupancy_recovery(path: Path, edges: Sequence[np.ndarray], maps: Sequence[np.ndarray], metrics: dict) -> None:
-    """Theorem 2 on a 2-D projection: p+, p−, the recovered p_E, the true expert and non-expert parts."""
-    titles = ["p+ (Γ+)", "p− (Γ−)", f"recovered p_E (α = {metrics['alpha']:g})", "true expert", "true non-expert"]
+def occupancy_recovery(path: Path, edges: Sequence[np.ndarray], maps: Sequence[np.ndarray], alpha: float,
+                       tv_recovered: float, tv_gamma_plus: float) -> None:
+    """Theorem 2 on a 2-D projection: p+, p−, the recovered p_E, the true expert and non-expert parts, with
+    the total-variation distances to the true expert of the recovered p_E and of Γ+ alone."""
+    titles = ["p+ (Γ+)", "p− (Γ−)", f"recovered p_E (α = {alpha:g})", "true expert", "true non-expert"]
     fig = figure((17, 3.6))
     axes = fig.subplots(1, 5)
     top = max(float(np.abs(m).max()) for m in maps) or 1.0
@@ -74,8 +76,7 @@ def occupancy_recovery(path: Path, edges: Sequence[np.ndarray], maps: Sequence[n
     axes[0].set_ylabel("PC 2")
     fig.colorbar(image, ax=axes, shrink=0.85)
     fig.suptitle(f"Theorem 2 on a PCA projection of (s, a): TV(recovered, true expert) = "
-                    f"{metrics['tv_recovered_vs_true_expert']:.3f}, TV(p+, true expert) = "
-                    f"{metrics['tv_gamma_plus_vs_true_expert']:.3f}", fontsize=10)
+                    f"{tv_recovered:.3f}, TV(p+, true expert) = {tv_gamma_plus:.3f}", fontsize=10)
     _save(fig, path, 90, tight=False)
 
 

@@ -7,6 +7,8 @@ from typing import Any
 
 from vpil_data import builtin
 from vpil_data.artifacts.store import Artifact
+from vpil_data.errors import InputError
+from vpil_data.kinds import Demonstrators, Pool
 
 
 @dataclass
@@ -20,13 +22,13 @@ def mean_std(mean: float, std: float) -> str:
     return f"{mean:,.2f} ± {std:,.2f}"
 
 
-def demonstrators_table(artifact: Artifact, tiers: list[dict]) -> RowTable:
+def demonstrators_table(artifact: Demonstrators, tiers: list[dict]) -> RowTable:
     """The paper's Table 1 row for one env: S and A dimensions, each tier's return."""
     metrics = artifact.metrics
     names = [t["tier"] for t in tiers]
     table = RowTable(f"demonstrators {artifact.ref} ({artifact.config['env_id']})",
                      ["env", "dim S", "dim A", *names])
-    table.rows.append([artifact.config["env_id"], metrics["obs_dim"], metrics["act_dim"],
+    table.rows.append([artifact.config["env_id"], metrics.obs_dim, metrics.act_dim,
                        *(mean_std(t["return_mean"], t["return_std"]) for t in tiers)])
     return table
 
@@ -35,24 +37,25 @@ def table1(artifacts: list[Artifact]) -> RowTable:
     """The paper's Table 1 over several demonstrators artifacts: per env the dims of S and A
     and each tier's return mean ± std (a non-expert's share of the expert's in brackets).
     Shipped artifacts are named as they are typed, ``builtin/NAME@version``."""
-    width = max((len(a.metrics["tiers"]) for a in artifacts), default=3)
+    artifacts = [Demonstrators.of(a) for a in artifacts]
+    width = max((len(a.metrics.tiers) for a in artifacts), default=3)
     names = [f"non-expert-{k + 1}" for k in range(width - 1)] + ["expert"]
     table = RowTable("demonstrators (Table 1)", ["ref", "env", "algo", "dim S", "dim A", *names, "episodes per tier"])
     for a in artifacts:
-        tiers = a.metrics["tiers"]
-        expert = tiers.get("expert", {}).get("return_mean")
+        tiers = a.metrics.tiers
+        expert = tiers["expert"].return_mean if "expert" in tiers else None
         cells = []
         for name in names:
             tier = tiers.get(name)
             if tier is None:
                 cells.append("—")
                 continue
-            share = f" ({tier['return_mean'] / expert:.0%})" if name != "expert" and expert else ""
-            cells.append(mean_std(tier["return_mean"], tier["return_std"]) + share)
+            share = f" ({tier.return_mean / expert:.0%})" if name != "expert" and expert else ""
+            cells.append(mean_std(tier.return_mean, tier.return_std) + share)
         shipped = a.path.is_relative_to(builtin.ROOT)
         ref = f"builtin/{a.name.removeprefix(builtin.PREFIX)}@{a.version}" if shipped else a.ref
-        table.rows.append([ref, a.config["env_id"], a.config.get("algo", "ppo"), a.metrics["obs_dim"],
-                           a.metrics["act_dim"], *cells, a.config.get("eval_episodes", "")])
+        table.rows.append([ref, a.config["env_id"], a.config.get("algo", "ppo"), a.metrics.obs_dim,
+                           a.metrics.act_dim, *cells, a.config.get("eval_episodes", "")])
     return table
 
 
@@ -79,7 +82,9 @@ def artifacts_table(artifacts: list[Artifact]) -> RowTable:
 
 
 def summary_line(artifact: Artifact) -> str:
-    metrics = artifact.metrics
-    if artifact.kind in ("demonstrators", "pool") and "tiers" in metrics:
-        return "  ".join(f"{tier} {v['return_mean']:,.0f}" for tier, v in metrics["tiers"].items())
-    return ""
+    kind = {Demonstrators.KIND: Demonstrators, Pool.KIND: Pool}.get(artifact.kind)
+    try:
+        tiers = kind.of(artifact).metrics.tiers if kind else {}
+    except InputError:  # a broken manifest: ls lists the artifact all the same
+        return ""
+    return "  ".join(f"{tier} {v.return_mean:,.0f}" for tier, v in tiers.items())

@@ -27,8 +27,8 @@ def export(pool: Pool, format_name: str, directory: Path, scene: McapScene | Non
                 trajectories, directory, minari_export.minari_dataset_id(pool.name, pool.version),
                 observation_space=made.observation_space, action_space=made.action_space,
                 env_id=env.env_id, env_kwargs=dict(env.kwargs), algorithm_name="vpil demonstrators (PPO)",
-                description=f"vpil pool {pool.ref}: {pool.metrics['episodes']} episodes from demonstrators "
-                            f"{pool.config['demonstrators']} ({', '.join(pool.metrics['tiers'])})",
+                description=f"vpil pool {pool.ref}: {pool.metrics.episodes} episodes from demonstrators "
+                            f"{pool.config['demonstrators']} ({', '.join(pool.metrics.tiers)})",
             )
         finally:
             made.close()

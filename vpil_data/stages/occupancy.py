@@ -125,10 +125,11 @@ def run(config: OccupancyConfig, store: Store, progress: Progress = no_progress,
         # The histograms miss the mass outside the plotted range; compare shapes on it.
         normalise = lambda h: h / h.sum() if h.sum() > 0 else h  # noqa: E731
         recovered_shape = normalise(np.clip(recovered, 0, None))
+        tv_recovered = total_variation(recovered_shape, normalise(p_true))
+        tv_gamma_plus = total_variation(normalise(p_plus), normalise(p_true))
         metrics = {
             "alpha": alpha, "gamma": config.gamma,
-            "tv_recovered_vs_true_expert": total_variation(recovered_shape, normalise(p_true)),
-            "tv_gamma_plus_vs_true_expert": total_variation(normalise(p_plus), normalise(p_true)),
+            "tv_recovered_vs_true_expert": tv_recovered, "tv_gamma_plus_vs_true_expert": tv_gamma_plus,
             "tv_gamma_minus_vs_true_expert": total_variation(normalise(p_minus), normalise(p_true)),
             "recovered_negative_mass": float(-recovered[recovered < 0].sum()),
             "gamma_plus_transitions": int(n_plus), "gamma_minus_transitions": int(len(steps) - n_plus),
@@ -136,7 +137,7 @@ def run(config: OccupancyConfig, store: Store, progress: Progress = no_progress,
         }
         draft.metrics.update(metrics)
         plots.occupancy_recovery(draft.path / RECOVERY_PLOT, edges, [p_plus, p_minus, recovered, p_true, p_non_expert],
-                                 metrics)
+                                 alpha, tv_recovered, tv_gamma_plus)
         progress("occupancy", 2, 2)
 
     return find_or_create(store, Occupancy, name, plain, [annotation], write, force)

@@ -16,13 +16,16 @@ import time
 import traceback
 from dataclasses import dataclass
 
-from vpil_data import api, demo
+from vpil_data import api
 from vpil_data.artifacts.store import NotInStore, Store
 from vpil_data.errors import InputError
+from vpil_data.imitation import registry
 from vpil_data.imitation.adversarial import AdversarialConfig
+from vpil_data.imitation.method import GIVEN
 from vpil_data.kinds import Demonstrators
+from vpil_data.mpe.algorithm1 import DIRECTIONS
 from vpil_data.stages.base import Diverged, no_progress
-from vpil_data.stages.estimate_alpha import DIRECTIONS, protocol_config
+from vpil_data.stages.estimate_alpha import protocol_config
 from vpil_data.sweeps.spec import SweepSpec
 from vpil_data.sweeps.spec import train_config as spec_train_config
 
@@ -88,7 +91,7 @@ def expand(spec: SweepSpec) -> list[Task]:
                            estimator=estimator) for estimator in spec.estimators]
             cells = [(method, 0.0) for method in spec.methods]
             if alpha in spec.figure4_alphas:
-                cells += [("compiler", epsilon) for epsilon in spec.noise if epsilon != 0.0]
+                cells += [(registry.NOISY_ALPHA, epsilon) for epsilon in spec.noise if epsilon != 0.0]
             for method, epsilon in cells:
                 noise = f" ε={epsilon:+g}" if epsilon else ""
                 tasks.append(Task(f"train {env_id} α={alpha:g} {method}{noise} seeds={','.join(map(str, seeds))}",
@@ -99,7 +102,7 @@ def expand(spec: SweepSpec) -> list[Task]:
 def train_config(spec: SweepSpec, task: Task, annotation: str) -> api.TrainConfig:
     """The :class:`TrainConfig` of a train task's seeds (the seed set per seed by run_seeds)."""
     steps = spec.steps_for(task.env_id)
-    alpha = task.alpha + task.epsilon if task.method == "compiler" else None
+    alpha = task.alpha + task.epsilon if registry.get(task.method).alpha == GIVEN else None
     adversarial = AdversarialConfig(ppo=api.ppo_preset("default", **dict(spec.ppo)))
     return spec_train_config(spec, annotation, task.method, steps, adversarial, alpha=alpha,
                              eval_every=max(1, steps // spec.eval_points))
@@ -131,7 +134,7 @@ def _execute(task: Task, spec: SweepSpec, store: Store, parent: str | None) -> O
             if given.env.env_id != task.env_id:
                 raise InputError(f"demonstrators {named} are of {given.env.env_id}, not of {task.env_id}")
             return Outcome(task.key, "done", {"": given.ref}, reused=True)
-        result = demo.demonstrators_for(task.env_id, spec.demonstrator_steps, seed, store, no_progress)
+        result = api.demonstrators_for(task.env_id, spec.demonstrator_steps, seed, store, no_progress)
     elif task.stage == "pool":
         result = api.run(api.CollectConfig(parent, spec.episodes, seed=seed), store)
     elif task.stage == "annotation":
@@ -151,7 +154,7 @@ def _execute(task: Task, spec: SweepSpec, store: Store, parent: str | None) -> O
                 outcome.errors[str(seed_value)] = _one_line(result)
             else:
                 outcome.refs[str(seed_value)] = result.artifact.ref
-                outcome.env_steps += 0 if result.reused else int(result.artifact.metrics.get("env_steps", 0))
+                outcome.env_steps += 0 if result.reused else result.artifact.metrics.env_steps
         if outcome.errors and not outcome.refs:
             outcome.status = "failed"
         return outcome

@@ -30,8 +30,9 @@ import multiprocessing
 import jsonschema
 
 import vpil_schemas
-from vpil_data.artifacts.store import Store
+from vpil_data.artifacts.store import Artifact, Store
 from vpil_data.errors import InputError
+from vpil_data.imitation import registry
 from vpil_data.kinds import Policy
 from vpil_data.stages.base import Progress, no_progress
 from vpil_data.sweeps.grid import Outcome, Task, execute, expand
@@ -288,12 +289,20 @@ def lookup(spec: SweepSpec, store: Store, journal: Journal | None = None) -> tup
 def estimate_seconds(spec: SweepSpec, tasks: list[Task], outcomes: dict[str, Outcome], store: Store) -> float:
     """Training time of the missing train tasks at the store's measured env steps per second
     (the median of its trained policies'), else :data:`FALLBACK_STEPS_PER_S`."""
-    # a batch's wall time is shared by its seeds: its rate is all of theirs (env_steps is per seed)
-    measured = sorted(a.metrics["env_steps"] * len(a.metrics.get("seeds_together") or [0]) / a.metrics["wall_time_s"]
-                      for a in store.list(Policy.KIND) if a.metrics.get("env_steps") and a.metrics.get("wall_time_s"))
+    measured = sorted(rate for rate in map(_steps_per_s, store.list(Policy.KIND)) if rate)
     rate = measured[len(measured) // 2] if measured else FALLBACK_STEPS_PER_S
     return sum(spec.steps_for(t.env_id) * len(t.seeds) / rate for t in tasks
-               if t.stage == "train" and t.method != "bc" and outcomes[t.key].status != "done")
+               if t.stage == "train" and registry.get(t.method).takes_env_steps and outcomes[t.key].status != "done")
+
+
+def _steps_per_s(artifact: Artifact) -> float | None:
+    """Env steps per second of a policy's training; None where it recorded none (or its manifest is broken)."""
+    try:
+        m = Policy.of(artifact).metrics
+    except InputError:
+        return None
+    # a batch's wall time is shared by its seeds: its rate is all of theirs (env_steps is per seed)
+    return m.env_steps * len(m.seeds_together or [0]) / m.wall_time_s if m.env_steps and m.wall_time_s else None
 
 
 def run(spec: SweepSpec, store: Store, backend: Backend, progress: Progress = no_progress) -> SweepResult:

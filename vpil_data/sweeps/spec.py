@@ -45,7 +45,8 @@ from vpil_data.rl.ppo import PPOConfig, preset
 from vpil_data.imitation.adversarial import AdversarialConfig
 from vpil_data.stages.annotate import MODES, AnnotateConfig
 from vpil_data.configs import build
-from vpil_data.stages.train import METHODS, TrainConfig
+from vpil_data.imitation import registry
+from vpil_data.stages.train import TrainConfig
 
 # TrainConfig fields a spec may set per method (the rest the sweep sets itself).
 _TRAIN_OPTIONS = {f.name for f in dataclasses.fields(TrainConfig)} - {
@@ -130,15 +131,15 @@ class SweepSpec:
             raise InputError(f"sweep {self.name}: seeds must be non-negative")
         if not 0 <= self.flip_rate <= 1:
             raise InputError(f"sweep {self.name}: flip_rate must be in [0, 1], got {self.flip_rate}")
-        if self.noise and "compiler" not in self.methods:
-            raise InputError(f"sweep {self.name}: figure4 compares COMPILER given α + ε with COMPILER given α: "
-                             "add compiler to methods")
+        if self.noise and registry.NOISY_ALPHA not in self.methods:
+            raise InputError(f"sweep {self.name}: figure4 compares {registry.NOISY_ALPHA} given α + ε with "
+                             f"{registry.NOISY_ALPHA} given α: add {registry.NOISY_ALPHA} to methods")
         for alpha in self.alphas:
             if not 0 < alpha < 1:
                 raise InputError(f"sweep {self.name}: α must be in (0, 1), got {alpha}")
         for method in self.methods:
-            if method not in METHODS:
-                raise InputError(f"sweep {self.name}: unknown method {method!r}: choose from {', '.join(METHODS)}")
+            if method not in registry.names():
+                raise InputError(f"sweep {self.name}: unknown method {method!r}: choose from {', '.join(registry.names())}")
         for estimator in self.estimators:
             if estimator not in ESTIMATORS:
                 raise InputError(f"sweep {self.name}: unknown estimator {estimator!r}: choose from {', '.join(ESTIMATORS)}")

@@ -17,10 +17,11 @@ import numpy as np
 
 from vpil_data.artifacts.store import Store, slug
 from vpil_data.errors import InputError
+from vpil_data.imitation import registry
 from vpil_data.kinds import AlphaEstimate, Demonstrators, Policy
 from vpil_data.report import plots
 from vpil_data.report.tables import RowTable, mean_std, table1
-from vpil_data.stages.estimate_alpha import DIRECTIONS
+from vpil_data.mpe.algorithm1 import DIRECTIONS
 from vpil_data.sweeps.grid import STAGES, Outcome, Task
 from vpil_data.sweeps.runner import Journal, lookup
 from vpil_data.sweeps.spec import PAPER_STEPS, SweepSpec
@@ -54,7 +55,6 @@ def tasks_table(tasks: list[Task], outcomes: dict[str, Outcome], only_open: bool
 
 PAPER_TABLES = Path(__file__).with_name("paper_tables.json")
 """The paper's Table 1 and Table 2, transcribed (the file names its source and its uncertain cells)."""
-SKYLINE = "gail-expert"  # reads the truth: shown, never the best of a column
 
 
 @dataclass
@@ -138,7 +138,7 @@ def gather(store: Store, name: str) -> SweepReport:
         found = policies[t.key]
         if not t.epsilon:
             value = paper["table2"].get(t.env_id, {}).get(t.method, {}).get(f"{t.alpha:g}")
-            cells.append(Cell(t.env_id, t.alpha, t.method, [p.metrics["final_return_mean"] for p in found],
+            cells.append(Cell(t.env_id, t.alpha, t.method, [p.metrics.final_return_mean for p in found],
                               len(t.seeds), tuple(value) if value else None, tuple(outcomes[t.key].errors),
                               _wall_time(found)))
             if found:
@@ -147,7 +147,7 @@ def gather(store: Store, name: str) -> SweepReport:
         elif found:
             noise.setdefault((t.env_id, t.alpha), []).append((t.epsilon, _normalised(found)))
     compiler_at = {(t.env_id, t.alpha): policies[t.key] for t in tasks
-                   if t.stage == "train" and t.method == "compiler" and not t.epsilon}
+                   if t.stage == "train" and t.method == registry.NOISY_ALPHA and not t.epsilon}
     fractions: dict[str, list[tuple[float, float, float]]] = {}
     for (env_id, alpha), points in noise.items():
         # normalised returns (random policy 0, expert tier 1) as a fraction of ε = 0's: a ratio
@@ -162,14 +162,14 @@ def gather(store: Store, name: str) -> SweepReport:
             metrics = AlphaEstimate.resolve(store, outcomes[t.key].ref).metrics
             for direction in DIRECTIONS:
                 estimates.setdefault(t.env_id, {}).setdefault(t.estimator, {}).setdefault(direction, []).append(
-                    (t.alpha, metrics[f"alpha_{direction}"]))
+                    (t.alpha, metrics.alpha_of(direction)))
     return SweepReport(spec, tasks, outcomes, failures, table, cells, curves, estimates, fractions)
 
 
-def _wall_time(policies: list) -> float | None:
+def _wall_time(policies: list[Policy]) -> float | None:
     """Seconds that training ``policies`` took: seeds trained together share one batch's time
     (each records it), so every batch counts once."""
-    batches = {tuple(p.metrics.get("seeds_together", [p.seed])): p.metrics.get("wall_time_s") for p in policies}
+    batches = {tuple(p.metrics.seeds_together or [p.seed]): p.metrics.wall_time_s for p in policies}
     times = [t for t in batches.values() if t is not None]
     return float(sum(times)) if times else None
 
@@ -186,9 +186,9 @@ def wall_times(report: SweepReport) -> RowTable:
     return table
 
 
-def _normalised(policies: list) -> float:
+def _normalised(policies: list[Policy]) -> float:
     """The mean normalised final return (random 0, the expert tier 1) of ``policies``; NaN for none."""
-    return float(np.mean([p.metrics["final_normalised_return"] for p in policies])) if policies else float("nan")
+    return float(np.mean([p.metrics.final_normalised_return for p in policies])) if policies else float("nan")
 
 
 def _best(cells: list[Cell]) -> set[int]:
@@ -196,7 +196,7 @@ def _best(cells: list[Cell]) -> set[int]:
     seeds (a sweep still running bolds only what it can compare; the skyline never counts)."""
     best: dict[tuple[str, float], int] = {}
     for i, cell in enumerate(cells):
-        if cell.method == SKYLINE or not cell.returns or not cell.complete:
+        if registry.get(cell.method).skyline or not cell.returns or not cell.complete:
             continue
         column = (cell.env_id, cell.alpha)
         if column not in best or cell.mean > cells[best[column]].mean:
@@ -296,7 +296,7 @@ def _documents(report: SweepReport, figures: list[tuple[str, str]], folder: Path
                   "transcribed from the published text; it lists the cells whose digits were uncertain). "
                   f"The paper ran every method for {PAPER_STEPS:,} env steps with DDPG demonstrators, so its "
                   "returns are the scale to reach, not a like-for-like budget unless this sweep's is the same. "
-                  f"Bold: the best learner per column ({SKYLINE}, which reads the truth, is a skyline and never bold).")
+                  f"Bold: the best learner per column ({' and '.join(m.name for m in registry.methods() if m.skyline)}, which reads the truth, is a skyline and never bold).")
     t2_md, t2_html = table2(report, lambda s: f"**{s}**"), table2(report, lambda s: f"<b>{escape(s)}</b>")
     open_tasks = [(k, f"failed: {e}") for k, e in report.failures.items()] + [(k, "not run yet") for k in report.missing]
     times = wall_times(report)

@@ -1,0 +1,301 @@
+"""The training loop of every method that takes env steps, with hooks in the manner of
+Stable-Baselines3's ``learn(callback=...)``: :func:`learn` runs rounds of an
+:class:`~vpil_data.imitation.adversarial.AdversarialTrainer` until its budget is spent,
+and the callbacks do the rest: :class:`Evaluations` (the learning curve, every
+``every`` env steps and at the end), :class:`ProgressReport`, :class:`Checkpoints`.
+
+Also here: the evaluation's reference returns (a random policy is 0, the pool's expert
+tier 1, each measured on the same seeds in the same action mode) and the checkpoint files
+that ``--resume`` continues from.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+
+from vpil_data.envs.spec import EnvInfo, EnvSpec
+from vpil_data.errors import InputError
+from vpil_data.formats.records import read_record
+from vpil_data.imitation.adversarial import AdversarialTrainer
+from vpil_data.imitation.method import Batch, Method, Offline, Online
+from vpil_data.kinds import EXPERT, Pool, Reference
+from vpil_data.nn import threads
+from vpil_data.rl.ppo import PPO
+from vpil_data.rl.rollout import Block, evaluate, evaluate_blocks
+from vpil_data.rl.vec_env import VecEnv
+
+CHECKPOINT_FORMAT = "vpil-train-checkpoint/1"
+
+
+@dataclass
+class Trained:
+    """What training left for one member's artifact to record (``diverged``: why its learner
+    stopped being finite, and then nothing else)."""
+
+    policy: Any
+    curve: list[dict[str, Any]]
+    episodes: list
+    env_steps: int
+    wall_time_s: float
+    extra: dict[str, Any]
+    reward: dict[str, Any] | None = None  # the learned reward an artifact keeps (AIRL's f), if any
+    diverged: str | None = None
+    final_stochastic: tuple[float, float] = (float("nan"), float("nan"))  # the final policy's, with sampled actions
+
+
+def train(method: Method, batch: Batch, seeds: list[list[int]], references: list[Reference],
+          save: Callable[[int, dict], None]) -> list[Trained]:
+    """Train ``batch``'s members by ``method``: PPO on its reward source with evaluations and
+    checkpoints (``save(k, state)``: member ``k``'s resumable state), or its offline policies
+    evaluated once; then each final policy with sampled actions. ``seeds``, ``references``: per
+    member, its evaluation seeds and reference."""
+    trained = (_train_online(method, batch, seeds, references, save) if method.takes_env_steps
+               else _train_offline(method, batch, seeds, references))
+    finished = [t for t in trained if t.diverged is None]
+    for t, outcome in zip(finished, evaluate_policies([t.policy for t in finished], batch.spec,
+                                                      [s for t, s in zip(trained, seeds) if t.diverged is None],
+                                                      deterministic=False)):
+        t.final_stochastic = outcome
+    return trained
+
+
+def _train_online(method: Method, batch: Batch, seeds: list[list[int]], references: list[Reference],
+                  save: Callable[[int, dict], None]) -> list[Trained]:
+    config, states, ppo = batch.config, batch.states, batch.config.adversarial.ppo
+    batch.learner = learner = PPO(batch.info, ppo, config.steps, batch.seeds)
+    built: Online = method.build(batch)
+    trainer = AdversarialTrainer(learner, built.source, config.adversarial, built.reward_kind)
+    curves: list[list[dict[str, Any]]] = [[] for _ in batch.configs]
+    clock = Clock()
+    if states is not None:
+        trainer.load_state([s["trainer"] for s in states])
+        curves, clock = [s["curve"] for s in states], Clock(states[0]["wall_time_s"])
+    evaluations = Evaluations(batch.spec, seeds, references, config.eval_every, ppo.n_workers, curves)
+    checkpoints = Checkpoints(config.checkpoint_every, lambda k: save(k, {
+        "trainer": trainer.state(k), "curve": curves[k], "wall_time_s": clock()}), learner.steps)
+    total = learner.n_rollouts * ppo.n_envs * ppo.n_steps
+    with VecEnv(batch.spec, len(batch.configs) * ppo.n_envs, ppo.n_workers) as envs:
+        learn(trainer, envs, [evaluations, ProgressReport(batch.progress, total, clock, evaluations), checkpoints])
+    return [Trained(None, [], [], 0, 0.0, {}, diverged=learner.diverged[k]) if k in learner.diverged else
+            Trained(learner.member(k), curves[k], learner.episodes[k], learner.steps, clock.before,
+                    built.extras[k] | built.source.summary(k), built.source.record(k))
+            for k in range(len(batch.configs))]
+
+
+def _train_offline(method: Method, batch: Batch, seeds: list[list[int]], references: list[Reference]) -> list[Trained]:
+    """A method learned without env steps: its policies, each evaluated once (a one-row curve)."""
+    with threads(batch.config.adversarial.ppo.torch_threads):  # the run's threads: idle ones spin on a busy machine
+        built: Offline = method.build(batch)
+        evaluations = evaluate_policies(built.policies, batch.spec, seeds)
+    curves = [[{"step": 0, "eval_return_mean": mean, "eval_return_std": std,
+                "eval_normalised_return": reference.normalise(mean, True), "train_return_last100": float("nan"),
+                "discriminator_accuracy": float("nan")}] for (mean, std), reference in zip(evaluations, references)]
+    return [Trained(policy, curve, [], 0, 0.0, extra) for policy, curve, extra in zip(built.policies, curves, built.extras)]
+
+
+def lockstep_groups(todo: list[int], saved: dict[int, dict], apart: bool) -> list[list[int]]:
+    """The batches that the members ``todo`` train in: seeds step together, so a batch is the fresh seeds
+    or the seeds saved at one step (each seed alone when ``apart``)."""
+    if apart:
+        return [[i] for i in todo]
+    batches: dict[int, list[int]] = {}
+    for i in todo:
+        step = saved[i]["trainer"]["learner"]["steps"] if i in saved else -1
+        batches.setdefault(step, []).append(i)
+    return list(batches.values())
+
+
+class Callback:
+    """Hooks of :func:`learn`; each does nothing unless overridden."""
+
+    def on_start(self, trainer: AdversarialTrainer) -> None:
+        """After the learner has its envs, before the first round."""
+
+    def on_round_start(self, trainer: AdversarialTrainer) -> None:
+        """Before each round."""
+
+    def on_round_end(self, trainer: AdversarialTrainer) -> bool:
+        """After each round (its diagnostics in ``trainer.last_stats``); False stops the loop."""
+        return True
+
+    def on_end(self, trainer: AdversarialTrainer) -> None:
+        """After the last round, the envs still open."""
+
+
+def learn(trainer: AdversarialTrainer, envs: VecEnv, callbacks: Sequence[Callback] = ()) -> None:
+    """Run ``trainer``'s rounds on ``envs`` until its budget is spent or no member is left alive.
+
+    A stop request (Ctrl-C, SIGTERM) arrives as KeyboardInterrupt and unwinds through here;
+    what a resumed run needs is in the last checkpoint.
+    """
+    learner = trainer.learner
+    learner.start(envs)
+    for callback in callbacks:
+        callback.on_start(trainer)
+    while not learner.finished and learner.alive.any():
+        for callback in callbacks:
+            callback.on_round_start(trainer)
+        trainer.round(envs)
+        if not all([callback.on_round_end(trainer) for callback in callbacks]):  # every hook runs
+            break
+    for callback in callbacks:
+        callback.on_end(trainer)
+
+
+class Clock:
+    """Wall time of a run, counting the time before a resume."""
+
+    def __init__(self, before: float = 0.0) -> None:
+        self.before, self.start = before, time.perf_counter()
+
+    def __call__(self) -> float:
+        return self.before + time.perf_counter() - self.start
+
+
+class Evaluations(Callback):
+    """Each member's deterministic policy on its own evaluation seeds, every ``every`` env steps
+    and at the end, all members' episodes in one vector of envs; the rows of its learning curve.
+
+    Args:
+        spec: the env.
+        seeds: per member, its evaluation seeds.
+        references: per member, the returns its curve is normalised against.
+        every: env steps between evaluations.
+        n_workers: env worker processes.
+        curves: per member, the curve so far (a resumed run's); appended to.
+    """
+
+    def __init__(self, spec: EnvSpec, seeds: list[list[int]], references: list[Reference], every: int, n_workers: int,
+                 curves: list[list[dict[str, Any]]]) -> None:
+        self.spec, self.seeds, self.references, self.every, self.n_workers = spec, seeds, references, every, n_workers
+        self.curves = curves
+        self.next = (curves[0][-1]["step"] + every) if curves[0] else 0
+
+    def on_round_start(self, trainer: AdversarialTrainer) -> None:
+        if trainer.learner.steps >= self.next:
+            self.evaluate(trainer)
+            self.next = trainer.learner.steps + self.every
+
+    def on_end(self, trainer: AdversarialTrainer) -> None:
+        self.evaluate(trainer)
+
+    def evaluate(self, trainer: AdversarialTrainer) -> None:
+        learner, episodes = trainer.learner, len(self.seeds[0])
+        with VecEnv(self.spec, len(self.seeds) * episodes, self.n_workers) as envs:
+            returns, _ = evaluate(learner.policy, self.spec, [s for mine in self.seeds for s in mine],
+                                  deterministic=True, envs=envs)
+        for i, (curve, reference) in enumerate(zip(self.curves, self.references)):
+            mine = returns[i * episodes:(i + 1) * episodes]
+            last100 = [e[1] for e in learner.episodes[i][-100:]]
+            curve.append({"step": learner.steps, "eval_return_mean": float(mine.mean()), "eval_return_std": float(mine.std()),
+                          "eval_normalised_return": reference.normalise(float(mine.mean()), True),
+                          "train_return_last100": float(np.mean(last100)) if last100 else float("nan"),
+                          "discriminator_accuracy": trainer.last_stats[i].get("discriminator_accuracy", float("nan"))})
+
+
+class ProgressReport(Callback):
+    """The ``train`` task's progress after each round: steps, the alive members' mean recent
+    return, throughput, discriminator accuracy and last evaluation."""
+
+    def __init__(self, progress: Callable[..., None], total: int, clock: Clock, evaluations: Evaluations) -> None:
+        self.progress, self.total, self.clock, self.evaluations = progress, total, clock, evaluations
+
+    def on_round_end(self, trainer: AdversarialTrainer) -> bool:
+        learner, curves, stats = trainer.learner, self.evaluations.curves, trainer.last_stats
+        alive = np.flatnonzero(learner.alive)
+        mean = lambda values: float(np.mean(values)) if len(alive) else float("nan")  # noqa: E731
+        self.progress("train", learner.steps, self.total,
+                      **{"return": mean([learner.recent_return(i) for i in alive]),
+                         "steps_per_s": len(alive) * learner.steps / max(self.clock(), 1e-9),
+                         "d_acc": float(np.mean([stats[i].get("discriminator_accuracy", np.nan) for i in alive])),
+                         "eval": mean([curves[i][-1]["eval_return_mean"] for i in alive]) if curves[0] else float("nan"),
+                         **({"seeds": len(alive)} if learner.n_seeds > 1 else {})})
+        return True
+
+
+class Checkpoints(Callback):
+    """Every ``every`` env steps (not at the end), ``save(k)`` for each alive member ``k``."""
+
+    def __init__(self, every: int, save: Callable[[int], None], steps: int) -> None:
+        self.every, self.save, self.next = every, save, steps + every
+
+    def on_round_end(self, trainer: AdversarialTrainer) -> bool:
+        learner = trainer.learner
+        if learner.steps >= self.next and not learner.finished:
+            for k in np.flatnonzero(learner.alive):
+                self.save(int(k))
+            self.next = learner.steps + self.every
+        return True
+
+
+# -- what the curve is normalised against ------------------------------------------------------
+
+
+class RandomPolicy:
+    """Uniform random actions in the env's bounds: the 0 of the normalised return."""
+
+    def __init__(self, info: EnvInfo) -> None:
+        self.low, self.high = info.action_low, info.action_high
+
+    def act(self, obs: np.ndarray, deterministic: bool = False, generator: torch.Generator | None = None) -> np.ndarray:
+        u = torch.rand((len(obs), len(self.low)), generator=generator, dtype=torch.float64).numpy()
+        return self.low + u * (self.high - self.low)
+
+
+def reference_returns(pool: Pool, spec: EnvSpec, info: EnvInfo, seeds: list[list[int]]) -> list[Reference]:
+    """For each run's evaluation seeds, the random policy's and the expert tier's mean returns,
+    both modes; every run's episodes are stepped together, each exactly as it runs alone."""
+    expert = pool.demonstrators().policy(EXPERT)
+    blocks = [Block(policy, run_seeds, deterministic) for run_seeds in seeds
+              for policy, deterministic in ((RandomPolicy(info), False), (expert, True), (expert, False))]
+    means = [float(returns.mean()) for returns, _ in evaluate_blocks(blocks, spec)]
+    return [Reference(*means[i:i + 3]) for i in range(0, len(means), 3)]
+
+
+def evaluate_policies(policies: list, spec: EnvSpec, seeds: list[list[int]], deterministic: bool = True
+                      ) -> list[tuple[float, float]]:
+    """Mean and std of each policy's returns on its own evaluation seeds, all stepped together."""
+    results = evaluate_blocks([Block(p, s, deterministic) for p, s in zip(policies, seeds)], spec)
+    return [(float(returns.mean()), float(returns.std())) for returns, _ in results]
+
+
+# -- checkpoints ---------------------------------------------------------------------------------
+
+
+def save_checkpoint(path: Path, payload: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_suffix(f".{os.getpid()}.partial")  # each writer its own, even two forced runs
+    torch.save(payload, partial)
+    os.replace(partial, path)  # a kill mid-write leaves the previous checkpoint whole
+
+
+def load_checkpoint(path: Path, fingerprint: str, config: dict) -> dict:
+    """A checkpoint of exactly this config, or a one-line error."""
+    if not path.is_file():
+        raise InputError(f"no checkpoint to resume at {path}")
+    payload = read_record(path, CHECKPOINT_FORMAT, "training checkpoint")
+    if payload["fingerprint"] != fingerprint:
+        differ = sorted(k for k in set(config) | set(payload["config"]) if config.get(k) != payload["config"].get(k))
+        raise InputError(f"{path} is a checkpoint of another config (differs in: {', '.join(differ) or 'inputs'})")
+    return payload
+
+
+class Interrupted(KeyboardInterrupt):
+    """A training run stopped by Ctrl-C or SIGTERM; ``checkpoint`` is the file ``resume``
+    continues from, or None when the run stopped before its first checkpoint."""
+
+    def __init__(self, checkpoint: Path | None) -> None:
+        super().__init__()
+        self.checkpoint = checkpoint
+
+
+def checkpoint_path(root: Path, fingerprint: str) -> Path:
+    """Where the run of ``fingerprint`` in the store at ``root`` checkpoints."""
+    return root / ".runs" / fingerprint[:24] / "checkpoint.pt"
