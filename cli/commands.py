@@ -561,7 +561,10 @@ def demo_command(store: Store, **options) -> None:
 @click.option("--dry-run", is_flag=True, help="print the tasks, what the store holds and the cost left; run nothing")
 @click.option("--backend", type=click.Choice(["local", "ray"]), default="local", show_default=True,
               help="local processes, or a Ray cluster (pip install 'vpil[ray]')")
-@click.option("--address", default=None, help="the Ray cluster's address (default: start Ray on this machine)")
+@click.option("--address", default=None,
+              help="the Ray cluster's HOST:PORT (default: start Ray on this machine, listening on 127.0.0.1 only). "
+                   "A cluster's Ray has no authentication: anyone who reaches that address can run code on its nodes, "
+                   "so keep it on a network only you use")
 @click.option("--workers", type=int, default=None, help="tasks at once (default: one per two cores)")
 @pass_store
 @handle_errors

@@ -188,6 +188,21 @@ def test_one_answers_file_one_session_and_no_edits_behind_its_back(label_pool, t
     assert len(session_for(label_pool, out)[0].pairs) == 5  # released: a new server may resume it
 
 
+def test_an_answers_file_replaced_by_rename_is_noticed_and_no_answer_is_lost(label_pool, tmp_path):
+    out = tmp_path / "labels-ada.jsonl"
+    client, session = client_for(label_pool, out)
+    state = answer(client, client.get("/api/state").json(), "left").json()
+    state = answer(client, state, "right").json()
+    copy = tmp_path / "t"
+    copy.write_bytes(out.read_bytes())
+    os.replace(copy, out)  # as editors and sync tools save: a new file under the old name
+    response = answer(client, state, "tie")
+    assert response.status_code == 409 and "changed on disk" in response.json()["error"]
+    assert len(out.read_text().splitlines()) == 2  # what was acknowledged is what the file holds
+    assert client.post("/api/undo", json={"done": 2}).status_code == 409
+    session.close()
+
+
 def test_the_page_never_learns_episode_ids_or_tiers(label_pool, tmp_path):
     client, session = client_for(label_pool, tmp_path / "labels.jsonl")
     state = client.get("/api/state").json()

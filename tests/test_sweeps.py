@@ -288,11 +288,54 @@ def test_a_worker_that_cannot_see_the_store_is_refused(pipeline):
         runner.run(spec, store, Unseeing())
 
 
-@pytest.mark.slow
-def test_ray_backend_on_a_local_multi_node_cluster_survives_a_killed_node(pipeline):
+def listening(process) -> list[str]:
+    """The addresses every listening TCP socket of ``process`` and its descendants is bound to."""
+    found = []
+    for member in [process, *process.children(recursive=True)]:
+        try:
+            found += [c.laddr.ip for c in member.net_connections("tcp") if c.status == "LISTEN"]
+        except Exception:  # a worker that ended meanwhile
+            continue
+    return found
+
+
+LOOPBACK = {"127.0.0.1", "::ffff:127.0.0.1", "::1"}
+
+
+def test_a_local_ray_listens_on_the_loopback_interface_only(monkeypatch):
     ray = pytest.importorskip("ray", reason="the Ray backend's test needs Ray (pip install 'vpil[ray]')")
+    psutil = pytest.importorskip("psutil")
+    from ray._private import ray_constants
+
+    monkeypatch.setenv(runner.RAY_SINGLE_MACHINE, os.environ.get(runner.RAY_SINGLE_MACHINE, "1"))  # undone after
+    monkeypatch.setattr(ray_constants, "ENABLE_RAY_CLUSTER", ray_constants.ENABLE_RAY_CLUSTER)
+    backend = runner.RayBackend(None, cpus_per_task=1)
+    try:
+        assert ray.get(ray.remote(lambda: 1).remote()) == 1  # a worker is up, listening too
+        bound = listening(psutil.Process())
+        assert len(bound) >= 3 and set(bound) <= LOOPBACK, bound  # GCS, raylet, workers
+        assert backend.slots >= 1
+    finally:
+        ray.shutdown()
+
+
+def test_an_unreachable_ray_address_is_one_line_within_seconds(tmp_path):
+    start = time.monotonic()
+    result = vpil(tmp_path / "s", "sweep", "--example", "small", "--backend", "ray", "--address", "127.0.0.1:1")
+    assert_bad_input(result, "cannot reach the Ray cluster at 127.0.0.1:1")
+    assert time.monotonic() - start < 20  # Ray's own retries take minutes
+    assert_bad_input(vpil(tmp_path / "s", "sweep", "--example", "small", "--backend", "ray", "--address", "nowhere"),
+                     "HOST:PORT")
+
+
+@pytest.mark.slow
+def test_ray_backend_on_a_local_multi_node_cluster_survives_a_killed_node(pipeline, monkeypatch):
+    ray = pytest.importorskip("ray", reason="the Ray backend's test needs Ray (pip install 'vpil[ray]')")
+    from ray._private import ray_constants
     from ray.cluster_utils import Cluster
 
+    monkeypatch.setenv(runner.RAY_SINGLE_MACHINE, "0")  # the test's nodes listen on 127.0.0.1 only
+    monkeypatch.setattr(ray_constants, "ENABLE_RAY_CLUSTER", False)
     store, _, _ = pipeline
     spec = _spec(name="on-ray", alphas=[0.5], methods=["compiler", "bc"], seeds=[0, 1])
     cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0})  # the head schedules, nodes work

@@ -57,8 +57,9 @@ class LabelSession:
     """The pairs one annotator is asked about and the answers file they go to.
 
     The file stays open and locked (``flock``) while the session lives, so a second server on
-    the same file is refused, and its size is checked before every append and undo, so an
-    edit behind the session's back is refused rather than truncated over. Call :meth:`close`
+    the same file is refused, and before every append and undo the path is checked to name the
+    same file (its inode) at the size the session left it, so an edit or a replacement behind
+    the session's back is refused rather than truncated over or written where no one reads it. Call :meth:`close`
     (or use the session as a context manager) to release it.
 
     :param pairs: ``(left, right)`` episode ids, in the order they are shown.
@@ -177,7 +178,15 @@ class LabelSession:
             return self.state()
 
     def _check_unchanged(self) -> None:
-        if os.fstat(self._descriptor).st_size != self._end or not self.out.exists():
+        """Refuse unless the path still names the file this session holds, at the size it left it:
+        an editor or a sync tool that replaces the file by rename leaves the session writing to
+        a file no one can see."""
+        held = os.fstat(self._descriptor)
+        try:
+            named = os.stat(self.out)
+        except OSError:
+            named = None
+        if named is None or (named.st_dev, named.st_ino) != (held.st_dev, held.st_ino) or held.st_size != self._end:
             raise AnswerRejected(f"{self.out} changed on disk while this session wrote it; restart vpil label serve")
 
     def _append(self, line: bytes) -> None:

@@ -195,7 +195,9 @@ class LocalBackend:
 
 
 class RayBackend:
-    """Tasks on a Ray cluster (``address``), or on a local Ray started here (``None``).
+    """Tasks on a Ray cluster (``address``), or on a local Ray started here (``None``), which
+    listens on 127.0.0.1 only (:func:`loopback_only`); an address that accepts no connection is
+    a one-line error within seconds.
 
     Ray starts a task again when its worker or node dies (up to :data:`ATTEMPTS` starts in
     all); the store must be a folder every node sees at the same path, which each task checks
@@ -206,6 +208,10 @@ class RayBackend:
     retries = True
 
     def __init__(self, address: str | None = None, slots: int | None = None, cpus_per_task: int = 2) -> None:
+        if address is None:
+            loopback_only()
+        elif address != "auto":
+            check_reachable(address)
         try:
             import ray
         except ImportError:
@@ -234,6 +240,34 @@ class RayBackend:
             for ref in list(self._refs.values()):
                 self._ray.cancel(ref, force=True)
         self._refs.clear()
+
+
+RAY_SINGLE_MACHINE = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+"""Ray's switch for its single-machine mode: at ``0`` the node's address is 127.0.0.1, so the GCS,
+the raylet and every worker listen on the loopback interface only (Ray has no authentication:
+on every interface, anyone on the network could run code in them)."""
+
+
+def loopback_only() -> None:
+    """Make the Ray started in this process (and the processes it starts) listen on 127.0.0.1 only."""
+    os.environ[RAY_SINGLE_MACHINE] = "0"  # read by ray_constants when Ray is imported, in every process it starts
+    try:
+        from ray._private import ray_constants
+    except ImportError:
+        return
+    ray_constants.ENABLE_RAY_CLUSTER = False  # Ray imported already: the flag it read then
+
+
+def check_reachable(address: str, seconds: float = 3.0) -> None:
+    """A one-line error unless ``HOST:PORT`` accepts a connection within ``seconds`` (Ray itself
+    retries an unreachable address for minutes)."""
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise InputError(f"--address {address!r}: give the Ray cluster's HOST:PORT (ray start --head prints it)")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=seconds).close()
+    except OSError as error:
+        raise InputError(f"cannot reach the Ray cluster at {address}: {error.strerror or error}") from None
 
 
 def worker_died(error: BaseException) -> bool:
