@@ -16,7 +16,7 @@ from rich.table import Table
 
 from vpil_cli.main import (INTERRUPTED, RichProgress, cli, config_from, config_option, describe_help, err, fail, handle_errors, out,
                            parameter_option, pass_store, print_ref, run_stage, seed_list)
-from vpil_data import api
+from vpil_data import api, builtin
 from vpil_data.artifacts.store import Artifact, Store
 from vpil_data.demo import DemoConfig
 from vpil_data.demo import run as run_demo
@@ -131,7 +131,20 @@ def demonstrators_show(store: Store, ref: str) -> None:
 def demonstrators_list(store: Store) -> None:
     """Table 1 of every demonstrators artifact: the store's and those shipped with vpil
     (builtin-*, usable anywhere as builtin/NAME, e.g. --demonstrators builtin/hopper)."""
-    render(table1(store.list(Demonstrators.KIND, shipped=True)), to_stdout=True)
+    listed = [Demonstrators.of(a) for a in store.list(Demonstrators.KIND, shipped=True)]
+    render(table1(listed), to_stdout=True)
+    for artifact in listed:
+        ref = builtin.typed_ref(artifact.name, artifact.version) if artifact.path.is_relative_to(builtin.ROOT) \
+            else store.display_ref(artifact)
+        measured = ", ".join(f"{p} {artifact.measured_with[p]}" for p in api.PHYSICS if p in artifact.measured_with)
+        out.print(f"{ref}: measured with {measured or 'unrecorded versions'}")
+        drift = artifact.physics_drift()
+        if drift:
+            err.print(f"warning: {ref} was measured with "
+                      + ", ".join(f"{p} {was}" for p, (was, _) in drift.items()) + "; this machine runs "
+                      + ", ".join(f"{p} {now}" for p, (_, now) in drift.items())
+                      + ": its episodes and returns may differ (scripts/setup.sh installs the measured versions)",
+                      soft_wrap=True)
 
 
 # -- collect and export --------------------------------------------------------------------

@@ -22,6 +22,7 @@ from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, T
 from vpil_data.artifacts.store import Store
 from vpil_data.configs import build, describe
 from vpil_data.errors import InputError
+from vpil_data.stages.base import MAX_SEEDS, check_seeds
 
 # markup off: paths, refs and messages are printed as they are ("st[/x]" is a valid folder name)
 out = Console(highlight=False, markup=False, soft_wrap=True, width=None if sys.stdout.isatty() else 140)
@@ -78,6 +79,8 @@ class RichProgress:
         return self
 
     def __exit__(self, *exc: Any) -> None:
+        if exc[0] is not None or not self.tasks:  # an error is the last word, on its own line; no empty bar line
+            self.bars.live.transient = True
         self.bars.__exit__(*exc)
 
     def __call__(self, task: str, completed: float, total: float | None, **fields: Any) -> None:
@@ -148,6 +151,8 @@ def config_option(config_class: type, path: str, *declarations: str, **overrides
     elif isinstance(info.default, (int, float)):
         settings["type"] = type(info.default)
     settings.update(overrides)
+    if settings.get("required"):
+        del settings["default"]  # click 8.3 and later take an explicit default=None as given: required would never fire
     return click.option(*declarations, path.replace(".", "__"), **settings)
 
 
@@ -224,14 +229,22 @@ def seed_list(ctx, param, value: str | None) -> list[int] | None:
     """``0,1,2`` or ``0-4`` (from ``--seeds 0 1 2`` or ``--seeds 0-4``) as a list of seeds."""
     if value is None:
         return None
-    seeds: list[int] = []
+    ranges: list[range] = []
     for part in filter(None, value.split(",")):
         first, _, last = part.partition("-")
-        if not first.isdigit() or (last and not last.isdigit()):
+        last = last or first
+        if not (first.isascii() and first.isdigit() and last.isascii() and last.isdigit()):
             raise click.BadParameter(f"{part!r} is not a seed or a range of seeds such as 0-4")
-        seeds += list(range(int(first), int(last or first) + 1))
-    if not seeds:
-        raise click.BadParameter("give at least one seed, e.g. --seeds 0 1 2 or --seeds 0-4")
+        if int(first) > int(last):
+            raise click.BadParameter(f"{part!r} is an empty range: its first seed is above its last")
+        ranges.append(range(int(first), int(last) + 1))
+        if sum(map(len, ranges)) > MAX_SEEDS:  # counted before any list is made: 0-99999999999 is cheap to say
+            raise click.BadParameter(f"one batch trains at most {MAX_SEEDS} seeds (run several batches)")
+    seeds = [seed for span in ranges for seed in span]
+    try:
+        check_seeds(seeds)
+    except InputError as error:
+        raise click.BadParameter(f"{error}, e.g. --seeds 0 1 2 or --seeds 0-4") from None
     return seeds
 
 

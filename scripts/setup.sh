@@ -15,10 +15,11 @@ python3 -m venv .venv
 . .venv/bin/activate
 python -m pip install --quiet --upgrade pip
 python -c "import torch" 2>/dev/null || python -m pip install --quiet "torch==2.13.0"
+# the pinned versions (scripts/constraints.txt): what the shipped demonstrators were measured with
 if [ -n "$extra" ]; then
-  python -m pip install --quiet -e ".[$extra]"
+  python -m pip install --quiet -c scripts/constraints.txt -e ".[$extra]"
 else
-  python -m pip install --quiet -e .
+  python -m pip install --quiet -c scripts/constraints.txt -e .
 fi
 if [ "$extra" = "test" ] && ! command -v chromium >/dev/null && command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
   apt-get install -y -qq chromium >/dev/null || echo "setup: could not install chromium; the browser test will say so"

@@ -68,5 +68,7 @@ def test_the_api_and_the_cli_offer_the_same_settings():
             except KeyError:
                 continue  # --force, --resume: not settings of the artifact
             assert param.help, (name, param.name)
-            if param.name not in ("adversarial__ppo",):  # a preset name stands for its PPOConfig
+            if param.required:  # no default to show, and click refuses a command without it
+                assert info.default is None, (name, param.name)
+            elif param.name not in ("adversarial__ppo",):  # a preset name stands for its PPOConfig
                 assert param.default == info.default, (name, param.name)

@@ -91,3 +91,45 @@ def test_the_cli_lists_the_shipped_demonstrators_and_collects_from_one(tmp_path)
     lineage = vpil(tmp_path / "store", "lineage", pool)
     assert "builtin-hopper@1" in lineage.stdout
     assert vpil(tmp_path / "store", "ls").stdout.count("builtin-hopper@1") == 1  # the pool's input, not a copy
+
+
+ROOT = builtin.ROOT.parents[1]
+
+
+def test_setup_pins_the_physics_the_shipped_demonstrators_were_measured_with():
+    pins = dict(line.split("==") for line in (ROOT / "scripts" / "constraints.txt").read_text().splitlines()
+                if "==" in line and not line.startswith("#"))
+    assert "-c scripts/constraints.txt" in (ROOT / "scripts" / "setup.sh").read_text()
+    for artifact in Store(ROOT / "no-store").list("demonstrators", shipped=True):
+        measured = Demonstrators.of(artifact).measured_with
+        for package in ("mujoco", "gymnasium"):
+            assert pins[package] == measured[package], (artifact.ref, package)
+
+
+def test_demonstrators_list_says_what_each_was_measured_with_and_warns_on_other_physics(tmp_path, monkeypatch):
+    from click.testing import CliRunner
+
+    from vpil_cli import commands  # noqa: F401  (registers the commands)
+    from vpil_cli.main import cli
+    from vpil_data.envs import spec
+
+    measured = Demonstrators.resolve(Store(tmp_path), "builtin/hopper").measured_with["mujoco"]
+    monkeypatch.setattr(spec, "environment_versions", lambda: {"mujoco": measured, "gymnasium": "1.4.0"})
+    same = CliRunner().invoke(cli, ["--store", str(tmp_path), "demonstrators", "list"])
+    assert same.exit_code == 0 and f"builtin/hopper@1: measured with mujoco {measured}" in same.output
+    assert "warning" not in same.output
+    monkeypatch.setattr(spec, "environment_versions", lambda: {"mujoco": "9.9.9", "gymnasium": "1.4.0"})
+    other = CliRunner().invoke(cli, ["--store", str(tmp_path), "demonstrators", "list"])
+    assert f"warning: builtin/hopper@1 was measured with mujoco {measured}; this machine runs mujoco 9.9.9" in other.output
+
+
+def test_every_folder_of_code_or_data_is_a_listed_package():
+    """What setuptools would warn of at build time ("Package would be ignored"): an importable
+    folder under vpil_data that pyproject.toml does not list."""
+    import tomllib
+
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    folders = {".".join(p.relative_to(ROOT).parts) for p in (ROOT / "vpil_data").rglob("*")
+               if p.is_dir() and p.name.isidentifier() and p.name != "__pycache__"
+               and all(part.isidentifier() for part in p.relative_to(ROOT).parts) and any(p.iterdir())}
+    assert folders <= listed, folders - listed

@@ -122,6 +122,22 @@ def test_verify_follows_the_lineage_recomputes_fingerprints_and_lists_every_prob
     assert any("no longer give its fingerprint" in p for p in shallow)
 
 
+def test_an_artifact_moved_by_hand_is_not_taken_for_another(copied):
+    store, trained, pool, _, _, _ = copied
+    moved = pool.path.parent / "7"
+    writable(pool.path / "manifest.json")
+    shutil.move(pool.path, moved)  # pool/P/1 -> pool/P/7
+    at_seven = store.resolve(f"pool/{pool.name}@7")
+    assert any("moved or copied by hand" in p for p in store.verify(at_seven))
+    with pytest.raises(InputError, match=f"manifest is of pool {pool.name}@1"):
+        api.annotate(store, pool=f"{pool.name}@7", alpha=0.3333, n_trajectories=6, name="from-moved")
+    assert not store.root.joinpath("annotation", "from-moved").exists()
+    under = store.root / "demonstrators" / pool.name / "1"  # and under another kind
+    under.parent.mkdir(parents=True)
+    shutil.move(moved, under)
+    assert any("manifest is of pool" in p for p in store.verify(store.resolve(f"demonstrators/{pool.name}@1")))
+
+
 def test_a_link_inside_an_artifact_is_refused(copied, tmp_path):
     store, trained, pool, annotation, _, _ = copied
     outside = tmp_path / "outside.parquet"
@@ -154,3 +170,38 @@ def test_every_file_of_every_input_kind_is_checked(made, tmp_path):
             shutil.rmtree(copy_root)
             checked += 1
     assert checked >= 20
+
+
+def _with_file_size_limit(limit: int):
+    """A child whose writes past ``limit`` bytes fail as on a full disk (EFBIG, the signal ignored)."""
+    import resource
+    import signal
+
+    def limited():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    return limited
+
+
+def test_a_full_disk_is_one_line_and_leaves_nothing_half_written(copied):
+    import subprocess
+    import sys
+
+    from test_cli import assert_bad_input
+
+    store, trained, pool, annotation, _, _ = copied
+
+    def vpil_limited(limit, *args):
+        return subprocess.run([sys.executable, "-m", "vpil_cli", "--store", str(store.root), *args],
+                              capture_output=True, text=True, timeout=300, preexec_fn=_with_file_size_limit(limit))
+
+    before = artifacts_of(store)
+    collected = vpil_limited(20_000, "collect", "--demonstrators", trained.ref, "--episodes", "3", "--name", "full")
+    assert_bad_input(collected, "the disk is full")
+    trained_run = vpil_limited(30_000, "train", "--annotation", annotation.ref, "--method", "gail", "--steps", "2048",
+                               "--preset", "rl-zoo-hopper", "--eval-every", "2048", "--eval-episodes", "2",
+                               "--checkpoint-every", "512", "--name", "full")
+    assert_bad_input(trained_run, "the disk is full")
+    assert artifacts_of(store) == before  # nothing committed
+    assert not list((store.root / ".tmp").glob("*")) and not list(store.root.glob(".runs/*/*.partial"))

@@ -129,7 +129,8 @@ def test_pairs_from_export_pairs_are_the_ones_shown(label_pool, tmp_path):
     ("get", "/", None, {"X-Vpil-Token": ""}, 403, "wrong or missing token"),
     ("post", "/api/answer", "CURRENT", {"X-Vpil-Token": "x"}, 403, "token"),
     ("get", "/api/frames/5/left", None, {}, 404, "no pair 5"),
-    ("get", "/api/frames/-1/left", None, {}, 404, "Not Found"),
+    ("get", "/api/frames/-1/left", None, {}, 404, "no pair -1"),
+    ("get", "/api/frames/" + "9" * 4400 + "/left", None, {}, 404, "no pair 9999"),  # parsed after the token, bounded
     ("get", "/api/frames/0/middle", None, {}, 404, "side must be left or right"),
     ("post", "/api/answer", "CURRENT:pair=9", {}, 404, "no pair 9"),
     ("post", "/api/answer", "CURRENT:pair=1", {}, 409, "not the one being asked"),
@@ -186,6 +187,15 @@ def test_one_answers_file_one_session_and_no_edits_behind_its_back(label_pool, t
     assert client.post("/api/undo", json={"done": 1}).status_code == 409
     session.close()
     assert len(session_for(label_pool, out)[0].pairs) == 5  # released: a new server may resume it
+
+
+def test_a_request_without_the_token_is_refused_before_its_path_is_read(label_pool, tmp_path):
+    client, session = client_for(label_pool, tmp_path / "labels.jsonl")
+    client.headers.pop("x-vpil-token", None)
+    for path in ("/api/frames/" + "4" * 4400 + "/left", "/api/frames/0/left", "/api/state"):
+        response = client.get(path)
+        assert response.status_code == 403 and "token" in response.json()["error"], path
+    session.close()
 
 
 def test_an_answers_file_replaced_by_rename_is_noticed_and_no_answer_is_lost(label_pool, tmp_path):
@@ -281,6 +291,20 @@ def test_bad_input_on_the_command_line_is_one_line_and_status_2(label_pool, tmp_
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1, result.stderr
     assert not (tmp_path / "a.jsonl").exists()
+
+
+def test_a_required_option_left_out_is_named_not_a_traceback(label_pool, tmp_path):
+    from click.testing import CliRunner
+
+    from vpil_cli import commands  # noqa: F401  (registers the commands)
+    from vpil_cli.main import cli
+
+    store, pool = label_pool
+    for command in (["label", "serve", "--pool", pool.ref], ["train", "--method", "gail"],
+                    ["estimate-alpha", "--estimator", "bbe"]):
+        result = CliRunner().invoke(cli, ["--store", str(store.root), *command])
+        assert result.exit_code == 2 and "Missing option" in result.output, (command, result.output)
+        assert "Traceback" not in result.output and "AttributeError" not in result.output
 
 
 # -- the page in a real browser ---------------------------------------------------------------

@@ -20,8 +20,8 @@ FLOORS: list[list[str]] = [
     # lowest first; a module imports from the floors below its own and from its own entry (its
     # package), never from another entry of its floor: those are side by side (sweeps never
     # imports demo)
-    ["vpil_data", "vpil_data.errors", "vpil_data.configs", "vpil_data.builtin"],
-    ["vpil_data.artifacts", "vpil_data.feedback", "vpil_data.nn"],
+    ["vpil_data", "vpil_data.errors", "vpil_data.builtin"],
+    ["vpil_data.configs", "vpil_data.artifacts", "vpil_data.feedback", "vpil_data.nn"],
     ["vpil_data.envs"],
     ["vpil_data.formats"],
     ["vpil_data.rl", "vpil_data.mpe", "vpil_data.agreement"],

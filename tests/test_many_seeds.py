@@ -1,6 +1,8 @@
 """Many seeds in one process: each seed's learner is its own, whatever trains beside it."""
 
 import dataclasses
+import time
+
 import numpy as np
 import pytest
 import torch
@@ -8,7 +10,9 @@ import torch
 from conftest import discriminator_trainer
 from test_cli import vpil
 from test_train import Killed, kill_at, tiny_train
+from vpil_data import api
 from vpil_data.envs.spec import EnvSpec
+from vpil_data.errors import InputError
 from vpil_data.formats.tables import read_table, rows
 from vpil_data.imitation import objectives
 from vpil_data.imitation.adversarial import AdversarialConfig
@@ -181,8 +185,8 @@ def test_gail_expert_seeds_train_one_at_a_time(pipeline, batch_annotation):
 def test_seeds_must_share_every_other_setting(pipeline, batch_annotation):
     store, _, _ = pipeline
     with pytest.raises(Exception, match="share every setting"):
-        train.run_seeds([tiny_train(batch_annotation, "compiler"), tiny_train(batch_annotation, "compiler", steps=2048)],
-                        store)
+        train.run_seeds([tiny_train(batch_annotation, "compiler"),
+                         tiny_train(batch_annotation, "compiler", steps=2048, seed=1)], store)
 
 
 def test_cli_trains_seeds_given_space_separated_or_as_a_range(pipeline, batch_annotation):
@@ -198,6 +202,36 @@ def test_cli_trains_seeds_given_space_separated_or_as_a_range(pipeline, batch_an
     assert again.returncode == 0 and again.stdout.split()[-2:] == refs and "found existing" in again.stderr
     bad = vpil(store.root, *common, "--seeds", "x")
     assert bad.returncode == 2 and "--seeds" in bad.stderr
+
+
+@pytest.mark.parametrize("seeds, words", [
+    ("0-99999999999", "at most 64 seeds"),  # counted, not listed: no MemoryError, no minutes of work
+    ("0-3000000", "at most 64 seeds"),
+    ("5-3", "empty range"),
+    ("\u0663", "is not a seed"),  # an Arabic-Indic digit: int() takes it, a seed list should not
+    ("1_2", "is not a seed"),
+    ("0,0", "given twice"),
+])
+def test_seed_lists_are_bounded_and_said_plainly(seeds, words):
+    from click.testing import CliRunner
+
+    from vpil_cli import commands  # noqa: F401  (registers the commands)
+    from vpil_cli.main import cli
+
+    start = time.monotonic()
+    result = CliRunner().invoke(cli, ["train", "--annotation", "a", "--method", "gail", "--seeds",
+                                      seeds.encode().decode("unicode_escape")])
+    assert result.exit_code == 2 and words in result.output, result.output
+    assert time.monotonic() - start < 10
+
+
+def test_the_library_bounds_a_batch_of_seeds_too(pipeline, batch_annotation):
+    store, _, _ = pipeline
+    config = train.TrainConfig(batch_annotation.ref, "gail")
+    with pytest.raises(InputError, match="at most 64"):
+        api.run_seeds(config, list(range(65)), store)
+    with pytest.raises(InputError, match="seed 2 is given twice"):
+        api.run_seeds(config, [1, 2, 2], store)
 
 
 @pytest.mark.parametrize("algo", ["ppo", "ars"])

@@ -12,6 +12,8 @@ import zlib
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from test_cli import assert_bad_input, vpil
 from vpil_data.artifacts.store import NotInStore
@@ -82,6 +84,26 @@ def test_grid_expands_as_written():
     ({"methods": ["gail"], "method_options": {"gail": {"objective": "reference"}}}, "applies to compiler"),
     ({"method_options": {"compiler": {"eval_episodes": 0}}}, "must be positive"),
     ({"alphas": [0.1, 0.99], "n_trajectories": 4}, "need between 1 and N"),
+    # values of the wrong type are refused, never coerced: 1.9 is not 1, "8192" is not 8192
+    ({"steps": float("inf")}, "steps must be a whole number"),
+    ({"steps": 1.9}, "steps must be a whole number"),
+    ({"steps": "8192"}, "steps must be a whole number"),
+    ({"seeds": [True, False]}, r"seeds\[0\] must be a whole number"),
+    ({"alphas": ["0.3"]}, r"alphas\[0\] must be a finite number"),
+    ({"figure3": 5}, "figure3 must be a table"),
+    ({"name": "x" * 300}, "1 to 100 ASCII letters"),
+    ({"name": "../pool"}, "1 to 100 ASCII letters"),
+    ({"method_options": {"compiler": {"eval_episodes": "many"}}}, "eval_episodes = 'many' is not a whole number"),
+    # every [ppo] value checked before any work, by the rules the CLI's options follow
+    ({"ppo": {"n_envs": "eight"}}, "ppo.n_envs = 'eight' is not a whole number"),
+    ({"ppo": {"n_envs": {"a": 1}}}, "ppo.n_envs is a setting, not a table"),
+    ({"ppo": {"learning_rate": float("nan")}}, "ppo.learning_rate = nan is not a finite number"),
+    ({"ppo": {"learning_rate": -1.0}}, "ppo.learning_rate must be positive"),
+    ({"ppo": {"gamma": 2.0}}, r"ppo.gamma must lie in \[0, 1\]"),
+    ({"ppo": {"clip_range": -0.2}}, "ppo.clip_range must be positive"),
+    ({"ppo": {"policy": "x"}}, "ppo.policy = 'x' is not PolicyConfig"),
+    ({"ppo": {"policy": {"pi_layers": [-5]}}}, "policy.pi_layers"),
+    ({"ppo": {"n_envs": 100000}}, "at most 1024 envs"),
 ])
 def test_bad_specs_are_one_line_errors(change, message):
     data = {"name": "bad", "envs": ["Hopper-v5"], "alphas": [0.1, 0.5]}
@@ -90,12 +112,44 @@ def test_bad_specs_are_one_line_errors(change, message):
         sweep_spec.from_dict(data)
 
 
+# any TOML value: what a hand-edited spec may hold where the keys' values go
+_EDGES = [float("inf"), float("-inf"), float("nan"), 0, -1, 1.9, 10**30, -(10**30), True, "", "x" * 200, [], {}]
+_values = st.recursive(
+    st.sampled_from(_EDGES) | st.booleans() | st.integers(-10**12, 10**12) | st.floats(allow_nan=True)
+    | st.text(max_size=8),
+    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=6), inner, max_size=3), max_leaves=8)
+_KEYS = sorted(sweep_spec._TOP | set(sweep_spec._TABLES) | {"ppo.n_envs", "ppo.gamma", "ppo.policy",
+                                                               "method_options.gail", "figure4.noise"})
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.dictionaries(st.sampled_from(_KEYS), _values, min_size=1, max_size=3))
+def test_a_malformed_spec_is_a_one_line_error_never_an_exception(changes):
+    data = {"name": "fuzz", "envs": ["Hopper-v5"], "alphas": [0.2], "methods": ["gail"]}
+    for key, value in changes.items():
+        head, _, rest = key.partition(".")
+        if rest:
+            data[head] = {rest: value}
+        else:
+            data[key] = value
+    try:
+        sweep_spec.from_dict(data)
+    except InputError as error:
+        assert "\n" not in str(error) and str(error)
+
+
 def test_cli_refuses_a_bad_spec_file(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "x"\nenvs = ["Hopper-v5"]\nalphas = [0.1]\nmethods = [\n')
     assert_bad_input(vpil(tmp_path / "s", "sweep", str(bad)), "not valid TOML")
     assert_bad_input(vpil(tmp_path / "s", "sweep"), "--example")
     assert not (tmp_path / "s").exists()
+
+
+def test_a_sweep_on_a_store_it_cannot_write_is_one_line(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")  # a store beneath a plain file: every write fails, as on a read-only mount
+    assert_bad_input(vpil(blocker / "store", "sweep", "--example", "small"), "cannot write to store")
 
 
 def test_the_examples_dry_run(tmp_path):
@@ -239,6 +293,10 @@ def test_report_of_a_sweep_from_the_store_alone(reported, tmp_path):
     assert html.count("data:image/png;base64,") == sum(n.endswith(".png") for n in names)
     with pytest.raises(InputError, match="already exists"):
         sweep_report.write(report, folder)
+    artifact = next(iter(store.list("pool")))
+    with pytest.raises(InputError, match="is inside the store"):  # it would sit where an artifact version goes
+        sweep_report.write(report, artifact.path.parent / "3")
+    assert not (artifact.path.parent / "3").exists()
     rows = list(csv.DictReader(open(folder / "table2.csv")))
     assert {r["method"] for r in rows} == {"compiler", "bc"} and all(r["seeds"] == "2" for r in rows)
     # a sweep that has run only in part (a third seed asked for, never trained): what is done, what is missing

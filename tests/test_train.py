@@ -173,6 +173,46 @@ def test_resume_from_a_checkpoint_of_another_config(pipeline, annotation):
         train.run(tiny_train(annotation, "compiler", steps=4096, name="other-config"), store, resume_from=path)
 
 
+def _without(key):
+    return lambda payload: payload.pop(key)
+
+
+def _set(path, value):
+    def edit(payload):
+        *parents, last = path
+        for key in parents:
+            payload = payload[key]
+        payload[last] = value
+    return edit
+
+
+@pytest.mark.parametrize("edit, words", [
+    (_without("curve"), "learning curve"),
+    (_set(["curve"], "garbage"), "learning curve"),
+    (_set(["curve"], [{"step": "x"}]), "learning curve"),
+    (_set(["trainer", "learner", "steps"], 10**9), "outside this config's 2048"),
+    (_set(["wall_time_s"], float("nan")), "wall time"),
+    (_without("trainer"), "no trainer state"),
+    (lambda payload: payload["trainer"]["learner"].pop("rng"), "checkpoint to resume is damaged"),
+])
+def test_a_hand_edited_checkpoint_is_refused_in_one_line(pipeline, annotation, edit, words):
+    import torch
+
+    store, _, _ = pipeline
+    config = tiny_train(annotation, "compiler", steps=2048, name="edited")
+    path = train._plan(config, store).checkpoint
+    if not path.is_file():
+        with pytest.raises(Killed):
+            train.run(config, store, progress=kill_at(1536))
+    payload = torch.load(path, weights_only=True)
+    edit(payload)
+    edited = path.with_name("edited.pt")
+    torch.save(payload, edited)
+    with pytest.raises(InputError, match=words):
+        train.run(config, store, resume_from=edited)
+    assert not [a for a in store.list("policy") if a.name == "edited"]  # nothing committed
+
+
 @pytest.mark.parametrize("overrides, message", [
     ({"alpha": 1.5}, r"\(0, 1\]"),
     ({"alpha": 0.0}, r"\(0, 1\]"),

@@ -37,6 +37,7 @@ from vpil_data.imitation.method import ESTIMATED as _ESTIMATED
 from vpil_data.imitation.method import Method
 from vpil_data.imitation.registry import register as register_method
 from vpil_data.kinds import AlphaEstimate, Annotation, Demonstrators, Occupancy, Policy, PolicyMetrics, Pool
+from vpil_data.envs.spec import PHYSICS
 from vpil_data.label.serve import LabelServeConfig
 from vpil_data.label.serve import serve as serve_labels
 from vpil_data.mpe.algorithm1 import DIRECTIONS
@@ -51,7 +52,7 @@ from vpil_data.stages import export as _export
 from vpil_data.stages import occupancy as _occupancy
 from vpil_data.stages import train as _train
 from vpil_data.stages.annotate import AnnotateConfig
-from vpil_data.stages.base import Progress, StageResult, no_progress
+from vpil_data.stages.base import Progress, StageResult, check_seeds, no_progress
 from vpil_data.stages.collect import CollectConfig
 from vpil_data.stages.demonstrators import DemonstratorsConfig, parse_fractions
 from vpil_data.stages.estimate_alpha import EstimateAlphaConfig, protocol_value
@@ -68,7 +69,7 @@ __all__ = [
     "run_seeds", "Diverged",
     "DIRECTIONS", "KINDS", "PPO_PRESETS", "PROTOCOLS", "default_samplings", "estimate_alpha_config",
     "export_pairs", "parse_fractions", "ppo_preset", "protocol_value", "LabelServeConfig", "serve_labels",
-    "demonstrators_for", "Method", "method", "methods", "register_method",
+    "demonstrators_for", "Method", "method", "methods", "register_method", "PHYSICS",
 ]
 
 PROTOCOLS = tuple(_PROTOCOLS)
@@ -178,8 +179,7 @@ def run_seeds(config: TrainConfig | DemonstratorsConfig, seeds: Sequence[int], s
     :class:`TrainConfig`: ``resume`` (every seed continues from its checkpoint) or
     ``continue_saved`` (the seeds that have one continue, the others start afresh).
     """
-    if not seeds or len(set(seeds)) != len(seeds):
-        raise InputError(f"--seeds needs distinct seeds, got {list(seeds)}")
+    check_seeds(list(seeds))  # before a prerequisite run starts
     store, progress = _store(store), progress or no_progress
     configs = [dataclasses.replace(config, seed=int(seed)) for seed in seeds]
     if isinstance(config, DemonstratorsConfig):

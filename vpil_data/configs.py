@@ -12,9 +12,14 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import math
 import re
+import types
+import typing
 from dataclasses import dataclass
 from typing import Any, Callable, Sequence
+
+from vpil_data.errors import InputError
 
 _ENTRY = re.compile(r"^(?P<names>[a-z_][a-z0-9_]*(?:, [a-z_][a-z0-9_]*)*):\s*(?P<text>.*)$")
 
@@ -110,3 +115,67 @@ def build(cls: type, values: dict[str, Any], base: Any = None) -> Any:
                                                      else _default(_fields(cls)[head]))
         direct[head] = build(type(start), inner, base=start)
     return cls(**direct) if base is None else dataclasses.replace(base, **direct)
+
+
+def check_types(config: Any, where: str = "") -> None:
+    """A one-line :class:`InputError` for the first field of ``config`` (a frozen config dataclass,
+    nested ones included) whose value is not of its declared type: what the CLI's option types
+    refuse, said for a config built another way (a sweep spec, a Python call). ``bool`` is not
+    an ``int``, a ``float`` must be finite, a tuple's items are checked, and a field with
+    ``choices`` must hold one of them."""
+    hints = typing.get_type_hints(type(config))
+    for f in dataclasses.fields(config):
+        path, value = f"{where}{f.name}", getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            check_types(value, f"{path}.")
+            continue
+        if not _is(value, hints[f.name]):
+            raise InputError(f"{path} = {_shown(value)} is not {_named(hints[f.name])}")
+        choices = f.metadata.get("choices")
+        choices = choices() if callable(choices) else choices
+        if choices is not None and value is not None and value not in choices:
+            raise InputError(f"{path} = {_shown(value)} is not one of {', '.join(map(str, choices))}")
+
+
+def _is(value: Any, hint: Any) -> bool:
+    origin, arguments = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return any(_is(value, a) for a in arguments)
+    if hint is type(None):
+        return value is None
+    if hint is Any:
+        return True
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if hint is str:
+        return isinstance(value, str)
+    if origin is tuple:
+        if not isinstance(value, tuple):
+            return False
+        if len(arguments) == 2 and arguments[1] is Ellipsis:
+            return all(_is(v, arguments[0]) for v in value)
+        return len(arguments) == len(value) and all(_is(v, a) for v, a in zip(value, arguments))
+    if origin is not None:  # other generics (dict, Mapping, ...): the container type alone
+        return isinstance(value, origin)
+    return isinstance(value, hint) if isinstance(hint, type) else True
+
+
+def _named(hint: Any) -> str:
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        return " or ".join(_named(a) for a in typing.get_args(hint))
+    if hint is type(None):
+        return "none"
+    if hint is float:
+        return "a finite number"
+    if typing.get_origin(hint) is tuple:
+        return f"a list of {_named(typing.get_args(hint)[0])}s"
+    return {int: "a whole number", str: "a string", bool: "true or false"}.get(hint, getattr(hint, "__name__", str(hint)))
+
+
+def _shown(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:40] + "…"

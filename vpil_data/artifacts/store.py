@@ -9,6 +9,7 @@ or is killed leaves no half artifact; an existing version is never overwritten.
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import json
 import os
@@ -128,6 +129,41 @@ def file_problem(path: Path, record: dict[str, Any], artifact_root: Path) -> str
     if _CHECKED[key] != record["sha256"]:
         del _CHECKED[key]
         return "has changed: its sha256 differs from the manifest"
+    return None
+
+
+_FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+_FULL_WORDS = ("No space left", "Disk quota", "File too large", "file write failed", "errno = 28", "errno = 27",
+               "unexpected pos", "PytorchStreamWriter failed")  # torch's words for a short write
+
+
+def out_of_space(error: BaseException, where: Path) -> bool:
+    """Whether ``error`` (an OSError, or the RuntimeError that h5py or torch make of one) means the
+    disk (or a quota, or a file-size limit) was full while writing under ``where``."""
+    if isinstance(error, OSError) and error.errno in _FULL:
+        return True
+    if isinstance(error, (OSError, RuntimeError)) and any(w in str(error) for w in _FULL_WORDS):
+        return True
+    try:
+        return os.statvfs(where).f_bavail == 0
+    except OSError:
+        return False
+
+
+def full_disk_error(where: Path) -> InputError:
+    """The one line a write that ran out of space ends in."""
+    return InputError(f"cannot write to {where}: the disk is full (or a quota or file-size limit was reached); "
+                      "nothing was committed: free some space and run it again")
+
+
+def place_problem(artifact: Artifact) -> str | None:
+    """What is wrong with where an artifact lies against what its manifest says it is, or None: a
+    version folder moved or copied by hand (``pool/P/1`` to ``pool/P/7``, or under another kind)
+    would otherwise be taken for the artifact its new place names."""
+    said = (artifact.manifest["kind"], artifact.manifest["name"], artifact.manifest["version"])
+    if said != (artifact.kind, artifact.name, artifact.version):
+        return (f"lies at {artifact.kind}/{artifact.name}/{artifact.version} but its manifest is of "
+                f"{said[0]} {said[1]}@{said[2]}: it was moved or copied by hand")
     return None
 
 
@@ -270,6 +306,9 @@ class Store:
     def _verify(self, artifact: Artifact, deep: bool, problems: list[str], seen: set, prefix: str) -> None:
         seen.add((artifact.kind, artifact.ref))
         manifest = artifact.manifest
+        misplaced = place_problem(artifact)
+        if misplaced:
+            problems.append(f"{prefix}the artifact {misplaced}")
         for relative, record in sorted(manifest["files"].items()):
             problem = file_problem(artifact.path / relative, record, artifact.path)
             if problem:
@@ -381,13 +420,18 @@ class Store:
             raise InputError(f"cannot write to store {self.root}: {error.strerror}") from None
         try:
             draft = Draft(draft_dir)
-            write(draft)
-            files = {
-                str(p.relative_to(draft_dir)): {"size": p.stat().st_size, "sha256": sha256_file(p)}
-                for p in sorted(draft_dir.rglob("*"))
-                if p.is_file()
-            }
-            return self._commit(kind, name, config, inputs, draft, files, environment or {})
+            try:
+                write(draft)
+                files = {
+                    str(p.relative_to(draft_dir)): {"size": p.stat().st_size, "sha256": sha256_file(p)}
+                    for p in sorted(draft_dir.rglob("*"))
+                    if p.is_file()
+                }
+                return self._commit(kind, name, config, inputs, draft, files, environment or {})
+            except (OSError, RuntimeError) as error:
+                if out_of_space(error, draft_dir):
+                    raise full_disk_error(self.root) from None
+                raise
         finally:
             shutil.rmtree(draft_dir, ignore_errors=True)
 

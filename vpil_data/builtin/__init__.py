@@ -16,6 +16,11 @@ PREFIX = "builtin-"
 """Names of shipped artifacts start with this; ``builtin/NAME`` is the ref ``builtin-NAME``."""
 
 
+def typed_ref(name: str, version: int) -> str:
+    """How a shipped artifact is named where people read it (``builtin-hopper``, 1 -> ``builtin/hopper@1``)."""
+    return f"builtin/{name.removeprefix(PREFIX)}@{version}"
+
+
 def ref_for(env_id: str) -> str | None:
     """The ref of the shipped demonstrators of ``env_id`` (``Hopper-v5`` -> ``builtin/hopper``), or None."""
     short = env_id.rsplit("-v", 1)[0].lower()

@@ -102,6 +102,19 @@ class EnvInfo:
     dt: float  # seconds of simulated time per env step (1.0 when the env has no clock)
 
 
+PHYSICS = ("mujoco", "gymnasium")
+"""The packages whose version decides an episode's bytes: the same seed under another MuJoCo or
+gymnasium may step to other states (scripts/setup.sh installs the versions the shipped
+demonstrators were measured with, scripts/constraints.txt)."""
+
+
+def physics_drift(recorded: dict[str, str]) -> dict[str, tuple[str, str]]:
+    """The physics packages whose running version differs from ``recorded`` (a manifest's
+    ``environment``): ``{package: (recorded, running)}``; empty when they agree or were not recorded."""
+    running = environment_versions()
+    return {p: (recorded[p], running.get(p, "none")) for p in PHYSICS if p in recorded and recorded[p] != running.get(p)}
+
+
 def environment_versions() -> dict[str, str]:
     """Versions of the packages that define dynamics and numerics, for manifests."""
     versions = {}

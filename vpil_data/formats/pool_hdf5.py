@@ -83,9 +83,10 @@ _CORRUPT = (OSError, KeyError, RuntimeError, ValueError, TypeError)
 class PoolWriter:
     """Write a new pool file one episode at a time (a context manager).
 
-    ``with PoolWriter(path) as writer: writer.add(episode)`` writes each episode to disk as
-    it is added, so only one episode is in memory; leaving the block normally renames the
-    finished file to ``path``, leaving it by an exception removes it.
+    ``with PoolWriter(path) as writer: writer.add(episode)`` adds each episode to the file
+    being built in memory (about the pool's size on disk: 0.1 GB for 300 Hopper episodes);
+    leaving the block normally writes it and renames it to ``path``, leaving it by an exception
+    removes it. A full disk is an ``OSError`` of the write, never a half-written file.
 
     :param path: the file to create; it must not exist and its folder must.
     """
@@ -99,9 +100,16 @@ class PoolWriter:
         self._tmp = self.path.with_name(f".{self.path.name}.{secrets.token_hex(4)}.tmp")
         # libver "earliest": the oldest object formats that hold this content, so any
         # HDF5 >= 1.8 reads the file; track_order on the root as Minari opens its file.
+        # Built in memory (HDF5's core driver) and written
+        # in one go at close: HDF5 that meets a full disk mid-file can crash the process when
+        # the file is closed, where a plain write fails with an error that says so.
         try:
-            self._file: h5py.File | None = h5py.File(self._tmp, "x", libver="earliest", track_order=True)
+            fd = os.open(self._tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            os.close(fd)
+            self._file: h5py.File | None = h5py.File("pool.h5", "w", driver="core", backing_store=False,
+                                                     libver="earliest", track_order=True)
         except OSError as exc:
+            self._tmp.unlink(missing_ok=True)
             raise InputError(f"{self.path}: cannot create it ({_reason(exc)})") from None
         self._ids: set[int] = set()
         self._dims: tuple[int, int] | None = None
@@ -146,11 +154,16 @@ class PoolWriter:
         """Finish the file and rename it to ``path``; a second call does nothing."""
         if self._file is None:
             return
+        self._file.flush()
+        image = self._file.id.get_file_image()
         self._file.close()
         self._file = None
         try:
-            fd = os.open(self._tmp, os.O_RDONLY)
+            fd = os.open(self._tmp, os.O_WRONLY | os.O_TRUNC)
             try:
+                view = memoryview(image)
+                while view:
+                    view = view[os.write(fd, view):]
                 os.fsync(fd)
             finally:
                 os.close(fd)

@@ -11,6 +11,7 @@ that ``--resume`` continues from.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from dataclasses import dataclass
@@ -20,6 +21,8 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 
+import vpil_schemas
+from vpil_data.artifacts.store import full_disk_error, out_of_space
 from vpil_data.envs.spec import EnvInfo, EnvSpec
 from vpil_data.errors import InputError
 from vpil_data.formats.records import read_record
@@ -70,13 +73,19 @@ def _train_online(method: Method, batch: Batch, seeds: list[list[int]], referenc
                   save: Callable[[int, dict], None]) -> list[Trained]:
     config, states, ppo = batch.config, batch.states, batch.config.adversarial.ppo
     batch.learner = learner = PPO(batch.info, ppo, config.steps, batch.seeds)
-    built: Online = method.build(batch)
-    trainer = AdversarialTrainer(learner, built.source, config.adversarial, built.reward_kind)
     curves: list[list[dict[str, Any]]] = [[] for _ in batch.configs]
     clock = Clock()
-    if states is not None:
-        trainer.load_state([s["trainer"] for s in states])
-        curves, clock = [s["curve"] for s in states], Clock(states[0]["wall_time_s"])
+    try:
+        built: Online = method.build(batch)
+        trainer = AdversarialTrainer(learner, built.source, config.adversarial, built.reward_kind)
+        if states is not None:
+            trainer.load_state([s["trainer"] for s in states])
+            curves, clock = [s["curve"] for s in states], Clock(states[0]["wall_time_s"])
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError, RuntimeError) as error:
+        if states is None:
+            raise
+        raise InputError(f"the checkpoint to resume is damaged ({type(error).__name__}: {error}); nothing was "
+                         "resumed from it (remove it to start afresh)") from None
     evaluations = Evaluations(batch.spec, seeds, references, config.eval_every, ppo.n_workers, curves)
     checkpoints = Checkpoints(config.checkpoint_every, lambda k: save(k, {
         "trainer": trainer.state(k), "curve": curves[k], "wall_time_s": clock()}), learner.steps)
@@ -270,10 +279,17 @@ def evaluate_policies(policies: list, spec: EnvSpec, seeds: list[list[int]], det
 
 
 def save_checkpoint(path: Path, payload: dict) -> None:
+    """Write ``payload`` to ``path`` whole or not at all; a full disk is one line and leaves no partial file."""
     path.parent.mkdir(parents=True, exist_ok=True)
     partial = path.with_suffix(f".{os.getpid()}.partial")  # each writer its own, even two forced runs
-    torch.save(payload, partial)
-    os.replace(partial, path)  # a kill mid-write leaves the previous checkpoint whole
+    try:
+        torch.save(payload, partial)
+        os.replace(partial, path)  # a kill mid-write leaves the previous checkpoint whole
+    except (OSError, RuntimeError) as error:
+        partial.unlink(missing_ok=True)
+        if out_of_space(error, path.parent):
+            raise full_disk_error(path.parent) from None
+        raise
 
 
 def load_checkpoint(path: Path, fingerprint: str, config: dict) -> dict:
@@ -281,10 +297,42 @@ def load_checkpoint(path: Path, fingerprint: str, config: dict) -> dict:
     if not path.is_file():
         raise InputError(f"no checkpoint to resume at {path}")
     payload = read_record(path, CHECKPOINT_FORMAT, "training checkpoint")
-    if payload["fingerprint"] != fingerprint:
-        differ = sorted(k for k in set(config) | set(payload["config"]) if config.get(k) != payload["config"].get(k))
+    if payload.get("fingerprint") != fingerprint or not isinstance(payload.get("config"), dict):
+        recorded = payload.get("config") if isinstance(payload.get("config"), dict) else {}
+        differ = sorted(k for k in set(config) | set(recorded) if config.get(k) != recorded.get(k))
         raise InputError(f"{path} is a checkpoint of another config (differs in: {', '.join(differ) or 'inputs'})")
+    problem = _checkpoint_problem(payload, config)
+    if problem:
+        raise InputError(f"{path} is damaged: {problem}; nothing was resumed from it (remove it to start afresh)")
     return payload
+
+
+def _checkpoint_problem(payload: dict, config: dict) -> str | None:
+    """What makes a checkpoint unfit to resume (its fingerprint matched, so this is an edit or
+    damage); None if it is fit. Checked before any work, so no training ends in a traceback."""
+    trainer, curve, wall = payload.get("trainer"), payload.get("curve"), payload.get("wall_time_s")
+    learner = trainer.get("learner") if isinstance(trainer, dict) else None
+    if not isinstance(learner, dict) or not isinstance(trainer.get("discriminator"), dict):
+        return "it holds no trainer state (learner and reward source)"
+    steps, rollouts = learner.get("steps"), learner.get("rollouts_done")
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in (steps, rollouts)):
+        return "its learner's step count is not a whole number"
+    ppo = config["adversarial"]["ppo"]
+    rollout = ppo["n_envs"] * ppo["n_steps"]
+    budget = -(-config["steps"] // rollout) * rollout
+    if not 0 <= steps <= budget or steps != rollouts * rollout:
+        return f"its learner is at step {steps} after {rollouts} rollouts of {rollout}, outside this config's {budget}"
+    if not isinstance(wall, (int, float)) or isinstance(wall, bool) or not 0 <= wall < float("inf"):
+        return "its wall time is not a finite number of seconds"
+    columns = vpil_schemas.load("table-learning-curve")["required"]
+    if not isinstance(curve, list) or not all(
+            isinstance(row, dict) and set(row) == set(columns)
+            and all(isinstance(row[c], (int, float)) and not isinstance(row[c], bool) for c in columns)
+            for row in curve):
+        return "its learning curve is not rows of the learning-curve table's numbers"
+    if [row["step"] for row in curve] != sorted(row["step"] for row in curve) or any(row["step"] > steps for row in curve):
+        return "its learning curve's steps are out of order or ahead of the learner"
+    return None
 
 
 class Interrupted(KeyboardInterrupt):
@@ -294,6 +342,13 @@ class Interrupted(KeyboardInterrupt):
     def __init__(self, checkpoint: Path | None) -> None:
         super().__init__()
         self.checkpoint = checkpoint
+
+
+def discard_checkpoint(path: Path) -> None:
+    """Remove a finished run's checkpoint and its folder (unless another file is in it)."""
+    path.unlink(missing_ok=True)
+    with contextlib.suppress(OSError):
+        path.parent.rmdir()
 
 
 def checkpoint_path(root: Path, fingerprint: str) -> Path:

@@ -6,7 +6,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, ClassVar, Generic, Mapping, TypeVar
 
-from vpil_data.artifacts.store import Artifact, Store, fingerprint_matches
+from vpil_data.artifacts.store import Artifact, Store, fingerprint_matches, place_problem
 from vpil_data.errors import InputError
 
 K = TypeVar("K", bound="Kind")
@@ -93,6 +93,9 @@ class Kind(Artifact, Generic[M]):
         every file checked against its manifest: what a stage builds on is never damaged, even
         a file it does not read itself (its children would)."""
         artifact = cls.of(store.resolve(ref, cls.KIND))
+        misplaced = place_problem(artifact)
+        if misplaced:
+            raise InputError(f"{artifact.kind} {artifact.ref} {misplaced} (vpil verify lists every problem)")
         if not fingerprint_matches(artifact.manifest):
             raise InputError(f"{artifact.kind} {artifact.ref} is damaged: its manifest's config or inputs were edited "
                              f"(vpil verify {artifact.kind}/{artifact.ref} lists every problem)")

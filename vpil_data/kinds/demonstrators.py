@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Mapping
 
-from vpil_data.envs.spec import EnvSpec
+from vpil_data.envs.spec import EnvSpec, physics_drift
 from vpil_data.errors import InputError
 from vpil_data.formats.tables import read_table, rows
 from vpil_data.kinds.base import Kind, TieredMetrics, TierSummary
@@ -48,6 +48,16 @@ class Demonstrators(Kind[DemonstratorsMetrics]):
     def env(self) -> EnvSpec:
         """The env the demonstrators act in."""
         return EnvSpec.from_config(self.config)
+
+    @property
+    def measured_with(self) -> dict[str, str]:
+        """The package versions the artifact was made under (its manifest's ``environment``)."""
+        return dict(self.manifest.get("environment") or {})
+
+    def physics_drift(self) -> dict[str, tuple[str, str]]:
+        """Physics packages that run here at another version than it was measured with:
+        ``{package: (measured, running)}`` (:func:`vpil_data.envs.spec.physics_drift`)."""
+        return physics_drift(self.measured_with)
 
     def tiers(self) -> list[dict]:
         """The tier table, one dict per tier (non-experts first, the expert last)."""

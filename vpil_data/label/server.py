@@ -95,9 +95,12 @@ def create_app(session: LabelSession, frames: FrameCache, token: str, prefetch: 
         return JSONResponse(session.state())
 
     async def episode_frames(request: Request) -> Response:
-        index, side = request.path_params["pair"], request.path_params["side"]
+        number, side = request.path_params["pair"], request.path_params["side"]
+        # read here, after the token check: the route's own int convertor would parse 4,400
+        # digits for anyone, unauthenticated, and fail with a 500
+        index = int(number) if number.isascii() and number.isdigit() and len(number) <= 9 else -1
         if not 0 <= index < len(session.pairs):
-            return _error(404, f"no pair {index}: the session has pairs 0 to {len(session.pairs) - 1}")
+            return _error(404, f"no pair {number[:20]}: the session has pairs 0 to {len(session.pairs) - 1}")
         if side not in SIDES:
             return _error(404, f"side must be left or right, got {side!r}")
         pair = session.pairs[index]
@@ -158,7 +161,7 @@ def create_app(session: LabelSession, frames: FrameCache, token: str, prefetch: 
     routes = [
         Route("/", guarded(index)),
         Route("/api/state", guarded(state)),
-        Route("/api/frames/{pair:int}/{side:str}", guarded(episode_frames)),
+        Route("/api/frames/{pair:str}/{side:str}", guarded(episode_frames)),
         Route("/api/answer", guarded(answer), methods=["POST"]),
         Route("/api/undo", guarded(undo), methods=["POST"]),
     ]

@@ -53,7 +53,7 @@ def table1(artifacts: list[Artifact]) -> RowTable:
             share = f" ({tier.return_mean / expert:.0%})" if name != "expert" and expert else ""
             cells.append(mean_std(tier.return_mean, tier.return_std) + share)
         shipped = a.path.is_relative_to(builtin.ROOT)
-        ref = f"builtin/{a.name.removeprefix(builtin.PREFIX)}@{a.version}" if shipped else a.ref
+        ref = builtin.typed_ref(a.name, a.version) if shipped else a.ref
         table.rows.append([ref, a.config["env_id"], a.config.get("algo", "ppo"), a.metrics.obs_dim,
                            a.metrics.act_dim, *cells, a.config.get("eval_episodes", "")])
     return table

@@ -43,6 +43,13 @@ class PolicyConfig:
     log_std_init: float = 0.0
     ortho_init: bool = True
 
+    def validate(self) -> None:
+        if self.activation not in ACTIVATIONS:
+            raise InputError(f"policy.activation {self.activation!r}: choose from {', '.join(ACTIVATIONS)}")
+        for name, layers in (("pi_layers", self.pi_layers), ("vf_layers", self.vf_layers)):
+            if not layers or min(layers) < 1 or max(layers) > 65536:
+                raise InputError(f"policy.{name} {list(layers)}: give one or more layer widths from 1 to 65536")
+
 
 class RunningMeanStd:
     """Running mean and variance (Chan et al.'s parallel update), as VecNormalize keeps them."""

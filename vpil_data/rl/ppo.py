@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from vpil_data.artifacts.hashing import plain
+from vpil_data.configs import check_types
 from vpil_data.envs.spec import EnvInfo, EnvSpec
 from vpil_data.errors import InputError
 from vpil_data.nn import Adam, finite_members, member_optimiser_state, stack_optimiser_states, use_threads
@@ -83,9 +84,25 @@ class PPOConfig:
     device: str = "auto"
 
     def validate(self) -> None:
+        check_types(self, "ppo.")
         rollout = self.n_envs * self.n_steps
         if min(self.n_envs, self.n_steps, self.batch_size, self.n_epochs) < 1:
             raise InputError("PPO needs n_envs, n_steps, batch_size and n_epochs >= 1")
+        if self.n_envs > MAX_ENVS:
+            raise InputError(f"ppo.n_envs {self.n_envs}: at most {MAX_ENVS} envs per learner")
+        positive = {"learning_rate": self.learning_rate, "clip_range": self.clip_range, "max_grad_norm": self.max_grad_norm,
+                    "clip_obs": self.clip_obs, "clip_reward": self.clip_reward, "clip_range_vf": self.clip_range_vf,
+                    "target_kl": self.target_kl}
+        for name, value in positive.items():
+            if value is not None and not value > 0:
+                raise InputError(f"ppo.{name} must be positive, got {value}")
+        for name, value in {"ent_coef": self.ent_coef, "vf_coef": self.vf_coef}.items():
+            if value < 0:
+                raise InputError(f"ppo.{name} must not be negative, got {value}")
+        for name, value in {"gamma": self.gamma, "gae_lambda": self.gae_lambda}.items():
+            if not 0 <= value <= 1:
+                raise InputError(f"ppo.{name} must lie in [0, 1], got {value}")
+        self.policy.validate()
         if rollout % self.batch_size:
             raise InputError(f"PPO batch_size {self.batch_size} must divide n_envs * n_steps = {rollout}")
         if self.torch_threads < 1:
@@ -104,6 +121,9 @@ class PPOConfig:
         policy = {k: tuple(v) if isinstance(v, list) else v for k, v in data.pop("policy", {}).items()}
         return cls(**data, policy=PolicyConfig(**policy))
 
+
+MAX_ENVS = 1024
+"""Envs one learner steps at most (each is a MuJoCo model in a worker process)."""
 
 PRESETS: dict[str, PPOConfig] = {
     # CleanRL's ppo_continuous_action defaults, spread over 8 envs.

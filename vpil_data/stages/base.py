@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass
-from typing import Any, Callable, Generic, Iterator, Protocol, TypeVar
+from typing import Any, Callable, Generic, Iterator, Protocol, Sequence, TypeVar
 
 from vpil_data.artifacts.hashing import plain
 from vpil_data.artifacts.store import Artifact, Draft, NotInStore, Store
 from vpil_data.configs import describe
 from vpil_data.envs.spec import environment_versions
+from vpil_data.errors import InputError
 from vpil_data.kinds import Kind
 
 K = TypeVar("K", bound=Kind)
@@ -29,6 +30,24 @@ def no_progress(task: str, completed: float, total: float | None, **fields: Any)
 class StageResult(Generic[K]):
     artifact: K  # the typed artifact (a Pool, an Annotation, ...)
     reused: bool  # True when an artifact with the same config and inputs already existed
+
+
+MAX_SEEDS = 64
+"""Seeds one batch trains together at most: each holds its own networks, optimiser and envs in
+one process (about 0.1 GB each on Hopper), and a sweep's cell has 3 to 10."""
+
+
+def check_seeds(seeds: Sequence[int]) -> None:
+    """A one-line error for a batch of seeds that is empty, too large, repeats one or holds a negative one."""
+    if not seeds:
+        raise InputError("give at least one seed")
+    if len(seeds) > MAX_SEEDS:
+        raise InputError(f"{len(seeds)} seeds: one batch trains at most {MAX_SEEDS} (run several batches)")
+    repeated = sorted({s for s in seeds if list(seeds).count(s) > 1})
+    if repeated:
+        raise InputError(f"seed {repeated[0]} is given twice")
+    if min(seeds) < 0:
+        raise InputError(f"seeds must be non-negative, got {min(seeds)}")
 
 
 class Diverged(RuntimeError):

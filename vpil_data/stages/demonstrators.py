@@ -32,7 +32,7 @@ from vpil_data.rl.policy import policy_from_checkpoint
 from vpil_data.rl.rollout import evaluate
 from vpil_data.rl.vec_env import VecEnv
 from vpil_data.rl.training import TrainResult
-from vpil_data.stages.base import Diverged, Progress, StageResult, config_dict, holding, no_progress
+from vpil_data.stages.base import Diverged, Progress, StageResult, check_seeds, config_dict, holding, no_progress
 
 PAPER_TIER_FRACTIONS: dict[str, tuple[float, float]] = {
     # Table 1 of the paper: each non-expert's return over the expert's, rounded
@@ -168,6 +168,7 @@ def run_seeds(configs: list[DemonstratorsConfig], store: Store, progress: Progre
     """:func:`run` of every config (they differ in their seed only), the learners trained
     together in one process; each seed's artifact is the one its solo run writes (its metrics
     also record the batch). Seeds whose artifact exists are reused."""
+    check_seeds([c.seed for c in configs])
     configs = [c.resolved() for c in configs]
     for config in configs:
         config.validate()

@@ -36,7 +36,7 @@ from vpil_data.kinds import AlphaEstimate, Annotation, Policy, Reference
 from vpil_data.kinds.policy import (CURVE_FILE, CURVE_PLOT, EVALUATION_FILE, POLICY_FILE, REWARD_FILE, TRAINING_EPISODES_FILE,
                                     evaluation_seeds)
 from vpil_data.report import plots
-from vpil_data.stages.base import Diverged, Progress, StageResult, config_dict, holding, no_progress
+from vpil_data.stages.base import Diverged, Progress, StageResult, check_seeds, config_dict, holding, no_progress
 from vpil_data.stages.train_config import OPTIONAL_SETTINGS, TrainConfig
 
 __all__ = ["TrainConfig", "run", "run_seeds", "resolve_alpha", "resolve_starts_from"]
@@ -123,6 +123,7 @@ def run_seeds(configs: list[TrainConfig], store: Store, progress: Progress = no_
     continues from it, the others start afresh (what a sweep run again does); ``resume``
     requires every seed to have one.
     """
+    check_seeds([c.seed for c in configs])
     for config in configs:
         config.validate()
     if len({dataclasses.replace(c, seed=0, alpha_estimate=None, initial_reward=None) for c in configs}) > 1:
@@ -205,8 +206,7 @@ def _train_and_write(runs: list[_Run], states: list[dict] | None, store: Store, 
             _write_policy(draft, planned, outcome, eval_seeds, reference, execution, time.perf_counter() - start)
 
         artifact = store.create(Policy.KIND, planned.name, planned.plain, planned.inputs, write, environment_versions())
-        if planned.checkpoint.is_file():
-            planned.checkpoint.unlink()  # the artifact holds the result now
+        loop.discard_checkpoint(planned.checkpoint)  # the artifact holds the result now
         results.append(StageResult(Policy.of(artifact), reused=False))
     return results
 

@@ -103,7 +103,7 @@ def train_config(spec: SweepSpec, task: Task, annotation: str) -> api.TrainConfi
     """The :class:`TrainConfig` of a train task's seeds (the seed set per seed by run_seeds)."""
     steps = spec.steps_for(task.env_id)
     alpha = task.alpha + task.epsilon if registry.get(task.method).alpha == GIVEN else None
-    adversarial = AdversarialConfig(ppo=api.ppo_preset("default", **dict(spec.ppo)))
+    adversarial = AdversarialConfig(ppo=spec.ppo_config())
     return spec_train_config(spec, annotation, task.method, steps, adversarial, alpha=alpha,
                              eval_every=max(1, steps // spec.eval_points))
 

@@ -103,6 +103,7 @@ class SweepReport:
     curves: dict[tuple[str, float], tuple[dict[str, list[list[dict]]], dict[str, float]]]
     estimates: dict[str, dict[str, dict[str, list[tuple[float, float]]]]]  # env -> estimator -> direction -> points
     noise: dict[str, list[tuple[float, float, float]]]  # "env α=…" -> (ε, normalised return, fraction of ε = 0's)
+    store: Store  # what it was gathered from: the report is written outside it
 
     @property
     def missing(self) -> list[str]:
@@ -163,7 +164,7 @@ def gather(store: Store, name: str) -> SweepReport:
             for direction in DIRECTIONS:
                 estimates.setdefault(t.env_id, {}).setdefault(t.estimator, {}).setdefault(direction, []).append(
                     (t.alpha, metrics.alpha_of(direction)))
-    return SweepReport(spec, tasks, outcomes, failures, table, cells, curves, estimates, fractions)
+    return SweepReport(spec, tasks, outcomes, failures, table, cells, curves, estimates, fractions, store)
 
 
 def _wall_time(policies: list[Policy]) -> float | None:
@@ -226,6 +227,7 @@ def write(report: SweepReport, out: Path) -> Path:
     """Write the report into the new folder ``out`` (whole or not at all): report.md,
     report.html (self-contained), tables as CSV and figures as PNG."""
     out = Path(out)
+    report.store.refuse_output_inside(out, "the report folder")
     if out.exists():
         raise InputError(f"{out} already exists: give another --out or remove it")
     staged = out.with_name(f".{out.name}.partial-{os.getpid()}")

@@ -14,6 +14,7 @@ sweep ran is beside it, ``spec.json``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
@@ -36,7 +37,7 @@ from vpil_data.imitation import registry
 from vpil_data.kinds import Policy
 from vpil_data.stages.base import Progress, no_progress
 from vpil_data.sweeps.grid import Outcome, Task, execute, expand
-from vpil_data.sweeps.spec import SweepSpec, from_dict
+from vpil_data.sweeps.spec import SweepSpec, check_name, from_dict
 
 ATTEMPTS = 3
 """Times a task is started before a worker death counts as its failure."""
@@ -56,6 +57,7 @@ class Journal:
     """``<store>/sweeps/<name>/``: the spec (written once) and one line per finished task."""
 
     def __init__(self, store: Store, name: str) -> None:
+        check_name(name)  # a name, not a path: "../pool" would reach out of sweeps/
         self.folder = store.root / "sweeps" / name
         self.path = self.folder / "journal.jsonl"
         self.spec_path = self.folder / "spec.json"
@@ -63,15 +65,20 @@ class Journal:
     def start(self, spec: SweepSpec) -> None:
         """Record the spec; refuse a different spec under the same name."""
         wanted = json.dumps(spec.to_dict(), indent=1, sort_keys=True) + "\n"
-        self.folder.mkdir(parents=True, exist_ok=True)
         if self.spec_path.exists():
             if self.spec() != spec:  # compared as specs: a field added later keeps its default
                 raise InputError(f"this store has a sweep named {spec.name} with another spec "
                                  f"({self.spec_path}): give the new one another name")
             return
         staged = self.folder / f".spec.{os.getpid()}.json"
-        staged.write_text(wanted)
-        os.replace(staged, self.spec_path)
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            staged.write_text(wanted)
+            os.replace(staged, self.spec_path)
+        except OSError as error:  # a read-only or full store: before any task, one line
+            with contextlib.suppress(OSError):
+                staged.unlink(missing_ok=True)
+            raise InputError(f"cannot write to store {self.folder.parent.parent}: {error.strerror}") from None
 
     def spec(self) -> SweepSpec:
         try:

@@ -34,6 +34,8 @@ Every field and its default is :class:`SweepSpec`'s; an unknown key is an error 
 from __future__ import annotations
 
 import dataclasses
+import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,7 +46,7 @@ from vpil_data.mpe import ESTIMATORS
 from vpil_data.rl.ppo import PPOConfig, preset
 from vpil_data.imitation.adversarial import AdversarialConfig
 from vpil_data.stages.annotate import MODES, AnnotateConfig
-from vpil_data.configs import build
+from vpil_data.configs import build, check_types
 from vpil_data.imitation import registry
 from vpil_data.stages.train import TrainConfig
 
@@ -109,13 +111,28 @@ class SweepSpec:
     def options_for(self, method: str) -> dict[str, Any]:
         return dict(dict(self.method_options).get(method, ()))
 
+    def ppo_config(self) -> PPOConfig:
+        """The learners' PPO settings: the default preset with the spec's ``[ppo]`` table on top
+        (``[ppo.policy]`` for the network), checked as the CLI checks its options."""
+        base = preset("default")
+        for key, value in self.ppo:
+            if isinstance(value, dict) and not dataclasses.is_dataclass(getattr(base, key, None)):
+                raise InputError(f"sweep {self.name}: ppo.{key} is a setting, not a table: give it one value")
+        try:
+            config = build(PPOConfig, _dotted(dict(self.ppo)), base=base)
+            config.validate()
+        except TypeError as error:
+            raise InputError(f"sweep {self.name}: [ppo]: {error}") from None
+        except InputError as error:
+            raise InputError(f"sweep {self.name}: {error}") from None
+        return config
+
     @property
     def figure4_alphas(self) -> tuple[float, ...]:
         return self.noise_alphas or self.alphas
 
     def validate(self) -> None:
-        if not self.name or not self.name.replace("-", "").replace("_", "").isalnum():
-            raise InputError(f"sweep name {self.name!r}: use letters, digits, '-' and '_'")
+        check_name(self.name)
         for what, values in (("envs", self.envs), ("alphas", self.alphas), ("methods", self.methods),
                              ("seeds", self.seeds)):
             if not values:
@@ -159,7 +176,7 @@ class SweepSpec:
         unknown_ppo = sorted(set(dict(self.ppo)) - {f.name for f in dataclasses.fields(PPOConfig)} - {"policy"})
         if unknown_ppo:
             raise InputError(f"sweep {self.name}: ppo.{unknown_ppo[0]} is not a PPO setting")
-        preset("default", **dict(self.ppo)).validate()
+        adversarial = AdversarialConfig(ppo=self.ppo_config())
         if min(self.steps, self.episodes, self.n_trajectories, self.eval_points, self.demonstrator_steps,
                *(s for _, s in self.steps_per_env)) < 1:
             raise InputError(f"sweep {self.name}: steps, episodes, n_trajectories and eval_points must be positive")
@@ -173,13 +190,16 @@ class SweepSpec:
         # every cell's stage configs checked now, not after hours of upstream work
         for alpha in self.alphas:
             try:
-                AnnotateConfig("pool", alpha, self.n_trajectories, mode=self.mode, flip_rate=self.flip_rate).validate()
+                annotate = AnnotateConfig("pool", alpha, self.n_trajectories, mode=self.mode, flip_rate=self.flip_rate)
+                check_types(annotate)
+                annotate.validate()
             except InputError as error:
                 raise InputError(f"sweep {self.name}: {error}") from None
-        adversarial = AdversarialConfig(ppo=preset("default", **dict(self.ppo)))
         for method in self.methods:
             try:
-                train_config(self, "annotation", method, self.steps, adversarial).validate()
+                config = train_config(self, "annotation", method, self.steps, adversarial)
+                check_types(config)
+                config.validate()
             except TypeError as error:
                 raise InputError(f"sweep {self.name}: method_options.{method}: {error}") from None
             except InputError as error:
@@ -194,6 +214,17 @@ class SweepSpec:
 
 
 _TOP = {f.name for f in dataclasses.fields(SweepSpec)} - {"estimators", "noise", "noise_alphas"}
+NAME_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,100}")
+"""A sweep's name: it names a folder of the store (``sweeps/NAME``) and the artifacts' prefixes."""
+
+
+def check_name(name: str) -> None:
+    """A one-line error unless ``name`` is a sweep name (:data:`NAME_PATTERN`)."""
+    if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
+        shown = name if not isinstance(name, str) or len(name) <= 40 else name[:40] + "…"
+        raise InputError(f"sweep name {shown!r}: use 1 to 100 ASCII letters, digits, '-' and '_'")
+
+
 _TABLES = {"figure3": {"estimators"}, "figure4": {"alphas", "noise"}}
 
 
@@ -203,32 +234,39 @@ def from_dict(data: dict[str, Any], origin: str = "spec") -> SweepSpec:
     if unknown:
         raise InputError(f"{origin}: unknown key {unknown[0]!r} (keys: {', '.join(sorted(_TOP | set(_TABLES)))})")
     for table, keys in _TABLES.items():
-        extra = sorted(set(data.get(table, {})) - keys)
+        extra = sorted(set(data.get(table, {}) if isinstance(data.get(table, {}), dict) else ()) - keys)
         if extra:
             raise InputError(f"{origin}: unknown key {table}.{extra[0]} (keys: {', '.join(sorted(keys))})")
     for key in ("name", "envs", "alphas"):
         if key not in data:
             raise InputError(f"{origin}: the spec needs {key!r}")
-    figure3, figure4 = data.get("figure3", {}), data.get("figure4", {})
     try:
+        figure3, figure4 = _table(data.get("figure3", {}), "figure3"), _table(data.get("figure4", {}), "figure4")
+        method_options = _table(data.get("method_options", {}), "method_options")
         spec = SweepSpec(
-            name=str(data["name"]), envs=_strings(data["envs"]), alphas=_floats(data["alphas"]),
-            **{k: _strings(data[k]) for k in ("methods",) if k in data},
-            **{k: tuple(int(s) for s in _list(data[k])) for k in ("seeds",) if k in data},
-            **{k: int(data[k]) for k in ("steps", "episodes", "n_trajectories", "eval_points", "demonstrator_steps",
-                                          "data_seed") if k in data},
-            **{k: str(data[k]) for k in ("mode",) if k in data},
-            **{k: float(data[k]) for k in ("flip_rate",) if k in data},
-            steps_per_env=tuple(sorted((str(e), int(s)) for e, s in data.get("steps_per_env", {}).items())),
-            estimators=_strings(figure3.get("estimators", [])),
-            noise=_floats(figure4.get("noise", [])), noise_alphas=_floats(figure4.get("alphas", [])),
-            method_options=tuple(sorted((str(m), tuple(sorted(_dotted(o).items())))
-                                        for m, o in data.get("method_options", {}).items())),
-            ppo=tuple(sorted(data.get("ppo", {}).items())),
-            demonstrators=tuple(sorted((str(e), str(r)) for e, r in data.get("demonstrators", {}).items())),
+            name=_string(data["name"], "name"), envs=_strings(data["envs"], "envs"),
+            alphas=_floats(data["alphas"], "alphas"),
+            **{k: _strings(data[k], k) for k in ("methods",) if k in data},
+            **{k: _integers(data[k], k) for k in ("seeds",) if k in data},
+            **{k: _integer(data[k], k) for k in ("steps", "episodes", "n_trajectories", "eval_points",
+                                                  "demonstrator_steps", "data_seed") if k in data},
+            **{k: _string(data[k], k) for k in ("mode",) if k in data},
+            **{k: _number(data[k], k) for k in ("flip_rate",) if k in data},
+            steps_per_env=tuple(sorted((e, _integer(s, f"steps_per_env.{e}"))
+                                       for e, s in _table(data.get("steps_per_env", {}), "steps_per_env").items())),
+            estimators=_strings(figure3.get("estimators", []), "figure3.estimators"),
+            noise=_floats(figure4.get("noise", []), "figure4.noise"),
+            noise_alphas=_floats(figure4.get("alphas", []), "figure4.alphas"),
+            method_options=tuple(sorted((m, tuple(sorted(_dotted(_table(o, f"method_options.{m}")).items())))
+                                        for m, o in method_options.items())),
+            ppo=tuple(sorted(_table(data.get("ppo", {}), "ppo").items())),
+            demonstrators=tuple(sorted((e, _string(r, f"demonstrators.{e}"))
+                                       for e, r in _table(data.get("demonstrators", {}), "demonstrators").items())),
         )
-    except (TypeError, ValueError, AttributeError) as error:
+    except _Malformed as error:
         raise InputError(f"{origin}: {error}") from None
+    except (TypeError, ValueError, AttributeError, OverflowError, RecursionError) as error:
+        raise InputError(f"{origin}: {type(error).__name__.lower()}: {error}") from None
     spec.validate()
     return spec
 
@@ -261,21 +299,63 @@ def load(path: str | Path) -> SweepSpec:
         raise InputError(f"sweep spec {path} does not exist") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
         raise InputError(f"sweep spec {path} is not valid TOML: {error}") from None
+    except RecursionError:
+        raise InputError(f"sweep spec {path} nests its arrays or tables too deeply to read") from None
+    except OSError as error:
+        raise InputError(f"cannot read the sweep spec {path}: {error.strerror}") from None
     return from_dict(data, str(path))
 
 
-def _list(value: Any) -> list:
+class _Malformed(ValueError):
+    """A spec value of the wrong type: one line, naming the key."""
+
+
+def _shown(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:40] + "…"
+
+
+def _list(value: Any, key: str) -> list:
     if not isinstance(value, list):
-        raise TypeError(f"expected a list, got {value!r}")
+        raise _Malformed(f"{key} must be a list, got {_shown(value)}")
     return value
 
 
-def _strings(value: Any) -> tuple[str, ...]:
-    return tuple(str(v) for v in _list(value))
+def _table(value: Any, key: str) -> dict:
+    if not isinstance(value, dict):
+        raise _Malformed(f"{key} must be a table, got {_shown(value)}")
+    return value
 
 
-def _floats(value: Any) -> tuple[float, ...]:
-    return tuple(float(v) for v in _list(value))
+def _string(value: Any, key: str) -> str:
+    if not isinstance(value, str):
+        raise _Malformed(f"{key} must be a string, got {_shown(value)}")
+    return value
+
+
+def _integer(value: Any, key: str) -> int:
+    """A whole number as TOML writes one: 1.9, "8192" and true are refused, not rounded or parsed."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise _Malformed(f"{key} must be a whole number, got {_shown(value)}")
+    return value
+
+
+def _number(value: Any, key: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise _Malformed(f"{key} must be a finite number, got {_shown(value)}")
+    return float(value)
+
+
+def _strings(value: Any, key: str) -> tuple[str, ...]:
+    return tuple(_string(v, f"{key}[{i}]") for i, v in enumerate(_list(value, key)))
+
+
+def _floats(value: Any, key: str) -> tuple[float, ...]:
+    return tuple(_number(v, f"{key}[{i}]") for i, v in enumerate(_list(value, key)))
+
+
+def _integers(value: Any, key: str) -> tuple[int, ...]:
+    return tuple(_integer(v, f"{key}[{i}]") for i, v in enumerate(_list(value, key)))
 
 
 PAPER_STEPS = 40_000_000
