@@ -170,6 +170,31 @@ def test_csv_labels(tmp_path):
     assert [(l.left, l.right, l.verdict, l.annotator) for l in labels] == [(1, 2, "right", "ann"), (3, 4, "tie", "")]
 
 
+@pytest.mark.parametrize("name, text, words", [
+    ("a.jsonl", '{"left": 16.0, "right": 2, "verdict": "left"}', "left must be a whole number, got 16.0"),
+    ("a.jsonl", '{"left": 1e1, "right": 2, "verdict": "left"}', "left must be a whole number, got 10.0"),
+    ("a.jsonl", '{"left": 1, "right": 2, "left": 3, "verdict": "left"}', "the key 'left' is given twice"),
+    ("a.jsonl", '{"left": 1, "right": 2, "verdict": "left", "time": "not a time"}', "is not an ISO 8601"),
+    ("a.jsonl", '{"left": 1, "right": 2, "verdict": "left", "time": "2026-12-22T10:00:00"}', "names no time zone"),
+    ("a.csv", "left,right,verdict\n\u0663,2,left", "line 2"),  # an Arabic-Indic three is not an id
+    ("a.csv", "left,right,verdict\n1_2,3,left", "line 2"),
+])
+def test_label_files_are_read_strictly(tmp_path, name, text, words):
+    path = tmp_path / name
+    path.write_text(text + "\n")
+    with pytest.raises(InputError, match=words):
+        read_labels(path, range(20))
+
+
+def test_a_pair_of_one_episode_is_called_what_it_is(tmp_path):
+    from vpil_data.formats.labels import read_pairs
+
+    path = tmp_path / "pairs.jsonl"
+    path.write_text('{"left": 1, "right": 1}\n')
+    with pytest.raises(InputError, match="episode 1 is paired with itself"):
+        read_pairs(path, range(5))
+
+
 def test_label_pairs_follow_verdicts():
     from vpil_data.formats.labels import Label
 
