@@ -268,7 +268,8 @@ def label_serve(store: Store, size: tuple[int, int], **options) -> None:
     Every answer is appended to --out at once (fsynced), in the format annotate --labels reads;
     restarting with the same --out resumes where the person stopped."""
     config = config_from(api.LabelServeConfig, options, **{"frames.width": size[0], "frames.height": size[1]})
-    api.serve_labels(config, store, on_stop=err.print, on_ready=lambda url: err.print(
+    api.serve_labels(config, store, on_stop=err.print, on_warning=lambda text: err.print(f"warning: {text}", soft_wrap=True),
+                     on_ready=lambda url: err.print(
         f"labelling {config.pool} as {config.annotator} into {config.out_path}\nopen {url}\n(Ctrl-C stops; answers are kept)"))
 
 
@@ -521,11 +522,13 @@ def verify_command(store: Store, ref: str, shallow: bool) -> None:
 @pass_store
 @handle_errors
 def gc_command(store: Store) -> None:
-    """Remove drafts that killed stages left behind (a live stage's drafts are kept)."""
+    """Remove drafts that killed stages left behind, and killed sweeps' markers (a live one's are kept)."""
     removed = store.remove_stale_drafts()
-    for path in removed:
+    markers = sweep_runner.remove_stale_markers(store)
+    for path in [*removed, *markers]:
         err.print(f"removed {path}")
-    out.print(f"{len(removed)} stale draft{'s' if len(removed) != 1 else ''} removed from {store.root}")
+    out.print(f"{len(removed)} stale draft{'s' if len(removed) != 1 else ''} and {len(markers)} stale sweep "
+              f"marker{'s' if len(markers) != 1 else ''} removed from {store.root}")
 
 
 @cli.command("lineage")

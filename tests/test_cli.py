@@ -1,6 +1,7 @@
 """The command line as a user meets it: last line is the ref, bad input exits 2 in one line."""
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -81,6 +82,48 @@ def test_truncated_files_are_bad_input(pipeline, tmp_path):
         data = (pool.path / name).read_bytes()
         cut.write_bytes(data[: len(data) // 2])
         assert_bad_input(vpil(tmp_path / "s", "inspect", str(cut)), str(cut))
+
+
+def test_inspect_does_not_trust_declared_sizes(pipeline, tmp_path):
+    """A pool episode that declares 10**9 steps in sparse chunks, an MCAP record that declares
+    3 GiB, and a FIFO: each one line and exit 2, never a MemoryError or a hang."""
+    import struct
+
+    import h5py
+    import numpy as np
+
+    _, _, pool = pipeline
+    for steps, words in ((10**9 - 1, "is outside 0 to 10,000,000"), (5_000_000, "declares")):
+        sparse = tmp_path / f"sparse-{steps}.h5"
+        with h5py.File(sparse, "w") as file:
+            group = file.create_group("episode_0")
+            group.attrs["id"], group.attrs["total_steps"] = np.int64(0), np.int64(steps)
+            for name, text in (("tier", b"expert"), ("demonstrator", b"x")):
+                group.attrs.create(name, np.array(text, dtype=h5py.string_dtype("utf-8", len(text))))
+            group.create_group("infos")
+            for name, shape, dtype in (("observations", (steps + 1, 11), "f8"), ("actions", (steps, 3), "f4"),
+                                       ("rewards", (steps,), "f8"), ("terminations", (steps,), "?"),
+                                       ("truncations", (steps,), "?")):
+                group.create_dataset(name, shape=shape, dtype=dtype, chunks=(1024, *shape[1:]))  # nothing written
+        assert_bad_input(vpil(tmp_path / "s", "inspect", str(sparse), "--episode", "0"), words)
+    data = bytearray((pool.path / "trajectories.mcap").read_bytes())
+    footer = len(data) - 8 - 29  # the footer record: opcode, length, summary_start, summary_offset_start, crc
+    summary_start = struct.unpack_from("<Q", data, footer + 9)[0]
+    struct.pack_into("<Q", data, summary_start + 1, 3 << 30)  # the first summary record declares 3 GiB
+    struct.pack_into("<I", data, footer + 25, 0)  # no summary CRC to give it away
+    huge = tmp_path / "huge.mcap"
+    huge.write_bytes(bytes(data))
+
+    def small_memory():  # as on a machine with less memory than the record declares
+        import resource
+        resource.setrlimit(resource.RLIMIT_DATA, (2 << 30, 2 << 30))
+
+    inspected = subprocess.run([sys.executable, "-m", "vpil_cli", "--store", str(tmp_path / "s"), "inspect", str(huge)],
+                               capture_output=True, text=True, timeout=300, preexec_fn=small_memory)
+    assert_bad_input(inspected, "corrupt MCAP", "declares")
+    fifo = tmp_path / "pipe.mcap"
+    os.mkfifo(fifo)
+    assert_bad_input(vpil(tmp_path / "s", "inspect", str(fifo)), "not a regular file")
 
 
 def test_corrupt_and_tampered_artifacts(pipeline, tmp_path):

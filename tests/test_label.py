@@ -14,6 +14,7 @@ pytest.importorskip("starlette", reason="the label tests need the label extra (p
 
 from starlette.testclient import TestClient  # noqa: E402
 
+from vpil_data.artifacts import Store  # noqa: E402
 from vpil_data.errors import InputError  # noqa: E402
 from vpil_data.formats.labels import read_labels  # noqa: E402
 from vpil_data.label.frames import FrameCache, FrameSettings, parse_header  # noqa: E402
@@ -187,6 +188,39 @@ def test_one_answers_file_one_session_and_no_edits_behind_its_back(label_pool, t
     assert client.post("/api/undo", json={"done": 1}).status_code == 409
     session.close()
     assert len(session_for(label_pool, out)[0].pairs) == 5  # released: a new server may resume it
+
+
+def test_a_short_token_and_an_unwritable_cache_are_refused_before_serving(label_pool, tmp_path):
+    with pytest.raises(InputError, match="--token must be 16 to 200"):
+        session_for(label_pool, tmp_path / "a.jsonl", token="a")
+    store, pool = label_pool
+    blocked = Store(tmp_path / "file" / "store")  # a store whose folder cannot be made, as a read-only one
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(InputError):
+        open_session(LabelServeConfig(pool=pool.ref, annotator="ada", out=str(tmp_path / "b.jsonl"), n_pairs=2,
+                                      frames=SMALL), blocked)
+    assert not (tmp_path / "b.jsonl").exists()
+
+
+def test_a_page_served_beyond_this_machine_is_said_to_be(label_pool):
+    from vpil_data.label.serve import exposure
+
+    store, pool = label_pool
+    for host in ("0.0.0.0", "::", "192.0.2.7"):
+        warning = exposure(LabelServeConfig(pool=pool.ref, annotator="ada", host=host), 8765)
+        assert warning and f"listens on {host}:8765" in warning and "--host 127.0.0.1" in warning
+    for host in ("127.0.0.1", "localhost", "::1", "127.0.0.2"):
+        assert exposure(LabelServeConfig(pool=pool.ref, annotator="ada", host=host), 8765) is None
+
+
+def test_on_loopback_the_page_answers_only_requests_addressed_to_this_machine(label_pool, tmp_path):
+    session, cache = session_for(label_pool, tmp_path / "labels.jsonl")
+    app = create_app(session, cache, TOKEN, prefetch=False, allowed_hosts=["127.0.0.1", "localhost", "::1"])
+    local = TestClient(app, base_url="http://127.0.0.1:8765", headers={"X-Vpil-Token": TOKEN})
+    assert local.get("/api/state").status_code == 200
+    rebound = TestClient(app, base_url="http://evil.example:8765", headers={"X-Vpil-Token": TOKEN})
+    assert rebound.get("/api/state").status_code == 400  # a name that resolves here is not this machine's
+    session.close()
 
 
 def test_a_request_without_the_token_is_refused_before_its_path_is_read(label_pool, tmp_path):

@@ -71,7 +71,13 @@ def drafts(root):
     """Drafts in <store>/.tmp and staging folders beside the versions of <kind>/<name>."""
     from vpil_data.artifacts.store import KINDS
 
-    return sorted([*(root / ".tmp").glob("*"), *(p for kind in KINDS for p in (root / kind).glob("*/.*"))])
+    return sorted([*(p for p in (root / ".tmp").glob("*") if p.is_dir()),
+                   *(p for kind in KINDS for p in (root / kind).glob("*/.*"))])
+
+
+def draft_locks(root):
+    """The lock files drafts' writers hold (beside their drafts in <store>/.tmp)."""
+    return sorted((root / ".tmp").glob("*.lock"))
 
 
 def wait_for_a_draft(root, process):
@@ -120,7 +126,24 @@ def test_a_killed_stage_leaves_a_draft_that_the_next_write_and_gc_remove(pipelin
     elsewhere.mkdir()
     gc = subprocess.run([sys.executable, "-m", "vpil_cli", "--store", str(root), "gc"], capture_output=True, text=True)
     assert gc.returncode == 0 and gc.stdout.strip().startswith(f"{len(left)} stale draft")
-    assert drafts(root) == sorted([live, elsewhere])
+    assert drafts(root) == sorted([live, elsewhere]) and draft_locks(root) == []  # the killed one's lock went too
+
+
+def test_a_draft_whose_writer_holds_its_lock_is_kept_whatever_its_pid_says(store):
+    """A writer in another PID namespace on this host (a container) has a pid gc cannot see; the
+    lock it holds on its draft is what says it is alive."""
+    import fcntl
+
+    from vpil_data.artifacts.store import _HOST
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    draft = store.root / ".tmp" / f"pool-elsewhere-{_HOST}+{int(dead.stdout)}-x"
+    draft.mkdir(parents=True)
+    with open(draft.with_name(draft.name + ".lock"), "a+") as held:
+        fcntl.flock(held, fcntl.LOCK_EX)  # as its writer does while it writes
+        assert store.remove_stale_drafts() == [] and draft.is_dir()
+    assert store.remove_stale_drafts() == [draft]  # released: its writer is gone
+    assert not draft.exists() and draft_locks(store.root) == []
 
 
 def test_names_are_anchored_and_bounded(store):

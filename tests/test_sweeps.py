@@ -152,6 +152,35 @@ def test_a_sweep_on_a_store_it_cannot_write_is_one_line(tmp_path):
     assert_bad_input(vpil(blocker / "store", "sweep", "--example", "small"), "cannot write to store")
 
 
+def test_a_killed_sweep_leaves_no_process_and_gc_removes_its_marker(tmp_path):
+    import subprocess
+    import sys
+
+    psutil = pytest.importorskip("psutil")
+    spec = tmp_path / "long.toml"  # its first task trains demonstrators for minutes
+    spec.write_text('name = "killed"\nenvs = ["InvertedPendulum-v5"]\nalphas = [0.5]\nmethods = ["bc"]\n'
+                    "demonstrator_steps = 5000000\n")
+    store = tmp_path / "s"
+    sweep = subprocess.Popen([sys.executable, "-m", "vpil_cli", "--store", str(store), "sweep", str(spec)],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    workers = []
+    while time.monotonic() < deadline and not workers:  # the task's process, once it has started
+        workers = [c for c in psutil.Process(sweep.pid).children(recursive=True) if "spawn_main" in " ".join(c.cmdline())]
+        time.sleep(0.2)
+    assert workers, "the sweep started no task process"
+    time.sleep(2.0)
+    sweep.kill()
+    sweep.wait(timeout=30)
+    gone, alive = psutil.wait_procs(workers, timeout=20)
+    assert not alive, [p.cmdline() for p in alive]  # none left behind with parent 1
+    markers = list((store / "sweeps" / "killed").glob(".visible-*"))
+    assert len(markers) == 1  # the killed run's: nobody holds it now
+    gc = vpil(store, "gc")
+    assert gc.returncode == 0 and "1 stale sweep marker removed" in gc.stdout
+    assert not list((store / "sweeps" / "killed").glob(".visible-*"))
+
+
 def test_the_examples_dry_run(tmp_path):
     result = vpil(tmp_path / "s", "sweep", "--example", "paper", "--dry-run")
     assert result.returncode == 0, result.stderr
@@ -367,14 +396,20 @@ def test_a_local_ray_listens_on_the_loopback_interface_only(monkeypatch):
 
     monkeypatch.setenv(runner.RAY_SINGLE_MACHINE, os.environ.get(runner.RAY_SINGLE_MACHINE, "1"))  # undone after
     monkeypatch.setattr(ray_constants, "ENABLE_RAY_CLUSTER", ray_constants.ENABLE_RAY_CLUSTER)
+    import signal
+
+    mine = lambda number, frame: None  # noqa: E731  (a caller's handler, as the CLI's)
+    before = signal.signal(signal.SIGTERM, mine)
     backend = runner.RayBackend(None, cpus_per_task=1)
     try:
+        assert signal.getsignal(signal.SIGTERM) is mine  # Ray's own handler does not replace the caller's
         assert ray.get(ray.remote(lambda: 1).remote()) == 1  # a worker is up, listening too
         bound = listening(psutil.Process())
         assert len(bound) >= 3 and set(bound) <= LOOPBACK, bound  # GCS, raylet, workers
         assert backend.slots >= 1
     finally:
         ray.shutdown()
+        signal.signal(signal.SIGTERM, before)
 
 
 def test_an_unreachable_ray_address_is_one_line_within_seconds(tmp_path):

@@ -372,8 +372,12 @@ class Store:
         stale = []
         for path in candidates:
             match = _DRAFT.match(path.name)
-            mine = match and match["host"] in (None, _HOST)  # another host's pid says nothing here
-            if path.is_dir() and mine and not _process_alive(int(match["pid"])):
+            if not (path.is_dir() and match):
+                continue
+            held = _writer_holds(path)  # the writer's lock: seen across PID namespaces, unlike its pid
+            if held is None:  # a staging folder, or a draft of a version before the locks
+                held = match["host"] not in (None, _HOST) or _process_alive(int(match["pid"]))
+            if not held:
                 stale.append(path)
         return sorted(stale)
 
@@ -382,6 +386,7 @@ class Store:
         removed = self.stale_drafts()
         for path in removed:
             shutil.rmtree(path, ignore_errors=True)
+            _draft_lock(path).unlink(missing_ok=True)
         return removed
 
     @staticmethod
@@ -416,6 +421,8 @@ class Store:
             tmp_root.mkdir(parents=True, exist_ok=True)
             self.remove_stale_drafts()
             draft_dir = Path(tempfile.mkdtemp(prefix=f"{kind}-{name}-{_HOST}+{os.getpid()}-", dir=tmp_root))
+            holder = open(_draft_lock(draft_dir), "a+")
+            fcntl.flock(holder, fcntl.LOCK_EX)  # held while the draft lives: gc sees a live writer by it
         except OSError as error:
             raise InputError(f"cannot write to store {self.root}: {error.strerror}") from None
         try:
@@ -434,6 +441,8 @@ class Store:
                 raise
         finally:
             shutil.rmtree(draft_dir, ignore_errors=True)
+            _draft_lock(draft_dir).unlink(missing_ok=True)
+            holder.close()
 
     def _commit(self, kind, name, config, inputs, draft, files, environment) -> Artifact:
         parent = self.root / kind / name
@@ -485,6 +494,27 @@ def fingerprint_matches(manifest: dict[str, Any]) -> bool:
     """Whether the manifest's config and inputs still give its fingerprint (an edit breaks it)."""
     recorded = [entry["manifest_sha256"] for entry in manifest["inputs"]]
     return _fingerprint(manifest["kind"], manifest["config"], recorded) == manifest["fingerprint"]
+
+
+def _draft_lock(draft: Path) -> Path:
+    """The lock file a draft's writer holds while it writes (beside the draft, never in it)."""
+    return draft.with_name(draft.name + ".lock")
+
+
+def _writer_holds(draft: Path) -> bool | None:
+    """Whether a live process holds ``draft``'s lock (the kernel's ``flock``, released when its
+    holder dies, whatever PID namespace it ran in); None when the draft has no lock file."""
+    try:
+        handle = open(_draft_lock(draft), "r")
+    except FileNotFoundError:
+        return None
+    with handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        fcntl.flock(handle, fcntl.LOCK_UN)
+        return False
 
 
 def _process_alive(pid: int) -> bool:

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 from typing import Collection, Sequence
 
@@ -85,11 +87,8 @@ def _parse_lines(path: Path) -> list[tuple[int, object]]:
                 rows.append((reader.line_num, "more fields than the header"))
                 continue
             for key in ("left", "right"):
-                if key in row:
-                    try:
-                        row[key] = int(str(row[key]))
-                    except ValueError:
-                        pass  # the schema reports it
+                if key in row and _DECIMAL.fullmatch(str(row[key])):  # ASCII digits only: not "1_2", not "٣"
+                    row[key] = int(str(row[key]))
             rows.append((reader.line_num, row))
         return rows
     rows = []
@@ -97,10 +96,44 @@ def _parse_lines(path: Path) -> list[tuple[int, object]]:
         if not line.strip():
             continue
         try:
-            rows.append((number, json.loads(line)))
+            rows.append((number, json.loads(line, object_pairs_hook=_unique_keys)))
         except json.JSONDecodeError as error:
             rows.append((number, f"not JSON ({error.msg})"))
+        except _RepeatedKey as error:
+            rows.append((number, f"the key {error.args[0]!r} is given twice"))
     return rows
+
+
+_DECIMAL = re.compile(r"[0-9]{1,18}")
+
+
+class _RepeatedKey(ValueError):
+    pass
+
+
+def _unique_keys(pairs: list[tuple[str, object]]) -> dict:
+    """A JSON object whose keys are all different (json.loads keeps the last of two silently)."""
+    found: dict[str, object] = {}
+    for key, value in pairs:
+        if key in found:
+            raise _RepeatedKey(key)
+        found[key] = value
+    return found
+
+
+def _row_problems(row: dict) -> list[str]:
+    """What the schema lets pass and a label must not be: an id written as a float (``16.0``,
+    ``1e1``: JSON Schema counts an integral float as an integer), a time that is not one."""
+    problems = [f"{key} must be a whole number, got {row[key]!r}" for key in ("left", "right")
+                if type(row.get(key)) is not int]
+    if "time" in row:
+        try:
+            stamp = datetime.fromisoformat(str(row["time"]).replace("Z", "+00:00"))
+            if stamp.tzinfo is None:
+                problems.append(f"time {row['time']!r} names no time zone (write it in UTC, ending in Z)")
+        except ValueError:
+            problems.append(f"time {row['time']!r} is not an ISO 8601 date and time")
+    return problems
 
 
 def read_labels(path: Path, episode_ids: Collection[int]) -> list[Label]:
@@ -123,12 +156,16 @@ def read_labels(path: Path, episode_ids: Collection[int]) -> list[Label]:
         if errors:
             problems.append(f"line {number}: " + "; ".join(_describe(e) for e in errors))
             continue
+        stricter = _row_problems(row)
+        if stricter:
+            problems.append(f"line {number}: " + "; ".join(stricter))
+            continue
         label = Label(number, row["left"], row["right"], row["verdict"], row.get("annotator", ""))
         bad = [f"unknown episode id {i}" for i in (label.left, label.right) if i not in known]
         if label.left == label.right:
             bad.append(f"episode {label.left} paired with itself")
         for episode in {label.left, label.right}:
-            if episode in first_use:
+            if episode in first_use and label.left != label.right:
                 bad.append(f"episode {episode} already used on line {first_use[episode]}")
         if bad:
             problems.append(f"line {number}: " + "; ".join(bad))
@@ -156,6 +193,8 @@ def read_pairs(path: Path, episode_ids: Collection[int]) -> list[tuple[int, int]
             raise InputError(f"{path} line {number}: {row}")
         if not (isinstance(row, dict) and all(type(row.get(k)) is int for k in ("left", "right"))):
             raise InputError(f"{path} line {number}: a pair is {{\"left\": id, \"right\": id}}, got {str(row)[:80]}")
+        if row["left"] == row["right"]:
+            raise InputError(f"{path} line {number}: episode {row['left']} is paired with itself")
         for episode in (row["left"], row["right"]):
             if episode not in known:
                 raise InputError(f"{path} line {number}: unknown episode id {episode}")

@@ -279,13 +279,31 @@ def _open(path: Path) -> Iterator[tuple[IO[bytes], SeekingReader]]:
         try:
             _check_ends(stream, path)
             stream.seek(0)
-            yield stream, SeekingReader(stream, validate_crcs=True)
+            bounded = _Bounded(stream)
+            yield bounded, SeekingReader(bounded, validate_crcs=True)
         except InputError:
             raise
         except _CORRUPT as exc:
             raise InputError(
                 f"{path}: corrupt MCAP file ({type(exc).__name__}: {exc})"
             ) from exc
+
+
+class _Bounded:
+    """The MCAP file as the reader sees it: a read never asks for more bytes than the file has
+    left, so a record that declares 3 GiB in a small file is corrupt, not a MemoryError."""
+
+    def __init__(self, stream: IO[bytes]) -> None:
+        self._stream = stream
+        self._size = os.fstat(stream.fileno()).st_size
+
+    def read(self, size: int = -1) -> bytes:
+        if size is not None and size > self._size - self._stream.tell():
+            raise ValueError(f"a record declares {size:,} bytes where the file has {self._size - self._stream.tell():,} left")
+        return self._stream.read(size)
+
+    def __getattr__(self, name: str):
+        return getattr(self._stream, name)
 
 
 def _check_ends(stream: IO[bytes], path: Path) -> None:

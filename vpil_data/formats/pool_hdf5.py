@@ -310,6 +310,11 @@ def _stored_inside(dataset: h5py.h5d.DatasetID, where: str) -> None:
         raise InputError(f"{where} keeps its data in an external file; a pool file holds its data itself")
 
 
+MAX_EPISODE_STEPS = 10_000_000
+"""The longest episode a pool file may declare (vpil's envs end theirs at 1,000 steps): a
+damaged or hostile count is refused before anything is allocated for it."""
+
+
 def _group(file: h5py.File, episode_id: int) -> tuple[h5py.Group, int]:
     """The group of one episode and its T, after checking its links, storage and datasets' shapes."""
     name = f"episode_{int(episode_id)}".encode()
@@ -328,6 +333,8 @@ def _group(file: h5py.File, episode_id: int) -> tuple[h5py.Group, int]:
         if name not in group.attrs:
             raise InputError(f"{where} has no {name!r} attribute")
     steps = int(group.attrs["total_steps"])
+    if not 0 <= steps <= MAX_EPISODE_STEPS:
+        raise InputError(f"{where}: total_steps {steps:,} is outside 0 to {MAX_EPISODE_STEPS:,}")
     if int(group.attrs["id"]) != int(episode_id):
         raise InputError(f"{where} has id attribute {int(group.attrs['id'])}")
     for name, (_, rows, ndim) in DATASETS.items():
@@ -338,6 +345,10 @@ def _group(file: h5py.File, episode_id: int) -> tuple[h5py.Group, int]:
         if dataset.ndim != ndim or dataset.shape[0] != want:
             raise InputError(f"{where}: {name} has shape {dataset.shape}, expected {want} rows "
                              f"({rows}, T = {steps}) and {ndim} dimension(s)")
+        stored = dataset.id.get_storage_size()
+        if dataset.nbytes > max(_CHUNK_BYTES, 64 * stored):  # declared far beyond what is there: sparse chunks
+            raise InputError(f"{where}: {name} declares {dataset.nbytes:,} bytes but stores {stored:,}; "
+                             "a pool file holds every step it declares")
     return group, steps
 
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import json
 import secrets
+from typing import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from importlib.resources import files
 
@@ -34,6 +35,8 @@ from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException
 from starlette.requests import Request
 from starlette.responses import HTMLResponse, JSONResponse, Response
+from starlette.middleware import Middleware
+from starlette.middleware.trustedhost import TrustedHostMiddleware
 from starlette.routing import Route
 
 from vpil_data.errors import InputError
@@ -49,13 +52,16 @@ def _error(status: int, message: str) -> JSONResponse:
     return JSONResponse({"error": message}, status_code=status)
 
 
-def create_app(session: LabelSession, frames: FrameCache, token: str, prefetch: bool = True) -> Starlette:
+def create_app(session: LabelSession, frames: FrameCache, token: str, prefetch: bool = True,
+               allowed_hosts: Sequence[str] | None = None) -> Starlette:
     """The ASGI app of one labelling session.
 
     :param session: the pairs and the answers file.
     :param frames: renders and caches the pool's episodes.
     :param token: the secret every request must carry (see :func:`new_token`).
     :param prefetch: render the pairs not yet answered in the background after each state request.
+    :param allowed_hosts: the ``Host`` headers answered (Starlette's ``TrustedHostMiddleware``);
+        None answers any (a test client's ``testserver``).
     """
     page = files("vpil_data.label").joinpath("page.html").read_text(encoding="utf-8")
     background = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vpil-render")
@@ -176,7 +182,9 @@ def create_app(session: LabelSession, frames: FrameCache, token: str, prefetch: 
         # Starlette's own 404/405 as the same one-line JSON as ours
         return _error(error.status_code, f"{request.method} {request.url.path}: {error.detail}")
 
-    return Starlette(routes=routes, lifespan=lifespan, exception_handlers={HTTPException: http_error})
+    middleware = [Middleware(TrustedHostMiddleware, allowed_hosts=list(allowed_hosts))] if allowed_hosts else []
+    return Starlette(routes=routes, lifespan=lifespan, exception_handlers={HTTPException: http_error},
+                     middleware=middleware)
 
 
 def new_token() -> str:

@@ -45,7 +45,8 @@ def inspect(target: str, store: Store, episode: int | None = None, max_steps: in
             return pool_blocks(path, episode, max_steps)
         raise InputError(f"cannot inspect {path}: expected a .mcap or .h5 file, an artifact folder, or a ref")
     if path.suffix.lower() in (".mcap", ".h5", ".hdf5"):
-        raise InputError(f"no such file {path}")
+        raise InputError(f"cannot inspect {path}: not a regular file (a pipe, a device)" if path.exists()
+                         else f"no such file {path}")
     return _artifact_blocks(store.resolve(target), episode, max_steps)
 
 

@@ -96,7 +96,7 @@ def _seed(value: int) -> int | None:
     return None if value == NO_SEED else int(value)
 
 
-def _die_with_parent() -> None:
+def die_with_parent() -> None:
     """Linux: have the kernel kill this worker when the process that started it dies (even by
     SIGKILL, which runs no cleanup); elsewhere the closed pipe below does it, a step later."""
     try:
@@ -109,7 +109,7 @@ def _die_with_parent() -> None:
 
 
 def _worker(remote, parent_ends, spec: EnvSpec, count: int, fast: bool) -> None:
-    _die_with_parent()
+    die_with_parent()
     # A forked worker holds copies of the parent's pipe ends; with them open it would never
     # see EOF when the parent dies, and would wait forever.
     for end in parent_ends:

@@ -15,9 +15,12 @@ sweep ran is beside it, ``spec.json``.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
+import signal
 import socket
+import threading
 import time
 import uuid
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -35,6 +38,7 @@ from vpil_data.artifacts.store import Artifact, Store
 from vpil_data.errors import InputError
 from vpil_data.imitation import registry
 from vpil_data.kinds import Policy
+from vpil_data.rl.vec_env import die_with_parent
 from vpil_data.stages.base import Progress, no_progress
 from vpil_data.sweeps.grid import Outcome, Task, execute, expand
 from vpil_data.sweeps.spec import SweepSpec, check_name, from_dict
@@ -177,7 +181,9 @@ class LocalBackend:
         self._executors: dict[Future, ProcessPoolExecutor] = {}
 
     def submit(self, task, spec, store_root, token, parent) -> Future:
-        executor = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+        # the task's process dies with the sweep, even by SIGKILL (and with it multiprocessing's
+        # resource tracker, which waits for every process that holds its pipe)
+        executor = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=die_with_parent)
         future = executor.submit(run_task, task, spec, str(store_root), token, parent)
         self._executors[future] = executor
         future.add_done_callback(self._release)
@@ -225,10 +231,17 @@ class RayBackend:
             raise InputError("--backend ray needs Ray: pip install 'vpil[ray]'") from None
         self._ray = ray
         if not ray.is_initialized():
+            # Ray installs its own SIGTERM handler (which exits 15 with its stack); the caller's
+            # own (the CLI's: unwind, exit 130 with one line) stay in charge
+            main = threading.current_thread() is threading.main_thread()
+            handlers = {number: signal.getsignal(number) for number in (signal.SIGINT, signal.SIGTERM)} if main else {}
             try:
                 ray.init(address=address, include_dashboard=False, log_to_driver=False)
             except ConnectionError as error:
                 raise InputError(f"cannot reach the Ray cluster at {address}: {error}") from None
+            finally:
+                for number, handler in handlers.items():
+                    signal.signal(number, handler)
         cpus = int(ray.cluster_resources().get("CPU", 1))
         cpus_per_task = max(1, min(cpus_per_task, cpus))  # a training steps its envs on every core it has
         self.slots = slots or max(1, cpus // cpus_per_task)
@@ -346,14 +359,34 @@ def _steps_per_s(artifact: Artifact) -> float | None:
     return m.env_steps * len(m.seeds_together or [0]) / m.wall_time_s if m.env_steps and m.wall_time_s else None
 
 
+def remove_stale_markers(store: Store) -> list[Path]:
+    """Remove the store-visibility markers (``sweeps/NAME/.visible-TOKEN``) of sweeps that are no
+    longer running (killed before they could: each running sweep holds its marker's lock);
+    return what was removed (``vpil gc``, and the start of every sweep)."""
+    removed = []
+    for marker in sorted(store.root.glob("sweeps/*/.visible-*")):
+        try:
+            with open(marker, "r") as handle:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            continue  # a live sweep's
+        except OSError:
+            continue
+        marker.unlink(missing_ok=True)
+        removed.append(marker)
+    return removed
+
+
 def run(spec: SweepSpec, store: Store, backend: Backend, progress: Progress = no_progress) -> SweepResult:
     """Run every task that the store does not hold yet; return all outcomes."""
     start = time.perf_counter()
     journal = Journal(store, spec.name)
     journal.start(spec)
     token = uuid.uuid4().hex
+    remove_stale_markers(store)
     marker = journal.folder / f".visible-{token}"
-    marker.touch()
+    holder = open(marker, "a+")
+    fcntl.flock(holder, fcntl.LOCK_SH)  # held while the sweep runs: a marker nobody holds is a dead run's
     finished_cleanly = False
     try:
         tasks, outcomes = lookup(spec, store, journal)
@@ -410,5 +443,6 @@ def run(spec: SweepSpec, store: Store, backend: Backend, progress: Progress = no
         return SweepResult([by_key[t.key] for t in tasks], outcomes, journal.folder, time.perf_counter() - start)
     finally:
         marker.unlink(missing_ok=True)
+        holder.close()
         backend.close(abandon=not finished_cleanly)
 
