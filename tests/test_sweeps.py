@@ -16,7 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from test_cli import assert_bad_input, vpil
-from vpil_data.artifacts.store import NotInStore
+from vpil_data.artifacts.store import NotInStore, Store
 from vpil_data.errors import InputError
 from vpil_data.sweeps import report as sweep_report
 from vpil_data.sweeps import grid, runner
@@ -179,6 +179,20 @@ def test_a_killed_sweep_leaves_no_process_and_gc_removes_its_marker(tmp_path):
     gc = vpil(store, "gc")
     assert gc.returncode == 0 and "1 stale sweep marker removed" in gc.stdout
     assert not list((store / "sweeps" / "killed").glob(".visible-*"))
+
+
+def test_a_dry_run_refuses_what_the_run_would_and_the_order_of_methods_is_not_a_new_spec(tmp_path):
+    store = tmp_path / "s"
+    spec = tmp_path / "a.toml"
+    body = 'name = "order"\nenvs = ["Hopper-v5"]\nalphas = [0.2]\nseeds = [0]\nsteps = 1024\n'
+    spec.write_text(body + 'methods = ["gail", "bc"]\n')
+    runner.Journal(Store(store), "order").start(sweep_spec.load(spec))  # as a run records it first
+    reordered = tmp_path / "b.toml"
+    reordered.write_text(body + 'methods = ["bc", "gail"]\n')
+    assert vpil(store, "sweep", str(reordered), "--dry-run").returncode == 0  # the same grid
+    changed = tmp_path / "c.toml"
+    changed.write_text(body.replace("steps = 1024", "steps = 2048") + 'methods = ["gail", "bc"]\n')
+    assert_bad_input(vpil(store, "sweep", str(changed), "--dry-run"), "another spec")
 
 
 def test_the_examples_dry_run(tmp_path):

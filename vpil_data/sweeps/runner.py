@@ -66,13 +66,19 @@ class Journal:
         self.path = self.folder / "journal.jsonl"
         self.spec_path = self.folder / "spec.json"
 
+    def check(self, spec: SweepSpec) -> None:
+        """A one-line error if this store holds a sweep of the same name with another grid (the
+        order of its lists aside): what :meth:`start` refuses, said by a dry run too."""
+        # compared as specs: a field added later keeps its default
+        if self.spec_path.exists() and not self.spec().same_grid(spec):
+            raise InputError(f"this store has a sweep named {spec.name} with another spec "
+                             f"({self.spec_path}): give the new one another name")
+
     def start(self, spec: SweepSpec) -> None:
         """Record the spec; refuse a different spec under the same name."""
         wanted = json.dumps(spec.to_dict(), indent=1, sort_keys=True) + "\n"
+        self.check(spec)
         if self.spec_path.exists():
-            if self.spec() != spec:  # compared as specs: a field added later keeps its default
-                raise InputError(f"this store has a sweep named {spec.name} with another spec "
-                                 f"({self.spec_path}): give the new one another name")
             return
         staged = self.folder / f".spec.{os.getpid()}.json"
         try:
@@ -321,6 +327,8 @@ def lookup(spec: SweepSpec, store: Store, journal: Journal | None = None) -> tup
     A train cell whose missing seeds the ``journal`` recorded as diverged is done: the seed
     would diverge again the same way (same seed, same config), so it is a result, not work left.
     """
+    if journal is not None:
+        journal.check(spec)
     tasks = expand(spec)
     looking = store.lookup_only()
     latest = {entry["key"]: entry for entry in journal.entries()} if journal else {}

@@ -111,6 +111,11 @@ class SweepSpec:
     def options_for(self, method: str) -> dict[str, Any]:
         return dict(dict(self.method_options).get(method, ()))
 
+    def same_grid(self, other: "SweepSpec") -> bool:
+        """Whether ``other`` makes the same tasks: equal but for the order of its lists (methods,
+        envs, α, seeds, estimators, noise), which orders the report and nothing else."""
+        return _unordered(self) == _unordered(other)
+
     def ppo_config(self) -> PPOConfig:
         """The learners' PPO settings: the default preset with the spec's ``[ppo]`` table on top
         (``[ppo.policy]`` for the network), checked as the CLI checks its options."""
@@ -211,6 +216,13 @@ class SweepSpec:
         data["method_options"] = {m: dict(o) for m, o in self.method_options}
         data["ppo"], data["demonstrators"] = dict(self.ppo), dict(self.demonstrators)
         return data
+
+
+def _unordered(spec: SweepSpec) -> dict[str, Any]:
+    data = spec.to_dict()
+    for key in ("envs", "alphas", "methods", "seeds", "estimators", "noise", "noise_alphas"):
+        data[key] = sorted(data[key])
+    return data
 
 
 _TOP = {f.name for f in dataclasses.fields(SweepSpec)} - {"estimators", "noise", "noise_alphas"}
