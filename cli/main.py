@@ -75,11 +75,19 @@ class RichProgress:
         self.tasks: dict[str, Any] = {}
 
     def __enter__(self) -> "RichProgress":
-        self.bars.__enter__()
+        # live bars on a terminal; into a file or a pipe, where rich would print a blank line
+        # before anything else, the bars' last state once, at the end, and only on success
+        self.live = err.is_terminal
+        if self.live:
+            self.bars.__enter__()
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        if exc[0] is not None or not self.tasks:  # an error is the last word, on its own line; no empty bar line
+        if not self.live:
+            if exc[0] is None and self.tasks:
+                err.print(self.bars.get_renderable())
+            return
+        if exc[0] is not None or not self.tasks:  # an error is the last word, on its own line
             self.bars.live.transient = True
         self.bars.__exit__(*exc)
 

@@ -84,6 +84,19 @@ def test_truncated_files_are_bad_input(pipeline, tmp_path):
         assert_bad_input(vpil(tmp_path / "s", "inspect", str(cut)), str(cut))
 
 
+def in_process(store, *args):
+    """The CLI in this process (no interpreter start), with the result shaped as :func:`vpil`'s."""
+    from types import SimpleNamespace
+
+    from click.testing import CliRunner
+
+    from vpil_cli import commands  # noqa: F401  (registers the commands)
+    from vpil_cli.main import cli
+
+    result = CliRunner().invoke(cli, ["--store", str(store), *args])
+    return SimpleNamespace(returncode=result.exit_code, stderr=result.stderr, stdout=result.stdout)
+
+
 def test_inspect_does_not_trust_declared_sizes(pipeline, tmp_path):
     """A pool episode that declares 10**9 steps in sparse chunks, an MCAP record that declares
     3 GiB, and a FIFO: each one line and exit 2, never a MemoryError or a hang."""
@@ -105,7 +118,7 @@ def test_inspect_does_not_trust_declared_sizes(pipeline, tmp_path):
                                        ("rewards", (steps,), "f8"), ("terminations", (steps,), "?"),
                                        ("truncations", (steps,), "?")):
                 group.create_dataset(name, shape=shape, dtype=dtype, chunks=(1024, *shape[1:]))  # nothing written
-        assert_bad_input(vpil(tmp_path / "s", "inspect", str(sparse), "--episode", "0"), words)
+        assert_bad_input(in_process(tmp_path / "s", "inspect", str(sparse), "--episode", "0"), words)
     data = bytearray((pool.path / "trajectories.mcap").read_bytes())
     footer = len(data) - 8 - 29  # the footer record: opcode, length, summary_start, summary_offset_start, crc
     summary_start = struct.unpack_from("<Q", data, footer + 9)[0]
@@ -123,7 +136,7 @@ def test_inspect_does_not_trust_declared_sizes(pipeline, tmp_path):
     assert_bad_input(inspected, "corrupt MCAP", "declares")
     fifo = tmp_path / "pipe.mcap"
     os.mkfifo(fifo)
-    assert_bad_input(vpil(tmp_path / "s", "inspect", str(fifo)), "not a regular file")
+    assert_bad_input(in_process(tmp_path / "s", "inspect", str(fifo)), "not a regular file")
 
 
 def test_corrupt_and_tampered_artifacts(pipeline, tmp_path):

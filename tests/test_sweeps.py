@@ -312,6 +312,7 @@ def reported(pipeline, tmp_path_factory):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("reported")  # one worker makes the module fixture, not both
 def test_report_of_a_sweep_from_the_store_alone(reported, tmp_path):
     store, spec, report, folder = reported
     assert not report.missing and not report.failures
@@ -352,6 +353,7 @@ def test_report_of_a_sweep_from_the_store_alone(reported, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("reported")  # one worker makes the module fixture, not both
 def test_html_report_renders_in_headless_chromium_with_every_figure(reported):
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     if chromium is None:
@@ -502,6 +504,7 @@ def test_two_sweeps_over_one_store_make_each_artifact_once(pipeline):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("reported")  # one worker makes the module fixture, not both
 def test_a_seed_recorded_as_diverged_is_a_result_not_work_left(reported):
     store, spec, report, _ = reported
     wider = dataclasses.replace(spec, name="with-a-diverged-seed", seeds=(0, 1, 9))

@@ -45,8 +45,8 @@ class LabelServeConfig:
             two files); an existing one is resumed.
         pairs: a ``vpil annotate export-pairs`` file; without it ``n_pairs`` pairs are drawn
             with ``seed`` (and ``alpha``), exactly as ``export-pairs`` draws them.
-        n_pairs: how many pairs are drawn (each episode in one pair at most; default 50,
-            :data:`DEFAULT_PAIRS`); not with ``pairs``.
+        n_pairs: how many pairs are drawn (each episode in one pair at most; default 50); not
+            with ``pairs``.
         seed: seeds the draw of the pairs.
         alpha: draw the episodes with this expert ratio, as ``export-pairs --alpha`` does
             (default: uniformly from the pool); not with ``pairs``.
