@@ -195,6 +195,33 @@ def test_a_dry_run_refuses_what_the_run_would_and_the_order_of_methods_is_not_a_
     assert_bad_input(vpil(store, "sweep", str(changed), "--dry-run"), "another spec")
 
 
+def test_a_killed_ray_sweep_leaves_no_ray_process(tmp_path):
+    import subprocess
+    import sys
+
+    pytest.importorskip("ray", reason="the Ray backend's test needs Ray (pip install 'vpil[ray]')")
+    psutil = pytest.importorskip("psutil")
+    spec = tmp_path / "long.toml"
+    spec.write_text('name = "killed-ray"\nenvs = ["InvertedPendulum-v5"]\nalphas = [0.5]\nmethods = ["bc"]\n'
+                    "demonstrator_steps = 5000000\n")
+    sweep = subprocess.Popen([sys.executable, "-m", "vpil_cli", "--store", str(tmp_path / "s"), "sweep", str(spec),
+                              "--backend", "ray"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline, family = time.monotonic() + 120, []
+    while time.monotonic() < deadline:  # until Ray's agents are up and a task runs
+        family = psutil.Process(sweep.pid).children(recursive=True)
+        names = " ".join(" ".join(p.cmdline()) for p in family if p.is_running())
+        if "raylet" in names and "ray::" in names:  # the cluster and a worker are up
+            break
+        time.sleep(0.5)
+    time.sleep(3.0)
+    family = psutil.Process(sweep.pid).children(recursive=True)
+    assert any("raylet" in " ".join(p.cmdline()) for p in family), "Ray did not start"
+    sweep.kill()
+    sweep.wait(timeout=30)
+    _, alive = psutil.wait_procs(family, timeout=30)
+    assert not alive, [" ".join(p.cmdline())[:80] for p in alive]
+
+
 def test_the_examples_dry_run(tmp_path):
     result = vpil(tmp_path / "s", "sweep", "--example", "paper", "--dry-run")
     assert result.returncode == 0, result.stderr
@@ -312,7 +339,6 @@ def reported(pipeline, tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.xdist_group("reported")  # one worker makes the module fixture, not both
 def test_report_of_a_sweep_from_the_store_alone(reported, tmp_path):
     store, spec, report, folder = reported
     assert not report.missing and not report.failures
@@ -353,7 +379,6 @@ def test_report_of_a_sweep_from_the_store_alone(reported, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xdist_group("reported")  # one worker makes the module fixture, not both
 def test_html_report_renders_in_headless_chromium_with_every_figure(reported):
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     if chromium is None:
@@ -504,7 +529,6 @@ def test_two_sweeps_over_one_store_make_each_artifact_once(pipeline):
 
 
 @pytest.mark.slow
-@pytest.mark.xdist_group("reported")  # one worker makes the module fixture, not both
 def test_a_seed_recorded_as_diverged_is_a_result_not_work_left(reported):
     store, spec, report, _ = reported
     wider = dataclasses.replace(spec, name="with-a-diverged-seed", seeds=(0, 1, 9))

@@ -20,6 +20,8 @@ import json
 import os
 import signal
 import socket
+import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -248,6 +250,8 @@ class RayBackend:
             finally:
                 for number, handler in handlers.items():
                     signal.signal(number, handler)
+            if address is None:
+                start_reaper()  # the Ray started here goes with this process, even killed by SIGKILL
         cpus = int(ray.cluster_resources().get("CPU", 1))
         cpus_per_task = max(1, min(cpus_per_task, cpus))  # a training steps its envs on every core it has
         self.slots = slots or max(1, cpus // cpus_per_task)
@@ -282,6 +286,54 @@ def loopback_only() -> None:
     except ImportError:
         return
     ray_constants.ENABLE_RAY_CLUSTER = False  # Ray imported already: the flag it read then
+
+
+_REAPER = r"""
+import os, signal, sys, time
+watched = int(sys.argv[1])
+def started(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as stat:
+            fields = stat.read().rsplit(")", 1)[1].split()
+        return int(fields[1]), fields[19], fields[0]  # parent, start time, state
+    except (OSError, IndexError, ValueError):
+        return None
+def alive(pid):
+    info = started(pid)
+    return info is not None and info[2] not in "ZX"
+def family():
+    table = {int(p): started(p) for p in os.listdir("/proc") if p.isdigit()}
+    found, grown = {}, True
+    while grown:
+        grown = False
+        for pid, info in table.items():
+            if info and pid not in found and pid != os.getpid() and (info[0] == watched or info[0] in found):
+                found[pid] = info[1]
+                grown = True
+    return found
+known = {}
+while alive(watched):
+    known.update(family())
+    time.sleep(0.5)
+for pid, start in known.items():  # the watched process is gone: what it started goes too
+    info = started(pid)
+    if info and info[1] == start:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except OSError:
+            pass
+"""
+
+
+def start_reaper() -> None:
+    """Start a small process that, when this one ends (by SIGKILL too, which runs no cleanup),
+    kills every process this one started and their children, whoever adopted them since: a
+    local Ray's raylet and GCS, and its dashboard and runtime-env agents, which Ray itself
+    leaves running after its driver is killed. Linux (``/proc``); elsewhere it does nothing."""
+    if not os.path.isdir("/proc/self"):
+        return
+    subprocess.Popen([sys.executable, "-c", _REAPER, str(os.getpid())], stdin=subprocess.DEVNULL,
+                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
 
 
 def check_reachable(address: str, seconds: float = 3.0) -> None:
