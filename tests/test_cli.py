@@ -201,10 +201,10 @@ def test_every_stage_prints_a_ref_that_show_accepts(pipeline, tmp_path):
     refs = [last(r) for r in (pool, annotation, occupancy, estimate, policy)]
     assert [ref.split("@")[0] for ref in refs] == ["tiny-pool", "tiny-annotation", "tiny-occupancy", "tiny-alpha",
                                                    "tiny-bc"]
-    for ref in [trained.ref, *refs]:
-        assert vpil(copy, "show", ref).returncode == 0, ref
-    assert vpil(copy, "verify", refs[-1]).returncode == 0 and vpil(copy, "lineage", refs[-1]).returncode == 0
+    for ref in [trained.ref, *refs]:  # read in this process: what a stage printed is what show takes
+        assert in_process(copy, "show", ref).returncode == 0, ref
+    assert in_process(copy, "verify", refs[-1]).returncode == 0 and in_process(copy, "lineage", refs[-1]).returncode == 0
     # a name two kinds share is printed kind-qualified, and that is accepted too
     clash = vpil(copy, "collect", "--demonstrators", trained.ref, "--episodes", "1", "--name", trained.name)
     assert last(clash) == f"pool/{trained.name}@1"
-    assert vpil(copy, "show", last(clash)).returncode == 0
+    assert in_process(copy, "show", last(clash)).returncode == 0
