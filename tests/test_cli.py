@@ -155,6 +155,7 @@ def test_unwritable_store(tmp_path):
     blocker.write_text("x")
     result = vpil(blocker / "store", "demonstrators", "train", "--env", "InvertedPendulum-v5", "--steps", "100")
     assert_bad_input(result, "cannot write to store")
+    assert result.stderr.startswith("error: ")  # no blank line (a progress bar's) before it
 
 
 def test_annotate_cli_and_label_round_trip(pipeline, tmp_path):

@@ -15,7 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from test_cli import assert_bad_input, vpil
+from test_cli import assert_bad_input, in_process, vpil
 from vpil_data.artifacts.store import NotInStore, Store
 from vpil_data.errors import InputError
 from vpil_data.sweeps import report as sweep_report
@@ -149,7 +149,24 @@ def test_cli_refuses_a_bad_spec_file(tmp_path):
 def test_a_sweep_on_a_store_it_cannot_write_is_one_line(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("x")  # a store beneath a plain file: every write fails, as on a read-only mount
-    assert_bad_input(vpil(blocker / "store", "sweep", "--example", "small"), "cannot write to store")
+    assert_bad_input(in_process(blocker / "store", "sweep", "--example", "small"), "cannot write to store")
+
+
+def still_running(psutil, processes, seconds=30.0):
+    """Those of ``processes`` still running after up to ``seconds`` (a zombie has ended: it waits
+    only for its new parent, here the container's init, to collect it)."""
+    deadline = time.monotonic() + seconds
+    while True:
+        alive = []
+        for process in processes:
+            try:
+                if process.is_running() and process.status() != psutil.STATUS_ZOMBIE:
+                    alive.append(process)
+            except psutil.NoSuchProcess:
+                pass
+        if not alive or time.monotonic() > deadline:
+            return alive
+        time.sleep(0.2)
 
 
 def test_a_killed_sweep_leaves_no_process_and_gc_removes_its_marker(tmp_path):
@@ -172,7 +189,7 @@ def test_a_killed_sweep_leaves_no_process_and_gc_removes_its_marker(tmp_path):
     time.sleep(2.0)
     sweep.kill()
     sweep.wait(timeout=30)
-    gone, alive = psutil.wait_procs(workers, timeout=20)
+    alive = still_running(psutil, workers)
     assert not alive, [p.cmdline() for p in alive]  # none left behind with parent 1
     markers = list((store / "sweeps" / "killed").glob(".visible-*"))
     assert len(markers) == 1  # the killed run's: nobody holds it now
@@ -189,10 +206,10 @@ def test_a_dry_run_refuses_what_the_run_would_and_the_order_of_methods_is_not_a_
     runner.Journal(Store(store), "order").start(sweep_spec.load(spec))  # as a run records it first
     reordered = tmp_path / "b.toml"
     reordered.write_text(body + 'methods = ["bc", "gail"]\n')
-    assert vpil(store, "sweep", str(reordered), "--dry-run").returncode == 0  # the same grid
+    assert in_process(store, "sweep", str(reordered), "--dry-run").returncode == 0  # the same grid
     changed = tmp_path / "c.toml"
     changed.write_text(body.replace("steps = 1024", "steps = 2048") + 'methods = ["gail", "bc"]\n')
-    assert_bad_input(vpil(store, "sweep", str(changed), "--dry-run"), "another spec")
+    assert_bad_input(in_process(store, "sweep", str(changed), "--dry-run"), "another spec")
 
 
 def test_a_killed_ray_sweep_leaves_no_ray_process(tmp_path):
@@ -213,12 +230,12 @@ def test_a_killed_ray_sweep_leaves_no_ray_process(tmp_path):
         if "raylet" in names and "ray::" in names:  # the cluster and a worker are up
             break
         time.sleep(0.5)
-    time.sleep(3.0)
+    time.sleep(1.0)
     family = psutil.Process(sweep.pid).children(recursive=True)
     assert any("raylet" in " ".join(p.cmdline()) for p in family), "Ray did not start"
     sweep.kill()
     sweep.wait(timeout=30)
-    _, alive = psutil.wait_procs(family, timeout=30)
+    alive = still_running(psutil, family)
     assert not alive, [" ".join(p.cmdline())[:80] for p in alive]
 
 
@@ -455,10 +472,10 @@ def test_a_local_ray_listens_on_the_loopback_interface_only(monkeypatch):
 
 def test_an_unreachable_ray_address_is_one_line_within_seconds(tmp_path):
     start = time.monotonic()
-    result = vpil(tmp_path / "s", "sweep", "--example", "small", "--backend", "ray", "--address", "127.0.0.1:1")
+    result = in_process(tmp_path / "s", "sweep", "--example", "small", "--backend", "ray", "--address", "127.0.0.1:1")
     assert_bad_input(result, "cannot reach the Ray cluster at 127.0.0.1:1")
     assert time.monotonic() - start < 20  # Ray's own retries take minutes
-    assert_bad_input(vpil(tmp_path / "s", "sweep", "--example", "small", "--backend", "ray", "--address", "nowhere"),
+    assert_bad_input(in_process(tmp_path / "s", "sweep", "--example", "small", "--backend", "ray", "--address", "nowhere"),
                      "HOST:PORT")
 
 

@@ -104,8 +104,11 @@ def build(cls: type, values: dict[str, Any], base: Any = None) -> Any:
     """
     direct: dict[str, Any] = {}
     deeper: dict[str, dict[str, Any]] = {}
+    known = _fields(cls)
     for key, value in values.items():
         head, _, rest = key.partition(".")
+        if head not in known or (rest and not dataclasses.is_dataclass(_default(known[head]))):
+            raise InputError(f"{cls.__name__} has no setting {key!r}")
         if rest:
             deeper.setdefault(head, {})[rest] = value
         else:

@@ -243,6 +243,8 @@ class RayBackend:
             # own (the CLI's: unwind, exit 130 with one line) stay in charge
             main = threading.current_thread() is threading.main_thread()
             handlers = {number: signal.getsignal(number) for number in (signal.SIGINT, signal.SIGTERM)} if main else {}
+            if address is None:
+                start_reaper()  # first: the Ray started here goes with this process, even killed in ray.init
             try:
                 ray.init(address=address, include_dashboard=False, log_to_driver=False)
             except ConnectionError as error:
@@ -250,8 +252,6 @@ class RayBackend:
             finally:
                 for number, handler in handlers.items():
                     signal.signal(number, handler)
-            if address is None:
-                start_reaper()  # the Ray started here goes with this process, even killed by SIGKILL
         cpus = int(ray.cluster_resources().get("CPU", 1))
         cpus_per_task = max(1, min(cpus_per_task, cpus))  # a training steps its envs on every core it has
         self.slots = slots or max(1, cpus // cpus_per_task)

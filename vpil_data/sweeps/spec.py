@@ -177,7 +177,7 @@ class SweepSpec:
         for table, pairs in (("steps_per_env", self.steps_per_env), ("demonstrators", self.demonstrators)):
             for env_id, _ in pairs:
                 if env_id not in self.envs:
-                    raise InputError(f"sweep {self.name}: {table} names {env_id}, which is not among envs")
+                    raise InputError(f"sweep {self.name}: {table} names {env_id!r}, which is not among envs")
         unknown_ppo = sorted(set(dict(self.ppo)) - {f.name for f in dataclasses.fields(PPOConfig)} - {"policy"})
         if unknown_ppo:
             raise InputError(f"sweep {self.name}: ppo.{unknown_ppo[0]} is not a PPO setting")
@@ -187,10 +187,10 @@ class SweepSpec:
             raise InputError(f"sweep {self.name}: steps, episodes, n_trajectories and eval_points must be positive")
         for method, options in self.method_options:
             if method not in self.methods:
-                raise InputError(f"sweep {self.name}: method_options names {method}, which is not among methods")
+                raise InputError(f"sweep {self.name}: method_options names {method!r}, which is not among methods")
             for key, _ in options:
                 if key.partition(".")[0] not in _TRAIN_OPTIONS:
-                    raise InputError(f"sweep {self.name}: method_options.{method}.{key} is not a setting a sweep "
+                    raise InputError(f"sweep {self.name}: method_options.{method}.{key!r} is not a setting a sweep "
                                      f"may change (choose from {', '.join(sorted(_TRAIN_OPTIONS))})")
         # every cell's stage configs checked now, not after hours of upstream work
         for alpha in self.alphas:
@@ -248,7 +248,7 @@ def from_dict(data: dict[str, Any], origin: str = "spec") -> SweepSpec:
     for table, keys in _TABLES.items():
         extra = sorted(set(data.get(table, {}) if isinstance(data.get(table, {}), dict) else ()) - keys)
         if extra:
-            raise InputError(f"{origin}: unknown key {table}.{extra[0]} (keys: {', '.join(sorted(keys))})")
+            raise InputError(f"{origin}: unknown key {table}.{extra[0]!r} (keys: {', '.join(sorted(keys))})")
     for key in ("name", "envs", "alphas"):
         if key not in data:
             raise InputError(f"{origin}: the spec needs {key!r}")
