@@ -339,6 +339,8 @@ def test_a_required_option_left_out_is_named_not_a_traceback(label_pool, tmp_pat
         result = CliRunner().invoke(cli, ["--store", str(store.root), *command])
         assert result.exit_code == 2 and "Missing option" in result.output, (command, result.output)
         assert "Traceback" not in result.output and "AttributeError" not in result.output
+    shown = CliRunner().invoke(cli, ["label", "serve", "--help"]).output
+    assert "DEFAULT_PAIRS" not in shown and "default 50" in shown  # the value, not the constant's name
 
 
 # -- the page in a real browser ---------------------------------------------------------------

@@ -35,6 +35,26 @@ def _spec(name="tiny", demonstrators="tiny@1", **overrides):
     return sweep_spec.from_dict(data)
 
 
+class InlineBackend:
+    """Tasks run one at a time in this process: for tests of what a finished sweep holds, which
+    need no process of their own per task (each would import torch again)."""
+
+    name, slots, retries = "inline", 1, False
+
+    def submit(self, task, spec, store_root, token, parent):
+        from concurrent.futures import Future
+
+        future = Future()
+        try:
+            future.set_result(runner.run_task(task, spec, str(store_root), token, parent))
+        except Exception as error:  # noqa: BLE001 - as a worker's error reaches the runner
+            future.set_exception(error)
+        return future
+
+    def close(self, abandon=False):
+        pass
+
+
 class CountingBackend(runner.LocalBackend):
     """The local backend, counting what it is given."""
 
@@ -210,6 +230,7 @@ def test_a_dry_run_refuses_what_the_run_would_and_the_order_of_methods_is_not_a_
     changed = tmp_path / "c.toml"
     changed.write_text(body.replace("steps = 1024", "steps = 2048") + 'methods = ["gail", "bc"]\n')
     assert_bad_input(in_process(store, "sweep", str(changed), "--dry-run"), "another spec")
+    assert_bad_input(in_process(store, "report", "../pool"), "ASCII letters")  # a name, not a path
 
 
 def test_a_killed_ray_sweep_leaves_no_ray_process(tmp_path):
@@ -350,7 +371,7 @@ def reported(pipeline, tmp_path_factory):
     store, _, _ = pipeline
     spec = _spec(name="reported", alphas=[0.5, 0.25], methods=["compiler", "bc"], seeds=[0, 1],
                  figure3={"estimators": ["bbe"]}, figure4={"alphas": [0.25], "noise": [0.1]})
-    runner.run(spec, store, runner.LocalBackend(1))
+    runner.run(spec, store, InlineBackend())
     report = sweep_report.gather(store, "reported")
     return store, spec, report, sweep_report.write(report, tmp_path_factory.mktemp("report") / "report")
 

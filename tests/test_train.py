@@ -160,6 +160,7 @@ def test_resume_continues_a_killed_run(pipeline, annotation):
     assert curve_steps == sorted(set(curve_steps)) and curve_steps[-1] == 2048
     with pytest.raises(InputError, match="no checkpoint"):  # the finished run cleaned up after itself
         train.run(config, store, resume=True)
+    assert not train._plan(config, store).checkpoint.parent.exists()  # its .runs/ folder too
 
 
 def test_resume_from_a_checkpoint_of_another_config(pipeline, annotation):
