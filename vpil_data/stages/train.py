@@ -37,7 +37,7 @@ from vpil_data.kinds.policy import (CURVE_FILE, CURVE_PLOT, EVALUATION_FILE, POL
                                     evaluation_seeds)
 from vpil_data.report import plots
 from vpil_data.stages.base import Diverged, Progress, StageResult, check_seeds, config_dict, holding, no_progress
-from vpil_data.stages.train_config import OPTIONAL_SETTINGS, TrainConfig
+from vpil_data.imitation.train_config import OPTIONAL_SETTINGS, TrainConfig
 
 __all__ = ["TrainConfig", "run", "run_seeds", "resolve_alpha", "resolve_starts_from"]
 
