@@ -106,11 +106,23 @@ def demonstrators_train(store: Store, force: bool, seeds: list[int] | None, **op
     """Train an agent and keep an expert and non-expert tiers from its checkpoints."""
     config = config_from(api.DemonstratorsConfig, options)
     if seeds is not None:
-        _run_seeds(config, seeds, store, force, lambda artifacts: table1(artifacts))
+        _run_seeds(config, seeds, store, force, _table1_warning_tiers)
         return
     result = run_stage(api.run, config, store, force)
     render(demonstrators_table(result.artifact, result.artifact.tiers()))
+    _warn_tiers([result.artifact])
     print_ref(result.artifact)
+
+
+def _table1_warning_tiers(artifacts: list[Demonstrators]):
+    _warn_tiers(artifacts)
+    return table1(artifacts)
+
+
+def _warn_tiers(artifacts: list[Demonstrators]) -> None:
+    for artifact in artifacts:
+        for warning in artifact.tier_warnings():
+            err.print(f"warning: {artifact.ref}: {warning}", soft_wrap=True)  # one line each, for grep
 
 
 @demonstrators_group.command("show")
@@ -351,6 +363,7 @@ def _sampling_help() -> str:
 @config_option(api.TrainConfig, "alpha", "--alpha", type=float)
 @config_option(api.TrainConfig, "alpha_estimate", "--alpha-estimate")
 @config_option(api.TrainConfig, "alpha_protocol", "--alpha-protocol", type=click.Choice(api.PROTOCOLS))
+@config_option(api.TrainConfig, "accept_flagged_alpha", "--accept-flagged-alpha")
 @config_option(api.TrainConfig, "initial_reward", "--initial-reward")
 @config_option(api.TrainConfig, "objective", "--objective")
 @config_option(api.TrainConfig, "adversarial.reward", "--reward")

@@ -34,7 +34,8 @@ class TrainConfig:
         annotation: annotation ref: the Γ+ and Γ− to learn from.
         method: a registered method (``vpil train --help`` lists them; each one's record in
             :mod:`vpil_data.imitation.registry` says what it reads and builds): ``compiler``
-            (α known), ``compiler-e`` (α estimated by BBE), ``compiler-e-km`` (by KM1),
+            (α known), ``compiler-e`` (α estimated: the pair count on pairwise annotations, BBE
+            otherwise), ``compiler-e-km`` (by KM1),
             ``gail`` (Γ+ as the demonstrations), ``gail-expert`` (the skyline: as many of the
             pool's expert-tier episodes as Γ+ has trajectories), ``airl``, ``cail`` (with 5 %
             labels), ``bc``, ``trex``, ``drex`` or ``ssrr`` (from an AIRL run).
@@ -45,6 +46,10 @@ class TrainConfig:
         alpha_protocol: the ``estimate-alpha`` protocol (``measured`` or ``paper``) that
             :func:`vpil_data.api.train` estimates α with when ``alpha_estimate`` is not
             given; ignored with ``alpha_estimate``.
+        accept_flagged_alpha: train on an α̂ that its estimate calls a guess (clipped, or Γ±
+            barely separated); without it such an estimate is refused. A permission, not a
+            setting: it is in no manifest or fingerprint, since it changes whether a run starts,
+            not what it computes.
         objective: ``paper`` (eq. 8) or ``reference`` (the authors' coded loss).
         steps: env-step budget (not used by ``bc``, which takes no env steps).
         eval_every: env steps between deterministic evaluations.
@@ -68,6 +73,7 @@ class TrainConfig:
     alpha: float | None = None
     alpha_estimate: str | None = None
     alpha_protocol: str = "measured"
+    accept_flagged_alpha: bool = False
     objective: str = field(default="paper", metadata={"choices": OBJECTIVES})
     steps: int = 1_000_000
     eval_every: int = 50_000

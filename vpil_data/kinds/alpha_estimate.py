@@ -1,4 +1,5 @@
-"""The ``alpha-estimate`` kind: α̂ from Γ± alone, per direction, with its interval and warnings."""
+"""The ``alpha-estimate`` kind: α̂ with its interval and warnings, from the pair count or from
+Algorithm 1 on Γ± alone (per direction)."""
 
 from __future__ import annotations
 
@@ -12,12 +13,15 @@ from vpil_data.kinds.base import Kind, Metrics
 
 ESTIMATE_FILE = "estimate.json"
 TRACE_FILE = "trace.parquet"
+PAIR_COUNT_FILE = "pair_count.json"
 
 
 @dataclass(frozen=True)
 class AlphaEstimateMetrics(Metrics):
-    """What estimate-alpha records: α̂ of the first direction with its interval, β̂ and warnings,
-    and α̂ of each direction run (``alpha_under``, ``alpha_over``)."""
+    """What estimate-alpha records: α̂ with its interval and warnings, the estimator that made it
+    (``pairs`` or an Algorithm 1 one), and, from Algorithm 1, β̂ of the first direction and α̂ of
+    each direction run (``alpha_under``, ``alpha_over``), from the pair count the pairs it counted.
+    ``held_out_auc`` is Γ+ against Γ− (Algorithm 1) or the decided pairs' two sides (pairs)."""
 
     alpha: float
     alpha_interval: list[float] | None = None
@@ -28,6 +32,11 @@ class AlphaEstimateMetrics(Metrics):
     held_out_auc: float | None = None
     alpha_under: float | None = None
     alpha_over: float | None = None
+    estimator: str | None = None
+    decided_pairs: int | None = None
+    tied_pairs: int | None = None
+    tied_expert_pairs: int | None = None
+    guess: bool | None = None
     wall_time_s: float | None = None
 
     def alpha_of(self, direction: str) -> float | None:
@@ -45,6 +54,12 @@ class AlphaEstimate(Kind[AlphaEstimateMetrics]):
     def alpha(self) -> float:
         """The reported α̂ (the first direction's)."""
         return float(self.metrics.alpha)
+
+    @property
+    def is_guess(self) -> bool:
+        """Whether the estimate calls itself a guess: clipped, or its classifier barely separated
+        what it had to (older artifacts, which did not say: clipped)."""
+        return bool(self.metrics.guess if self.metrics.guess is not None else self.metrics.clipped)
 
     @property
     def interval(self) -> list[float] | None:
@@ -68,7 +83,21 @@ class AlphaEstimate(Kind[AlphaEstimateMetrics]):
     def annotation(self) -> Annotation:
         return self.input(Annotation)
 
+    @property
+    def estimator(self) -> str:
+        """The estimator that made α̂: ``pairs`` or an Algorithm 1 one (before ``auto``: the config's)."""
+        return self.metrics.estimator or self.config["estimator"]
+
     def results(self) -> list[dict[str, Any]]:
-        """Per direction: α̂, β̂, the interval and the per-iteration trace."""
+        """Algorithm 1's results per direction (α̂, β̂, the interval, the per-iteration trace);
+        empty for the pair count."""
+        if self.estimator == "pairs":
+            return []
         return json.loads(self.file(ESTIMATE_FILE).read_text())
+
+    def pair_count(self) -> dict[str, Any] | None:
+        """The pair count's result (:func:`vpil_data.mpe.pair_count.estimate`); None for Algorithm 1."""
+        if self.estimator != "pairs":
+            return None
+        return json.loads(self.file(PAIR_COUNT_FILE).read_text())
 ALPHA_PLOT = "alpha.png"

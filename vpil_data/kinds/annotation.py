@@ -64,6 +64,12 @@ class Annotation(Kind[AnnotationMetrics]):
         return ([r["episode_id"] for r in table if r["side"] == "plus"],
                 [r["episode_id"] for r in table if r["side"] == "minus"])
 
+    def pairs(self) -> list[dict]:
+        """The pair records: per pair ``left``, ``right``, ``verdict`` (``left``, ``right`` or
+        ``tie``), ``plus_id``, ``minus_id`` and ``annotator``; empty in the expected modes. What
+        the annotator said, not the truth."""
+        return rows(read_table(self.file(PAIRS_FILE), "pairs"))
+
     def gamma(self) -> Gamma:
         """Γ+ and Γ− transitions from the pool; never reads the ground truth."""
         pool = self.pool()

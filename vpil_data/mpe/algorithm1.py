@@ -367,7 +367,7 @@ def _run_direction(plus: _Side, minus: _Side, settings: AlphaSettings, direction
             "classifier_epochs": [r.epochs for r in reports],
             "validation_loss": float(np.mean([r.validation_loss for r in reports])),
             "validation_accuracy": float(np.mean([r.validation_accuracy for r in reports])),
-            "held_out_auc": _auc(plus_scores, minus_scores), "estimator_details": result.details,
+            "held_out_auc": auc(plus_scores, minus_scores), "estimator_details": result.details,
             # What this α̂ selects (the next iteration's training sets): per trajectory of each
             # side, in number order, how many of its drawn rows go to D+ and to D−.
             "selection": {
@@ -421,9 +421,9 @@ def bootstrap_interval(plus: _Side, minus: _Side, plus_scores: np.ndarray, minus
 def alpha_flags(results: list[dict]) -> list[str]:
     """Warnings on :func:`estimate`'s results, each a sentence that says what to do."""
     flags = [f"{r['direction']}: estimate outside (0, 1] was clipped" for r in results if r["clipped"]]
-    auc = results[0]["trace"][0]["held_out_auc"]  # iteration 1: Γ+ against Γ−, shared by the directions
-    if auc < MIN_SEPARATING_AUC:
-        flags.append(f"Γ+ and Γ− barely separate (held-out AUC {auc:.2f} < {MIN_SEPARATING_AUC}), so α̂ is "
+    first_auc = results[0]["trace"][0]["held_out_auc"]  # iteration 1: Γ+ against Γ−, shared by the directions
+    if first_auc < MIN_SEPARATING_AUC:
+        flags.append(f"Γ+ and Γ− barely separate (held-out AUC {first_auc:.2f} < {MIN_SEPARATING_AUC}), so α̂ is "
                      "close to a guess: annotate more trajectories, or draw the pool from more distinct tiers")
     for r in results:
         if r["alpha_interval"] is None:
@@ -434,6 +434,11 @@ def alpha_flags(results: list[dict]) -> list[str]:
                          f"[{low:.3f}, {high:.3f}], is wider than {MAX_INTERVAL_WIDTH} and than α̂ itself: "
                          "annotate more trajectories, or use more distinct tiers")
     return flags
+
+
+def is_guess(results: list[dict]) -> bool:
+    """Whether α̂ is close to a guess: clipped, or Γ+ and Γ− barely separate (what COMPILER-E refuses)."""
+    return bool(results[0]["clipped"] or results[0]["trace"][0]["held_out_auc"] < MIN_SEPARATING_AUC)
 
 
 def trajectory_means(scores: np.ndarray, trajectories: np.ndarray) -> np.ndarray:
@@ -461,7 +466,7 @@ def _top_fraction(scores: np.ndarray, fraction: float, highest: bool, at_least: 
     return np.isin(unit_of, unit_ids[order[:keep]])
 
 
-def _auc(positive: np.ndarray, negative: np.ndarray) -> float:
+def auc(positive: np.ndarray, negative: np.ndarray) -> float:
     """Area under the ROC curve of positive vs negative scores (Mann-Whitney U)."""
     ranks = np.argsort(np.argsort(np.concatenate([positive, negative]), kind="stable"), kind="stable") + 1
     return float((ranks[: len(positive)].sum() - len(positive) * (len(positive) + 1) / 2) / (len(positive) * len(negative)))

@@ -180,8 +180,11 @@ def alpha_table(estimate: Artifact) -> RowTable:
     """α̂ per direction and iteration, the final one with its bootstrap interval (the estimate
     never saw the truth; this table does not either)."""
     estimate = AlphaEstimate.of(estimate)
+    counted = estimate.pair_count()
+    if counted is not None:
+        return _pair_count_table(estimate, counted)
     results, protocol = estimate.results(), estimate.protocol
-    table = RowTable(f"alpha-estimate {estimate.ref} ({estimate.config['estimator']}, protocol {protocol})",
+    table = RowTable(f"alpha-estimate {estimate.ref} ({estimate.estimator}, protocol {protocol})",
                      ["direction", "iteration", "β̂", "α̂", "α̂ interval", "|D+|", "|D−|", "held-out AUC",
                       "classifier epochs"])
     for r in results:
@@ -190,6 +193,16 @@ def alpha_table(estimate: Artifact) -> RowTable:
             table.rows.append([r["direction"], t["iteration"], f"{t['beta']:.4f}", f"{t['alpha']:.4f}"
                                + (" (clipped)" if t["clipped"] else ""), _interval(r) if final else "",
                                t["train_plus"], t["train_minus"], f"{t['held_out_auc']:.3f}", t["classifier_epochs"]])
+    return table
+
+
+def _pair_count_table(estimate: AlphaEstimate, counted: dict) -> RowTable:
+    table = RowTable(f"alpha-estimate {estimate.ref} (pair count, protocol {estimate.protocol})",
+                     ["pairs", "decided", "tied", "expert ties", "α̂", "α̂ interval", "held-out AUC (decided sides)"])
+    auc = counted["held_out_auc"]
+    table.rows.append([counted["pairs"], counted["decided"], counted["tied"], counted["tied_expert_pairs"],
+                       f"{counted['alpha']:.4f}" + (" (clipped)" if counted["clipped"] else ""), _interval(counted),
+                       "—" if auc is None else f"{auc:.3f}"])
     return table
 
 

@@ -60,6 +60,27 @@ def alpha_trace(path: Path, results: list[dict], estimator: str) -> None:
     _save(fig, path, 100)
 
 
+def pair_count_scores(path: Path, result: dict, pairs) -> None:
+    """The pair count's held-out scores: the decided pairs' Γ+ and Γ− sides (its two references)
+    and the tied trajectories, whose mean places them between (``pairs``: the
+    :class:`~vpil_data.mpe.pair_count.PairRecords` counted)."""
+    score = dict(zip(result["episode_scores"]["episode_id"], result["episode_scores"]["score"]))
+    decided = pairs.decided.astype(bool)
+    groups = {"decided pairs, Γ+ side": pairs.plus_ids[decided], "decided pairs, Γ− side": pairs.minus_ids[decided],
+              "tied pairs": np.concatenate([pairs.plus_ids[~decided], pairs.minus_ids[~decided]])}
+    fig = figure((5.5, 3.4))
+    ax = fig.subplots()
+    bins = np.linspace(0, 1, 26)
+    for label, ids in groups.items():
+        if len(ids):
+            ax.hist([score[i] for i in ids.tolist()], bins=bins, alpha=0.5, label=f"{label} ({len(ids)})")
+    ax.set_xlabel("held-out P(expert | trajectory)"), ax.set_ylabel("trajectories")
+    ax.set_title(f"pair count: α̂ = {result['alpha']:.3f} ({result['decided']} decided, "
+                 f"{result['tied_expert_pairs']} of {result['tied']} ties expert)", fontsize=9)
+    ax.legend(fontsize=8)
+    _save(fig, path, 100)
+
+
 def occupancy_recovery(path: Path, edges: Sequence[np.ndarray], maps: Sequence[np.ndarray], alpha: float,
                        tv_recovered: float, tv_gamma_plus: float) -> None:
     """Theorem 2 on a 2-D projection: p+, p−, the recovered p_E, the true expert and non-expert parts, with
@@ -107,17 +128,28 @@ def seeds_curves(path: Path, curves: dict[str, list[list[dict]]], tiers: dict[st
 
 
 def alpha_estimates(path: Path, estimates: dict[str, dict[str, list[tuple[float, float]]]], title: str) -> None:
-    """Figure 3: (a, b, ...) α̂ against α per estimator, under and over, with y = x; then the
-    thrown-data ratio differences with α̂ against the true α on Γ+, (1 − α̂)² − (1 − α)², and
-    on Γ−, α̂² − α², per estimator and direction."""
+    """Figure 3: (a, b, ...) α̂ against α per estimator, under and over (``count``: the pair count),
+    with y = x: the mean over the (α, α̂) points of each α and, where an α has several (annotation
+    seeds), a band from their 10th to their 90th percentile; then the thrown-data ratio
+    differences of the mean α̂ against the true α on Γ+, (1 − α̂)² − (1 − α)², and on Γ−,
+    α̂² − α², per estimator and direction."""
+
+    def by_alpha(points: list[tuple[float, float]]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        alphas = np.array(sorted({a for a, h in points if h is not None}))
+        hats = [np.array([h for a, h in points if a == alpha and h is not None]) for alpha in alphas]
+        return (alphas, np.array([h.mean() for h in hats]), np.array([np.percentile(h, 10) for h in hats]),
+                np.array([np.percentile(h, 90) for h in hats]))
+
     panels = list(estimates) + ["Γ+", "Γ−"]
     fig = figure((3.2 * len(panels), 3.2))
     axes = np.atleast_1d(fig.subplots(1, len(panels)))
-    styles = {"under": "o-", "over": "s--"}
+    styles = {"under": "o-", "over": "s--", "count": "D-"}
     for ax, estimator in zip(axes, estimates):
         for direction, points in estimates[estimator].items():
-            points = sorted(points)
-            ax.plot([a for a, _ in points], [h for _, h in points], styles.get(direction, "o-"), label=direction)
+            alphas, mean, low, high = by_alpha(points)
+            line, = ax.plot(alphas, mean, styles.get(direction, "o-"), label=direction)
+            if any(sum(a == alpha for a, _ in points) > 1 for alpha in alphas):
+                ax.fill_between(alphas, low, high, color=line.get_color(), alpha=0.2)
         top = max([0.6] + [a + 0.05 for points in estimates[estimator].values() for a, _ in points])
         ax.plot([0, 1], [0, 1], color="grey", linewidth=0.8, label="y = x")
         ax.set_xlim(0, min(1.0, top)), ax.set_ylim(0, 1), ax.set_xlabel("α"), ax.set_ylabel("α̂")
@@ -125,9 +157,7 @@ def alpha_estimates(path: Path, estimates: dict[str, dict[str, list[tuple[float,
     for ax, side in zip(axes[len(estimates):], ("Γ+", "Γ−")):
         for estimator in estimates:
             for direction, points in estimates[estimator].items():
-                points = sorted(points)
-                alphas = np.array([a for a, _ in points])
-                hats = np.array([h for _, h in points])
+                alphas, hats, _, _ = by_alpha(points)
                 diff = (1 - hats) ** 2 - (1 - alphas) ** 2 if side == "Γ+" else hats ** 2 - alphas ** 2
                 ax.plot(alphas, diff, styles.get(direction, "o-"), label=f"{estimator} {direction}")
         ax.axhline(0, color="grey", linewidth=0.8)

@@ -56,6 +56,11 @@ def table1(artifacts: list[Artifact]) -> RowTable:
         ref = builtin.typed_ref(a.name, a.version) if shipped else a.ref
         table.rows.append([ref, a.config["env_id"], a.config.get("algo", "ppo"), a.metrics.obs_dim,
                            a.metrics.act_dim, *cells, a.config.get("eval_episodes", "")])
+    warned = [a.tier_warnings() for a in artifacts]
+    if any(warned):  # a column only where some tiers need it, so Table 1 of good tiers stays the paper's
+        table.columns.append("tiers")
+        for row, warnings in zip(table.rows, warned):
+            row.append("; ".join(sorted({w.split(":")[0] for w in warnings})) or "ordered")
     return table
 
 

@@ -25,8 +25,9 @@ from vpil_data.envs.spec import EnvSpec, environment_versions
 from vpil_data.errors import InputError
 from vpil_data.formats.tables import write_table
 from vpil_data.kinds import EXPERT, Demonstrators
+from vpil_data.kinds.base import TierSummary
 from vpil_data.kinds.demonstrators import (CHECKPOINTS_FILE, MODE_COLUMNS, POLICIES_FOLDER, TIERS_FILE,
-                                           TRAINING_EPISODES_FILE, tier_names)
+                                           TRAINING_EPISODES_FILE, tier_names, tier_warnings)
 from vpil_data.rl import ars, ppo
 from vpil_data.rl.policy import policy_from_checkpoint
 from vpil_data.rl.rollout import evaluate
@@ -276,6 +277,8 @@ def _measure_tiers(draft: Draft, config: DemonstratorsConfig, info, result: Trai
         "act_dim": info.act_dim,
         "tiers": {t: {"checkpoint_step": s, "return_mean": m, "return_std": d}
                   for t, s, m, d in zip(table["tier"], table["checkpoint_step"], table["return_mean"], table["return_std"])},
+        "tier_warnings": tier_warnings({t: TierSummary(m, d) for t, m, d in
+                                        zip(table["tier"], table["return_mean"], table["return_std"])}),
     })
 
 

@@ -5,14 +5,21 @@ stage resolves the annotation, hands its Γ± over as arrays (:func:`gamma_sides
 config's knobs (:meth:`EstimateAlphaConfig.settings`), and writes the ``alpha-estimate``
 artifact: the per-direction results, the per-iteration trace, a plot and the flags.
 
-The defaults score whole trajectories (``score_level="episode"``) in one iteration,
+Where the annotation records its pairs (pairwise annotations, human labels) the default
+estimator, ``auto``, counts them (:mod:`vpil_data.mpe.pair_count`: the decided pairs hold one
+expert each, a classifier trained on them counts the ties between two experts), since
+Algorithm 1 on Γ± alone has a heavy tail there (docs/benchmarks.md, "α̂ on pairwise
+annotations"); elsewhere (the paper's expected protocol) ``auto`` is Algorithm 1 with BBE.
+
+Algorithm 1's defaults score whole trajectories (``score_level="episode"``) in one iteration,
 because whole-trajectory selection moved later estimates away from α on Hopper. Two named
 settings (:data:`PROTOCOLS`, :func:`protocol_config`): ``measured``, these defaults, the
 most accurate in docs/benchmarks.md, and ``paper``, Algorithm 1 as the paper prints it
-(per-transition scores, three iterations of its selection, its SGD classifier training).
+(BBE on per-transition scores, three iterations of its selection, its SGD classifier
+training), which never reads the pairs.
 
-Only :meth:`vpil_data.kinds.Annotation.gamma` feeds this stage: it never reads the ground
-truth.
+Only :meth:`vpil_data.kinds.Annotation.gamma` and :meth:`~vpil_data.kinds.Annotation.pairs`
+(what the annotator said of each pair) feed this stage: it never reads the ground truth.
 """
 
 from __future__ import annotations
@@ -23,14 +30,17 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
+import numpy as np
+
 from vpil_data.artifacts.store import Draft, Store
 from vpil_data.errors import InputError
 from vpil_data.formats.tables import write_table
 from vpil_data.kinds import AlphaEstimate, Annotation, Gamma
-from vpil_data.kinds.alpha_estimate import ALPHA_PLOT, ESTIMATE_FILE, TRACE_FILE
-from vpil_data.mpe import ESTIMATORS
-from vpil_data.mpe.algorithm1 import SCORE_LEVELS, SELECTIONS, AlphaSettings, GammaSide, alpha_flags, estimate
+from vpil_data.kinds.alpha_estimate import ALPHA_PLOT, ESTIMATE_FILE, PAIR_COUNT_FILE, TRACE_FILE
+from vpil_data.mpe import ESTIMATORS, pair_count
+from vpil_data.mpe.algorithm1 import SCORE_LEVELS, SELECTIONS, AlphaSettings, GammaSide, alpha_flags, estimate, is_guess
 from vpil_data.mpe.classifier import ClassifierConfig
+from vpil_data.mpe.pair_count import PAIR_CLASSIFIER, PairCountSettings, PairRecords
 from vpil_data.report import plots
 from vpil_data.stages.base import Progress, StageResult, config_dict, find_or_create, no_progress
 
@@ -38,11 +48,18 @@ PAPER_CLASSIFIER = ClassifierConfig(optimizer="sgd-paper", batch_size=1024, max_
 """The paper's classifier training (section 6): SGD from lr 5e-4 decayed ×0.99 per step, batch
 1024, 1,000 epochs; the validation early stopping stays on as a guard (the paper has none)."""
 
+AUTO, PAIRS = "auto", "pairs"
+ESTIMATOR_CHOICES = (AUTO, PAIRS, *ESTIMATORS)
+"""``--estimator``: ``pairs`` (the pair count), an Algorithm 1 estimator, or ``auto`` (the pair
+count where the annotation records pairs, else Algorithm 1 with BBE)."""
+
 PROTOCOLS: Mapping[str, Mapping[str, Any]] = {
-    # today's measured-best: the config's own defaults (one score per trajectory, one iteration, Adam)
+    # today's measured-best: the config's own defaults (the pair count where there are pairs; else
+    # one score per trajectory, one iteration, Adam)
     "measured": {},
-    # Algorithm 1 as printed: per-transition scores, the paper selection over 3 iterations, SGD
-    "paper": {"score_level": "transition", "iterations": 3, "selection": "paper", "classifier": PAPER_CLASSIFIER},
+    # Algorithm 1 as printed: BBE on per-transition scores, the paper selection over 3 iterations, SGD
+    "paper": {"estimator": "bbe", "score_level": "transition", "iterations": 3, "selection": "paper",
+              "classifier": PAPER_CLASSIFIER},
 }
 """Named settings of estimate-alpha: what each changes from :class:`EstimateAlphaConfig`'s defaults."""
 
@@ -53,8 +70,11 @@ class EstimateAlphaConfig:
 
     Attributes:
         annotation: ref of the annotation artifact.
-        estimator: mixture-proportion estimator, a key of :data:`vpil_data.mpe.ESTIMATORS`
-            (``bbe``, ``bbe-reference``, ``km1``, ``km2``, ``en``).
+        estimator: one of :data:`ESTIMATOR_CHOICES`: ``pairs`` counts the annotation's pairs
+            (:mod:`vpil_data.mpe.pair_count`); ``bbe``, ``bbe-reference``, ``km1``, ``km2`` and
+            ``en`` are Algorithm 1's mixture-proportion estimators on Γ± alone; ``auto`` is
+            ``pairs`` where the annotation records pairs, else ``bbe``. The fields below up to
+            ``classifier`` are Algorithm 1's.
         directions: ``("under",)``, ``("over",)`` or both; the first is the reported α̂.
         iterations: I, rounds of classifier training and data selection.
         folds: cross-fitting folds: episodes are split into this many folds and each fold
@@ -69,8 +89,10 @@ class EstimateAlphaConfig:
             ``episode`` (one score per trajectory, the mean of its transitions';
             :mod:`vpil_data.mpe.algorithm1`).
         classifier: the Γ+ vs Γ− classifier.
-        bootstrap_resamples: resamples of the α̂ interval
-            (:func:`vpil_data.mpe.algorithm1.bootstrap_interval`); 0 reports none.
+        bootstrap_resamples: resamples of Algorithm 1's α̂ interval
+            (:func:`vpil_data.mpe.algorithm1.bootstrap_interval`); 0 reports none. (The pair
+            count's interval is a normal one: :func:`vpil_data.mpe.pair_count.count_interval`.)
+        pair_classifier: the pair count's classifier of the decided pairs' two sides.
         protocol: the named setting (:data:`PROTOCOLS`) the other fields started from, so
             the manifest says which made α̂; the fields are what ran (see
             :func:`protocol_config`).
@@ -79,7 +101,7 @@ class EstimateAlphaConfig:
     """
 
     annotation: str
-    estimator: str = field(default="bbe", metadata={"choices": tuple(ESTIMATORS)})
+    estimator: str = field(default=AUTO, metadata={"choices": ESTIMATOR_CHOICES})
     directions: tuple[str, ...] = ("under",)
     iterations: int = 1
     folds: int = 2
@@ -88,6 +110,7 @@ class EstimateAlphaConfig:
     score_level: str = field(default="episode", metadata={"choices": SCORE_LEVELS})
     classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
     bootstrap_resamples: int = 200
+    pair_classifier: ClassifierConfig = field(default_factory=lambda: PAIR_CLASSIFIER)
     protocol: str = field(default="measured", metadata={"choices": tuple(PROTOCOLS)})
     seed: int = 0
     name: str | None = None
@@ -95,11 +118,26 @@ class EstimateAlphaConfig:
     def validate(self) -> None:
         if self.protocol not in PROTOCOLS:
             raise InputError(f"unknown protocol {self.protocol!r}: choose from {', '.join(PROTOCOLS)}")
+        if self.estimator not in ESTIMATOR_CHOICES:
+            raise InputError(f"unknown estimator {self.estimator!r}: choose from {', '.join(ESTIMATOR_CHOICES)}")
         self.settings().validate()
+        self.pair_classifier.validate()
+
+    def estimator_for(self, has_pairs: bool) -> str:
+        """The estimator that runs on an annotation with (or without) pair records: ``auto`` resolved."""
+        if self.estimator == AUTO:
+            return PAIRS if has_pairs else "bbe"
+        return self.estimator
 
     def settings(self) -> AlphaSettings:
-        """Algorithm 1's knobs: the fields of the same names (all but annotation, protocol and name)."""
-        return AlphaSettings(**{f.name: getattr(self, f.name) for f in dataclasses.fields(AlphaSettings)})
+        """Algorithm 1's knobs: the fields of the same names (``auto`` and ``pairs`` run Algorithm 1
+        with BBE where they fall back to it)."""
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(AlphaSettings)}
+        return AlphaSettings(**values | {"estimator": self.estimator_for(False)})
+
+    def pair_count_settings(self) -> PairCountSettings:
+        """The pair count's knobs: Algorithm 1's folds, rows per episode and seed, its own classifier."""
+        return PairCountSettings(self.folds, self.per_episode, self.pair_classifier, self.seed)
 
 
 _CLASSIFIER_FIELDS = frozenset(f.name for f in dataclasses.fields(ClassifierConfig))
@@ -145,35 +183,72 @@ def gamma_sides(gamma: Gamma) -> tuple[GammaSide, GammaSide]:
     return plus, minus
 
 
+def pair_records(annotation: Annotation) -> PairRecords:
+    """The annotation's pairs as the pair count reads them (what the annotator said, no truth)."""
+    pairs = annotation.pairs()
+    return PairRecords(np.array([p["plus_id"] for p in pairs], dtype=np.int64),
+                       np.array([p["minus_id"] for p in pairs], dtype=np.int64),
+                       np.array([p["verdict"] != "tie" for p in pairs], dtype=bool))
+
+
 def run(config: EstimateAlphaConfig, store: Store, progress: Progress = no_progress, force: bool = False) -> StageResult:
-    """Estimate α; write an ``alpha-estimate`` artifact with the per-iteration trace and a plot."""
+    """Estimate α; write an ``alpha-estimate`` artifact: the pair count or Algorithm 1's
+    per-direction results and trace, a plot, the flags."""
     config.validate()
     annotation = Annotation.resolve(store, config.annotation)
+    pairs = pair_records(annotation)
+    estimator = config.estimator_for(len(pairs.decided) > 0)
+    if estimator == PAIRS and not len(pairs.decided):
+        raise InputError(f"annotation {annotation.ref} records no pairs ({annotation.config.get('mode')} mode): "
+                         "estimate from Γ± alone with --estimator bbe")
     name = config.name or annotation.child_name(AlphaEstimate.SUFFIX)
     plain = config_dict(config) | {"annotation": annotation.ref, "name": name}
 
     def write(draft: Draft) -> None:
         start = time.perf_counter()
         gamma = annotation.gamma()
-        results = estimate(*gamma_sides(gamma), config.settings(), progress)
-        seconds = time.perf_counter() - start  # in the manifest only: data files stay byte-reproducible
-        (draft.path / ESTIMATE_FILE).write_text(json.dumps(results, indent=1, sort_keys=True, default=float) + "\n")
-        write_table(draft.path / TRACE_FILE, "alpha-trace", {
-            column: [step[key] for r in results for step in r["trace"]] if key else
-            [r["direction"] for r in results for _ in r["trace"]]
-            for column, key in (("direction", None), ("iteration", "iteration"), ("alpha", "alpha"), ("beta", "beta"),
-                                ("train_plus", "train_plus"), ("train_minus", "train_minus"),
-                                ("validation_accuracy", "validation_accuracy"), ("held_out_auc", "held_out_auc"))
-        })
-        plots.alpha_trace(draft.path / ALPHA_PLOT, results, config.estimator)
+        write_estimate = _write_pair_count if estimator == PAIRS else _write_algorithm1
+        write_estimate(draft, gamma, pairs, config, progress)
         draft.metrics.update({
-            "alpha": results[0]["alpha"], "beta": results[0]["beta"], "direction": results[0]["direction"],
-            "clipped": results[0]["clipped"], "alpha_interval": results[0]["alpha_interval"],
-            "held_out_auc": results[0]["trace"][0]["held_out_auc"], "protocol": config.protocol,
-            **{f"alpha_{r['direction']}": r["alpha"] for r in results},
-            "flags": alpha_flags(results),
+            "estimator": estimator, "protocol": config.protocol,
             "gamma_plus_transitions": len(gamma.plus.steps), "gamma_minus_transitions": len(gamma.minus.steps),
-            "wall_time_s": round(seconds, 2),
+            # in the manifest only: data files stay byte-reproducible
+            "wall_time_s": round(time.perf_counter() - start, 2),
         })
 
     return find_or_create(store, AlphaEstimate, name, plain, [annotation], write, force)
+
+
+def _write_pair_count(draft: Draft, gamma: Gamma, pairs: PairRecords, config: EstimateAlphaConfig,
+                      progress: Progress) -> None:
+    result = pair_count.estimate(*gamma_sides(gamma), pairs, config.pair_count_settings())
+    progress("α̂ pairs", 1, 1, alpha=result["alpha"])
+    (draft.path / PAIR_COUNT_FILE).write_text(json.dumps(result, indent=1, sort_keys=True, default=float) + "\n")
+    plots.pair_count_scores(draft.path / ALPHA_PLOT, result, pairs)
+    draft.metrics.update({
+        "alpha": result["alpha"], "alpha_interval": result["alpha_interval"], "clipped": result["clipped"],
+        "held_out_auc": result["held_out_auc"], "decided_pairs": result["decided"], "tied_pairs": result["tied"],
+        "tied_expert_pairs": result["tied_expert_pairs"], "flags": pair_count.pair_flags(result),
+        "guess": pair_count.is_guess(result),
+    })
+
+
+def _write_algorithm1(draft: Draft, gamma: Gamma, pairs: PairRecords, config: EstimateAlphaConfig,
+                      progress: Progress) -> None:
+    results = estimate(*gamma_sides(gamma), config.settings(), progress)
+    (draft.path / ESTIMATE_FILE).write_text(json.dumps(results, indent=1, sort_keys=True, default=float) + "\n")
+    write_table(draft.path / TRACE_FILE, "alpha-trace", {
+        column: [step[key] for r in results for step in r["trace"]] if key else
+        [r["direction"] for r in results for _ in r["trace"]]
+        for column, key in (("direction", None), ("iteration", "iteration"), ("alpha", "alpha"), ("beta", "beta"),
+                            ("train_plus", "train_plus"), ("train_minus", "train_minus"),
+                            ("validation_accuracy", "validation_accuracy"), ("held_out_auc", "held_out_auc"))
+    })
+    plots.alpha_trace(draft.path / ALPHA_PLOT, results, config.settings().estimator)
+    draft.metrics.update({
+        "alpha": results[0]["alpha"], "beta": results[0]["beta"], "direction": results[0]["direction"],
+        "clipped": results[0]["clipped"], "alpha_interval": results[0]["alpha_interval"],
+        "held_out_auc": results[0]["trace"][0]["held_out_auc"],
+        **{f"alpha_{r['direction']}": r["alpha"] for r in results},
+        "flags": alpha_flags(results), "guess": is_guess(results),
+    })

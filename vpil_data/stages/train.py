@@ -60,6 +60,10 @@ def resolve_alpha(config: TrainConfig, method: Method, annotation: Annotation, s
         raise InputError(f"{method.name} needs an alpha-estimate made by {' or '.join(method.estimators)}; "
                          f"{estimated.ref} was made by {estimated.config.get('estimator')}")
     estimated.check_made_from(annotation)
+    if estimated.is_guess and not config.accept_flagged_alpha:
+        raise InputError(f"{method.name} will not train on alpha-estimate {estimated.ref}: α̂ = {estimated.alpha:.3f} is "
+                         f"a guess ({'; '.join(estimated.flags) or 'clipped'}); give the estimator more to go on, or "
+                         "pass --accept-flagged-alpha to train on it all the same")
     return estimated.alpha, estimated
 
 
@@ -163,7 +167,7 @@ def _plan(config: TrainConfig, store: Store) -> _Run:
     unused = set(OPTIONAL_SETTINGS) - set(method.settings)
     # AIRL's log_probability came later: at its default, its runs keep their fingerprints
     plain = {k: v for k, v in config_dict(config, left_out_when_default=("airl.log_probability",)).items()
-             if k not in unused} | {
+             if k not in unused and k != "accept_flagged_alpha"} | {  # a permission, not a setting
         "annotation": annotation.ref, "name": name, "alpha_used": alpha, "alpha_estimate": estimate.ref if estimate else None}
     if initial is not None:
         plain["initial_reward"] = initial.ref

@@ -41,6 +41,8 @@ class Task:
         stage: one of :data:`STAGES`.
         depends: the key of the task whose artifact this one reads (none for demonstrators).
         env_id, alpha, method, estimator, epsilon, seeds: the cell's coordinates that apply.
+        annotation_seed: an annotation's (and its estimates') seed, where it is not the spec's
+            ``data_seed`` (Figure 3's further annotations).
     """
 
     key: str
@@ -52,6 +54,7 @@ class Task:
     estimator: str | None = None
     epsilon: float = 0.0
     seeds: tuple[int, ...] = ()
+    annotation_seed: int | None = None
 
 
 @dataclass
@@ -89,6 +92,12 @@ def expand(spec: SweepSpec) -> list[Task]:
             tasks.append(annotation)
             tasks += [Task(f"estimate {env_id} α={alpha:g} {estimator}", "estimate", annotation.key, env_id, alpha,
                            estimator=estimator) for estimator in spec.estimators]
+            for seed in range(spec.data_seed + 1, spec.data_seed + spec.estimate_seeds):  # Figure 3's further draws
+                drawn = Task(f"annotation {env_id} α={alpha:g} seed={seed}", "annotation", pool.key, env_id, alpha,
+                             annotation_seed=seed)
+                tasks += [drawn] + [Task(f"estimate {env_id} α={alpha:g} {estimator} seed={seed}", "estimate", drawn.key,
+                                         env_id, alpha, estimator=estimator, annotation_seed=seed)
+                                    for estimator in spec.estimators]
             cells = [(method, 0.0) for method in spec.methods]
             if alpha in spec.figure4_alphas:
                 cells += [(registry.NOISY_ALPHA, epsilon) for epsilon in spec.noise if epsilon != 0.0]
@@ -126,7 +135,7 @@ def execute(task: Task, spec: SweepSpec, store: Store, parent: str | None) -> Ou
 
 
 def _execute(task: Task, spec: SweepSpec, store: Store, parent: str | None) -> Outcome:
-    seed = spec.data_seed
+    seed = spec.data_seed if task.annotation_seed is None else task.annotation_seed
     if task.stage == "demonstrators":
         named = dict(spec.demonstrators).get(task.env_id)
         if named is not None:

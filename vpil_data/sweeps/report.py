@@ -25,6 +25,7 @@ from vpil_data.mpe.algorithm1 import DIRECTIONS
 from vpil_data.sweeps.grid import STAGES, Outcome, Task
 from vpil_data.sweeps.runner import Journal, lookup
 from vpil_data.sweeps.spec import PAPER_STEPS, SweepSpec
+from vpil_data.stages.estimate_alpha import PAIRS
 
 
 def plan_table(tasks: list[Task], outcomes: dict[str, Outcome]) -> RowTable:
@@ -161,9 +162,12 @@ def gather(store: Store, name: str) -> SweepReport:
     for t in tasks:
         if t.stage == "estimate" and outcomes[t.key].status == "done":
             metrics = AlphaEstimate.resolve(store, outcomes[t.key].ref).metrics
-            for direction in DIRECTIONS:
+            # the pair count has no direction: one reading, "count"
+            readings = {"count": metrics.alpha} if metrics.estimator == PAIRS else \
+                {direction: metrics.alpha_of(direction) for direction in DIRECTIONS}
+            for direction, alpha_hat in readings.items():
                 estimates.setdefault(t.env_id, {}).setdefault(t.estimator, {}).setdefault(direction, []).append(
-                    (t.alpha, metrics.alpha_of(direction)))
+                    (t.alpha, alpha_hat))
     return SweepReport(spec, tasks, outcomes, failures, table, cells, curves, estimates, fractions, store)
 
 
@@ -254,8 +258,12 @@ def _figures(report: SweepReport, folder: Path) -> list[tuple[str, str]]:
         made.append((name, f"Learning curves, {env_id}, α = {alpha:g}: mean over seeds, band from lowest to highest"))
     for env_id, estimates in report.estimates.items():
         name = f"figure3-{slug(env_id)}.png"
+        draws = report.spec.estimate_seeds
         plots.alpha_estimates(folder / name, estimates, f"Figure 3 on {env_id}")
-        made.append((name, f"Figure 3 on {env_id}: α̂ under and over against α; thrown-data ratio differences"))
+        spread = (f"the mean of {draws} annotations per α, band from their 10th to their 90th percentile"
+                  if draws > 1 else "one annotation per α")
+        made.append((name, f"Figure 3 on {env_id}: α̂ against α (under and over; count: the pair count), {spread}; "
+                           "thrown-data ratio differences of the mean"))
     if report.noise:
         plots.noise_robustness(folder / "figure4.png", {k: [(e, f) for e, _, f in v] for k, v in report.noise.items()},
                                "Figure 4: COMPILER given α + ε")

@@ -14,6 +14,7 @@ Figure 4's α noise), read from TOML into a frozen dataclass.
 
     [figure3]                      # α̂ against α: each estimator, both directions, every α
     estimators = ["bbe", "km1"]
+    seeds = 20                     # annotations per α (seeds data_seed, data_seed + 1, ...)
 
     [figure4]                      # COMPILER given α + ε
     alphas = [0.3]
@@ -49,6 +50,10 @@ from vpil_data.stages.annotate import MODES, AnnotateConfig
 from vpil_data.configs import build, check_types
 from vpil_data.imitation import registry
 from vpil_data.stages.train import TrainConfig
+from vpil_data.stages.estimate_alpha import PAIRS
+
+MAX_ESTIMATE_SEEDS = 200
+"""Figure 3's annotations per α at most (each an annotation and its estimates)."""
 
 # TrainConfig fields a spec may set per method (the rest the sweep sets itself).
 _TRAIN_OPTIONS = {f.name for f in dataclasses.fields(TrainConfig)} - {
@@ -71,7 +76,11 @@ class SweepSpec:
         n_trajectories: N, the annotated pool size.
         mode: the annotator (``pairwise``, ``expected``, ``expected-split``).
         flip_rate: probability that the annotator gets a distinguishable pair wrong.
-        estimators: Figure 3: mixture-proportion estimators run in both directions at every α.
+        estimators: Figure 3: estimators run at every α: Algorithm 1's mixture-proportion
+            estimators (both directions) or ``pairs`` (the pair count).
+        estimate_seeds: Figure 3: annotations per α it estimates (``[figure3] seeds``), with
+            annotation seeds ``data_seed``, ``data_seed + 1``, …; the first is the one the
+            learners train on. The figure shows their mean and spread.
         noise: Figure 4: ε of COMPILER trained with α + ε.
         noise_alphas: the α that Figure 4's runs use (the paper: 0.5); default every α.
         method_options: per method, :class:`TrainConfig` fields (``alpha_protocol``, ``objective``, ...).
@@ -96,6 +105,7 @@ class SweepSpec:
     mode: str = "pairwise"
     flip_rate: float = 0.0
     estimators: tuple[str, ...] = ()
+    estimate_seeds: int = 1
     noise: tuple[float, ...] = ()
     noise_alphas: tuple[float, ...] = ()
     method_options: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = field(default=())
@@ -162,9 +172,14 @@ class SweepSpec:
         for method in self.methods:
             if method not in registry.names():
                 raise InputError(f"sweep {self.name}: unknown method {method!r}: choose from {', '.join(registry.names())}")
+        figure3_estimators = (PAIRS, *ESTIMATORS)
         for estimator in self.estimators:
-            if estimator not in ESTIMATORS:
-                raise InputError(f"sweep {self.name}: unknown estimator {estimator!r}: choose from {', '.join(ESTIMATORS)}")
+            if estimator not in figure3_estimators:
+                raise InputError(f"sweep {self.name}: unknown estimator {estimator!r}: choose from "
+                                 f"{', '.join(figure3_estimators)}")
+        if not 1 <= self.estimate_seeds <= MAX_ESTIMATE_SEEDS:
+            raise InputError(f"sweep {self.name}: figure3.seeds must be from 1 to {MAX_ESTIMATE_SEEDS}, "
+                             f"got {self.estimate_seeds}")
         if self.mode not in MODES:
             raise InputError(f"sweep {self.name}: unknown mode {self.mode!r}: choose from {', '.join(MODES)}")
         for alpha in self.noise_alphas:
@@ -225,7 +240,7 @@ def _unordered(spec: SweepSpec) -> dict[str, Any]:
     return data
 
 
-_TOP = {f.name for f in dataclasses.fields(SweepSpec)} - {"estimators", "noise", "noise_alphas"}
+_TOP = {f.name for f in dataclasses.fields(SweepSpec)} - {"estimators", "estimate_seeds", "noise", "noise_alphas"}
 NAME_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,100}")
 """A sweep's name: it names a folder of the store (``sweeps/NAME``) and the artifacts' prefixes."""
 
@@ -237,7 +252,7 @@ def check_name(name: str) -> None:
         raise InputError(f"sweep name {shown!r}: use 1 to 100 ASCII letters, digits, '-' and '_'")
 
 
-_TABLES = {"figure3": {"estimators"}, "figure4": {"alphas", "noise"}}
+_TABLES = {"figure3": {"estimators", "seeds"}, "figure4": {"alphas", "noise"}}
 
 
 def from_dict(data: dict[str, Any], origin: str = "spec") -> SweepSpec:
@@ -267,6 +282,7 @@ def from_dict(data: dict[str, Any], origin: str = "spec") -> SweepSpec:
             steps_per_env=tuple(sorted((e, _integer(s, f"steps_per_env.{e}"))
                                        for e, s in _table(data.get("steps_per_env", {}), "steps_per_env").items())),
             estimators=_strings(figure3.get("estimators", []), "figure3.estimators"),
+            estimate_seeds=_integer(figure3.get("seeds", 1), "figure3.seeds"),
             noise=_floats(figure4.get("noise", []), "figure4.noise"),
             noise_alphas=_floats(figure4.get("alphas", []), "figure4.alphas"),
             method_options=tuple(sorted((m, tuple(sorted(_dotted(_table(o, f"method_options.{m}")).items())))
