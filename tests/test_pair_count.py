@@ -76,7 +76,7 @@ def test_an_uneven_tier_split_drives_algorithm_1_high_and_the_pair_count_stays_e
     assert found["uneven"] > 0.2 + 0.2
 
 
-@pytest.mark.parametrize("expert_ties", [0, 3, 7])
+@pytest.mark.parametrize("expert_ties", [0, 3, 5])
 def test_the_tied_experts_are_counted_whole(expert_ties):
     pairs = ([("expert", "non-expert-1", True)] * 12 + [("expert", "expert", False)] * expert_ties
              + [("non-expert-1", "non-expert-2", False)] * (30 - expert_ties))
@@ -114,11 +114,17 @@ def test_an_annotator_who_splits_non_expert_tiers_is_flagged():
     assert any("non-expert tiers apart" in flag for flag in pair_count.pair_flags(counted))
 
 
-def test_no_decided_pair_is_a_clipped_guess_and_a_fold_without_one_an_error():
-    pairs = [("non-expert-1", "non-expert-2", False)] * 10
-    plus, minus, records, _ = annotated(pairs)
-    with pytest.raises(InputError, match="no decided pair to train on"):
-        count(plus, minus, records)
+def test_no_decided_pair_is_a_clipped_guess_and_too_few_leave_the_ties_unclassified():
+    plus, minus, records, _ = annotated([("non-expert-1", "non-expert-2", False)] * 10)
+    counted = count(plus, minus, records)
+    assert counted["clipped"] and counted["alpha"] == 1e-6 and pair_count.is_guess(counted)
+    assert any("no pair was decided" in flag for flag in pair_count.pair_flags(counted))
+    plus, minus, records, realised = annotated([("expert", "non-expert-1", True)] + [("expert", "expert", False)] * 2
+                                               + [("non-expert-1", "non-expert-2", False)] * 7)
+    counted = count(plus, minus, records)  # one decided pair, two folds: a fold's classifier would see no expert
+    assert counted["alpha"] == 1 / 20 and counted["held_out_auc"] is None and pair_count.is_guess(counted)
+    assert any("fewer pairs were decided than there are cross-fitting folds" in flag
+               for flag in pair_count.pair_flags(counted))
     with pytest.raises(InputError, match="records no pairs"):
         count(plus, minus, PairRecords(np.array([], int), np.array([], int), np.array([], bool)))
     absent = dataclasses.replace(records, plus_ids=records.plus_ids + 1000)

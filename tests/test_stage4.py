@@ -9,7 +9,7 @@ import pytest
 
 from vpil_data.artifacts import Store
 from vpil_data.errors import InputError
-from vpil_data.mpe import algorithm1
+from vpil_data.mpe import algorithm1, pair_count
 from vpil_data.mpe.classifier import ClassifierConfig
 from vpil_data.stages import annotate, estimate_alpha, occupancy
 from vpil_data import feedback
@@ -141,7 +141,42 @@ def test_too_small_to_split(pipeline):
     store, _, pool = pipeline
     tiny = annotate.run(annotate.AnnotateConfig(pool.ref, 0.5, 2, seed=0, name="tiny-ann"), store).artifact
     with pytest.raises(InputError, match="at least 2 episodes"):
-        estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(tiny.ref, classifier=SMALL_CLASSIFIER), store)
+        estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(tiny.ref, "bbe", classifier=SMALL_CLASSIFIER), store)
+    counted = estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(tiny.ref, pair_classifier=SMALL_CLASSIFIER),
+                                 store).artifact  # the pair count on its one decided pair: exact, nothing to classify
+    assert counted.metrics.alpha == 0.5 and not counted.is_guess and counted.interval == [0.5, 0.5]
+
+
+def test_auto_counts_the_pairs_of_a_pairwise_annotation_and_runs_algorithm_1_without_them(pipeline, tmp_path):
+    """auto: the pair count where the annotation records pairs, BBE on Γ± where it does not; the
+    pair count never reads the truth, and ``pairs`` on an annotation without pairs is refused."""
+    store, _, pool = pipeline
+    pairwise = annotate.run(annotate.AnnotateConfig(pool.ref, 1 / 3, 6, seed=1, name="auto-pairs"), store).artifact
+    assert Annotation.of(pairwise).metrics.decided_pairs >= 2  # one per cross-fitting fold at least
+    expected = annotate.run(annotate.AnnotateConfig(pool.ref, 1 / 3, 6, mode="expected", seed=5, name="auto-exp"),
+                            store).artifact
+    counted = estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(pairwise.ref, pair_classifier=SMALL_CLASSIFIER,
+                                                                    name="auto-c"), store).artifact
+    assert counted.estimator == "pairs" and counted.results() == []
+    found = counted.pair_count()
+    metrics = Annotation.of(pairwise).metrics
+    assert (found["pairs"], found["decided"], found["tied"]) == (metrics.pairs, metrics.decided_pairs,
+                                                                 metrics.tied_pairs)
+    assert counted.metrics.alpha == found["alpha"] == (found["decided"] + 2 * found["tied_expert_pairs"]) / 6
+    assert counted.metrics.guess == pair_count.is_guess(found)
+    assert {"pair_count.json", "alpha.png"} <= set(counted.manifest["files"])
+    copy = Store(tmp_path / "copy")
+    shutil.copytree(store.root, copy.root)
+    (copy.resolve(f"annotation/{pairwise.ref}").path / TRUTH_FILE).unlink()
+    blind = estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(pairwise.ref, pair_classifier=SMALL_CLASSIFIER,
+                                                                  name="auto-c"), copy, force=True).artifact
+    assert blind.manifest["files"]["pair_count.json"]["sha256"] == counted.manifest["files"]["pair_count.json"]["sha256"]
+    on_gamma = estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(expected.ref, classifier=SMALL_CLASSIFIER,
+                                                                     name="auto-e"), store).artifact
+    assert on_gamma.estimator == "bbe" and on_gamma.results()[0]["direction"] == "under"
+    with pytest.raises(InputError, match="records no pairs .*--estimator bbe"):
+        estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(expected.ref, "pairs"), store)
+    assert estimate_alpha.protocol_config("paper", pairwise.ref).estimator == "bbe"  # Algorithm 1 as printed
 
 
 def synthetic_gamma(experts_plus=20, experts_minus=4, per_side=40, expert_length=100, other_length=20, seed=0,

@@ -44,7 +44,7 @@ from statistics import NormalDist
 import numpy as np
 
 from vpil_data.errors import InputError
-from vpil_data.mpe.algorithm1 import INTERVAL_LEVEL, MAX_INTERVAL_WIDTH, GammaSide, auc, balanced_rows, episode_folds
+from vpil_data.mpe.algorithm1 import INTERVAL_LEVEL, MAX_INTERVAL_WIDTH, GammaSide, auc, balanced_rows
 from vpil_data.mpe.classifier import ClassifierConfig, train_classifier
 
 PAIR_CLASSIFIER = ClassifierConfig(hidden=(256, 256), max_train_per_side=2_000)
@@ -106,8 +106,8 @@ def estimate(gamma_plus: GammaSide, gamma_minus: GammaSide, pairs: PairRecords,
         held-out score.
 
     Raises:
-        InputError: no pairs, an episode of a pair missing from Γ±, non-finite features, too
-            few episodes to cross-fit, or no decided pair on a fold's training side.
+        InputError: no pairs, an episode of a pair missing from Γ±, non-finite features, or
+            too few episodes to cross-fit.
     """
     n_pairs = len(pairs.decided)
     if n_pairs == 0:
@@ -118,24 +118,32 @@ def estimate(gamma_plus: GammaSide, gamma_minus: GammaSide, pairs: PairRecords,
     if missing:
         raise InputError(f"pair records name episode {min(missing)}, which is in neither Γ+ nor Γ−")
     rng = np.random.default_rng([settings.seed, 2])
-    scores = _held_out_scores(episode_ids, features, pairs, settings, rng)
-    score = lambda ids: np.array([scores[i] for i in ids.tolist()], dtype=np.float64)  # noqa: E731
     decided, tied = pairs.decided.astype(bool), ~pairs.decided.astype(bool)
-    expert_side, other_side = score(pairs.plus_ids[decided]), score(pairs.minus_ids[decided])
-    tied_scores = np.stack([score(pairs.plus_ids[tied]), score(pairs.minus_ids[tied])], axis=1)
     n_decided, n_tied = int(decided.sum()), int(tied.sum())
+    # fewer decided pairs than folds leave a fold's classifier without an expert: ties unclassified
+    classified = n_decided >= settings.folds
+    scores = _held_out_scores(episode_ids, features, pairs, settings, rng) if classified else {}
+    score = lambda ids: np.array([scores[i] for i in ids.tolist()], dtype=np.float64)  # noqa: E731
+    if classified:
+        expert_side, other_side = score(pairs.plus_ids[decided]), score(pairs.minus_ids[decided])
+        tied_scores = np.stack([score(pairs.plus_ids[tied]), score(pairs.minus_ids[tied])], axis=1)
+    else:
+        expert_side = other_side = np.zeros(0)
+        tied_scores = np.zeros((n_tied, 2))
     share = tied_expert_share(expert_side, other_side, tied_scores.reshape(-1))
     tied_experts = int(round(float(np.clip(share, 0, 1)) * n_tied)) if n_tied else 0
     raw_alpha = (n_decided + 2 * tied_experts) / (2 * n_pairs)
     result = {
         "alpha": max(raw_alpha, 1e-6), "clipped": raw_alpha <= 0, "pairs": n_pairs, "decided": n_decided,
         "tied": n_tied, "tied_expert_pairs": tied_experts, "tied_expert_share": share,
-        "mean_score_expert_side": float(expert_side.mean()) if n_decided else None,
-        "mean_score_other_side": float(other_side.mean()) if n_decided else None,
-        "mean_score_tied": float(tied_scores.mean()) if n_tied else None,
-        "held_out_auc": auc(expert_side, other_side) if n_decided else None,
+        "mean_score_expert_side": float(expert_side.mean()) if classified else None,
+        "mean_score_other_side": float(other_side.mean()) if classified else None,
+        "mean_score_tied": float(tied_scores.mean()) if classified and n_tied else None,
+        "held_out_auc": auc(expert_side, other_side) if classified else None,
         "episode_scores": {"episode_id": sorted(scores), "score": [scores[i] for i in sorted(scores)]},
     }
+    if not classified and n_tied:
+        return result | {"alpha_interval": None, "interval_level": INTERVAL_LEVEL}
     return result | count_interval(expert_side, other_side, tied_scores, n_decided)
 
 
@@ -193,8 +201,10 @@ def pair_flags(result: dict) -> list[str]:
     if result["clipped"]:
         flags.append("no pair was decided, so no expert was found: α̂ is a guess (annotate more pairs)")
     if result["tied"] and not np.isfinite(result["tied_expert_share"]):
-        flags.append("the decided pairs' two sides do not separate, so the ties were not classified: α̂ counts "
-                     "the decided pairs only (annotate more pairs, or use more distinct tiers)")
+        why = ("the decided pairs' two sides do not separate" if result["held_out_auc"] is not None else
+               "fewer pairs were decided than there are cross-fitting folds")
+        flags.append(f"{why}, so the ties were not classified: α̂ counts the decided pairs only (annotate more "
+                     "pairs, or use more distinct tiers)")
     auc_value = result["held_out_auc"]
     if auc_value is not None and result["tied"] and auc_value < MIN_SEPARATING_AUC:
         flags.append(f"the decided pairs' Γ+ and Γ− sides barely separate (held-out AUC {auc_value:.2f} < "
@@ -255,6 +265,16 @@ def _episode_rows(gamma_plus: GammaSide, gamma_minus: GammaSide) -> tuple[np.nda
     return ids[keep], features[keep]
 
 
+def _stratified_folds(episodes: np.ndarray, positives: set[int], folds: int, rng: np.random.Generator) -> dict[int, int]:
+    """Per episode its cross-fitting fold: the decided pairs' Γ+ episodes dealt round the folds
+    first, then the others, so every fold's classifier has positives when D ≥ folds."""
+    if len(episodes) < folds:
+        raise InputError(f"the pairs need at least {folds} episodes to cross-fit, got {len(episodes)}")
+    first = rng.permutation([e for e in episodes.tolist() if e in positives]).tolist()
+    rest = rng.permutation([e for e in episodes.tolist() if e not in positives]).tolist()
+    return {episode: k % folds for k, episode in enumerate(first + rest)}
+
+
 def _held_out_scores(episode_ids: np.ndarray, features: np.ndarray, pairs: PairRecords,
                      settings: PairCountSettings, rng: np.random.Generator) -> dict[int, float]:
     """Per episode, the mean P(expert | s, a) of its drawn rows, from the classifier fitted on the
@@ -268,10 +288,10 @@ def _held_out_scores(episode_ids: np.ndarray, features: np.ndarray, pairs: PairR
     decided experts they are counted against."""
     rows = balanced_rows(episode_ids, settings.per_episode, rng)
     ids, x = episode_ids[rows], features[rows]
-    fold = episode_folds(ids, settings.folds, rng)
-    fold_of = dict(zip(ids.tolist(), fold.tolist()))
-    rows_of = {e: np.flatnonzero(ids == e) for e in np.unique(ids).tolist()}
     decided = pairs.decided.astype(bool)
+    fold_of = _stratified_folds(np.unique(ids), set(pairs.plus_ids[decided].tolist()), settings.folds, rng)
+    fold = np.array([fold_of[e] for e in ids.tolist()], dtype=np.int64)
+    rows_of = {e: np.flatnonzero(ids == e) for e in np.unique(ids).tolist()}
     scores: dict[int, float] = {}
     for k in range(settings.folds):
         train = lambda ids: [rows_of[e] for e in ids.tolist() if fold_of[e] != k]  # noqa: E731

@@ -72,8 +72,9 @@ def pair_count_scores(path: Path, result: dict, pairs) -> None:
     ax = fig.subplots()
     bins = np.linspace(0, 1, 26)
     for label, ids in groups.items():
-        if len(ids):
-            ax.hist([score[i] for i in ids.tolist()], bins=bins, alpha=0.5, label=f"{label} ({len(ids)})")
+        values = [score[i] for i in ids.tolist() if i in score]  # none where the ties were not classified
+        if values:
+            ax.hist(values, bins=bins, alpha=0.5, label=f"{label} ({len(values)})")
     ax.set_xlabel("held-out P(expert | trajectory)"), ax.set_ylabel("trajectories")
     ax.set_title(f"pair count: α̂ = {result['alpha']:.3f} ({result['decided']} decided, "
                  f"{result['tied_expert_pairs']} of {result['tied']} ties expert)", fontsize=9)

@@ -133,7 +133,7 @@ class EstimateAlphaConfig:
         """Algorithm 1's knobs: the fields of the same names (``auto`` and ``pairs`` run Algorithm 1
         with BBE where they fall back to it)."""
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(AlphaSettings)}
-        return AlphaSettings(**values | {"estimator": self.estimator_for(False)})
+        return AlphaSettings(**values | {"estimator": self.estimator if self.estimator in ESTIMATORS else "bbe"})
 
     def pair_count_settings(self) -> PairCountSettings:
         """The pair count's knobs: Algorithm 1's folds, rows per episode and seed, its own classifier."""
