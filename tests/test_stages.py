@@ -181,3 +181,24 @@ def test_collect_bad_input(pipeline):
         collect.run(collect.CollectConfig(trained.ref, episodes=0), store)
     with pytest.raises(InputError, match="unknown demonstrators"):
         collect.run(collect.CollectConfig("missing@1"), store)
+
+
+def test_tier_warnings_say_when_tiers_are_unordered_or_barely_apart(pipeline):
+    from vpil_data.kinds.base import TierSummary
+    from vpil_data.kinds.demonstrators import tier_warnings
+    from vpil_data.report.tables import table1
+
+    shipped_hopper = {"non-expert-1": TierSummary(1104.3, 37.0), "non-expert-2": TierSummary(1475.3, 387.1),
+                      "expert": TierSummary(3527.7, 4.3)}
+    assert tier_warnings(shipped_hopper) == []
+    # the short demonstrators: non-expert-2 below non-expert-1, the expert barely above
+    short = {"non-expert-1": TierSummary(500.0, 50.0), "non-expert-2": TierSummary(300.0, 40.0),
+             "expert": TierSummary(520.0, 100.0)}
+    unordered, close = tier_warnings(short)
+    assert unordered.startswith("tiers not ordered by return: non-expert-2 (300.0) is not above non-expert-1")
+    assert close.startswith("tiers barely apart: expert (520.0 ± 100.0) is 0.25 standard deviations above "
+                            "non-expert-1")  # against the best non-expert, not its neighbour
+    _, trained, _ = pipeline
+    assert trained.metrics.tier_warnings == trained.tier_warnings()  # recorded as the stage measured them
+    table = table1([trained])
+    assert ("tiers" in table.columns) == bool(trained.tier_warnings())

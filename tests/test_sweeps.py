@@ -3,6 +3,7 @@ a failing cell stays alone, a dead worker's task runs again."""
 
 import csv
 import dataclasses
+import json
 import os
 import shutil
 import signal
@@ -85,6 +86,27 @@ def test_grid_expands_as_written():
     assert all(t.seeds == (0, 1, 2) for t in by_stage["train"])  # a cell's seeds train together
     config = grid.train_config(spec, noisy[0], "a@1")
     assert config.alpha == pytest.approx(0.5 + noisy[0].epsilon) and config.eval_every == spec.steps // 10
+
+
+def test_figure3_estimates_many_annotation_seeds_per_alpha():
+    """[figure3] seeds = 3: per α the training annotation (data_seed) and two more, each with
+    every estimator; ``pairs`` is one; the spec survives its journal's round trip."""
+    spec = sweep_spec.from_dict({"name": "f3", "envs": ["Hopper-v5"], "alphas": [0.1, 0.3], "methods": ["compiler"],
+                                 "data_seed": 4, "figure3": {"estimators": ["bbe", "pairs"], "seeds": 3}})
+    tasks = grid.expand(spec)
+    annotations = [t for t in tasks if t.stage == "annotation"]
+    estimates = [t for t in tasks if t.stage == "estimate"]
+    assert [(t.alpha, t.annotation_seed) for t in annotations] == [(a, s) for a in (0.1, 0.3) for s in (None, 5, 6)]
+    assert len(estimates) == 2 * 3 * 2 and len({t.key for t in tasks}) == len(tasks)
+    by_key = {t.key: t for t in tasks}
+    assert all(by_key[t.depends].annotation_seed == t.annotation_seed for t in estimates)  # each its own draw
+    train, = [t for t in tasks if t.stage == "train" and t.alpha == 0.1]
+    assert by_key[train.depends].annotation_seed is None  # learners train on the data_seed annotation
+    stored = runner._spec_tables(json.loads(json.dumps(spec.to_dict())))  # as the journal's spec.json holds it
+    assert stored["figure3"] == {"estimators": ["bbe", "pairs"], "seeds": 3}
+    assert sweep_spec.from_dict(stored) == spec
+    with pytest.raises(InputError, match="figure3.seeds must be from 1"):
+        sweep_spec.from_dict({"name": "f3", "envs": ["Hopper-v5"], "alphas": [0.1], "figure3": {"seeds": 0}})
 
 
 @pytest.mark.parametrize("change, message", [
@@ -370,7 +392,7 @@ def reported(pipeline, tmp_path_factory):
     """A finished sweep (two α, two methods, two seeds, Figure 3 and 4 cells) and its report."""
     store, _, _ = pipeline
     spec = _spec(name="reported", alphas=[0.5, 0.25], methods=["compiler", "bc"], seeds=[0, 1],
-                 figure3={"estimators": ["bbe"]}, figure4={"alphas": [0.25], "noise": [0.1]})
+                 figure3={"estimators": ["bbe", "pairs"], "seeds": 2}, figure4={"alphas": [0.25], "noise": [0.1]})
     runner.run(spec, store, InlineBackend())
     report = sweep_report.gather(store, "reported")
     return store, spec, report, sweep_report.write(report, tmp_path_factory.mktemp("report") / "report")
@@ -390,6 +412,9 @@ def test_report_of_a_sweep_from_the_store_alone(reported, tmp_path):
              for ref in report.outcomes["train InvertedPendulum-v5 α=0.5 compiler seeds=0,1"].refs.values()]
     assert compiler.wall_time_s in walls  # the two seeds trained together: their batch counts once
     assert sorted(report.estimates["InvertedPendulum-v5"]["bbe"]) == ["over", "under"]
+    assert list(report.estimates["InvertedPendulum-v5"]["pairs"]) == ["count"]  # the pair count has no direction
+    under = report.estimates["InvertedPendulum-v5"]["bbe"]["under"]
+    assert sorted(a for a, _ in under) == [0.25, 0.25, 0.5, 0.5]  # two annotations per α
     assert [e for e, _, _ in report.noise["InvertedPendulum-v5 α=0.25"]] == [0.0, 0.1]
     (_, at_0, one), (_, at_eps, fraction) = report.noise["InvertedPendulum-v5 α=0.25"]
     assert at_0 <= 0 or (one == 1.0 and fraction == pytest.approx(at_eps / at_0))

@@ -110,6 +110,25 @@ def test_compiler_e_never_reads_the_truth(pipeline, annotation, tmp_path):
     assert blind.manifest["files"]["policy.pt"]["sha256"] == art.manifest["files"]["policy.pt"]["sha256"]
 
 
+def test_compiler_e_refuses_a_guessed_alpha_unless_told(pipeline):
+    """An estimate that calls itself a guess (here: no pair decided, α̂ clipped) is refused with one
+    line naming its flags, exit 2; --accept-flagged-alpha trains on it and leaves no trace in
+    the config, since it changes whether a run starts, not what it computes."""
+    store, _, pool = pipeline
+    tied = annotate.run(annotate.AnnotateConfig(pool.ref, 0.5, 4, seed=1, name="all-tied"), store).artifact
+    assert Annotation.of(tied).metrics.decided_pairs == 0
+    estimate = estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(tied.ref), store).artifact
+    assert estimate.is_guess and estimate.metrics.clipped
+    with pytest.raises(InputError, match=r"will not train on alpha-estimate .* is a guess \(no pair was decided"):
+        train.run(tiny_train(tied, "compiler-e", alpha_estimate=estimate.ref), store)
+    assert_bad_input(vpil(store.root, "train", "--annotation", tied.ref, "--method", "compiler-e", "--alpha-estimate",
+                          estimate.ref, "--steps", "512"), "--accept-flagged-alpha")
+    accepted = train.run(tiny_train(tied, "compiler-e", alpha_estimate=estimate.ref, accept_flagged_alpha=True),
+                         store).artifact
+    assert accepted.metrics.alpha == estimate.metrics.alpha and accepted.metrics.alpha_flags == estimate.flags
+    assert "accept_flagged_alpha" not in accepted.manifest["config"]
+
+
 def test_gail_expert_learns_from_the_pools_expert_tier(pipeline, annotation):
     """The skyline's demonstrations: as many expert-tier episodes of the pool as Γ+ has
     trajectories (not only the experts inside Γ±), drawn by the seed."""

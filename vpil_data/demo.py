@@ -113,19 +113,24 @@ def demonstrators(config: DemoConfig, store: Store, progress: Progress) -> api.S
     return api.demonstrators_for(config.env_id, config.budget.demonstrator_steps, config.seed, store, progress)
 
 
+def alpha_stages(config: DemoConfig, store: Store, progress: Progress = no_progress) -> tuple[api.StageResult, ...]:
+    """The demo's demonstrators, pool, annotation and α estimate (what benchmarks/demo_alpha.py checks)."""
+    trained = demonstrators(config, store, progress)
+    pool = api.run(api.CollectConfig(trained.artifact.ref, config.episodes or config.budget.episodes, seed=config.seed),
+                   store, progress)
+    annotated = api.run(api.AnnotateConfig(pool.artifact.ref, config.alpha, 100, seed=config.seed), store, progress)
+    estimated = api.run(protocol_config("measured", annotated.artifact.ref, seed=config.seed, directions=DIRECTIONS,
+                                        max_train_per_side=2_000), store, progress)  # Algorithm 1's network, less data
+    return trained, pool, annotated, estimated
+
+
 def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> DemoSummary:
     store.refuse_output_inside(config.plot_path, "--plot")
     if config.plot_path.exists():
         raise InputError(f"--plot {config.plot_path} already exists: give another path or remove it")
-    budget = config.budget
-    steps = config.steps or budget.imitation_steps
-    trained = demonstrators(config, store, progress)
-    pool = api.run(api.CollectConfig(trained.artifact.ref, config.episodes or budget.episodes, seed=config.seed),
-                   store, progress)
-    annotated = api.run(api.AnnotateConfig(pool.artifact.ref, config.alpha, 100, seed=config.seed), store, progress)
+    steps = config.steps or config.budget.imitation_steps
+    trained, pool, annotated, estimated = alpha_stages(config, store, progress)
     occupied = api.run(api.OccupancyConfig(annotated.artifact.ref), store, progress)
-    estimated = api.run(protocol_config("measured", annotated.artifact.ref, seed=config.seed, directions=DIRECTIONS,
-                                        max_train_per_side=2_000), store, progress)  # the paper's network, less data
     policies = [api.run(api.TrainConfig(annotated.artifact.ref, method, steps=steps,
                                         eval_every=max(1, steps // 10), seed=config.seed,
                                         alpha_estimate=estimated.artifact.ref if api.method(method).alpha == ESTIMATED
@@ -140,11 +145,11 @@ def run(config: DemoConfig, store: Store, progress: Progress = no_progress) -> D
     summary.tables.append(annotation_table(annotated.artifact))
     truth = annotated.artifact.truth()  # evaluation: the estimate never saw this
     m = estimated.artifact.metrics
-    low, high = m.alpha_interval
-    summary.tables.append(RowTable("expert ratio", ["true α", "realised α", "α̂ under (BBE)", "95 % interval",
-                                                    "α̂ over (BBE)"],
-                                   [[f"{config.alpha:.3f}", f"{truth['realised_alpha']:.3f}", f"{m.alpha_under:.3f}",
-                                     f"{low:.3f}–{high:.3f}", f"{m.alpha_over:.3f}"]]))
+    interval = "—" if m.alpha_interval is None else "–".join(f"{end:.3f}" for end in m.alpha_interval)
+    over = [] if m.alpha_over is None else [("α̂ over", f"{m.alpha_over:.3f}")]  # Algorithm 1's second reading
+    columns = [("true α", f"{config.alpha:.3f}"), ("realised α", f"{truth['realised_alpha']:.3f}"),
+               (f"α̂ ({estimated.artifact.estimator})", f"{m.alpha:.3f}"), ("95 % interval", interval), *over]
+    summary.tables.append(RowTable("expert ratio", [c for c, _ in columns], [[v for _, v in columns]]))
     summary.lines += [f"warning: {flag}" for flag in estimated.artifact.flags]
     summary.tables.append(policy_table(learned))
     summary.tables.append(outcome_table(config.alpha, estimated.artifact.alpha, learned, tiers))

@@ -131,7 +131,7 @@ def estimate(gamma_plus: GammaSide, gamma_minus: GammaSide, pairs: PairRecords,
         expert_side = other_side = np.zeros(0)
         tied_scores = np.zeros((n_tied, 2))
     share = tied_expert_share(expert_side, other_side, tied_scores.reshape(-1))
-    tied_experts = int(round(float(np.clip(share, 0, 1)) * n_tied)) if n_tied else 0
+    tied_experts = int(round(float(np.clip(share, 0, 1)) * n_tied)) if n_tied and np.isfinite(share) else 0
     raw_alpha = (n_decided + 2 * tied_experts) / (2 * n_pairs)
     result = {
         "alpha": max(raw_alpha, 1e-6), "clipped": raw_alpha <= 0, "pairs": n_pairs, "decided": n_decided,
