@@ -5,6 +5,7 @@
     python benchmarks/alpha_distribution.py --store S --annotator flips                # ε = 0.1 flips
     python benchmarks/alpha_distribution.py --store S --annotator tiers                # tells NE tiers apart
     python benchmarks/alpha_distribution.py --report                                   # tables + plots
+    python benchmarks/alpha_distribution.py --store S --fold-check 6                   # is the tail the folds'?
 
 For each shipped env (pools of `vpil collect --episodes 100`, one per builtin demonstrators),
 N, α and annotation seed: `vpil annotate` (pairwise, the seed draws the pool and the pairs),
@@ -104,6 +105,25 @@ def run_one(store: Store, env: str, n: int, alpha: float, seed: int, estimator: 
             "flags": m.flags, "held_out_auc": m.held_out_auc, "decided_pairs": m.decided_pairs,
             "tier_split": tier_split(annotation), "seconds": m.wall_time_s,
             "wall_s": round(time.perf_counter() - start, 1)}
+
+
+def fold_check(store: Store, runs: list[dict], worst: int, seeds: int) -> list[dict]:
+    """Algorithm 1 (BBE) re-run on its ``worst`` annotations with ``seeds`` other estimate seeds:
+    new folds, classifier draws and rows, the same Γ±. An error that stays is the data's, not the
+    folds'."""
+    bbe = sorted((r for r in runs if r["estimator"] == "bbe" and r["annotator"] == "vague"),
+                 key=lambda r: -r["error"])[:worst]
+    checked = []
+    for r in bbe:
+        name = f"dist-vague-{r['env']}-n{r['n']}-a{r['alpha']}-s{r['seed']}"
+        errors = []
+        for k in range(1, seeds + 1):
+            config = estimate_alpha.protocol_config("measured", f"{name}@1", seed=1000 + k, estimator="bbe",
+                                                    name=f"{name}-bbe-refit")
+            errors.append(abs(estimate_alpha.run(config, store).artifact.metrics.alpha - r["realised_alpha"]))
+        checked.append({"annotation": name, "error": r["error"], "refit_errors": errors})
+        print(json.dumps(checked[-1]), flush=True)
+    return checked
 
 
 def key(run: dict) -> tuple:
@@ -220,8 +240,14 @@ def main() -> None:
     parser.add_argument("--estimators", nargs="+", default=["auto"])
     parser.add_argument("--annotator", choices=ANNOTATORS, default="vague")
     parser.add_argument("--report", action="store_true", help="summarise the log: tables and plots")
+    parser.add_argument("--fold-check", type=int, metavar="K", help="re-run BBE on its K worst annotations with "
+                        "3 other estimate seeds (folds, classifier draws) and write alpha_distribution_folds.json")
     args = parser.parse_args()
     done = [json.loads(line) for line in LOG.read_text().splitlines()] if LOG.exists() else []
+    if args.fold_check:
+        checked = fold_check(Store(args.store), done, args.fold_check, 3)
+        (RESULTS / "alpha_distribution_folds.json").write_text(json.dumps(checked, indent=1) + "\n")
+        return
     if args.report:
         report(done)
         return

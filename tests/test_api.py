@@ -25,8 +25,8 @@ def test_the_guides_python_example_runs(tmp_path, monkeypatch, capsys):
     assert isinstance(namespace["policy"], Policy) and isinstance(namespace["estimate"], AlphaEstimate)
     # a second run of the same settings reuses every artifact
     again = namespace["vpil"].train(namespace["store"], annotation=namespace["annotation"], method="compiler-e",
-                                    alpha_estimate=namespace["estimate"], steps=10_000, eval_every=5_000,
-                                    eval_episodes=3)
+                                    alpha_estimate=namespace["estimate"], accept_flagged_alpha=True, steps=10_000,
+                                    eval_every=5_000, eval_episodes=3)
     assert again == namespace["policy"]
 
 
@@ -41,7 +41,9 @@ def test_compiler_e_without_an_estimate_is_composed_above_the_stage(pipeline):
 
     store, _, pool = pipeline
     annotation = api.annotate(store, pool=pool, alpha=0.3333, n_trajectories=6, name="api-composed")
-    settings = dict(method="compiler-e", steps=512, eval_every=512, eval_episodes=2, adversarial=TINY)
+    # six trajectories: the α̂ is a guess, trained on because told to (what is tested is the composition)
+    settings = dict(method="compiler-e", steps=512, eval_every=512, eval_episodes=2, adversarial=TINY,
+                    accept_flagged_alpha=True)
     with pytest.raises(InputError, match="alpha-estimate"):
         train.run(api.TrainConfig(annotation.ref, **settings), store)
     policy = api.train(store, annotation=annotation, **settings)

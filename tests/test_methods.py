@@ -67,7 +67,8 @@ def test_a_method_fingerprints_exactly_the_settings_it_reads(pipeline, annotatio
     estimate, airl_runs = prerequisites
     record = registry.get(method)
     base = tiny_train(annotation, method, alpha_estimate=estimate if record.alpha == "estimated" else None,
-                      initial_reward=airl_runs[0] if record.starts_from else None)
+                      initial_reward=airl_runs[0] if record.starts_from else None,
+                      accept_flagged_alpha=True)  # the tiny annotation's α̂ is a guess
     fingerprint = lambda config: train._plan(config, store).fingerprint  # noqa: E731
     first = fingerprint(base)
     for setting, value in [*CHANGED.items(), ("initial_reward", airl_runs[1])]:
