@@ -167,29 +167,60 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def per_alpha(rows: list[dict], annotator: str, estimator: str, n: int) -> str:
+    """Per env and α: mean, 95th percentile and maximum of the error and the coverage, for one
+    (annotator, estimator, N)."""
+    chosen = [r for r in rows if (r["annotator"], r["estimator"], r["n"]) == (annotator, estimator, n)
+              and r["alpha"] != "all"]
+    envs, alphas = sorted({r["env"] for r in chosen}), sorted({r["alpha"] for r in chosen})
+    if not chosen:
+        return ""
+    lines = [f"{annotator} annotator, {estimator}, N = {n}: mean / p95 / max of |α̂ − realised α|, coverage",
+             "", "| env | " + " | ".join(f"α = {a:g}" for a in alphas) + " |", "|---|" + "---|" * len(alphas)]
+    for env in envs:
+        cells = []
+        for alpha in alphas:
+            r = next((r for r in chosen if (r["env"], r["alpha"]) == (env, alpha)), None)
+            coverage = "—" if r is None or r["coverage"] is None else f"{r['coverage']:.0%}"
+            cells.append("—" if r is None else f"{r['mean']:.3f} / {r['p95']:.3f} / {r['max']:.3f}, {coverage} "
+                                               f"({r['runs']})")
+        lines.append(f"| {env} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def report(runs: list[dict]) -> None:
     rows = summarise(runs)
     (RESULTS / "alpha_distribution.json").write_text(json.dumps(
         {"benchmark": "alpha_distribution", "machine": {"platform": platform.platform(), "python": platform.python_version()},
          "summary": rows}, indent=1) + "\n")
     print(markdown(rows))
+    for annotator, estimator, n in sorted({(r["annotator"], r["estimator"], r["n"]) for r in runs}):
+        print("\n" + per_alpha(rows, annotator, estimator, n))
     for annotator in sorted({r["annotator"] for r in runs}):
         chosen = [r for r in runs if r["annotator"] == annotator]
         plot_distribution(RESULTS / f"alpha_distribution_{annotator}.png", chosen, annotator)
     bbe = [r for r in runs if r["estimator"] == "bbe" and r["annotator"] == "vague"]
     if bbe:
         plot_cause(RESULTS / "alpha_distribution_cause.png", bbe)
+    for env in sorted({r["env"] for r in runs}):  # Figure 3 as `vpil report` draws it, from these seeds
+        mine = [r for r in runs if r["env"] == env and r["annotator"] == "vague" and r["n"] == 100]
+        estimates = {("pairs" if e == "auto" else e): {"count" if e == "auto" else "under":
+                     [(r["alpha"], r["alpha_hat"]) for r in mine if r["estimator"] == e]}
+                     for e in sorted({r["estimator"] for r in mine})}
+        plots.alpha_estimates(RESULTS / f"alpha_distribution_figure3_{env}.png", estimates,
+                              f"Figure 3 on {env}, N = 100: mean over annotation seeds, 10–90 % band")
 
 
 def plot_distribution(path: Path, runs: list[dict], annotator: str) -> None:
     """Per env and N, α̂ − realised α per α as box plots, one colour per estimator."""
-    panels = sorted({(r["env"], r["n"]) for r in runs})
+    envs, sizes = sorted({r["env"] for r in runs}), sorted({r["n"] for r in runs})
     estimators = sorted({r["estimator"] for r in runs})
     alphas = sorted({r["alpha"] for r in runs})
-    fig = plots.figure((4.2 * len(panels), 3.4))
-    axes = fig.subplots(1, len(panels), squeeze=False)[0]
+    fig = plots.figure((4.2 * len(envs), 3.2 * len(sizes)))
+    grid = fig.subplots(len(sizes), len(envs), squeeze=False)
+    axes = [ax for row in grid for ax in row]
     width = 0.8 / len(estimators)
-    for ax, (env, n) in zip(axes, panels):
+    for ax, (n, env) in zip(axes, [(n, env) for n in sizes for env in envs]):
         for k, estimator in enumerate(estimators):
             data = [[r["alpha_hat"] - r["realised_alpha"] for r in runs if (r["env"], r["n"], r["alpha"],
                      r["estimator"]) == (env, n, a, estimator)] for a in alphas]
@@ -198,16 +229,18 @@ def plot_distribution(path: Path, runs: list[dict], annotator: str) -> None:
             if not kept:
                 continue
             box = ax.boxplot([d for _, d in kept], positions=[w for w, _ in kept], widths=width * 0.9,
-                             patch_artist=True, whis=(5, 95), flierprops={"markersize": 3})
+                             patch_artist=True, whis=(5, 95), flierprops={"markersize": 3},
+                             medianprops={"color": "k"})
             colour = f"C{k}"
             for patch in box["boxes"]:
                 patch.set_facecolor(colour), patch.set_alpha(0.6)
-            ax.plot([], [], color=colour, lw=6, alpha=0.6, label=estimator)
+            ax.plot([], [], color=colour, lw=6, alpha=0.6, label="pairs (auto)" if estimator == "auto" else estimator)
         ax.axhline(0, color="k", lw=0.8), ax.axhspan(-0.1, 0.1, color="0.9", zorder=0)
         ax.set_xticks(range(len(alphas)), [f"{a:g}" for a in alphas])
         ax.set_xlabel("α"), ax.set_title(f"{env}, N = {n}", fontsize=10)
         ax.set_ylim(-0.6, 0.6)
-    axes[0].set_ylabel("α̂ − realised α (whiskers 5–95 %)")
+    for row in grid:
+        row[0].set_ylabel("α̂ − realised α (whiskers 5–95 %)")
     axes[0].legend(fontsize=8)
     fig.suptitle(f"{annotator} annotator, pairwise", fontsize=10)
     fig.tight_layout()
