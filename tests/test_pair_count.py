@@ -143,6 +143,7 @@ def test_flips_leave_the_decided_count_and_shrink_the_tie_count():
 
 
 def test_the_same_seed_gives_the_same_count():
-    plus, minus, records, _ = annotated(vague_pairs("even"))
+    plus, minus, records, _ = annotated([("expert", "non-expert-1", True)] * 4 + [("expert", "expert", False)]
+                                        + [("non-expert-1", "non-expert-2", False)] * 5)
     first, again = count(plus, minus, records, seed=3), count(plus, minus, records, seed=3)
     assert first == again
