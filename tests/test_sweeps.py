@@ -391,7 +391,7 @@ def test_journal_ignores_a_torn_last_line_and_refuses_damage(tmp_path):
 def reported(pipeline, tmp_path_factory):
     """A finished sweep (two α, two methods, two seeds, Figure 3 and 4 cells) and its report."""
     store, _, _ = pipeline
-    spec = _spec(name="reported", alphas=[0.5, 0.25], methods=["compiler", "bc"], seeds=[0, 1],
+    spec = _spec(name="reported", alphas=[0.5, 0.25], methods=["compiler", "bc"], seeds=[0, 1], episodes=5, n_trajectories=8,
                  figure3={"estimators": ["bbe", "pairs"], "seeds": 2}, figure4={"alphas": [0.25], "noise": [0.1]})
     runner.run(spec, store, InlineBackend())
     report = sweep_report.gather(store, "reported")
