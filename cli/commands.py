@@ -320,9 +320,10 @@ def _protocol_option(path: str, *declarations: str, **overrides) -> click.Option
 @cli.command("estimate-alpha")
 @config_option(api.EstimateAlphaConfig, "annotation", "--annotation", required=True, help="annotation ref")
 @config_option(api.EstimateAlphaConfig, "protocol", "--protocol",
-               help="named setting: measured (one score per trajectory, one iteration, Adam: the most accurate "
-                    "measured) or paper (Algorithm 1 as printed: per-transition scores, 3 iterations, the paper's "
-                    "decayed SGD); the flags below override its values")
+               help="named setting: measured (the most accurate measured: the pair count where the annotation "
+                    "records pairs, else Algorithm 1 on one score per trajectory, one iteration, Adam) or paper "
+                    "(Algorithm 1 as printed: BBE on per-transition scores, 3 iterations, the paper's decayed "
+                    "SGD); the flags below override its values")
 @_protocol_option("estimator", "--estimator")
 @click.option("--direction", default="under", show_default=True,
               help="under (Γ− inside Γ+, the paper's choice), over (Γ+ inside Γ−), or both; the first is the "
@@ -339,7 +340,8 @@ def _protocol_option(path: str, *declarations: str, **overrides) -> click.Option
 @pass_store
 @handle_errors
 def estimate_alpha_command(store: Store, annotation, protocol, direction, seed, force, **settings) -> None:
-    """Estimate the expert ratio α from Γ+ and Γ− alone (Algorithm 1), with a bootstrap interval."""
+    """Estimate the expert ratio α, with an interval: from the annotation's pairs (the pair count,
+    the default where it has them) or from Γ+ and Γ− alone (Algorithm 1)."""
     directions = api.DIRECTIONS if direction == "both" else (direction,)
     overrides = {key.rsplit("__", 1)[-1]: value for key, value in settings.items()}
     config = api.estimate_alpha_config(protocol, annotation, seed, directions=directions, **overrides)

@@ -256,7 +256,7 @@ def occupancy(store: StoreLike, *, annotation: Input, progress: Progress | None 
 
 def estimate_alpha(store: StoreLike, *, annotation: Input, protocol: str = "measured", seed: int = 0,
                    progress: Progress | None = None, force: bool = False, **settings: Any) -> AlphaEstimate:
-    """Estimate α from Γ± alone (Algorithm 1).
+    """Estimate α: the pair count where the annotation records its pairs, else Algorithm 1 on Γ± alone.
 
     ``protocol`` names a setting (``measured`` or ``paper``, see
     :data:`vpil_data.stages.estimate_alpha.PROTOCOLS`); ``settings`` are fields of

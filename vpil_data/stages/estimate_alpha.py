@@ -70,11 +70,11 @@ class EstimateAlphaConfig:
 
     Attributes:
         annotation: ref of the annotation artifact.
-        estimator: one of :data:`ESTIMATOR_CHOICES`: ``pairs`` counts the annotation's pairs
-            (:mod:`vpil_data.mpe.pair_count`); ``bbe``, ``bbe-reference``, ``km1``, ``km2`` and
-            ``en`` are Algorithm 1's mixture-proportion estimators on Γ± alone; ``auto`` is
-            ``pairs`` where the annotation records pairs, else ``bbe``. The fields below up to
-            ``classifier`` are Algorithm 1's.
+        estimator: ``auto`` (the pair count where the annotation records pairs, else
+            ``bbe``), ``pairs`` (the pair count, :mod:`vpil_data.mpe.pair_count`), or one of
+            Algorithm 1's mixture-proportion estimators on Γ± alone: ``bbe``,
+            ``bbe-reference``, ``km1``, ``km2``, ``en``. (Directions, iterations, selection,
+            score level, classifier and bootstrap are Algorithm 1's settings.)
         directions: ``("under",)``, ``("over",)`` or both; the first is the reported α̂.
         iterations: I, rounds of classifier training and data selection.
         folds: cross-fitting folds: episodes are split into this many folds and each fold
