@@ -22,6 +22,7 @@ from vpil_data.demo import DemoConfig
 from vpil_data.demo import run as run_demo
 from vpil_data.errors import InputError
 from vpil_data.kinds import Demonstrators, Policy, Pool
+from vpil_data.kinds.alpha_estimate import ERROR_COST as ALPHA_ERROR_COST
 from vpil_data.report import inspect as inspect_report
 from vpil_data.sweeps import report as sweep_report
 from vpil_data.sweeps.report import plan_table, tasks_table
@@ -440,6 +441,8 @@ def _report_alpha(artifact: Artifact) -> None:
         err.print(f"α̂ = {m.alpha:.3f}{shown}, estimated with estimate-alpha's {m.alpha_protocol} protocol")
         for flag in m.alpha_flags:
             err.print(f"warning: {flag}", soft_wrap=True)  # one line each, for grep
+        if m.alpha_flags:
+            err.print(f"note: {ALPHA_ERROR_COST}", soft_wrap=True)
 
 
 @cli.command("evaluate")

@@ -110,7 +110,7 @@ def test_compiler_e_never_reads_the_truth(pipeline, annotation, tmp_path):
     assert blind.manifest["files"]["policy.pt"]["sha256"] == art.manifest["files"]["policy.pt"]["sha256"]
 
 
-def test_compiler_e_refuses_a_guessed_alpha_unless_told(pipeline):
+def test_compiler_e_refuses_a_guessed_alpha_unless_told(pipeline, monkeypatch):
     """An estimate that calls itself a guess (here: no pair decided, α̂ clipped) is refused with one
     line naming its flags, exit 2; --accept-flagged-alpha trains on it and leaves no trace in
     the config, since it changes whether a run starts, not what it computes."""
@@ -127,6 +127,14 @@ def test_compiler_e_refuses_a_guessed_alpha_unless_told(pipeline):
                          store).artifact
     assert accepted.metrics.alpha == estimate.metrics.alpha and accepted.metrics.alpha_flags == estimate.flags
     assert "accept_flagged_alpha" not in accepted.manifest["config"]
+    from rich.console import Console
+
+    from vpil_cli import commands
+
+    printed = io.StringIO()
+    monkeypatch.setattr(commands, "err", Console(file=printed, width=400))
+    commands._report_alpha(accepted)  # what vpil train prints of the α̂ it trained on: the flags, then what they cost
+    assert "warning: no pair was decided" in printed.getvalue() and "note: what an α̂ error costs" in printed.getvalue()
 
 
 def test_gail_expert_learns_from_the_pools_expert_tier(pipeline, annotation):
