@@ -20,7 +20,9 @@ def made(pipeline, tmp_path_factory):
     shutil.copytree(store.root, root)
     copy = Store(root)
     annotation = api.annotate(copy, pool=pool.ref, alpha=0.3333, n_trajectories=6, name="faults")
-    estimate = api.estimate_alpha(copy, annotation=annotation, bootstrap_resamples=5, hidden=(16,), max_epochs=2)
+    # Algorithm 1 (its estimate.json and trace.parquet among the files damaged below)
+    estimate = api.estimate_alpha(copy, annotation=annotation, estimator="bbe", bootstrap_resamples=5, hidden=(16,),
+                                  max_epochs=2)
     policy = api.train(copy, annotation=annotation, method="bc", eval_episodes=2, adversarial=TINY)
     return root, trained.ref, pool.ref, annotation.ref, estimate.ref, policy.ref
 
@@ -65,7 +67,8 @@ CONSUMERS = {
     "pool": lambda s, t, p, a, e, pi: api.annotate(s, pool=p.ref, alpha=0.3333, n_trajectories=6, name="from-damaged"),
     "annotation": lambda s, t, p, a, e, pi: api.occupancy(s, annotation=a.ref, name="from-damaged"),
     "alpha-estimate": lambda s, t, p, a, e, pi: api.train(s, annotation=a.ref, method="compiler-e",
-                                                          alpha_estimate=e.ref, steps=512, name="from-damaged"),
+                                                          alpha_estimate=e.ref, accept_flagged_alpha=True, steps=512,
+                                                          name="from-damaged"),
     "policy": lambda s, t, p, a, e, pi: api.evaluate(s, pi, episodes=1),
 }
 DAMAGED = [("demonstrators", "tiers.parquet"), ("demonstrators", "policies/expert.pt"),

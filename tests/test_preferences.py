@@ -197,12 +197,13 @@ def test_settings_a_method_does_not_read_stay_out_of_its_fingerprint(pipeline, a
 def test_compiler_e_km_estimates_alpha_with_the_kernel_mean_estimator(pipeline, annotation):
     store, _, _ = pipeline
     policy = api.train(store, annotation=annotation, method="compiler-e-km", steps=512, eval_every=512,
-                       eval_episodes=2, adversarial=TINY)
+                       eval_episodes=2, adversarial=TINY, accept_flagged_alpha=True)  # a tiny annotation's α̂: a guess
     estimate = AlphaEstimate.resolve(store, policy.config["alpha_estimate"])
     assert estimate.config["estimator"] == "km1" and policy.metrics.alpha == estimate.alpha
-    bbe = api.estimate_alpha(store, annotation=annotation, seed=1)
+    bbe = api.estimate_alpha(store, annotation=annotation, estimator="bbe", seed=1)
     with pytest.raises(InputError, match="made by km1 or km2"):
-        api.train(store, annotation=annotation, method="compiler-e-km", alpha_estimate=bbe, steps=512, adversarial=TINY)
+        api.train(store, annotation=annotation, method="compiler-e-km", alpha_estimate=bbe, steps=512, adversarial=TINY,
+                  accept_flagged_alpha=True)
 
 
 # -- SSRR -------------------------------------------------------------------------------------------

@@ -56,9 +56,9 @@ def resolve_alpha(config: TrainConfig, method: Method, annotation: Annotation, s
         raise InputError(f"{method.name} needs an alpha-estimate of the annotation: give --alpha-estimate, or train "
                          "through vpil train / vpil_data.api.train, which estimates α first")
     estimated = AlphaEstimate.resolve(store, config.alpha_estimate)
-    if method.estimators and estimated.config.get("estimator") not in method.estimators:
+    if method.estimators and estimated.estimator not in method.estimators:
         raise InputError(f"{method.name} needs an alpha-estimate made by {' or '.join(method.estimators)}; "
-                         f"{estimated.ref} was made by {estimated.config.get('estimator')}")
+                         f"{estimated.ref} was made by {estimated.estimator}")
     estimated.check_made_from(annotation)
     if estimated.is_guess and not config.accept_flagged_alpha:
         raise InputError(f"{method.name} will not train on alpha-estimate {estimated.ref}: α̂ = {estimated.alpha:.3f} is "
