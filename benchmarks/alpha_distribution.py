@@ -4,6 +4,7 @@
     python benchmarks/alpha_distribution.py --store S --estimators bbe --seeds 10      # Algorithm 1 alone
     python benchmarks/alpha_distribution.py --store S --annotator flips                # ε = 0.1 flips
     python benchmarks/alpha_distribution.py --store S --annotator tiers                # tells NE tiers apart
+    python benchmarks/alpha_distribution.py --store S --annotator expected --n 100 --seeds 3   # no pairs: BBE
     python benchmarks/alpha_distribution.py --report                                   # tables + plots
     python benchmarks/alpha_distribution.py --store S --fold-check 6                   # is the tail the folds'?
 
@@ -17,7 +18,9 @@ from the annotation's truth file by this benchmark only). Three annotators:
 - `vague` (the paper's): decides exactly the expert–non-expert pairs;
 - `flips`: the same, each decided pair sent the wrong way with probability 0.1 (`--flip-rate`);
 - `tiers`: also tells the non-expert tiers apart (the better tier to Γ+), as a human might;
-  simulated by writing its verdicts as a label file and annotating with `--labels`.
+  simulated by writing its verdicts as a label file and annotating with `--labels`;
+- `expected`: no annotator, the paper's expected-composition protocol (`--mode expected`),
+  which records no pairs: `auto` runs Algorithm 1 with BBE there.
 
 Per run it also records what the cause analysis needs (evaluation only): how unevenly the
 non-expert tiers split between Γ+ and Γ−. Runs append to benchmarks/results/alpha_distribution.jsonl
@@ -44,7 +47,7 @@ from vpil_data.stages import annotate, collect, estimate_alpha
 RESULTS = Path(__file__).parent / "results"
 LOG = RESULTS / "alpha_distribution.jsonl"
 ENVS = ("hopper", "halfcheetah", "swimmer")
-ANNOTATORS = ("vague", "flips", "tiers")
+ANNOTATORS = ("vague", "flips", "tiers", "expected")
 FLIP_RATE = 0.1
 OFF = 0.15
 """An estimate this far from the realised α must carry a flag (the issue's target)."""
@@ -88,7 +91,7 @@ def run_one(store: Store, env: str, n: int, alpha: float, seed: int, estimator: 
         config = annotate.AnnotateConfig(pool.ref, labels=str(labels), seed=seed, name=name)
     else:
         config = annotate.AnnotateConfig(pool.ref, alpha, n, flip_rate=FLIP_RATE if annotator == "flips" else 0.0,
-                                         seed=seed, name=name)
+                                         mode="expected" if annotator == "expected" else "pairwise", seed=seed, name=name)
     annotation = annotate.run(config, store).artifact
     truth = annotation.truth()  # evaluation only: the estimators never read it
     start = time.perf_counter()

@@ -174,6 +174,7 @@ def test_auto_counts_the_pairs_of_a_pairwise_annotation_and_runs_algorithm_1_wit
     on_gamma = estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(expected.ref, classifier=SMALL_CLASSIFIER,
                                                                      name="auto-e"), store).artifact
     assert on_gamma.estimator == "bbe" and on_gamma.results()[0]["direction"] == "under"
+    assert "pair_classifier" not in on_gamma.manifest["config"]  # at its default: older estimates keep fingerprints
     with pytest.raises(InputError, match="records no pairs .*--estimator bbe"):
         estimate_alpha.run(estimate_alpha.EstimateAlphaConfig(expected.ref, "pairs"), store)
     assert estimate_alpha.protocol_config("paper", pairwise.ref).estimator == "bbe"  # Algorithm 1 as printed

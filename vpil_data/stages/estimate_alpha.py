@@ -202,7 +202,9 @@ def run(config: EstimateAlphaConfig, store: Store, progress: Progress = no_progr
         raise InputError(f"annotation {annotation.ref} records no pairs ({annotation.config.get('mode')} mode): "
                          "estimate from Γ± alone with --estimator bbe")
     name = config.name or annotation.child_name(AlphaEstimate.SUFFIX)
-    plain = config_dict(config) | {"annotation": annotation.ref, "name": name}
+    # the pair count's classifier came later: at its default, Algorithm 1's estimates keep their fingerprints
+    plain = config_dict(config, left_out_when_default=("pair_classifier",)) | {"annotation": annotation.ref,
+                                                                                  "name": name}
 
     def write(draft: Draft) -> None:
         start = time.perf_counter()
