@@ -48,4 +48,4 @@ def discriminator_trainer(info, sources, trajectories, objective, config, total_
     discriminator = DiscriminatorTrainer(sources, trajectories, objective, config.discriminator,
                                          [seed + 1 for seed in learner.seeds])
     first = objective if hasattr(objective, "reward") else objective[0]
-    return AdversarialTrainer(learner, discriminator, config, first.reward)
+    return AdversarialTrainer.single(learner, discriminator, config, first.reward)

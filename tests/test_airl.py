@@ -121,7 +121,7 @@ def test_the_rollouts_rows_carry_next_states_ends_and_log_probabilities(pipeline
                                            objectives.airl(), config.discriminator, [1, 2], info.obs_dim, info.act_dim,
                                            config.ppo.gamma, False)
     discriminator.follow(learner, clipped_log_probability=log_probability == "clipped")
-    trainer = AdversarialTrainer(learner, discriminator, config, objectives.airl().reward)
+    trainer = AdversarialTrainer.single(learner, discriminator, config, objectives.airl().reward)
     trainer.learner.policy.log_std.data.fill_(np.log(4 * info.action_high.max()))  # so that many samples are clipped
     with VecEnv(spec, 2 * config.ppo.n_envs, 1) as envs:
         trainer.learner.start(envs)
@@ -147,7 +147,7 @@ def test_the_rollouts_rows_carry_next_states_ends_and_log_probabilities(pipeline
         assert np.array_equal(grid[:-1, :, o + a:2 * o + a][going], rollout.raw_obs[1:, k][going])
         assert np.array_equal(grid[-1, :, o + a:2 * o + a][rollout.dones[-1, k] == 0],
                               trainer.learner.obs[k][rollout.dones[-1, k] == 0])
-    assert trainer.reward_kind == "logit"
+    assert trainer.parts[0].reward_kind == "logit"
 
 
 def test_the_log_probability_setting_stays_out_of_the_fingerprint_at_its_default(pipeline):

@@ -104,7 +104,7 @@ def _artifact_contents(artifact):
     policy = torch.load(artifact.file(POLICY_FILE), weights_only=True)["state_dict"]
     curve = rows(read_table(artifact.file(CURVE_FILE), "learning-curve"))
     episodes = rows(read_table(artifact.file(TRAINING_EPISODES_FILE), "training-episodes"))
-    metrics = {k: v for k, v in artifact.manifest["metrics"].items() if k not in ("wall_time_s", "seeds_together")}
+    metrics = {k: v for k, v in artifact.manifest["metrics"].items() if k not in ("wall_time_s", "seeds_together", "members_together")}
     return policy, curve, episodes, metrics
 
 
@@ -174,12 +174,15 @@ def test_continue_saved_resumes_the_stopped_seeds_and_starts_the_new_ones(pipeli
     assert _same_state(_artifact_contents(results[2].artifact)[:3], _artifact_contents(fresh)[:3])
 
 
-def test_gail_expert_seeds_train_one_at_a_time(pipeline, batch_annotation):
+def test_gail_expert_seeds_share_the_learner_each_with_its_own_expert_episodes(pipeline, batch_annotation):
+    """GAIL_expert's data differ per seed: each seed is a part of its own in one learner."""
     store, _, _ = pipeline
     config = tiny_train(batch_annotation, "gail-expert", name="expert-seeds")
     results = train.run_seeds([dataclasses.replace(config, seed=s) for s in (0, 1)], store)
     assert [r.artifact.config["seed"] for r in results] == [0, 1]
-    assert all(r.artifact.metrics.seeds_together is None for r in results)
+    assert all(r.artifact.metrics.seeds_together is None and r.artifact.metrics.members_together == 2 for r in results)
+    solo = train.run(dataclasses.replace(config, seed=1), store, force=True).artifact
+    assert _same_state(_artifact_contents(solo), _artifact_contents(results[1].artifact))
 
 
 def test_seeds_must_share_every_other_setting(pipeline, batch_annotation):

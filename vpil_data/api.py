@@ -66,7 +66,7 @@ __all__ = [
     "AlphaEstimate", "AnnotateConfig", "Annotation", "CollectConfig", "Demonstrators", "DemonstratorsConfig",
     "EstimateAlphaConfig", "McapScene", "Occupancy", "OccupancyConfig", "Policy", "PolicyMetrics", "Pool", "Store", "TrainConfig", "annotate",
     "collect", "estimate_alpha", "evaluate", "export", "occupancy", "run", "train", "train_demonstrators",
-    "run_seeds", "Diverged",
+    "run_seeds", "train_together", "Diverged",
     "DIRECTIONS", "KINDS", "PPO_PRESETS", "PROTOCOLS", "default_samplings", "estimate_alpha_config",
     "export_pairs", "parse_fractions", "ppo_preset", "protocol_value", "LabelServeConfig", "serve_labels",
     "demonstrators_for", "Method", "method", "methods", "register_method", "PHYSICS",
@@ -193,6 +193,44 @@ def run_seeds(config: TrainConfig | DemonstratorsConfig, seeds: Sequence[int], s
         configs = [dataclasses.replace(c, initial_reward=_prerequisite_ref(c, r)) for c, r in zip(configs, initial)]
     configs = [_with_inputs(c, store, progress) for c in configs]
     return _train.run_seeds(configs, store, progress, force, **options)
+
+
+def train_together(configs: Sequence[TrainConfig], store: StoreLike, progress: Progress | None = None,
+                   force: bool = False, continue_saved: bool = False, max_members: int | None = None
+                   ) -> list[StageResult | Diverged]:
+    """Train several train configs together: those of one env and one learner (PPO settings,
+    budget, evaluation and checkpoint cadence) as one row, a stacked learner with one set of
+    env workers, whatever their methods, annotations, α and seeds. Each artifact is the one
+    its config's solo run makes; what a sweep runs per row.
+
+    The inputs each method asks for are made first (α̂ for COMPILER-E, the AIRL run SSRR starts
+    from, those trained together too). Returns each config's result, or the
+    :class:`~vpil_data.stages.base.Diverged` error of a member that diverged. ``continue_saved``:
+    members with a checkpoint continue from it; ``max_members``: the largest row (default:
+    what memory allows, :func:`vpil_data.stages.train.row_capacity`).
+
+    Example::
+
+        from vpil_data import api
+        configs = [api.TrainConfig(annotation, method, alpha=None, steps=100_000, seed=seed)
+                   for annotation in ("hopper-a01@1", "hopper-a03@1") for method in ("compiler", "gail")
+                   for seed in range(5)]
+        results = api.train_together(configs, "store")
+    """
+    store, progress = _store(store), progress or no_progress
+    configs = list(configs)
+    for config in configs:
+        config.validate()
+    later = [i for i, c in enumerate(configs) if _registry.get(c.method).starts_from is not None and c.initial_reward is None]
+    if later:  # the runs they start from, together, each once
+        firsts = list(dict.fromkeys(prerequisite_config(configs[i]) for i in later))
+        made = dict(zip(firsts, _train.train_together(firsts, store, progress, continue_saved=continue_saved,
+                                                      max_members=max_members)))
+        for i in later:
+            configs[i] = dataclasses.replace(configs[i], initial_reward=_prerequisite_ref(
+                configs[i], made[prerequisite_config(configs[i])]))
+    configs = [_with_inputs(c, store, progress) for c in configs]
+    return _train.train_together(configs, store, progress, force, continue_saved=continue_saved, max_members=max_members)
 
 
 _STAGES: dict[type, Callable[..., StageResult]] = {

@@ -86,40 +86,86 @@ class RewardSource(Protocol):
         """The learned reward member ``k``'s artifact keeps (AIRL's f), or None."""
 
 
-class AdversarialTrainer:
-    """K PPO learners and their reward sources (one pair per seed), advanced one rollout at a time.
+@dataclass
+class Part:
+    """Members of a learner that share one reward source: all of a solo run or a ``--seeds``
+    batch, one (method, annotation) of a row.
 
-    Solo training is K = 1; a seed's results do not depend on the seeds beside it (see
-    :class:`~vpil_data.rl.ppo.PPO`).
+    Attributes:
+        members: their indices among the learner's members, in the source's order.
+        source: their reward source (a :class:`RewardSource` of ``len(members)`` members).
+        reward_kind: the policy reward it gives them (``config.reward``, else the source's own).
+        policy_updates_per_round: their ``policy_updates_per_round``.
+    """
+
+    members: list[int]
+    source: RewardSource
+    reward_kind: str
+    policy_updates_per_round: int = 1
+
+    @classmethod
+    def of(cls, members: Sequence[int], source: RewardSource, config: AdversarialConfig, reward_kind: str) -> "Part":
+        config.validate()
+        return cls([int(k) for k in members], source, config.reward or reward_kind, config.policy_updates_per_round)
+
+
+class AdversarialTrainer:
+    """K PPO learners and their reward sources, advanced one rollout at a time.
+
+    The K members are a solo run (K = 1), a run's seeds, or a row of a sweep (its methods,
+    α and seeds: one :class:`Part` per method and annotation); a member's results do not
+    depend on the members beside it (see :class:`~vpil_data.rl.ppo.PPO`).
 
     Args:
         learner: the K members' PPO learner.
-        source: their reward source (a :class:`RewardSource`), in the learner's seed order.
-        config: the loop's settings.
-        reward_kind: the policy reward the source gives (``config.reward`` overrides it).
+        parts: which members each reward source serves; together every member once.
     """
 
-    def __init__(self, learner: PPO, source: RewardSource, config: AdversarialConfig, reward_kind: str) -> None:
-        config.validate()
-        self.learner, self.source, self.config = learner, source, config
-        self.reward_kind = config.reward or reward_kind
+    def __init__(self, learner: PPO, parts: Sequence[Part]) -> None:
+        self.learner, self.parts = learner, list(parts)
+        owned = sorted(k for part in self.parts for k in part.members)
+        if owned != list(range(learner.n_seeds)):
+            raise InputError(f"the parts of an adversarial trainer hold members {owned}, not each of "
+                             f"{learner.n_seeds} once")
+        self._views = [learner.of_members(part.members) for part in self.parts]
+        self._where = {k: (p, i) for p, part in enumerate(self.parts) for i, k in enumerate(part.members)}
         self.last_discriminator: list[dict[str, float]] = [{} for _ in learner.seeds]
         self.last_stats: list[dict[str, float]] = [{} for _ in learner.seeds]
 
+    @classmethod
+    def single(cls, learner: PPO, source: RewardSource, config: AdversarialConfig, reward_kind: str
+               ) -> "AdversarialTrainer":
+        """Every member of ``learner`` on one reward source (a run, or a run's seeds)."""
+        return cls(learner, [Part.of(range(learner.n_seeds), source, config, reward_kind)])
+
+    @property
+    def source(self) -> RewardSource:
+        """The reward source, where one serves every member."""
+        if len(self.parts) != 1:
+            raise AttributeError("a trainer of several parts has one source per part: see .parts")
+        return self.parts[0].source
+
     def round(self, envs: VecEnv) -> list[dict[str, float]]:
-        """One round of every seed; returns each seed's diagnostics (kept in :attr:`last_stats`)."""
+        """One round of every member; returns each one's diagnostics (kept in :attr:`last_stats`)."""
         learner = self.learner
         start_lengths = learner.episode_length.copy()
         rollout = learner.collect(envs)
-        samples = self.source.policy_samples(rollout, learner)
-        if learner.rollouts_done % self.config.policy_updates_per_round == 0:
-            weights = []
-            for k, episodes in enumerate(learner.episodes):
-                recent = [length for _, _, length in episodes[-100:]]
-                weights.append(rollout_weights(rollout.dones[:, k], start_lengths[k],
-                                               float(np.mean(recent)) if recent else None, self.source.sampling))
-            self.last_discriminator = self.source.update(samples, weights)
-        rewards = self.source.reward(samples, self.reward_kind)  # (K, n_steps * n_envs), time-major per seed
+        given = []  # each part's (members, n_steps * n_envs) rewards, time-major per member
+        for part, view in zip(self.parts, self._views):
+            mine = rollout if len(self.parts) == 1 else rollout.of_members(part.members)
+            samples = part.source.policy_samples(mine, view)
+            if learner.rollouts_done % part.policy_updates_per_round == 0:
+                weights = []
+                for k in part.members:
+                    recent = [length for _, _, length in learner.episodes[k][-100:]]
+                    weights.append(rollout_weights(rollout.dones[:, k], start_lengths[k],
+                                                   float(np.mean(recent)) if recent else None, part.source.sampling))
+                for k, stats in zip(part.members, part.source.update(samples, weights)):
+                    self.last_discriminator[k] = stats
+            given.append(part.source.reward(samples, part.reward_kind))
+        rewards = given[0] if len(given) == 1 else np.empty((learner.n_seeds, given[0].shape[1]), np.result_type(*given))
+        for part, values in zip(self.parts, given if len(given) > 1 else []):
+            rewards[part.members] = values
         rewards = np.swapaxes(rewards.reshape(learner.n_seeds, *rollout.env_rewards.shape[::2]), 0, 1)
         stats = learner.learn(rollout, rewards)
         self.last_stats = [{**stats[k], **self.last_discriminator[k], "imitation_reward": float(rewards[:, k].mean())}
@@ -127,13 +173,15 @@ class AdversarialTrainer:
         return self.last_stats
 
     def state(self, k: int = 0) -> dict:
-        """Seed ``k``'s learner and reward source: the dict a solo trainer of that seed saves."""
-        return {"learner": self.learner.state(k), "discriminator": self.source.state(k),
+        """Member ``k``'s learner and reward source: the dict a solo trainer of it saves."""
+        part, i = self._where[k]
+        return {"learner": self.learner.state(k), "discriminator": self.parts[part].source.state(i),
                 "last_discriminator": self.last_discriminator[k]}
 
     def load_state(self, states: dict | Sequence[dict]) -> None:
-        """Continue from :meth:`state`'s dicts, one per seed (a single dict for one seed)."""
+        """Continue from :meth:`state`'s dicts, one per member (a single dict for one member)."""
         states = [states] if isinstance(states, dict) else list(states)
         self.learner.load_state([s["learner"] for s in states])
-        self.source.load_state([s["discriminator"] for s in states])
+        for part in self.parts:
+            part.source.load_state([states[k]["discriminator"] for k in part.members])
         self.last_discriminator = [s["last_discriminator"] for s in states]

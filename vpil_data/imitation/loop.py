@@ -26,7 +26,7 @@ from vpil_data.artifacts.store import full_disk_error, out_of_space
 from vpil_data.envs.spec import EnvInfo, EnvSpec
 from vpil_data.errors import InputError
 from vpil_data.formats.records import read_record
-from vpil_data.imitation.adversarial import AdversarialTrainer
+from vpil_data.imitation.adversarial import AdversarialTrainer, Part
 from vpil_data.imitation.method import Batch, Method, Offline, Online
 from vpil_data.kinds import EXPERT, Pool, Reference
 from vpil_data.nn import threads
@@ -53,13 +53,19 @@ class Trained:
     final_stochastic: tuple[float, float] = (float("nan"), float("nan"))  # the final policy's, with sampled actions
 
 
-def train(method: Method, batch: Batch, seeds: list[list[int]], references: list[Reference],
+def train(groups: Sequence[tuple[Method, Batch]], seeds: list[list[int]], references: list[Reference],
           save: Callable[[int, dict], None]) -> list[Trained]:
-    """Train ``batch``'s members by ``method``: PPO on its reward source with evaluations and
-    checkpoints (``save(k, state)``: member ``k``'s resumable state), or its offline policies
-    evaluated once; then each final policy with sampled actions. ``seeds``, ``references``: per
-    member, its evaluation seeds and reference."""
-    trained = (_train_online(method, batch, seeds, references, save) if method.takes_env_steps
+    """Train the members of ``groups`` (each a method and the batch of members it builds for):
+    PPO on each group's reward source, every member of every group in one learner, with
+    evaluations and checkpoints (``save(k, state)``: member ``k``'s resumable state); or one
+    method's offline policies, evaluated once; then each final policy with sampled actions.
+
+    Members are numbered group after group; ``seeds``, ``references``: per member, its
+    evaluation seeds and reference. Several groups make a row (one per method and annotation);
+    all of them must take env steps and share the learner's settings (the stage checks).
+    """
+    method, batch = groups[0]
+    trained = (_train_online(groups, seeds, references, save) if method.takes_env_steps
                else _train_offline(method, batch, seeds, references))
     finished = [t for t in trained if t.diverged is None]
     for t, outcome in zip(finished, evaluate_policies([t.policy for t in finished], batch.spec,
@@ -69,33 +75,43 @@ def train(method: Method, batch: Batch, seeds: list[list[int]], references: list
     return trained
 
 
-def _train_online(method: Method, batch: Batch, seeds: list[list[int]], references: list[Reference],
+def _train_online(groups: Sequence[tuple[Method, Batch]], seeds: list[list[int]], references: list[Reference],
                   save: Callable[[int, dict], None]) -> list[Trained]:
-    config, states, ppo = batch.config, batch.states, batch.config.adversarial.ppo
-    batch.learner = learner = PPO(batch.info, ppo, config.steps, batch.seeds)
-    curves: list[list[dict[str, Any]]] = [[] for _ in batch.configs]
-    clock = Clock()
+    first = groups[0][1]
+    config, ppo = first.config, first.config.adversarial.ppo
+    configs = [c for _, batch in groups for c in batch.configs]
+    learner = PPO(first.info, ppo, config.steps, [c.seed for c in configs])
+    curves: list[list[dict[str, Any]]] = [[] for _ in configs]
+    members = np.split(np.arange(len(configs)), np.cumsum([len(batch.configs) for _, batch in groups])[:-1])
+    clock, built, parts = Clock(), [], []
     try:
-        built: Online = method.build(batch)
-        trainer = AdversarialTrainer(learner, built.source, config.adversarial, built.reward_kind)
-        if states is not None:
+        for (method, batch), mine in zip(groups, members):
+            batch.learner = learner.of_members(mine)
+            built.append(method.build(batch))
+            parts.append(Part.of(mine, built[-1].source, batch.config.adversarial, built[-1].reward_kind))
+        trainer = AdversarialTrainer(learner, parts)
+        states = [s for _, batch in groups for s in (batch.states or [])]
+        if states:
             trainer.load_state([s["trainer"] for s in states])
             curves, clock = [s["curve"] for s in states], Clock(states[0]["wall_time_s"])
     except (KeyError, TypeError, ValueError, IndexError, AttributeError, RuntimeError) as error:
-        if states is None:
+        if not any(batch.states for _, batch in groups):
             raise
         raise InputError(f"the checkpoint to resume is damaged ({type(error).__name__}: {error}); nothing was "
                          "resumed from it (remove it to start afresh)") from None
-    evaluations = Evaluations(batch.spec, seeds, references, config.eval_every, ppo.n_workers, curves)
+    evaluations = Evaluations(first.spec, seeds, references, config.eval_every, ppo.n_workers, curves)
     checkpoints = Checkpoints(config.checkpoint_every, lambda k: save(k, {
         "trainer": trainer.state(k), "curve": curves[k], "wall_time_s": clock()}), learner.steps)
     total = learner.n_rollouts * ppo.n_envs * ppo.n_steps
-    with VecEnv(batch.spec, len(batch.configs) * ppo.n_envs, ppo.n_workers) as envs:
-        learn(trainer, envs, [evaluations, ProgressReport(batch.progress, total, clock, evaluations), checkpoints])
-    return [Trained(None, [], [], 0, 0.0, {}, diverged=learner.diverged[k]) if k in learner.diverged else
-            Trained(learner.member(k), curves[k], learner.episodes[k], learner.steps, clock.before,
-                    built.extras[k] | built.source.summary(k), built.source.record(k))
-            for k in range(len(batch.configs))]
+    with VecEnv(first.spec, len(configs) * ppo.n_envs, ppo.n_workers) as envs:
+        learn(trainer, envs, [evaluations, ProgressReport(first.progress, total, clock, evaluations), checkpoints])
+    trained = []
+    for (_, batch), mine, made in zip(groups, members, built):
+        for i, k in enumerate(mine):
+            trained.append(Trained(None, [], [], 0, 0.0, {}, diverged=learner.diverged[k]) if k in learner.diverged else
+                           Trained(learner.member(k), curves[k], learner.episodes[k], learner.steps, clock.before,
+                                   made.extras[i] | made.source.summary(i), made.source.record(i)))
+    return trained
 
 
 def _train_offline(method: Method, batch: Batch, seeds: list[list[int]], references: list[Reference]) -> list[Trained]:

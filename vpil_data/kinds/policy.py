@@ -82,6 +82,7 @@ class PolicyMetrics(Metrics):
     expert_return_stochastic: float | None = None
     discriminator_sampling: str | None = None
     seeds_together: list[int] | None = None
+    members_together: int | None = None  # members of the learner it trained in (its seeds, or a sweep's row)
 
 
 @dataclass(frozen=True)

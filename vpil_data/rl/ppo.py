@@ -17,7 +17,7 @@ the seeds beside it (:class:`PPO`, :func:`train_seeds`).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Any, Sequence
 
 import numpy as np
@@ -182,6 +182,12 @@ class Rollout:
         """(observations, actions) as (K, n_steps * n_envs, dim) arrays, each seed's in time-major order."""
         return _per_seed(self.raw_obs), _per_seed(self.actions)
 
+    def of_members(self, members: Sequence[int]) -> "Rollout":
+        """The rollout of some members only (index ``members`` of the K), as their own learner would have it."""
+        index = np.asarray(members)
+        return Rollout(*(getattr(self, f.name)[index] if f.name == "last_value" else getattr(self, f.name)[:, index]
+                         for f in fields(self)))
+
 
 def _per_seed(x: np.ndarray) -> np.ndarray:
     """(n_steps, K, n_envs, ...) -> (K, n_steps * n_envs, ...), time-major within each seed."""
@@ -328,6 +334,10 @@ class PPO:
             return self.policy.clipped_log_prob(mean, actions, self.info.action_low, self.info.action_high)
         return self.policy.log_prob(mean, actions)
 
+    def of_members(self, members: Sequence[int]) -> "Members":
+        """Members ``members`` of this learner as one reward source sees them (a row's part)."""
+        return Members(self, members)
+
     def learn(self, rollout: Rollout, rewards: np.ndarray | None = None) -> list[dict[str, float]]:
         """One PPO update of every seed on ``rollout``, with ``rewards`` (n_steps, K, n_envs)
         or the env's own; returns each seed's diagnostics."""
@@ -431,6 +441,36 @@ class PPO:
         self.optimiser.load_state_dict(stack_optimiser_states([s["optimiser"] for s in states]))
         self.steps, self.rollouts_done = states[0]["steps"], states[0]["rollouts_done"]
         self._sync_normalisers()
+
+
+class Members:
+    """Some members of a :class:`PPO` learner, with the attributes a reward source reads of
+    its learner (``seeds``, ``info``, ``obs``, :meth:`log_probability`), as if they were
+    all of it: how each part of a row (members of one method and annotation) sees the
+    row's learner. Its results for a member are those of the member's own learner."""
+
+    def __init__(self, learner: PPO, members: Sequence[int]) -> None:
+        self.learner, self.index = learner, [int(k) for k in members]
+        self.seeds = [learner.seeds[k] for k in self.index]
+        self.info = learner.info
+
+    @property
+    def n_seeds(self) -> int:
+        return len(self.index)
+
+    @property
+    def obs(self) -> np.ndarray | None:
+        return None if self.learner.obs is None else self.learner.obs[self.index]
+
+    def log_probability(self, observations: torch.Tensor, actions: torch.Tensor, clipped: bool = False) -> torch.Tensor:
+        """:meth:`PPO.log_probability` of these members: the others' rows are zeros, and every
+        stacked op acts on each member's slice alone, so what comes out is theirs."""
+        if self.index == list(range(self.learner.n_seeds)):
+            return self.learner.log_probability(observations, actions, clipped)
+        padded = [torch.zeros((self.learner.n_seeds, *x.shape[1:]), dtype=x.dtype) for x in (observations, actions)]
+        for padding, x in zip(padded, (observations, actions)):
+            padding[self.index] = x
+        return self.learner.log_probability(*padded, clipped)[self.index]
 
 
 def train(

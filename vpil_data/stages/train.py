@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,10 +37,11 @@ from vpil_data.kinds import AlphaEstimate, Annotation, Policy, Reference
 from vpil_data.kinds.policy import (CURVE_FILE, CURVE_PLOT, EVALUATION_FILE, POLICY_FILE, REWARD_FILE, TRAINING_EPISODES_FILE,
                                     evaluation_seeds)
 from vpil_data.report import plots
+from vpil_data.rl.ppo import MAX_ENVS
 from vpil_data.stages.base import Diverged, Progress, StageResult, check_seeds, config_dict, holding, no_progress
 from vpil_data.imitation.train_config import OPTIONAL_SETTINGS, TrainConfig
 
-__all__ = ["TrainConfig", "run", "run_seeds", "resolve_alpha", "resolve_starts_from"]
+__all__ = ["TrainConfig", "run", "run_seeds", "train_together", "resolve_alpha", "resolve_starts_from"]
 
 
 def resolve_alpha(config: TrainConfig, method: Method, annotation: Annotation, store: Store
@@ -128,30 +130,127 @@ def run_seeds(configs: list[TrainConfig], store: Store, progress: Progress = no_
     requires every seed to have one.
     """
     check_seeds([c.seed for c in configs])
-    for config in configs:
-        config.validate()
     if len({dataclasses.replace(c, seed=0, alpha_estimate=None, initial_reward=None) for c in configs}) > 1:
         raise InputError("seeds trained together must share every setting but the seed")
     if resume_from is not None and len(configs) > 1:
         raise InputError("--resume-from names one seed's checkpoint; use --resume for several seeds")
+    return train_together(configs, store, progress, force, resume, resume_from, continue_saved)
+
+
+def train_together(configs: list[TrainConfig], store: Store, progress: Progress = no_progress, force: bool = False,
+                   resume: bool = False, resume_from: Path | None = None, continue_saved: bool = False,
+                   max_members: int | None = None) -> list[StageResult | Diverged]:
+    """Train one policy per config in as few processes' worth of learners as they allow: the
+    configs of one env and one learner (PPO settings, budget, evaluation and checkpoint
+    cadence) train as one *row*, every method, annotation, α and seed a member of one
+    stacked PPO learner with one set of env workers, each with its own data, objective,
+    discriminator and seed. Return each config's result, or its :class:`Diverged` error.
+
+    Each artifact has the config, fingerprint and contents of the config's solo run (what a
+    member computes does not depend on the members beside it); its metrics record how many
+    members it was trained with. Members already in the store are reused, not retrained;
+    rows larger than ``max_members`` (default: :func:`row_capacity`) are split. ``resume``
+    and ``continue_saved`` as :func:`run_seeds`, member by member.
+    """
+    if not configs:
+        raise InputError("give at least one train config")
+    for config in configs:
+        config.validate()
     runs = [_plan(config, store) for config in configs]
+    fingerprints = [r.fingerprint for r in runs]
+    twice = next((i for i, f in enumerate(fingerprints) if fingerprints.index(f) != i), None)
+    if twice is not None:
+        raise InputError(f"{runs[twice].name} (seed {runs[twice].config.seed}) is asked for twice: the same config "
+                         "and inputs make one artifact")
     try:
         with holding(store, Policy, [(r.name, r.fingerprint) for r in runs],
                      force or resume or resume_from is not None) as existing:
             results: dict[int, StageResult | Diverged] = dict(existing)
             todo = [i for i in range(len(runs)) if i not in results]
-            # a method whose data differ per seed, and target_kl (which ends each seed's epochs at
-            # its own point), train their seeds one after another
-            apart = registry.get(configs[0].method).trains_alone or configs[0].adversarial.ppo.target_kl is not None
             saved = {i: load_checkpoint(resume_from or runs[i].checkpoint, runs[i].fingerprint, runs[i].plain)
                      for i in todo if resume or resume_from or (continue_saved and runs[i].checkpoint.is_file())}
-            for group in loop.lockstep_groups(todo, saved, apart):
-                states = [saved[i] for i in group] if group[0] in saved else None
-                results.update(zip(group, _train_and_write([runs[i] for i in group], states, store, progress)))
+            for row in plan_rows(runs, todo, saved, max_members):
+                parts = [[runs[i] for i in part] for part in row]
+                states = [saved[i] for part in row for i in part] if row[0][0] in saved else None
+                results.update(zip([i for part in row for i in part], _train_and_write(parts, states, store, progress)))
     except KeyboardInterrupt:
         saved = [r.checkpoint for r in runs if r.checkpoint.is_file()]
         raise Interrupted(saved[0] if saved else None) from None
     return [results[i] for i in range(len(runs))]
+
+
+ROW_MEMBER_MEMORY_MB = 100
+"""Resident memory one member of a row adds on Hopper (networks, optimiser moments, rollout
+buffers, its envs in the workers): docs/benchmarks.md, "A sweep row in one process"."""
+MAX_ROW_MEMBERS = 128
+"""Members one row trains at most, whatever the memory (each steps ``n_envs`` envs; the
+learner's envs are bounded by :data:`~vpil_data.rl.ppo.MAX_ENVS`)."""
+
+
+def row_capacity(n_envs: int, available_mb: float | None = None) -> int:
+    """Members one row may hold: half of the memory available now, at
+    :data:`ROW_MEMBER_MEMORY_MB` each, within :data:`MAX_ROW_MEMBERS` and the learner's envs."""
+    if available_mb is None:
+        available_mb = available_memory_mb()
+    by_memory = int(0.5 * available_mb // ROW_MEMBER_MEMORY_MB)
+    return max(1, min(MAX_ROW_MEMBERS, MAX_ENVS // n_envs, by_memory))
+
+
+def available_memory_mb() -> float:
+    """MemAvailable of /proc/meminfo (Linux); elsewhere, physical memory."""
+    try:
+        with open("/proc/meminfo") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**20
+
+
+def plan_rows(runs: list[_Run], todo: list[int], saved: dict[int, dict], max_members: int | None = None
+              ) -> list[list[list[int]]]:
+    """The rows that the members ``todo`` train in, each a list of parts (member indices that
+    share one reward source: one method on one annotation, every setting but seed and α alike).
+
+    Members share a row when they share the env, the PPO settings, the budget, the evaluation
+    and checkpoint cadence and the step their checkpoint is at (rows step in lockstep). A
+    method learned offline trains its part alone; a method whose data differ per seed
+    (``trains_alone``: GAIL_expert) has a part per member; ``target_kl``, which ends each
+    member's epochs at its own point, trains each member alone.
+    """
+    rows: dict[Any, dict[Any, list[int]]] = {}
+    for i in todo:
+        run = runs[i]
+        config, method = run.config, registry.get(run.config.method)
+        step = saved[i]["trainer"]["learner"]["steps"] if i in saved else -1
+        shared = dataclasses.replace(config, seed=0, alpha=None, alpha_estimate=None, initial_reward=None, name=None)
+        part = (i,) if method.trains_alone or config.adversarial.ppo.target_kl is not None else \
+            (config.method, run.inputs[0].ref, shared)
+        if not method.takes_env_steps:
+            row = ("offline", part, step)
+        elif config.adversarial.ppo.target_kl is not None:
+            row = ("alone", i)
+        else:
+            row = (run.inputs[0].pool().env, config.adversarial.ppo, config.steps, config.eval_every, config.eval_episodes,
+                   config.checkpoint_every, step)
+        rows.setdefault(row, {}).setdefault(part, []).append(i)
+    planned = []
+    for parts in rows.values():
+        members = [i for part in parts.values() for i in part]
+        capacity = max_members or row_capacity(runs[members[0]].config.adversarial.ppo.n_envs)
+        row: list[list[int]] = []
+        for part in parts.values():
+            while part:
+                room = capacity - sum(map(len, row))
+                row.append(part[:room])
+                part = part[room:]
+                if sum(map(len, row)) == capacity:
+                    planned.append(row)
+                    row = []
+        if row:
+            planned.append(row)
+    return planned
 
 
 def _plan(config: TrainConfig, store: Store) -> _Run:
@@ -176,43 +275,65 @@ def _plan(config: TrainConfig, store: Store) -> _Run:
                 fingerprint, checkpoint_path(store.root, fingerprint), spec.env_id)
 
 
-def _train_and_write(runs: list[_Run], states: list[dict] | None, store: Store, progress: Progress
+def _train_and_write(parts: list[list[_Run]], states: list[dict] | None, store: Store, progress: Progress
                      ) -> list[StageResult | Diverged]:
-    """Train the seeds of ``runs`` (together) and write each one's artifact."""
-    config, method = runs[0].config, registry.get(runs[0].config.method)
-    annotation = runs[0].inputs[0]
-    pool = annotation.pool()
-    spec = pool.env
-    seeds = [evaluation_seeds(r.config.seed, config.eval_episodes) for r in runs]
+    """Train the members of ``parts`` (together: one row) and write each one's artifact."""
+    runs = [r for part in parts for r in part]
     start = time.perf_counter()
+    seeds = [evaluation_seeds(r.config.seed, r.config.eval_episodes) for r in runs]
     # Each evaluation is a block of min(8, episodes) envs, as a solo run has always used (sampled
-    # actions draw their noise per vector step); the seeds' blocks step together on every core.
-    references = reference_returns(pool, spec, spec.describe(), seeds)
-    batch = Batch([r.config for r in runs], spec.describe(), spec, MethodData(annotation, method.reads, method.name),
-                  [r.objective for r in runs] if runs[0].objective else None, progress, states=states,
-                  starts_from=[r.initial for r in runs] if runs[0].initial else None)
+    # actions draw their noise per vector step); the members' blocks step together on every core.
+    references = _references(runs, seeds)
+    groups, first = [], 0
+    for part in parts:
+        method, annotation = registry.get(part[0].config.method), part[0].inputs[0]
+        spec = annotation.pool().env
+        mine = states[first:first + len(part)] if states is not None else None
+        groups.append((method, Batch([r.config for r in part], spec.describe(), spec,
+                                     MethodData(annotation, method.reads, method.name),
+                                     [r.objective for r in part] if part[0].objective else None, progress, states=mine,
+                                     starts_from=[r.initial for r in part] if part[0].initial else None)))
+        first += len(part)
 
     def save(k: int, state: dict) -> None:
         save_checkpoint(runs[k].checkpoint, {"format": CHECKPOINT_FORMAT, "fingerprint": runs[k].fingerprint,
                                              "config": runs[k].plain, **state})
 
     trained = [Diverged(r.config.seed, t.diverged) if t.diverged is not None else t
-               for r, t in zip(runs, loop.train(method, batch, seeds, references, save))]
+               for r, t in zip(runs, loop.train(groups, seeds, references, save))]
+    together = ({"members_together": len(runs)} if len(runs) > 1 else {}) | (
+        {"seeds_together": [r.config.seed for r in runs]} if len(parts) == 1 and len(runs) > 1 else {})
     results: list[StageResult | Diverged] = []
     for planned, outcome, eval_seeds, reference in zip(runs, trained, seeds, references):
         if isinstance(outcome, Diverged):
             results.append(outcome)
             continue
-        execution = {"seeds_together": [r.config.seed for r in runs]} if len(runs) > 1 else {}
 
-        def write(draft: Draft, planned=planned, outcome=outcome, eval_seeds=eval_seeds, reference=reference,
-                  execution=execution) -> None:
-            _write_policy(draft, planned, outcome, eval_seeds, reference, execution, time.perf_counter() - start)
+        def write(draft: Draft, planned=planned, outcome=outcome, eval_seeds=eval_seeds, reference=reference) -> None:
+            _write_policy(draft, planned, outcome, eval_seeds, reference, together, time.perf_counter() - start)
 
         artifact = store.create(Policy.KIND, planned.name, planned.plain, planned.inputs, write, environment_versions())
         loop.discard_checkpoint(planned.checkpoint)  # the artifact holds the result now
         results.append(StageResult(Policy.of(artifact), reused=False))
     return results
+
+
+def _references(runs: list[_Run], seeds: list[list[int]]) -> list[Reference]:
+    """Each member's reference returns: members of one pool with the same evaluation seeds share one."""
+    keys = [(r.inputs[0].pool().ref, tuple(s)) for r, s in zip(runs, seeds)]
+    distinct = list(dict.fromkeys(keys))
+    by_pool: dict[str, list[tuple[int, ...]]] = {}
+    for pool_ref, member_seeds in distinct:
+        by_pool.setdefault(pool_ref, []).append(member_seeds)
+    measured = {}
+    for run in runs:
+        pool = run.inputs[0].pool()
+        if pool.ref in by_pool:
+            spec = pool.env
+            wanted = by_pool.pop(pool.ref)
+            measured.update(zip([(pool.ref, s) for s in wanted],
+                                reference_returns(pool, spec, spec.describe(), [list(s) for s in wanted])))
+    return [measured[key] for key in keys]
 
 
 def _write_policy(draft: Draft, planned: _Run, trained: Trained, seeds: list[int], reference: Reference,
