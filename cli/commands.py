@@ -600,20 +600,25 @@ def demo_command(store: Store, **options) -> None:
                    "A cluster's Ray has no authentication: anyone who reaches that address can run code on its nodes, "
                    "so keep it on a network only you use")
 @click.option("--workers", type=int, default=None, help="tasks at once (default: one per two cores)")
+@click.option("--one-cell-per-process", "cells", is_flag=True,
+              help="train each cell (one method at one α, its seeds) in a process of its own, not an env's cells "
+                   "together as rows: for comparison and debugging")
 @pass_store
 @handle_errors
 def sweep_command(store: Store, spec_file: str | None, example_name: str | None, dry_run: bool, backend: str,
-                  address: str | None, workers: int | None) -> None:
-    """Run a grid of cells (TOML spec, docs/guide.md "Sweeps"): shared upstream work once,
-    several seeds of a cell together, resumable; the sweep's name is the last line."""
+                  address: str | None, workers: int | None, cells: bool) -> None:
+    """Run a grid of cells (TOML spec, docs/guide.md "Sweeps"): shared upstream work once, an
+    env's cells trained together as rows (every method, α and seed in one learner), resumable;
+    the sweep's name is the last line."""
     spec = sweep_spec.choose(spec_file, example_name)
     if dry_run:
         tasks, outcomes = sweep_runner.lookup(spec, store, sweep_runner.Journal(store, spec.name))
         render(tasks_table(tasks, outcomes), to_stdout=True)
         render(plan_table(tasks, outcomes), to_stdout=True)
-        seconds = sweep_runner.estimate_seconds(spec, tasks, outcomes, store)
-        out.print(f"training left: about {seconds / 3600:,.1f} hours on one process at this store's measured "
-                  "env steps per second (pools, estimates and evaluation not counted)")
+        seconds = sweep_runner.estimate_seconds(spec, tasks, outcomes, store, rows=not cells)
+        out.print(f"training left: about {seconds / 3600:,.1f} hours on one process, "
+                  f"{'one cell per process' if cells else 'in rows'}, at the measured env steps per second "
+                  "(pools, estimates and evaluation not counted)")
         out.print(spec.name)
         return
     if workers is not None and workers < 1:
@@ -622,7 +627,7 @@ def sweep_command(store: Store, spec_file: str | None, example_name: str | None,
               else sweep_runner.RayBackend(address, workers))
     try:
         with RichProgress() as progress:
-            result = sweep_runner.run(spec, store, runner, progress)
+            result = sweep_runner.run(spec, store, runner, progress, rows=not cells)
     except KeyboardInterrupt:
         fail(f"interrupted: the finished tasks are in the store (journal {store.root / 'sweeps' / spec.name}); "
              "run the sweep again to continue", INTERRUPTED)

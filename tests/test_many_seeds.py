@@ -255,3 +255,26 @@ def test_demonstrators_of_several_seeds_are_their_solo_runs(store, algo):
         assert _same_state(ours, theirs)
     assert not _same_state(torch.load(together[0].artifact.file("policies/expert.pt"), weights_only=True),
                            torch.load(batched.file("policies/expert.pt"), weights_only=True))
+
+
+def test_the_members_rewards_are_scaled_by_their_own_running_return_std():
+    """The learner scales every member's rewards at once; each member's numbers are those of its
+    own :class:`RunningMeanStd` updated step by step, as a solo learner did before rows."""
+    from vpil_data.rl.policy import RunningMeanStd
+
+    learner = ppo.PPO(HOPPER.describe(), ppo.preset("default", n_envs=4, n_steps=64, batch_size=64), 10**5, [0, 1, 2])
+    rng = np.random.default_rng(0)
+    for _ in range(2):  # the second rollout starts from the first's statistics and discounted returns
+        rewards, dones = rng.normal(size=(64, 3, 4)) * np.array([1.0, 10.0, 0.1])[None, :, None], rng.random((64, 3, 4)) < 0.05
+        expected, discounted = rewards.copy(), learner.discounted_return.copy()
+        states = [RunningMeanStd(()) for _ in range(3)]
+        for k, (rms, old) in enumerate(zip(states, learner.return_rms)):
+            rms.mean, rms.var, rms.count = old.mean, old.var, old.count
+            for t in range(64):
+                discounted[k] = discounted[k] * 0.99 + rewards[t, k]
+                rms.update(discounted[k])
+                expected[t, k] = np.clip(rewards[t, k] / np.sqrt(rms.var + 1e-8), -10, 10)
+                discounted[k][dones[t, k]] = 0.0
+        learner._scale_rewards(rewards, dones.astype(float))
+        assert np.array_equal(rewards, expected) and np.array_equal(learner.discounted_return, discounted)
+        assert [(r.mean, r.var, r.count) for r in learner.return_rms] == [(r.mean, r.var, r.count) for r in states]

@@ -42,12 +42,12 @@ class InlineBackend:
 
     name, slots, retries = "inline", 1, False
 
-    def submit(self, task, spec, store_root, token, parent):
+    def submit(self, unit, spec, store_root, token, parents):
         from concurrent.futures import Future
 
         future = Future()
         try:
-            future.set_result(runner.run_task(task, spec, str(store_root), token, parent))
+            future.set_result(runner.run_task(unit, spec, str(store_root), token, parents))
         except Exception as error:  # noqa: BLE001 - as a worker's error reaches the runner
             future.set_exception(error)
         return future
@@ -63,9 +63,9 @@ class CountingBackend(runner.LocalBackend):
         super().__init__(workers)
         self.submitted = []
 
-    def submit(self, task, spec, store_root, token, parent):
-        self.submitted.append(task.key)
-        return super().submit(task, spec, store_root, token, parent)
+    def submit(self, unit, spec, store_root, token, parents):
+        self.submitted += [task.key for task in unit]
+        return super().submit(unit, spec, store_root, token, parents)
 
 
 def test_grid_expands_as_written():
@@ -353,16 +353,16 @@ def test_a_killed_worker_has_its_task_run_again_and_its_neighbour_goes_on(pipeli
     class KillingBackend(CountingBackend):
         victim = None
 
-        def submit(self, task, spec, store_root, token, parent):
-            future = super().submit(task, spec, store_root, token, parent)
-            if task.stage == "train" and self.victim is None:  # the first training's process, 2 s in
-                self.victim = task.key
+        def submit(self, unit, spec, store_root, token, parents):
+            future = super().submit(unit, spec, store_root, token, parents)
+            if unit[0].stage == "train" and self.victim is None:  # the first training's process, 2 s in
+                self.victim = unit[0].key
                 pids = list(self._executors[future]._processes)  # its own process only
                 threading.Timer(2.0, lambda: [os.kill(pid, signal.SIGKILL) for pid in pids]).start()
             return future
 
     backend = KillingBackend(workers=2)
-    result = runner.run(spec, store, backend)
+    result = runner.run(spec, store, backend, rows=False)  # one cell per process: the other is a neighbour
     trains = [t.key for t in result.tasks if t.stage == "train"]
     neighbour = next(k for k in trains if k != backend.victim)
     assert backend.submitted.count(backend.victim) == 2  # started, its process killed, started again
@@ -408,9 +408,11 @@ def test_report_of_a_sweep_from_the_store_alone(reported, tmp_path):
     expected = [store.resolve(ref, "policy").metrics["final_return_mean"]
                 for ref in report.outcomes["train InvertedPendulum-v5 α=0.5 compiler seeds=0,1"].refs.values()]
     assert compiler.mean == pytest.approx(np.mean(expected))
-    walls = [store.resolve(ref, "policy").metrics["wall_time_s"]
-             for ref in report.outcomes["train InvertedPendulum-v5 α=0.5 compiler seeds=0,1"].refs.values()]
-    assert compiler.wall_time_s in walls  # the two seeds trained together: their batch counts once
+    metrics = [store.resolve(ref, "policy").metrics
+               for ref in report.outcomes["train InvertedPendulum-v5 α=0.5 compiler seeds=0,1"].refs.values()]
+    # the env's cells trained as one row (compiler's, its ε cell's: 6 members): each counts its share
+    assert {m["members_together"] for m in metrics} == {6}
+    assert compiler.wall_time_s == pytest.approx(sum(m["wall_time_s"] / 6 for m in metrics))
     assert sorted(report.estimates["InvertedPendulum-v5"]["bbe"]) == ["over", "under"]
     assert list(report.estimates["InvertedPendulum-v5"]["pairs"]) == ["count"]  # the pair count has no direction
     under = report.estimates["InvertedPendulum-v5"]["bbe"]["under"]
@@ -427,9 +429,10 @@ def test_report_of_a_sweep_from_the_store_alone(reported, tmp_path):
     with pytest.raises(InputError, match="already exists"):
         sweep_report.write(report, folder)
     artifact = next(iter(store.list("pool")))
+    free = artifact.path.parent / str(max(int(p.name) for p in artifact.path.parent.iterdir() if p.name.isdigit()) + 1)
     with pytest.raises(InputError, match="is inside the store"):  # it would sit where an artifact version goes
-        sweep_report.write(report, artifact.path.parent / "3")
-    assert not (artifact.path.parent / "3").exists()
+        sweep_report.write(report, free)
+    assert not free.exists()
     rows = list(csv.DictReader(open(folder / "table2.csv")))
     assert {r["method"] for r in rows} == {"compiler", "bc"} and all(r["seeds"] == "2" for r in rows)
     # a sweep that has run only in part (a third seed asked for, never trained): what is done, what is missing
@@ -469,11 +472,11 @@ def test_a_worker_that_cannot_see_the_store_is_refused(pipeline):
     spec = _spec(name="unseen")
     task = grid.expand(spec)[0]
     with pytest.raises(runner.StoreNotVisible, match="every node sees"):
-        runner.run_task(task, spec, str(store.root), "not-the-token", None)
+        runner.run_task([task], spec, str(store.root), "not-the-token", [None])
 
     class Unseeing(CountingBackend):  # every task lands on a worker that sees another folder
-        def submit(self, task, spec, store_root, token, parent):
-            return super().submit(task, spec, store_root, "elsewhere", parent)
+        def submit(self, unit, spec, store_root, token, parents):
+            return super().submit(unit, spec, store_root, "elsewhere", parents)
 
     with pytest.raises(InputError, match="not visible from host"):
         runner.run(spec, store, Unseeing())

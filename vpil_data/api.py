@@ -66,7 +66,7 @@ __all__ = [
     "AlphaEstimate", "AnnotateConfig", "Annotation", "CollectConfig", "Demonstrators", "DemonstratorsConfig",
     "EstimateAlphaConfig", "McapScene", "Occupancy", "OccupancyConfig", "Policy", "PolicyMetrics", "Pool", "Store", "TrainConfig", "annotate",
     "collect", "estimate_alpha", "evaluate", "export", "occupancy", "run", "train", "train_demonstrators",
-    "run_seeds", "train_together", "Diverged",
+    "run_seeds", "train_together", "prepare_together", "Diverged",
     "DIRECTIONS", "KINDS", "PPO_PRESETS", "PROTOCOLS", "default_samplings", "estimate_alpha_config",
     "export_pairs", "parse_fractions", "ppo_preset", "protocol_value", "LabelServeConfig", "serve_labels",
     "demonstrators_for", "Method", "method", "methods", "register_method", "PHYSICS",
@@ -195,6 +195,29 @@ def run_seeds(config: TrainConfig | DemonstratorsConfig, seeds: Sequence[int], s
     return _train.run_seeds(configs, store, progress, force, **options)
 
 
+def prepare_together(configs: Sequence[TrainConfig], store: StoreLike, progress: Progress | None = None,
+                     continue_saved: bool = False, max_members: int | None = None) -> list[TrainConfig]:
+    """The configs with the inputs their methods ask for made and named (:func:`_with_inputs`),
+    the runs that some start from (SSRR: AIRL) trained together first, each once; each config
+    is then checked as the train stage will plan it, so a config that cannot start fails here."""
+    store, progress = _store(store), progress or no_progress
+    configs = list(configs)
+    for config in configs:
+        config.validate()
+    later = [i for i, c in enumerate(configs) if _registry.get(c.method).starts_from is not None and c.initial_reward is None]
+    if later:  # the runs they start from, together, each once
+        firsts = list(dict.fromkeys(prerequisite_config(configs[i]) for i in later))
+        made = dict(zip(firsts, _train.train_together(firsts, store, progress, continue_saved=continue_saved,
+                                                      max_members=max_members)))
+        for i in later:
+            configs[i] = dataclasses.replace(configs[i], initial_reward=_prerequisite_ref(
+                configs[i], made[prerequisite_config(configs[i])]))
+    configs = [_with_inputs(c, store, progress) for c in configs]
+    for config in configs:
+        _train.check(config, store)
+    return configs
+
+
 def train_together(configs: Sequence[TrainConfig], store: StoreLike, progress: Progress | None = None,
                    force: bool = False, continue_saved: bool = False, max_members: int | None = None
                    ) -> list[StageResult | Diverged]:
@@ -217,20 +240,10 @@ def train_together(configs: Sequence[TrainConfig], store: StoreLike, progress: P
                    for seed in range(5)]
         results = api.train_together(configs, "store")
     """
-    store, progress = _store(store), progress or no_progress
-    configs = list(configs)
-    for config in configs:
-        config.validate()
-    later = [i for i, c in enumerate(configs) if _registry.get(c.method).starts_from is not None and c.initial_reward is None]
-    if later:  # the runs they start from, together, each once
-        firsts = list(dict.fromkeys(prerequisite_config(configs[i]) for i in later))
-        made = dict(zip(firsts, _train.train_together(firsts, store, progress, continue_saved=continue_saved,
-                                                      max_members=max_members)))
-        for i in later:
-            configs[i] = dataclasses.replace(configs[i], initial_reward=_prerequisite_ref(
-                configs[i], made[prerequisite_config(configs[i])]))
-    configs = [_with_inputs(c, store, progress) for c in configs]
-    return _train.train_together(configs, store, progress, force, continue_saved=continue_saved, max_members=max_members)
+    store = _store(store)
+    configs = prepare_together(configs, store, progress, continue_saved, max_members)
+    return _train.train_together(configs, store, progress or no_progress, force, continue_saved=continue_saved,
+                                 max_members=max_members)
 
 
 _STAGES: dict[type, Callable[..., StageResult]] = {

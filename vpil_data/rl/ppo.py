@@ -344,14 +344,7 @@ class PPO:
         config, n_steps = self.config, self.config.n_steps
         rewards = np.array(rollout.env_rewards if rewards is None else rewards, dtype=np.float64)
         if self.return_rms is not None:  # scale by the std of the discounted return (VecNormalize)
-            for s, rms in enumerate(self.return_rms):
-                discounted = self.discounted_return[s]
-                for t in range(n_steps):
-                    discounted = discounted * config.gamma + rewards[t, s]
-                    rms.update(discounted)
-                    rewards[t, s] = np.clip(rewards[t, s] / np.sqrt(rms.var + 1e-8), -config.clip_reward, config.clip_reward)
-                    discounted[rollout.dones[t, s] > 0] = 0.0
-                self.discounted_return[s] = discounted
+            self._scale_rewards(rewards, rollout.dones)
         rewards += rollout.bootstrap
 
         # -- GAE(λ), every env of every seed at once --------------------------------------
@@ -380,6 +373,27 @@ class PPO:
             self.diverged.setdefault(int(s), f"parameters not finite after PPO update {self.rollouts_done}")
         self._sync_normalisers()
         return stats
+
+    def _scale_rewards(self, rewards: np.ndarray, dones: np.ndarray) -> None:
+        """Divide (n_steps, K, n_envs) ``rewards`` in place by each member's running std of the
+        discounted return, then clip: :class:`RunningMeanStd`'s update (Chan et al.) of every
+        member at once, each member's numbers those of its own update."""
+        config, members = self.config, self.return_rms
+        mean, var = np.array([r.mean for r in members], dtype=np.float64), np.array([r.var for r in members], dtype=np.float64)
+        count = np.array([r.count for r in members], dtype=np.float64)
+        discounted, batch = self.discounted_return, rewards.shape[2]
+        for t in range(rewards.shape[0]):
+            discounted = discounted * config.gamma + rewards[t]
+            delta = discounted.mean(1) - mean
+            total = count + batch
+            mean = mean + delta * batch / total
+            var = (var * count + discounted.var(1) * batch + delta**2 * count * batch / total) / total
+            count = total
+            rewards[t] = np.clip(rewards[t] / np.sqrt(var + 1e-8)[:, None], -config.clip_reward, config.clip_reward)
+            discounted[dones[t] > 0] = 0.0
+        self.discounted_return = discounted
+        for k, rms in enumerate(members):
+            rms.mean, rms.var, rms.count = mean[k], var[k], float(count[k])
 
     @property
     def finished(self) -> bool:

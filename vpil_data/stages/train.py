@@ -253,6 +253,12 @@ def plan_rows(runs: list[_Run], todo: list[int], saved: dict[int, dict], max_mem
     return planned
 
 
+def check(config: TrainConfig, store: Store) -> None:
+    """A one-line error where ``config`` cannot train (its inputs, α, the run it starts from), before any work."""
+    config.validate()
+    _plan(config, store)
+
+
 def _plan(config: TrainConfig, store: Store) -> _Run:
     method = registry.get(config.method)
     annotation = Annotation.resolve(store, config.annotation)

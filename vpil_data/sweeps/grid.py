@@ -26,6 +26,7 @@ from vpil_data.kinds import Demonstrators
 from vpil_data.mpe.algorithm1 import DIRECTIONS
 from vpil_data.stages.base import Diverged, no_progress
 from vpil_data.stages.estimate_alpha import protocol_config
+from vpil_data.stages.train import row_capacity
 from vpil_data.sweeps.spec import SweepSpec
 from vpil_data.sweeps.spec import train_config as spec_train_config
 
@@ -170,6 +171,60 @@ def _execute(task: Task, spec: SweepSpec, store: Store, parent: str | None) -> O
     else:  # pragma: no cover - expand() makes only the stages above
         raise InputError(f"unknown sweep stage {task.stage!r}")
     return Outcome(task.key, "done", {"": result.artifact.ref}, reused=result.reused)
+
+
+def row_units(tasks: list[Task], spec: SweepSpec, capacity: int | None = None) -> list[list[Task]]:
+    """``tasks`` as the units a sweep submits: the train cells of one env whose method takes env
+    steps together as rows (each seed of each cell a member; rows split at ``capacity``
+    members, default :func:`~vpil_data.stages.train.row_capacity`), every other task alone."""
+    capacity = capacity or row_capacity(spec.ppo_config().n_envs)
+    units: list[list[Task]] = []
+    open_rows: dict[str, list[Task]] = {}
+    for task in tasks:
+        if task.stage != "train" or not registry.get(task.method).takes_env_steps:
+            units.append([task])
+            continue
+        row = open_rows.get(task.env_id)
+        if row is None or sum(len(t.seeds) for t in row) + len(task.seeds) > capacity:
+            row = open_rows[task.env_id] = []
+            units.append(row)
+        row.append(task)
+    return units
+
+
+def execute_row(tasks: list[Task], spec: SweepSpec, store: Store, parents: list[str]) -> list[Outcome]:
+    """Run train cells as one row (:func:`vpil_data.api.train_together`): each cell's inputs are
+    made and checked first, so a cell that cannot start fails alone and the others train."""
+    start = time.perf_counter()
+    outcomes = {task.key: Outcome(task.key, "done", reused=True) for task in tasks}
+    members: list[tuple[Task, int, api.TrainConfig]] = []
+    for task, parent in zip(tasks, parents):
+        try:
+            config = train_config(spec, task, parent)
+            prepared = api.prepare_together([dataclasses.replace(config, seed=seed) for seed in task.seeds], store)
+        except Exception as error:  # noqa: BLE001 - a failing cell is recorded, the others go on
+            outcomes[task.key] = Outcome(task.key, "failed", errors={"": _one_line(error)})
+            continue
+        members += [(task, seed, c) for seed, c in zip(task.seeds, prepared)]
+    try:
+        results = api.train_together([c for _, _, c in members], store, continue_saved=True) if members else []
+    except Exception as error:  # noqa: BLE001 - the row as a whole failed: each of its cells says why
+        results = []
+        for task in {task.key: task for task, _, _ in members}.values():
+            outcomes[task.key] = Outcome(task.key, "failed", errors={"": _one_line(error)})
+    for (task, seed, _), result in zip(members, results):
+        outcome = outcomes[task.key]
+        if isinstance(result, Diverged):
+            outcome.errors[str(seed)] = _one_line(result)
+        else:
+            outcome.refs[str(seed)] = result.artifact.ref
+            outcome.reused = outcome.reused and result.reused
+            outcome.env_steps += 0 if result.reused else result.artifact.metrics.env_steps
+    for outcome in outcomes.values():
+        if outcome.status == "done" and outcome.errors and not outcome.refs:
+            outcome.status = "failed"
+        outcome.seconds = round(time.perf_counter() - start, 2)
+    return [outcomes[task.key] for task in tasks]
 
 
 def _find_seeds(task: Task, config: api.TrainConfig, store: Store) -> Outcome:

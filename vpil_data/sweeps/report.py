@@ -172,18 +172,19 @@ def gather(store: Store, name: str) -> SweepReport:
 
 
 def _wall_time(policies: list[Policy]) -> float | None:
-    """Seconds that training ``policies`` took: seeds trained together share one batch's time
-    (each records it), so every batch counts once."""
-    batches = {tuple(p.metrics.seeds_together or [p.seed]): p.metrics.wall_time_s for p in policies}
-    times = [t for t in batches.values() if t is not None]
+    """Seconds that training ``policies`` took: members trained together (a cell's seeds, or a
+    row's cells) share one learner's time, which each records; each policy counts its share."""
+    times = [p.metrics.wall_time_s / (p.metrics.members_together or len(p.metrics.seeds_together or [0]))
+             for p in policies if p.metrics.wall_time_s is not None]
     return float(sum(times)) if times else None
 
 
 def wall_times(report: SweepReport) -> RowTable:
     """Minutes of training per cell (all its seeds), per method and env × α: for planning."""
     columns = [(e, a) for e in report.spec.envs for a in report.spec.alphas]
-    table = RowTable("Wall time per cell: minutes to train all its seeds (seeds trained together share one "
-                     "process); ssrr's excludes the airl run it starts from", ["method", *(f"{e} α={a:g}" for e, a in columns)])
+    table = RowTable("Wall time per cell: minutes to train all its seeds (members trained together, a cell's "
+                     "seeds or a row's cells, each count their share of the learner's time); ssrr's excludes the airl "
+                     "run it starts from", ["method", *(f"{e} α={a:g}" for e, a in columns)])
     index = {(c.env_id, c.alpha, c.method): c for c in report.cells}
     for method in report.spec.methods:
         times = [index[(e, a, method)].wall_time_s for e, a in columns]

@@ -42,7 +42,7 @@ from vpil_data.imitation import registry
 from vpil_data.kinds import Policy
 from vpil_data.rl.vec_env import die_with_parent
 from vpil_data.stages.base import Progress, no_progress
-from vpil_data.sweeps.grid import Outcome, Task, execute, expand
+from vpil_data.sweeps.grid import Outcome, Task, execute, execute_row, expand, row_units
 from vpil_data.sweeps.spec import SweepSpec, check_name, from_dict
 
 ATTEMPTS = 3
@@ -50,6 +50,9 @@ ATTEMPTS = 3
 FALLBACK_STEPS_PER_S = 2_000
 """Env steps per second of one training on the 2-core reference machine (docs/benchmarks.md,
 "Many seeds in one process", one seed), for cost estimates when the store has no training of its own."""
+FALLBACK_ROW_STEPS_PER_S = 2_000
+"""Env steps per second of one row (all its members together) on the 2-core reference machine
+(docs/benchmarks.md, "A sweep row in one process"), for rows' cost when the store has none."""
 
 
 class StoreNotVisible(RuntimeError):
@@ -157,23 +160,30 @@ def _spec_tables(data: dict[str, Any]) -> dict[str, Any]:
 
 
 class Backend(Protocol):
-    name: str
-    slots: int  # tasks it runs at once
-    retries: bool  # whether it starts a task again itself when its worker dies
+    """Where a sweep's units run: a unit is one task, or a row of train cells (a list of tasks),
+    and its future's result is their outcomes."""
 
-    def submit(self, task: Task, spec: SweepSpec, store_root: Path, token: str, parent: str | None) -> Future: ...
+    name: str
+    slots: int  # units it runs at once
+    retries: bool  # whether it starts a unit again itself when its worker dies
+
+    def submit(self, unit: list[Task], spec: SweepSpec, store_root: Path, token: str,
+               parents: list[str | None]) -> Future: ...
 
     def close(self, abandon: bool = False) -> None:
         """Release the workers; ``abandon``: stop the running tasks instead of waiting for them."""
 
 
-def run_task(task: Task, spec: SweepSpec, store_root: str, token: str, parent: str | None) -> Outcome:
-    """A task in a worker: check the store is the sweep's, then :func:`execute` it."""
+def run_task(unit: list[Task], spec: SweepSpec, store_root: str, token: str, parents: list[str | None]) -> list[Outcome]:
+    """A unit in a worker: check the store is the sweep's, then :func:`execute` its task, or
+    :func:`execute_row` its train cells together."""
     root = Path(store_root)
     if not (root / "sweeps" / spec.name / f".visible-{token}").exists():
         raise StoreNotVisible(f"store {root} is not visible from host {socket.gethostname()}: on a cluster the store "
                               "must be a folder every node sees (a shared file system) at the same path")
-    return execute(task, spec, Store(root), parent)
+    if len(unit) == 1:
+        return [execute(unit[0], spec, Store(root), parents[0])]
+    return execute_row(unit, spec, Store(root), parents)
 
 
 class LocalBackend:
@@ -188,11 +198,11 @@ class LocalBackend:
         self.slots = workers or max(1, (os.cpu_count() or 1) // 2)
         self._executors: dict[Future, ProcessPoolExecutor] = {}
 
-    def submit(self, task, spec, store_root, token, parent) -> Future:
-        # the task's process dies with the sweep, even by SIGKILL (and with it multiprocessing's
+    def submit(self, unit, spec, store_root, token, parents) -> Future:
+        # the unit's process dies with the sweep, even by SIGKILL (and with it multiprocessing's
         # resource tracker, which waits for every process that holds its pipe)
         executor = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=die_with_parent)
-        future = executor.submit(run_task, task, spec, str(store_root), token, parent)
+        future = executor.submit(run_task, unit, spec, str(store_root), token, parents)
         self._executors[future] = executor
         future.add_done_callback(self._release)
         return future
@@ -258,8 +268,8 @@ class RayBackend:
         self._remote = ray.remote(num_cpus=cpus_per_task, max_retries=ATTEMPTS - 1)(run_task)
         self._refs: dict[Future, Any] = {}
 
-    def submit(self, task, spec, store_root, token, parent) -> Future:
-        ref = self._remote.remote(task, spec, str(store_root), token, parent)
+    def submit(self, unit, spec, store_root, token, parents) -> Future:
+        ref = self._remote.remote(unit, spec, str(store_root), token, parents)
         future = ref.future()
         self._refs[future] = ref
         future.add_done_callback(lambda done: self._refs.pop(done, None))
@@ -400,23 +410,29 @@ def lookup(spec: SweepSpec, store: Store, journal: Journal | None = None) -> tup
     return tasks, outcomes
 
 
-def estimate_seconds(spec: SweepSpec, tasks: list[Task], outcomes: dict[str, Outcome], store: Store) -> float:
-    """Training time of the missing train tasks at the store's measured env steps per second
-    (the median of its trained policies'), else :data:`FALLBACK_STEPS_PER_S`."""
-    measured = sorted(rate for rate in map(_steps_per_s, store.list(Policy.KIND)) if rate)
-    rate = measured[len(measured) // 2] if measured else FALLBACK_STEPS_PER_S
+def estimate_seconds(spec: SweepSpec, tasks: list[Task], outcomes: dict[str, Outcome], store: Store,
+                     rows: bool = True) -> float:
+    """Training time of the missing train tasks, at the env steps per second (all members of a
+    learner together) of the store's own trainings of that kind (rows, or one cell's seeds:
+    the median of its policies'), else :data:`FALLBACK_ROW_STEPS_PER_S` or
+    :data:`FALLBACK_STEPS_PER_S`."""
+    measured = sorted(rate for rate, in_row in map(_steps_per_s, store.list(Policy.KIND)) if rate and in_row == rows)
+    rate = measured[len(measured) // 2] if measured else (FALLBACK_ROW_STEPS_PER_S if rows else FALLBACK_STEPS_PER_S)
     return sum(spec.steps_for(t.env_id) * len(t.seeds) / rate for t in tasks
                if t.stage == "train" and registry.get(t.method).takes_env_steps and outcomes[t.key].status != "done")
 
 
-def _steps_per_s(artifact: Artifact) -> float | None:
-    """Env steps per second of a policy's training; None where it recorded none (or its manifest is broken)."""
+def _steps_per_s(artifact: Artifact) -> tuple[float | None, bool]:
+    """Env steps per second of a policy's training (all the members it trained with: a learner's
+    wall time is shared) and whether it trained in a row of several cells; None where it
+    recorded none (or its manifest is broken)."""
     try:
         m = Policy.of(artifact).metrics
     except InputError:
-        return None
-    # a batch's wall time is shared by its seeds: its rate is all of theirs (env_steps is per seed)
-    return m.env_steps * len(m.seeds_together or [0]) / m.wall_time_s if m.env_steps and m.wall_time_s else None
+        return None, False
+    members = m.members_together or len(m.seeds_together or [0])
+    in_row = members > len(m.seeds_together or [0])  # more members than one cell's seeds
+    return (m.env_steps * members / m.wall_time_s if m.env_steps and m.wall_time_s else None), in_row
 
 
 def remove_stale_markers(store: Store) -> list[Path]:
@@ -437,8 +453,13 @@ def remove_stale_markers(store: Store) -> list[Path]:
     return removed
 
 
-def run(spec: SweepSpec, store: Store, backend: Backend, progress: Progress = no_progress) -> SweepResult:
-    """Run every task that the store does not hold yet; return all outcomes."""
+def run(spec: SweepSpec, store: Store, backend: Backend, progress: Progress = no_progress, rows: bool = True
+        ) -> SweepResult:
+    """Run every task that the store does not hold yet; return all outcomes.
+
+    ``rows``: the train cells of an env run together, as rows (:func:`~vpil_data.sweeps.grid.row_units`),
+    each row in one process; ``False`` runs one cell per process (for comparison and debugging).
+    """
     start = time.perf_counter()
     journal = Journal(store, spec.name)
     journal.start(spec)
@@ -451,10 +472,11 @@ def run(spec: SweepSpec, store: Store, backend: Backend, progress: Progress = no
     try:
         tasks, outcomes = lookup(spec, store, journal)
         by_key = {t.key: t for t in tasks}
-        waiting = [t for t in tasks if outcomes[t.key].status != "done"]
-        for task in waiting:  # what a lookup said of them no longer holds once they run
+        left = [t for t in tasks if outcomes[t.key].status != "done"]
+        for task in left:  # what a lookup said of them no longer holds once they run
             outcomes[task.key] = Outcome(task.key, "missing")
-        running: dict[Future, Task] = {}
+        waiting = row_units(left, spec) if rows else [[t] for t in left]
+        running: dict[Future, list[Task]] = {}
         attempts: dict[str, int] = {}
         trained_steps = 0
         total = len(tasks)
@@ -462,9 +484,10 @@ def run(spec: SweepSpec, store: Store, backend: Backend, progress: Progress = no
         def report() -> None:
             done = sum(o.status == "done" for o in outcomes.values())
             failed = sum(o.status == "failed" for o in outcomes.values())
+            busy = sum(map(len, running.values()))
             elapsed = time.perf_counter() - start
-            progress("sweep", done + failed, total, done=done, running=len(running), failed=failed,
-                     left=total - done - failed - len(running), steps_per_s=trained_steps / max(elapsed, 1e-9))
+            progress("sweep", done + failed, total, done=done, running=busy, failed=failed,
+                     left=total - done - failed - busy, steps_per_s=trained_steps / max(elapsed, 1e-9))
 
         def finish(outcome: Outcome) -> None:
             nonlocal trained_steps
@@ -473,31 +496,38 @@ def run(spec: SweepSpec, store: Store, backend: Backend, progress: Progress = no
             journal.record(outcome, backend.name)
 
         while waiting or running:
-            for task in list(waiting):
-                parent = outcomes.get(task.depends) if task.depends else None
-                if parent is not None and parent.status == "failed":
-                    waiting.remove(task)
-                    finish(Outcome(task.key, "failed", errors={"": f"skipped: {task.depends} failed"}))
-                elif (parent is None or parent.status == "done") and len(running) < backend.slots:
-                    waiting.remove(task)
-                    attempts[task.key] = attempts.get(task.key, 0) + 1
-                    running[backend.submit(task, spec, store.root, token, parent.ref if parent else None)] = task
+            for unit in list(waiting):
+                parents = [outcomes.get(task.depends) if task.depends else None for task in unit]
+                for task, parent in zip(list(unit), parents):  # a cell whose input failed is skipped
+                    if parent is not None and parent.status == "failed":
+                        unit.remove(task)
+                        finish(Outcome(task.key, "failed", errors={"": f"skipped: {task.depends} failed"}))
+                parents = [outcomes.get(task.depends) if task.depends else None for task in unit]
+                if not unit:
+                    waiting.remove(unit)
+                elif all(p is None or p.status == "done" for p in parents) and len(running) < backend.slots:
+                    waiting.remove(unit)
+                    key = unit[0].key
+                    attempts[key] = attempts.get(key, 0) + 1
+                    running[backend.submit(unit, spec, store.root, token, [p.ref if p else None for p in parents])] = unit
             report()
             if not running:
                 continue
             done, _ = wait(list(running), timeout=2.0, return_when=FIRST_COMPLETED)
             for future in done:
-                task = running.pop(future)
+                unit = running.pop(future)
                 error = future.exception()
                 if error is None:
-                    finish(future.result())
+                    for outcome in future.result():
+                        finish(outcome)
                 elif isinstance(error, StoreNotVisible):
                     raise InputError(str(error))
-                elif worker_died(error) and not backend.retries and attempts[task.key] < ATTEMPTS:
-                    waiting.insert(0, task)  # its process died: run it again
+                elif worker_died(error) and not backend.retries and attempts[unit[0].key] < ATTEMPTS:
+                    waiting.insert(0, unit)  # its process died: run it again
                 else:
-                    finish(Outcome(task.key, "failed", errors={"": f"worker lost after {attempts[task.key]} "
-                                                               f"start(s): {type(error).__name__}: {error}"}))
+                    for task in unit:
+                        finish(Outcome(task.key, "failed", errors={"": f"worker lost after {attempts[unit[0].key]} "
+                                                                   f"start(s): {type(error).__name__}: {error}"}))
         report()
         finished_cleanly = True
         return SweepResult([by_key[t.key] for t in tasks], outcomes, journal.folder, time.perf_counter() - start)
