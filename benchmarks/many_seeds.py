@@ -40,11 +40,11 @@ import numpy as np
 RESULTS = Path(__file__).parent / "results"
 
 
-def raw_mj_step(steps: int) -> float:
-    """mj_step of Hopper-v5's model with random controls, ``steps`` times; returns steps/s."""
+def raw_mj_step(steps: int, env_id: str = "Hopper-v5") -> float:
+    """mj_step of ``env_id``'s model with random controls, ``steps`` times; returns env steps/s."""
     import gymnasium
 
-    env = gymnasium.make("Hopper-v5")
+    env = gymnasium.make(env_id)
     model, data = env.unwrapped.model, env.unwrapped.data
     import mujoco
 

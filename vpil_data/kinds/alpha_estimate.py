@@ -15,8 +15,9 @@ ESTIMATE_FILE = "estimate.json"
 TRACE_FILE = "trace.parquet"
 PAIR_COUNT_FILE = "pair_count.json"
 ERROR_COST = ("what an α̂ error costs (docs/benchmarks.md, \"What an α̂ error costs\"): COMPILER on Hopper at α = 0.3, "
-              "500,000 steps, 3 seeds, reached 1.00 of the expert tier given α, α − 0.05 or α − 0.1, and 0.60 given "
-              "α − 0.2 (one seed in three at 0.08); check a flagged α̂ before trusting what is trained on it")
+              "500,000 steps, 3 seeds, reached 0.99-1.00 of the expert tier given α − 0.1 up to α + 0.2, and 0.60 "
+              "given α − 0.2 (one seed in three at 0.08): an α̂ too low is the costly error; check a flagged α̂ "
+              "before trusting what is trained on it")
 """The guidance `vpil train` prints beside a flagged α̂: measured, so a user knows when a flag matters."""
 
 
