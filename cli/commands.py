@@ -6,6 +6,7 @@ dataclass (``config_option``), so ``--help`` and the config cannot drift.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 from pathlib import Path
@@ -360,8 +361,10 @@ def _sampling_help() -> str:
 
 
 @cli.command("train")
-@config_option(api.TrainConfig, "annotation", "--annotation", required=True)
-@config_option(api.TrainConfig, "method", "--method")
+@config_option(api.TrainConfig, "annotation", "--annotation", required=True, multiple=True,
+               help=describe_help(api.TrainConfig, "annotation") + " Give several to train on each, together.")
+@config_option(api.TrainConfig, "method", "--method", multiple=True, default=("compiler-e",),
+               help=describe_help(api.TrainConfig, "method") + " Give several to train each, together.")
 @config_option(api.TrainConfig, "env_id", "--env")
 @config_option(api.TrainConfig, "alpha", "--alpha", type=float)
 @config_option(api.TrainConfig, "alpha_estimate", "--alpha-estimate")
@@ -396,9 +399,23 @@ def _sampling_help() -> str:
 @handle_errors
 def train_command(store: Store, force: bool, resume: bool, resume_from: Path | None, seeds: list[int] | None,
                   **options) -> None:
-    """Learn a policy from an annotation: COMPILER, COMPILER-E or a baseline, with evaluation."""
-    config = config_from(api.TrainConfig, options)
+    """Learn a policy from an annotation: COMPILER, COMPILER-E or a baseline, with evaluation.
+
+    Several --annotation and --method values (with --seeds) train every combination together,
+    as a sweep's row: one learner, one set of env workers, each artifact its solo run."""
+    annotations, methods = options.pop("annotation"), options.pop("method")
+    config = config_from(api.TrainConfig, options, annotation=annotations[0], method=methods[0])
     try:
+        if len(annotations) > 1 or len(methods) > 1:
+            if resume or resume_from is not None:
+                raise InputError("--resume applies to one annotation and method; several train as a row, whose "
+                                 "members continue from their checkpoints when run again")
+            configs = [dataclasses.replace(config, annotation=a, method=m, seed=seed) for a in annotations
+                       for m in methods for seed in (seeds if seeds is not None else [config.seed])]
+            with RichProgress() as progress:
+                _print_results(api.train_together(configs, store, progress, force, continue_saved=True),
+                               inspect_report.policy_table)
+            return
         if seeds is not None:
             if resume_from is not None:
                 raise InputError("--resume-from names one seed's checkpoint; use --resume with --seeds")
@@ -417,7 +434,11 @@ def train_command(store: Store, force: bool, resume: bool, resume_from: Path | N
 def _run_seeds(config, seeds: list[int], store: Store, force: bool, table, **options) -> None:
     """Run a stage once per seed, the seeds together; print each artifact, then fail if any diverged."""
     with RichProgress() as progress:
-        results = api.run_seeds(config, seeds, store, progress, force, **options)
+        _print_results(api.run_seeds(config, seeds, store, progress, force, **options), table)
+
+
+def _print_results(results: list, table) -> None:
+    """Print each artifact of a batch (a run's seeds, or a row), then fail if any member diverged."""
     written = [r for r in results if not isinstance(r, api.Diverged)]
     for result in written:
         verb = "found existing" if result.reused else "wrote"
