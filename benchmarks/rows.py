@@ -190,6 +190,33 @@ def profile_row(data: Path, root: Path, spec_file: Path, steps: int) -> dict[str
             **{name: round(seconds / wall, 3) for name, seconds in parts.items()}}
 
 
+def identical_policies(rows_store: Path, cells_store: Path) -> tuple[int, int]:
+    """How many of the rows side's policies have a twin of the same fingerprint on the cells side
+    with the same bytes (policy, curve, training episodes, evaluation) and metrics (timings and
+    the record of what trained together aside); and how many policies there are."""
+    import hashlib
+
+    def policies(root: Path) -> dict[str, tuple[Path, dict]]:
+        found = {}
+        for path in root.glob("policy/*/*/manifest.json"):
+            manifest = json.loads(path.read_text())
+            found[manifest["fingerprint"]] = (path.parent, manifest)
+        return found
+
+    digest = lambda path: hashlib.sha256(path.read_bytes()).hexdigest()  # noqa: E731
+    aside = {"wall_time_s", "members_together", "seeds_together"}
+    metrics = lambda manifest: {k: v for k, v in manifest["metrics"].items() if k not in aside}  # noqa: E731
+    ours, theirs = policies(rows_store), policies(cells_store)
+    same = 0
+    for fingerprint, (folder, manifest) in ours.items():
+        if fingerprint not in theirs:
+            continue
+        other, twin = theirs[fingerprint]
+        files = ("policy.pt", "curve.parquet", "training_episodes.parquet", "evaluation.json")
+        same += all(digest(folder / f) == digest(other / f) for f in files) and metrics(manifest) == metrics(twin)
+    return same, len(ours)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--root", type=Path, required=True, help="a folder for the stores (made anew)")
@@ -224,7 +251,10 @@ def main() -> None:
         per_cell = len(SEEDS)  # one cell's process holds its five seeds
         record["memory_per_member_mb"] = round((sides["rows"]["peak_memory_mb"] - sides["cells"]["peak_memory_mb"])
                                                / (members - per_cell), 1)
-        print(f"rows / cells: {record['rows_over_cells']}x; memory per member {record['memory_per_member_mb']} MB")
+        same, count = identical_policies(args.root / "rows", args.root / "cells")
+        record["identical_policies"] = f"{same} of {count}"
+        print(f"rows / cells: {record['rows_over_cells']}x; memory per member {record['memory_per_member_mb']} MB; "
+              f"{same} of {count} policies byte-identical on both sides")
     if args.profile_steps:
         record["profile"] = profile_row(data, args.root, spec_file, args.profile_steps)
         print(record["profile"])

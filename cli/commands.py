@@ -637,9 +637,10 @@ def sweep_command(store: Store, spec_file: str | None, example_name: str | None,
         render(tasks_table(tasks, outcomes), to_stdout=True)
         render(plan_table(tasks, outcomes), to_stdout=True)
         seconds = sweep_runner.estimate_seconds(spec, tasks, outcomes, store, rows=not cells)
+        rate, source = sweep_runner.training_rate(store, rows=not cells)
         out.print(f"training left: about {seconds / 3600:,.1f} hours on one process, "
-                  f"{'one cell per process' if cells else 'in rows'}, at the measured env steps per second "
-                  "(pools, estimates and evaluation not counted)")
+                  f"{'one cell per process' if cells else 'in rows'}, at {rate:,.0f} env steps/s ({source}; "
+                  "pools, estimates and evaluation not counted)")
         out.print(spec.name)
         return
     if workers is not None and workers < 1:

@@ -134,7 +134,7 @@ def test_what_cannot_share_a_learner_trains_apart(pipeline, annotations):
 
 
 def test_row_capacity_follows_the_memory_and_the_learners_envs():
-    assert row_capacity(8, available_mb=24_000) == 120  # half of 24 GB at 100 MB a member
+    assert row_capacity(8, available_mb=6_000) == 60  # half of 6 GB at 50 MB a member
     assert row_capacity(8, available_mb=100_000) == 128  # the cap
     assert row_capacity(64, available_mb=100_000) == 16  # 1,024 envs at most
     assert row_capacity(8, available_mb=50) == 1
@@ -156,3 +156,22 @@ def test_cli_trains_several_methods_and_annotations_as_one_row(pipeline, annotat
     assert again.returncode == 0 and again.stdout.split()[-8:] == refs and "found existing" in again.stderr
     bad = vpil(store.root, *common, "--annotation", annotations[0].ref, "--resume")
     assert bad.returncode == 2 and "--resume applies to one annotation and method" in bad.stderr
+
+
+def test_a_dry_run_prices_a_grid_at_the_rate_its_rows_ran(tmp_path, pipeline, annotations):
+    from vpil_data.artifacts import Store
+    from vpil_data.sweeps import runner
+
+    empty = Store(tmp_path / "empty")
+    assert runner.training_rate(empty, rows=True) == (runner.FALLBACK_ROW_STEPS_PER_S, "the 2-core reference machine's")
+    assert runner.training_rate(empty, rows=False)[0] == runner.FALLBACK_STEPS_PER_S
+    store, _, _ = pipeline
+    results = api.train_together(_row(annotations, ("compiler", "gail"), (9,), name="priced"), store)
+    rate, source = runner.training_rate(store, rows=True)
+    assert source == "this store's trainings"
+    for result in results:  # a row's rate is all its members' steps over the learner's time
+        m = result.artifact.metrics
+        assert runner._steps_per_s(result.artifact) == (m.env_steps * 4 / m.wall_time_s, True)
+    seeds = train.run_seeds([tiny_train(annotations[0], "gail", seed=s, name="priced-seeds") for s in (5, 6)], store)
+    m = seeds[0].artifact.metrics  # one cell's seeds: the rate of cells, not of rows
+    assert runner._steps_per_s(seeds[0].artifact) == (m.env_steps * 2 / m.wall_time_s, False)

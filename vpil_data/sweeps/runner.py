@@ -47,12 +47,13 @@ from vpil_data.sweeps.spec import SweepSpec, check_name, from_dict
 
 ATTEMPTS = 3
 """Times a task is started before a worker death counts as its failure."""
-FALLBACK_STEPS_PER_S = 2_000
-"""Env steps per second of one training on the 2-core reference machine (docs/benchmarks.md,
-"Many seeds in one process", one seed), for cost estimates when the store has no training of its own."""
-FALLBACK_ROW_STEPS_PER_S = 2_000
-"""Env steps per second of one row (all its members together) on the 2-core reference machine
-(docs/benchmarks.md, "A sweep row in one process"), for rows' cost when the store has none."""
+FALLBACK_STEPS_PER_S = 3_900
+"""Env steps per second of one cell's training (five seeds together, COMPILER, COMPILER-E or
+GAIL on Hopper) on the 2-core reference machine (docs/benchmarks.md, "A sweep row in one
+process": 3,866), for cost estimates when the store has no training of its own."""
+FALLBACK_ROW_STEPS_PER_S = 5_600
+"""Env steps per second of one row (75 members: three methods × five α × five seeds on Hopper)
+on the same machine and in the same run (5,646), for rows' cost when the store has none."""
 
 
 class StoreNotVisible(RuntimeError):
@@ -410,14 +411,21 @@ def lookup(spec: SweepSpec, store: Store, journal: Journal | None = None) -> tup
     return tasks, outcomes
 
 
+def training_rate(store: Store, rows: bool = True) -> tuple[float, str]:
+    """Env steps per second (all members of a learner together) of the store's own trainings
+    of that kind (rows, or one cell's seeds: the median of its policies'), else of the
+    reference machine (:data:`FALLBACK_ROW_STEPS_PER_S`, :data:`FALLBACK_STEPS_PER_S`); and
+    which of the two it is."""
+    measured = sorted(rate for rate, in_row in map(_steps_per_s, store.list(Policy.KIND)) if rate and in_row == rows)
+    if measured:
+        return measured[len(measured) // 2], "this store's trainings"
+    return (FALLBACK_ROW_STEPS_PER_S if rows else FALLBACK_STEPS_PER_S), "the 2-core reference machine's"
+
+
 def estimate_seconds(spec: SweepSpec, tasks: list[Task], outcomes: dict[str, Outcome], store: Store,
                      rows: bool = True) -> float:
-    """Training time of the missing train tasks, at the env steps per second (all members of a
-    learner together) of the store's own trainings of that kind (rows, or one cell's seeds:
-    the median of its policies'), else :data:`FALLBACK_ROW_STEPS_PER_S` or
-    :data:`FALLBACK_STEPS_PER_S`."""
-    measured = sorted(rate for rate, in_row in map(_steps_per_s, store.list(Policy.KIND)) if rate and in_row == rows)
-    rate = measured[len(measured) // 2] if measured else (FALLBACK_ROW_STEPS_PER_S if rows else FALLBACK_STEPS_PER_S)
+    """Training time of the missing train tasks at :func:`training_rate`."""
+    rate, _ = training_rate(store, rows)
     return sum(spec.steps_for(t.env_id) * len(t.seeds) / rate for t in tasks
                if t.stage == "train" and registry.get(t.method).takes_env_steps and outcomes[t.key].status != "done")
 
