@@ -235,7 +235,7 @@ def train_together(configs: Sequence[TrainConfig], store: StoreLike, progress: P
     Example::
 
         from vpil_data import api
-        configs = [api.TrainConfig(annotation, method, alpha=None, steps=100_000, seed=seed)
+        configs = [api.TrainConfig(annotation, method, steps=100_000, seed=seed)
                    for annotation in ("hopper-a01@1", "hopper-a03@1") for method in ("compiler", "gail")
                    for seed in range(5)]
         results = api.train_together(configs, "store")
