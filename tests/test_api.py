@@ -72,5 +72,7 @@ def test_the_api_and_the_cli_offer_the_same_settings():
             assert param.help, (name, param.name)
             if param.required:  # no default to show, and click refuses a command without it
                 assert info.default is None, (name, param.name)
+            elif param.multiple:  # several values train together (vpil train --method): the default is one
+                assert param.default == (info.default,), (name, param.name)
             elif param.name not in ("adversarial__ppo",):  # a preset name stands for its PPOConfig
                 assert param.default == info.default, (name, param.name)
