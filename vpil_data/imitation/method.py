@@ -153,7 +153,8 @@ class Method:
         settings: the optional train settings it reads (fields of the stage's config beyond those
             every method has); the others stay out of its fingerprint.
         takes_env_steps: False for a method learned offline (``Offline``).
-        trains_alone: its seeds cannot share a batch (their data differ per seed).
+        trains_alone: its seeds cannot share a reward source (their data differ per seed): each is a part
+            of its own, beside the others in one learner.
         skyline: it reads which demonstrations are expert to set a ceiling: reports show it,
             never as the best of a column.
         reward_option: it accepts ``--reward`` (a discriminator's reward form).
