@@ -125,18 +125,6 @@ def _train_offline(method: Method, batch: Batch, seeds: list[list[int]], referen
     return [Trained(policy, curve, [], 0, 0.0, extra) for policy, curve, extra in zip(built.policies, curves, built.extras)]
 
 
-def lockstep_groups(todo: list[int], saved: dict[int, dict], apart: bool) -> list[list[int]]:
-    """The batches that the members ``todo`` train in: seeds step together, so a batch is the fresh seeds
-    or the seeds saved at one step (each seed alone when ``apart``)."""
-    if apart:
-        return [[i] for i in todo]
-    batches: dict[int, list[int]] = {}
-    for i in todo:
-        step = saved[i]["trainer"]["learner"]["steps"] if i in saved else -1
-        batches.setdefault(step, []).append(i)
-    return list(batches.values())
-
-
 class Callback:
     """Hooks of :func:`learn`; each does nothing unless overridden."""
 
