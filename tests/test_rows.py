@@ -134,7 +134,7 @@ def test_what_cannot_share_a_learner_trains_apart(pipeline, annotations):
 
 
 def test_row_capacity_follows_the_memory_and_the_learners_envs():
-    assert row_capacity(8, available_mb=6_000) == 60  # half of 6 GB at 50 MB a member
+    assert row_capacity(8, available_mb=6_000) == 33  # half of 6 GB at 90 MB a member
     assert row_capacity(8, available_mb=100_000) == 128  # the cap
     assert row_capacity(64, available_mb=100_000) == 16  # 1,024 envs at most
     assert row_capacity(8, available_mb=50) == 1

@@ -179,10 +179,10 @@ def train_together(configs: list[TrainConfig], store: Store, progress: Progress 
     return [results[i] for i in range(len(runs))]
 
 
-ROW_MEMBER_MEMORY_MB = 50
-"""Resident memory one member of a row adds on Hopper (networks, optimiser moments, rollout
-buffers, its envs in the workers), rounded up from the 43 MB measured: docs/benchmarks.md,
-"A sweep row in one process"."""
+ROW_MEMBER_MEMORY_MB = 90
+"""Resident memory one member of a row adds (networks, optimiser moments, rollout buffers, its
+envs in the workers), rounded up from the larger of the two measured, 43 MB on Hopper and
+88 MB on HalfCheetah: docs/benchmarks.md, "A sweep row in one process"."""
 MAX_ROW_MEMBERS = 128
 """Members one row trains at most, whatever the memory (each steps ``n_envs`` envs; the
 learner's envs are bounded by :data:`~vpil_data.rl.ppo.MAX_ENVS`)."""
