@@ -105,17 +105,23 @@ def train(store, annotation: str, seeds: list[int], steps: int, profile: bool = 
     return results, time.perf_counter() - start, cpu_seconds() - cpu_start, profiler
 
 
-def breakdown(profiler: cProfile.Profile, wall: float) -> dict[str, float]:
-    """Fractions of the profiled run's wall time in each part, from cumulative times."""
-    stats = pstats.Stats(profiler)
+def cumulative_times(profiler: cProfile.Profile) -> tuple[dict[tuple[str, str], float], float]:
+    """Cumulative seconds per (file name, function) of a profiled run, and the seconds of env
+    stepping called from PPO's collection."""
     cumulative: dict[tuple[str, str], float] = {}
     stepping_in_collection = 0.0
-    for (path, _, name), (_, _, _, total, callers) in stats.stats.items():
+    for (path, _, name), (_, _, _, total, callers) in pstats.Stats(profiler).stats.items():
         key = (Path(path).name, name)
         cumulative[key] = cumulative.get(key, 0.0) + total
         if key == ("vec_env.py", "step"):
             stepping_in_collection += sum(c[3] for (caller_path, _, caller), c in callers.items()
                                           if Path(caller_path).name == "ppo.py" and caller == "collect")
+    return cumulative, stepping_in_collection
+
+
+def breakdown(profiler: cProfile.Profile, wall: float) -> dict[str, float]:
+    """Fractions of the profiled run's wall time in each part, from cumulative times."""
+    cumulative, stepping_in_collection = cumulative_times(profiler)
     get = lambda file, name: cumulative.get((file, name), 0.0)  # noqa: E731
     parts = {
         "env stepping (collection)": stepping_in_collection,

@@ -30,7 +30,6 @@ import dataclasses
 import json
 import os
 import platform
-import pstats
 import shutil
 import subprocess
 import sys
@@ -39,7 +38,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from many_seeds import raw_mj_step  # noqa: E402
+from many_seeds import cumulative_times, raw_mj_step  # noqa: E402
 
 import multiprocessing as mp  # noqa: E402
 
@@ -165,15 +164,7 @@ def profile_row(data: Path, root: Path, spec_file: Path, steps: int) -> dict[str
     api.train_together(configs, store)
     profiler.disable()
     wall = time.perf_counter() - start
-    stats = pstats.Stats(profiler).stats
-    cumulative: dict[tuple[str, str], float] = {}
-    stepping = 0.0
-    for (path, _, name), (_, _, _, total, callers) in stats.items():
-        key = (Path(path).name, name)
-        cumulative[key] = cumulative.get(key, 0.0) + total
-        if key == ("vec_env.py", "step"):
-            stepping += sum(c[3] for (caller_path, _, caller), c in callers.items()
-                            if Path(caller_path).name == "ppo.py" and caller == "collect")
+    cumulative, stepping = cumulative_times(profiler)
     get = lambda file, name: cumulative.get((file, name), 0.0)  # noqa: E731
     parts = {
         "env stepping (collection)": stepping,
