@@ -16,8 +16,9 @@ exactly the same 75 runs from the same inputs and make nothing else:
 Each side's wall time is of the whole ``vpil sweep`` command (evaluations, reference episodes
 and writing included); aggregate env steps per second = 75 × steps / wall. Raw ``mj_step``
 of the env's model on every core (``many_seeds.raw_all_cores``) is measured before and after
-each side, and the resident memory of each side's process tree is sampled every second (its
-peak; per member: the difference of the two peaks over the difference of their members).
+each side, the CPU seconds of each side's process tree are counted (how many cores it kept
+busy, and its ceiling: the rate if that CPU work filled every core), and the resident
+memory of each side's process tree is sampled every second (its peak; per member: the difference of the two peaks over the difference of their members).
 ``--profile-steps`` adds a cProfile of a shorter row in this process, its wall time split
 by part. Writes benchmarks/results/rows-<env>.json.
 """
@@ -118,22 +119,29 @@ class MemorySampler(threading.Thread):
             time.sleep(1.0)
 
 
-def timed_sweep(store: Path, spec_file: Path, cells: bool, log: Path) -> tuple[float, float]:
-    """Wall seconds and peak memory (MB) of one ``vpil sweep`` of the spec on ``store``."""
+def children_cpu_seconds() -> float:
+    """User + system CPU seconds of this process's waited-for children and their own children."""
+    times = os.times()
+    return times.children_user + times.children_system
+
+
+def timed_sweep(store: Path, spec_file: Path, cells: bool, log: Path) -> tuple[float, float, float]:
+    """Wall seconds, CPU seconds (the whole process tree: sweep, cells, env workers) and peak
+    memory (MB) of one ``vpil sweep`` of the spec on ``store``."""
     command = [str(ROOT / ".venv/bin/vpil"), "--store", str(store), "sweep", str(spec_file)]
     if cells:
         command.append("--one-cell-per-process")
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), children_cpu_seconds()
     with open(log, "w") as output:
         process = subprocess.Popen(command, stdout=output, stderr=subprocess.STDOUT, env={**os.environ, "MUJOCO_GL": "egl"})
         sampler = MemorySampler(process.pid)
         sampler.start()
         code = process.wait()
-    wall = time.perf_counter() - start
+    wall, cpu = time.perf_counter() - start, children_cpu_seconds() - cpu_start
     sampler.done = True
     if code != 0:
         raise SystemExit(f"{' '.join(command)} exited {code}: see {log}")
-    return wall, sampler.peak_mb
+    return wall, cpu, sampler.peak_mb
 
 
 def profile_row(data: Path, root: Path, spec_file: Path, steps: int) -> dict[str, float]:
@@ -229,12 +237,16 @@ def main() -> None:
         shutil.rmtree(store, ignore_errors=True)
         shutil.copytree(data, store)
         raw_before = raw_all_cores(args.env, 20_000)
-        wall, peak = timed_sweep(store, spec_file, side == "cells", args.root / f"{side}.log")
+        wall, cpu, peak = timed_sweep(store, spec_file, side == "cells", args.root / f"{side}.log")
         raw_after = raw_all_cores(args.env, 20_000)
-        rate = members * args.steps / wall
+        rate, raw = members * args.steps / wall, (raw_before + raw_after) / 2
+        # The ceiling: the rate if the same CPU work kept every core busy the whole time.
+        ceiling = members * args.steps / (cpu / os.cpu_count())
         record["sides"][side] = {"wall_s": round(wall, 1), "env_steps_per_s": round(rate), "peak_memory_mb": round(peak),
                                  "raw_mj_step_before": round(raw_before), "raw_mj_step_after": round(raw_after),
-                                 "of_raw_mj_step": round(rate / ((raw_before + raw_after) / 2), 3)}
+                                 "of_raw_mj_step": round(rate / raw, 3), "cpu_s": round(cpu, 1),
+                                 "cores_busy": round(cpu / wall, 2), "ceiling_env_steps_per_s": round(ceiling),
+                                 "ceiling_of_raw_mj_step": round(ceiling / raw, 3)}
         print(side, record["sides"][side], flush=True)
     sides = record["sides"]
     if {"rows", "cells"} <= set(sides):

@@ -99,6 +99,8 @@ def demonstrators_group() -> None:
                                       "rl-zoo-hopper")
 @config_option(api.DemonstratorsConfig, "n_checkpoints", "--checkpoints")
 @config_option(api.DemonstratorsConfig, "tier_fractions", "--tier-fractions", type=str, callback=_fractions)
+@config_option(api.DemonstratorsConfig, "screen_episodes", "--screen-episodes")
+@config_option(api.DemonstratorsConfig, "expert_score", "--expert-score")
 @config_option(api.DemonstratorsConfig, "eval_episodes", "--eval-episodes")
 @config_option(api.DemonstratorsConfig, "deterministic", "--deterministic")
 @click.option("--force", is_flag=True, help="make a new version even if this config was run before")

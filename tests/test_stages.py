@@ -33,6 +33,33 @@ def test_select_tiers_never_reuses_a_checkpoint():
     assert len({index for index, _ in chosen.values()}) == 3
 
 
+def test_select_tiers_ranks_the_expert_by_its_score_and_the_others_by_their_means():
+    # A falling gait (mean 1000, spread 600) scores below a steady one (mean 900, spread 10).
+    steps, means = [0, 10, 20, 30], [10.0, 300.0, 900.0, 1000.0]
+    chosen = demonstrators.select_tiers(steps, means, (0.3,), expert_scores=[10.0, 290.0, 890.0, 400.0])
+    assert chosen["expert"] == (2, 1.0)
+    assert chosen["non-expert-1"] == (1, 0.3)  # 300 is 30 % of the expert's mean, 900
+
+
+@pytest.mark.parametrize("score, expert_index", [("mean", 2), ("steady", 1)])
+def test_the_steady_expert_score_picks_the_checkpoint_that_does_not_fall(store, monkeypatch, score, expert_index):
+    # The three checkpoints' screening returns: the last has the best mean but falls in one episode of two.
+    screened = iter([[1.0, 1.0], [6.0, 6.0], [20.0, 0.0]])
+
+    def fake_evaluate(policy, env, seeds, **kwargs):
+        returns = next(screened, None)
+        returns = np.full(len(seeds), 3.0) if returns is None else np.asarray(returns)
+        return returns, np.full(len(returns), 10.0)
+
+    monkeypatch.setattr(demonstrators, "evaluate", fake_evaluate)
+    artifact = demonstrators.run(tiny_demonstrators_config(expert_score=score, name=f"score-{score}"), store).artifact
+    steps = [row["step"] for row in rows(read_table(artifact.file("checkpoints.parquet"), "checkpoints"))]
+    expert = next(t for t in artifact.tiers() if t["tier"] == "expert")
+    assert expert["checkpoint_step"] == steps[expert_index]
+    # the default stays out of the config, so artifacts made before the option keep their fingerprint
+    assert ("expert_score" in artifact.config) == (score != "mean")
+
+
 def test_demonstrators_artifact(pipeline):
     store, trained, _ = pipeline
     tiers = Demonstrators.of(trained).tiers()

@@ -42,6 +42,8 @@ PAPER_TIER_FRACTIONS: dict[str, tuple[float, float]] = {
 """Default ``tier_fractions`` of the paper's four envs."""
 OTHER_TIER_FRACTIONS = (0.3, 0.5)
 """Default ``tier_fractions`` of every other env."""
+EXPERT_SCORES = ("mean", "steady")
+"""How checkpoints are ranked for the expert (:attr:`DemonstratorsConfig.expert_score`)."""
 
 
 @dataclass(frozen=True)
@@ -61,6 +63,10 @@ class DemonstratorsConfig:
             its four envs (Hopper 0.32,0.5; Swimmer 0.46,0.62; Walker2d 0.13,0.24; HalfCheetah
             0.33,0.54), else 0.3,0.5.
         screen_episodes: episodes per checkpoint to rank them.
+        expert_score: how the screened checkpoints are ranked for the expert: ``mean`` (their
+            mean return) or ``steady`` (mean minus standard deviation: a gait that falls now and
+            then, a few bad episodes among good ones, ranks below a slightly slower one that
+            never falls). Non-experts are always picked by their mean.
         eval_episodes: episodes per tier for the reported mean ± std.
         deterministic: measure returns with the mean action (default: sampled actions, as
             the pool is collected).
@@ -77,6 +83,7 @@ class DemonstratorsConfig:
     n_checkpoints: int = 20
     tier_fractions: tuple[float, ...] | None = None
     screen_episodes: int = 10
+    expert_score: str = field(default="mean", metadata={"choices": EXPERT_SCORES})
     eval_episodes: int = 20
     deterministic: bool = False
     name: str | None = None
@@ -112,6 +119,8 @@ class DemonstratorsConfig:
         fractions = list(self.tier_fractions)
         if not fractions or any(not 0 < f < 1 for f in fractions) or fractions != sorted(set(fractions)):
             raise InputError("tier fractions must be distinct, increasing and inside (0, 1)")
+        if self.expert_score not in EXPERT_SCORES:
+            raise InputError(f"unknown expert score {self.expert_score!r}: one of {', '.join(EXPERT_SCORES)}")
         if self.screen_episodes < 1 or self.eval_episodes < 2:
             raise InputError("screen_episodes must be >= 1 and eval_episodes >= 2 (for a std)")
         self.ppo.validate()
@@ -131,8 +140,10 @@ class DemonstratorsConfig:
                              f"{len(self.tier_fractions) * rollout}")
 
 
-def select_tiers(steps: list[int], screen_means: list[float], fractions: tuple[float, ...]) -> dict[str, tuple[int, float]]:
-    """Pick checkpoint indices: the best one, then for each fraction the one nearest to it.
+def select_tiers(steps: list[int], screen_means: list[float], fractions: tuple[float, ...],
+                 expert_scores: list[float] | None = None) -> dict[str, tuple[int, float]]:
+    """Pick checkpoint indices: the best one (by ``expert_scores``, by default the means), then
+    for each fraction the one whose mean is nearest to that fraction of the expert's mean.
 
     Non-experts come from checkpoints *before* the expert's while there are enough of them:
     an earlier stage of the same learner is worse by construction, as in the paper's
@@ -142,7 +153,8 @@ def select_tiers(steps: list[int], screen_means: list[float], fractions: tuple[f
     one tier only.
     """
     means = np.asarray(screen_means)
-    best = max(range(len(means)), key=lambda i: (means[i], steps[i]))
+    scores = means if expert_scores is None else np.asarray(expert_scores)
+    best = max(range(len(means)), key=lambda i: (scores[i], steps[i]))
     chosen = {EXPERT: (best, 1.0)}
     used = {best}
     earlier = [i for i in range(len(means)) if steps[i] < steps[best]]
@@ -176,7 +188,8 @@ def run_seeds(configs: list[DemonstratorsConfig], store: Store, progress: Progre
     if len({replace(c, seed=0) for c in configs}) > 1:
         raise InputError("seeds trained together must share every setting but the seed")
     info = configs[0].env.describe()  # unknown ids and non-Box action spaces fail here, before any work
-    plains = [config_dict(c) | {"name": c.artifact_name} for c in configs]
+    # expert_score came later: left out at its default, every earlier artifact keeps its fingerprint
+    plains = [config_dict(c, ("expert_score",)) | {"name": c.artifact_name} for c in configs]
     fingerprints = [Store.fingerprint(Demonstrators.KIND, plain, []) for plain in plains]
     results: dict[int, StageResult | Diverged] = {}
     with holding(store, Demonstrators, [(c.artifact_name, f) for c, f in zip(configs, fingerprints)], force) as existing:
@@ -243,7 +256,9 @@ def _measure_tiers(draft: Draft, config: DemonstratorsConfig, info, result: Trai
             "return_std": [r.std() for r in screened], "episodes": [len(r) for r in screened],
         })
 
-        chosen = select_tiers(steps, [r.mean() for r in screened], config.tier_fractions)
+        means = [r.mean() for r in screened]
+        scores = means if config.expert_score == "mean" else [r.mean() - r.std() for r in screened]
+        chosen = select_tiers(steps, means, config.tier_fractions, scores)
         (draft.path / POLICIES_FOLDER).mkdir()
         eval_seeds = np.random.default_rng(eval_seed).integers(0, 2**31 - 1, config.eval_episodes)
         table = {name: [] for name in ("tier", "checkpoint_step", "target_fraction", "return_mean", "return_std",
