@@ -611,3 +611,27 @@ def test_a_seed_recorded_as_diverged_is_a_result_not_work_left(reported):
     shown = next(c for c in sweep_report.gather(store, wider.name).cells
                  if c.method == cell.method and c.alpha == cell.alpha)
     assert "seed 9 diverged" in shown.text() and not shown.complete
+
+
+def test_the_ordering_table_judges_only_converged_cells_with_welchs_test():
+    spec = sweep_spec.SweepSpec(name="o", envs=("Hopper-v5",), alphas=(0.1, 0.3),
+                                methods=("gail-expert", "bc", "gail", "compiler", "compiler-e"))
+
+    def cell(alpha, method, returns, normalised=None, paper=None):
+        return sweep_report.Cell("Hopper-v5", alpha, method, list(returns), 5, paper,
+                                 normalised=list(normalised if normalised is not None else [r / 3500 for r in returns]))
+
+    steady, low, same_as_steady = [3000, 3100, 3050, 2990, 3020], [1000, 1200, 900, 1100, 1050], [3010, 3060, 2980, 3090, 3030]
+    cells = [cell(0.1, "gail-expert", [3400] * 5, [0.95] * 5), cell(0.1, "compiler", steady, paper=(2968.06, 142.26)),
+             cell(0.1, "gail", low, paper=(2889.95, 108.94)), cell(0.1, "bc", same_as_steady),
+             cell(0.1, "compiler-e", [10, 30, 20, 5, 15]),
+             cell(0.3, "gail-expert", [1700] * 5, [0.5] * 5), cell(0.3, "compiler", steady), cell(0.3, "gail", low),
+             cell(0.3, "bc", [5.0]), cell(0.3, "compiler-e", steady)]
+    rows = {(r[1], r[3]): r for r in sweep_report.ordering(spec, cells).rows}
+    assert rows[("0.1", "compiler > gail")][-1] == "holds"
+    assert rows[("0.1", "compiler > gail")][6] == "+78.11"  # the paper's own difference beside ours
+    assert rows[("0.1", "compiler > bc")][-1] == "not separated"
+    assert rows[("0.1", "compiler-e > gail")][-1] == "reversed"
+    assert rows[("0.3", "compiler > gail")][-1].startswith("not judged: the skyline is at 0.50")
+    assert rows[("0.3", "compiler > bc")][-1] == "fewer than two seeds"
+    assert float(rows[("0.1", "compiler > gail")][5]) < 0.001

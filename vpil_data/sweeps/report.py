@@ -8,7 +8,7 @@ import json
 import os
 import re
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from html import escape
 from pathlib import Path
 from typing import Any, Callable
@@ -20,6 +20,7 @@ from vpil_data.errors import InputError
 from vpil_data.imitation import registry
 from vpil_data.kinds import AlphaEstimate, Demonstrators, Policy
 from vpil_data.report import plots
+from vpil_data.report.significance import welch
 from vpil_data.report.tables import RowTable, mean_std, table1
 from vpil_data.mpe.algorithm1 import DIRECTIONS
 from vpil_data.sweeps.grid import STAGES, Outcome, Task
@@ -70,6 +71,7 @@ class Cell:
     paper: tuple[float, float] | None
     diverged: tuple[str, ...] = ()  # seeds that diverged (a result, not work left)
     wall_time_s: float | None = None  # what training its seeds took, all batches together
+    normalised: list[float] = field(default_factory=list)  # the returns normalised: random policy 0, expert tier 1
 
     @property
     def mean(self) -> float:
@@ -142,7 +144,7 @@ def gather(store: Store, name: str) -> SweepReport:
             value = paper["table2"].get(t.env_id, {}).get(t.method, {}).get(f"{t.alpha:g}")
             cells.append(Cell(t.env_id, t.alpha, t.method, [p.metrics.final_return_mean for p in found],
                               len(t.seeds), tuple(value) if value else None, tuple(outcomes[t.key].errors),
-                              _wall_time(found)))
+                              _wall_time(found), [p.metrics.final_normalised_return for p in found]))
             if found:
                 tiers = {tier["tier"]: tier["deterministic_return_mean"] for tier in demonstrators[t.env_id].tiers()}
                 curves.setdefault((t.env_id, t.alpha), ({}, tiers))[0][t.method] = [p.curve() for p in found]
@@ -228,6 +230,54 @@ def table2(report: SweepReport, bold: Callable[[str], str]) -> RowTable:
     return table
 
 
+PAPER_CLAIMS = (("compiler", "gail"), ("compiler", "bc"), ("compiler-e", "gail"), ("compiler-e", "bc"))
+"""The paper's ordering, as (method, the method it beats) pairs (its Table 2)."""
+CONVERGED = 0.9
+"""The skyline's normalised return from which a cell's ordering is judged (below it the learners
+are still climbing, and an ordering is a smoke test)."""
+SIGNIFICANCE = 0.05
+"""Welch's two-sided p below which a difference counts."""
+
+
+def ordering(spec: SweepSpec, cells: list[Cell]) -> RowTable:
+    """Whether the paper's ordering holds, cell by cell: per env, α and claim of
+    :data:`PAPER_CLAIMS` whose methods the sweep ran, the difference of the mean final returns,
+    Welch's two-sided t-test over seeds, the paper's own difference, and a verdict that is
+    only given where the skyline has converged (its normalised return at least
+    :data:`CONVERGED`)."""
+    table = RowTable(f"The paper's ordering, cell by cell: difference of mean final returns, Welch's two-sided t-test "
+                     f"over seeds (holds / reversed at p < {SIGNIFICANCE:g}); judged only where the skyline reaches "
+                     f"{CONVERGED:g} of the expert tier",
+                     ["env", "α", "skyline (normalised)", "claim", "difference (ours)", "Welch p", "paper's difference",
+                      "verdict"])
+    index = {(c.env_id, c.alpha, c.method): c for c in cells}
+    skylines = [m.name for m in registry.methods() if m.skyline and m.name in spec.methods]
+    for env_id in spec.envs:
+        for alpha in spec.alphas:
+            sky = next((index[(env_id, alpha, m)] for m in skylines if index[(env_id, alpha, m)].normalised), None)
+            level = float(np.mean(sky.normalised)) if sky else None
+            for better, worse in PAPER_CLAIMS:
+                a, b = index.get((env_id, alpha, better)), index.get((env_id, alpha, worse))
+                if a is None or b is None:
+                    continue
+                paper = f"{a.paper[0] - b.paper[0]:+,.2f}" if a.paper and b.paper else ""
+                row = [env_id, f"{alpha:g}", "" if level is None else f"{level:.2f}", f"{better} > {worse}"]
+                if len(a.returns) < 2 or len(b.returns) < 2:
+                    table.rows.append(row + ["", "", paper, "fewer than two seeds"])
+                    continue
+                test = welch(a.returns, b.returns)
+                if level is None:
+                    verdict = "not judged: no skyline in the sweep"
+                elif level < CONVERGED:
+                    verdict = f"not judged: the skyline is at {level:.2f} of the expert (smoke test)"
+                elif test.p >= SIGNIFICANCE:
+                    verdict = "not separated"
+                else:
+                    verdict = "holds" if test.difference > 0 else "reversed"
+                table.rows.append(row + [f"{test.difference:+,.2f}", f"{test.p:.3f}", paper, verdict])
+    return table
+
+
 def write(report: SweepReport, out: Path) -> Path:
     """Write the report into the new folder ``out`` (whole or not at all): report.md,
     report.html (self-contained), tables as CSV and figures as PNG."""
@@ -286,6 +336,8 @@ def _csvs(report: SweepReport, folder: Path) -> None:
          [[c.env_id, c.alpha, c.method, len(c.returns), c.seeds_wanted, c.mean if c.returns else "",
            c.std if c.returns else "", *(c.paper or ("", "")), "" if c.wall_time_s is None else c.wall_time_s]
           for c in report.cells])
+    claims = ordering(report.spec, report.cells)
+    dump("ordering.csv", claims.columns, claims.rows)
     dump("figure3.csv", ["env", "estimator", "direction", "alpha", "alpha_hat"],
          [[env, est, d, a, h] for env, by in report.estimates.items() for est, dirs in by.items()
           for d, points in dirs.items() for a, h in sorted(points)])
@@ -310,9 +362,9 @@ def _documents(report: SweepReport, figures: list[tuple[str, str]], folder: Path
                   f"Bold: the best learner per column ({' and '.join(m.name for m in registry.methods() if m.skyline)}, which reads the truth, is a skyline and never bold).")
     t2_md, t2_html = table2(report, lambda s: f"**{s}**"), table2(report, lambda s: f"<b>{escape(s)}</b>")
     open_tasks = [(k, f"failed: {e}") for k, e in report.failures.items()] + [(k, "not run yet") for k in report.missing]
-    times = wall_times(report)
+    times, claims = wall_times(report), ordering(spec, report.cells)
     md = [f"# Sweep report: {spec.name}", "", about, "", paper_note, "", _md_table(report.table1), "", _md_table(t2_md), "",
-          _md_table(times), ""]
+          _md_table(claims), "", _md_table(times), ""]
     md += [f"![{caption}]({name})\n\n*{caption}*\n" for name, caption in figures]
     if open_tasks:
         md += ["## Missing", "", *(f"- `{k}`: {why}" for k, why in open_tasks), ""]
@@ -325,7 +377,8 @@ def _documents(report: SweepReport, figures: list[tuple[str, str]], folder: Path
             "<style>body{font-family:sans-serif;max-width:1200px;margin:auto;padding:1em}table{border-collapse:collapse;"
             "font-size:12px;margin:1em 0}td,th{border:1px solid #ccc;padding:3px 6px}img{max-width:100%}</style></head>"
             f"<body><h1>Sweep report: {escape(spec.name)}</h1><p>{_inline(about)}</p><p>{_inline(paper_note)}</p>"
-            f"{_html_table(report.table1)}{_html_table(t2_html, raw=True)}{_html_table(times)}{images}{missing_html}"
+            f"{_html_table(report.table1)}{_html_table(t2_html, raw=True)}{_html_table(claims)}{_html_table(times)}"
+            f"{images}{missing_html}"
             "</body></html>\n")
     return "\n".join(md) + "\n", html
 
