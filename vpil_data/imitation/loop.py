@@ -229,7 +229,7 @@ class ProgressReport(Callback):
                          "steps_per_s": len(alive) * learner.steps / max(self.clock(), 1e-9),
                          "d_acc": float(np.mean([stats[i].get("discriminator_accuracy", np.nan) for i in alive])),
                          "eval": mean([curves[i][-1]["eval_return_mean"] for i in alive]) if curves[0] else float("nan"),
-                         **({"seeds": len(alive)} if learner.n_seeds > 1 else {})})
+                         **({"members": len(alive)} if learner.n_seeds > 1 else {})})
         return True
 
 
