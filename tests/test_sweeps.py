@@ -635,3 +635,29 @@ def test_the_ordering_table_judges_only_converged_cells_with_welchs_test():
     assert rows[("0.3", "compiler > gail")][-1].startswith("not judged: the skyline is at 0.50")
     assert rows[("0.3", "compiler > bc")][-1] == "fewer than two seeds"
     assert float(rows[("0.1", "compiler > gail")][5]) < 0.001
+
+
+def test_a_sweep_starting_beside_another_never_takes_its_new_marker_for_a_dead_runs(tmp_path, monkeypatch):
+    import fcntl
+
+    store = Store(tmp_path / "s")
+    folder = tmp_path / "s" / "sweeps" / "beside"
+    folder.mkdir(parents=True)
+    real_flock = fcntl.flock
+
+    def a_neighbour_starts_first(handle, operation):  # in the window between making the marker and locking it
+        if operation == fcntl.LOCK_SH:
+            runner.remove_stale_markers(store)
+        return real_flock(handle, operation)
+
+    monkeypatch.setattr(runner.fcntl, "flock", a_neighbour_starts_first)
+    marker, holder = runner.hold_marker(folder, "t1")
+    monkeypatch.setattr(runner.fcntl, "flock", real_flock)
+    assert marker.exists() and runner.remove_stale_markers(store) == []  # held: a live sweep's
+    holder.close()
+    assert runner.remove_stale_markers(store) == [marker]  # nobody holds it now: a dead run's
+    # a pending marker of a sweep that died while making it goes once it is old, not before
+    young, old = folder / ".pending-young", folder / ".pending-old"
+    young.touch(), old.touch()
+    os.utime(old, (time.time() - 2 * runner.PENDING_MARKER_AGE_S,) * 2)
+    assert runner.remove_stale_markers(store) == [old] and young.exists()

@@ -443,12 +443,32 @@ def _steps_per_s(artifact: Artifact) -> tuple[float | None, bool]:
     return (m.env_steps * members / m.wall_time_s if m.env_steps and m.wall_time_s else None), in_row
 
 
+PENDING_MARKER_AGE_S = 60.0
+"""A pending marker older than this is a sweep's that died while it made its marker."""
+
+
+def hold_marker(folder: Path, token: str) -> tuple[Path, Any]:
+    """Make the sweep's visibility marker ``folder/.visible-TOKEN`` and hold its shared lock until
+    the handle is closed. The marker is made under another name, locked, then renamed: a marker
+    that can be seen is already held, so a sweep starting beside this one (which removes the
+    markers nobody holds) cannot take it for a dead run's."""
+    pending = folder / f".pending-{token}"
+    holder = open(pending, "a+")
+    fcntl.flock(holder, fcntl.LOCK_SH)  # held while the sweep runs: a marker nobody holds is a dead run's
+    marker = folder / f".visible-{token}"
+    os.replace(pending, marker)
+    return marker, holder
+
+
 def remove_stale_markers(store: Store) -> list[Path]:
     """Remove the store-visibility markers (``sweeps/NAME/.visible-TOKEN``) of sweeps that are no
-    longer running (killed before they could: each running sweep holds its marker's lock);
-    return what was removed (``vpil gc``, and the start of every sweep)."""
+    longer running (killed before they could: each running sweep holds its marker's lock), and
+    pending ones of sweeps that died while making theirs; return what was removed (``vpil gc``,
+    and the start of every sweep)."""
     removed = []
-    for marker in sorted(store.root.glob("sweeps/*/.visible-*")):
+    now = time.time()
+    pending = [m for m in store.root.glob("sweeps/*/.pending-*") if now - _modified(m) > PENDING_MARKER_AGE_S]
+    for marker in sorted([*store.root.glob("sweeps/*/.visible-*"), *pending]):
         try:
             with open(marker, "r") as handle:
                 fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -459,6 +479,13 @@ def remove_stale_markers(store: Store) -> list[Path]:
         marker.unlink(missing_ok=True)
         removed.append(marker)
     return removed
+
+
+def _modified(path: Path) -> float:
+    try:
+        return path.stat().st_mtime
+    except OSError:
+        return time.time()  # gone meanwhile: not stale
 
 
 def run(spec: SweepSpec, store: Store, backend: Backend, progress: Progress = no_progress, rows: bool = True
@@ -473,9 +500,7 @@ def run(spec: SweepSpec, store: Store, backend: Backend, progress: Progress = no
     journal.start(spec)
     token = uuid.uuid4().hex
     remove_stale_markers(store)
-    marker = journal.folder / f".visible-{token}"
-    holder = open(marker, "a+")
-    fcntl.flock(holder, fcntl.LOCK_SH)  # held while the sweep runs: a marker nobody holds is a dead run's
+    marker, holder = hold_marker(journal.folder, token)
     finished_cleanly = False
     try:
         tasks, outcomes = lookup(spec, store, journal)
