@@ -20,7 +20,7 @@ each side, the CPU seconds of each side's process tree are counted (how many cor
 busy, and its ceiling: the rate if that CPU work filled every core), and the resident
 memory of each side's process tree is sampled every second (its peak; per member: the difference of the two peaks over the difference of their members).
 ``--profile-steps`` adds a cProfile of a shorter row in this process, its wall time split
-by part. Writes benchmarks/results/rows-<env>.json.
+by part. Writes benchmarks/results/rows-<env>.json (``--out`` another file).
 """
 
 from __future__ import annotations
@@ -223,6 +223,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=100_000)
     parser.add_argument("--profile-steps", type=int, default=0, help="steps per member of a profiled row (0: none)")
     parser.add_argument("--sides", default="rows,cells", help="which sides to time, in order")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="the results file (default benchmarks/results/rows-<env>.json; a run merges into it)")
     args = parser.parse_args()
     args.root.mkdir(parents=True, exist_ok=True)
     spec_file = args.root / "grid.toml"
@@ -261,7 +263,7 @@ def main() -> None:
     if args.profile_steps:
         record["profile"] = profile_row(data, args.root, spec_file, args.profile_steps)
         print(record["profile"])
-    out = RESULTS / f"rows-{args.env.split('-')[0].lower()}.json"
+    out = args.out or RESULTS / f"rows-{args.env.split('-')[0].lower()}.json"
     previous = json.loads(out.read_text()) if out.exists() else {}
     out.write_text(json.dumps({**previous, **record, "sides": {**previous.get("sides", {}), **record["sides"]}},
                               indent=1) + "\n")
