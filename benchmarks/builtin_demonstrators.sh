@@ -12,14 +12,16 @@
 # Hopper expert falls in some episodes (3,364 ± 469 against 3,528 ± 4 with the mean
 # action). HalfCheetah's linear policies flip over now and then even with the mean action
 # (2,957 ± 1,948), so HalfCheetah trains with PPO, whose Gaussian policy it learns steadily.
-# Walker2d is not shipped: its recipe here (PPO, the better of the two tried) reaches a mean of
-# 3,616 but falls in about one episode in five (± 1,174); see docs/benchmarks.md, Table 1.
+# Walker2d: PPO seeds 0-4 were trained together (--seeds 0-4, otherwise this recipe) and the
+# steadiest expert kept, seed 3 (5,100 ± 14 with the mean action; the others fell now and then
+# or never walked); checkpoints are ranked by mean minus std (--expert-score steady), which
+# punishes a gait that falls. See docs/benchmarks.md, Table 1.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 store="${STORE:-/work/bench/store}"
 declare -A recipe=(
   [Hopper-v5]="--algo ars --steps 10000000 --checkpoints 200 --deterministic"
-  [Walker2d-v5]="--algo ppo --steps 4000000 --checkpoints 200 --deterministic"
+  [Walker2d-v5]="--algo ppo --seed 3 --steps 2000000 --checkpoints 50 --deterministic --expert-score steady"
   [Swimmer-v5]="--algo ars --steps 100000 --checkpoints 100 --deterministic"
   [HalfCheetah-v5]="--algo ppo --steps 2000000 --checkpoints 100"
 )
