@@ -18,10 +18,8 @@ def empty_store(tmp_path_factory):
 
 
 def test_what_ships_is_one_artifact_per_paper_env():
-    # Walker2d does not ship yet: ARS reached 1,043 in 20M steps, PPO 3,616 ± 1,174 (falls; docs/benchmarks.md, Table 1)
     envs = [Demonstrators.resolve(Store("/nonexistent"), name).config["env_id"] for name in SHIPPED]
-    assert len(envs) == len(set(envs)) and set(envs) <= set(PAPER_TABLE_1_EXPERT)
-    assert {"Hopper-v5", "HalfCheetah-v5", "Swimmer-v5"} <= set(envs)
+    assert sorted(envs) == sorted(PAPER_TABLE_1_EXPERT)
 
 
 @pytest.mark.parametrize("name", SHIPPED)
