@@ -46,7 +46,7 @@ from vpil_data.stages import annotate, collect, estimate_alpha
 
 RESULTS = Path(__file__).parent / "results"
 LOG = RESULTS / "alpha_distribution.jsonl"
-ENVS = ("hopper", "halfcheetah", "swimmer")
+ENVS = ("hopper", "halfcheetah", "swimmer", "walker2d")
 ANNOTATORS = ("vague", "flips", "tiers", "expected")
 FLIP_RATE = 0.1
 OFF = 0.15
