@@ -507,6 +507,10 @@ def test_a_local_ray_listens_on_the_loopback_interface_only(monkeypatch):
 
     mine = lambda number, frame: None  # noqa: E731  (a caller's handler, as the CLI's)
     before = signal.signal(signal.SIGTERM, mine)
+    # A cluster the environment names (or the machine's latest, another test's or user's) is not
+    # joined: no --address means a Ray started here, which this process owns and which listens on
+    # the loopback only. Joining this one would fail: nothing listens on port 1.
+    monkeypatch.setenv("RAY_ADDRESS", "127.0.0.1:1")
     backend = runner.RayBackend(None, cpus_per_task=1)
     try:
         assert signal.getsignal(signal.SIGTERM) is mine  # Ray's own handler does not replace the caller's

@@ -257,7 +257,9 @@ class RayBackend:
             if address is None:
                 start_reaper()  # first: the Ray started here goes with this process, even killed in ray.init
             try:
-                ray.init(address=address, include_dashboard=False, log_to_driver=False)
+                # "local": a Ray of our own. Without it ray.init joins whatever cluster $RAY_ADDRESS or
+                # /tmp/ray/ray_current_cluster names (another user's, another sweep's), on any interface.
+                ray.init(address=address or "local", include_dashboard=False, log_to_driver=False)
             except ConnectionError as error:
                 raise InputError(f"cannot reach the Ray cluster at {address}: {error}") from None
             finally:
