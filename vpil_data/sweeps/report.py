@@ -289,9 +289,9 @@ def write(report: SweepReport, out: Path) -> Path:
     shutil.rmtree(staged, ignore_errors=True)
     staged.mkdir(parents=True)
     try:
-        figures = _figures(report, staged)
-        _csvs(report, staged)
-        markdown, html = _documents(report, figures, staged)
+        figures, claims = _figures(report, staged), ordering(report.spec, report.cells)
+        _csvs(report, claims, staged)
+        markdown, html = _documents(report, claims, figures, staged)
         (staged / "report.md").write_text(markdown)
         (staged / "report.html").write_text(html)
         os.replace(staged, out)
@@ -323,7 +323,7 @@ def _figures(report: SweepReport, folder: Path) -> list[tuple[str, str]]:
     return made
 
 
-def _csvs(report: SweepReport, folder: Path) -> None:
+def _csvs(report: SweepReport, claims: RowTable, folder: Path) -> None:
     def dump(name: str, header: list[str], rows: list[list[Any]]) -> None:
         with open(folder / name, "w", newline="") as handle:
             writer = csv.writer(handle)
@@ -336,7 +336,6 @@ def _csvs(report: SweepReport, folder: Path) -> None:
          [[c.env_id, c.alpha, c.method, len(c.returns), c.seeds_wanted, c.mean if c.returns else "",
            c.std if c.returns else "", *(c.paper or ("", "")), "" if c.wall_time_s is None else c.wall_time_s]
           for c in report.cells])
-    claims = ordering(report.spec, report.cells)
     dump("ordering.csv", claims.columns, claims.rows)
     dump("figure3.csv", ["env", "estimator", "direction", "alpha", "alpha_hat"],
          [[env, est, d, a, h] for env, by in report.estimates.items() for est, dirs in by.items()
@@ -345,7 +344,8 @@ def _csvs(report: SweepReport, folder: Path) -> None:
          [[case, e, r, f] for case, points in report.noise.items() for e, r, f in points])
 
 
-def _documents(report: SweepReport, figures: list[tuple[str, str]], folder: Path) -> tuple[str, str]:
+def _documents(report: SweepReport, claims: RowTable, figures: list[tuple[str, str]], folder: Path
+               ) -> tuple[str, str]:
     spec = report.spec
     done = sum(report.outcomes[t.key].status == "done" for t in report.tasks)
     status = (f"{done} of {len(report.tasks)} tasks done" + (f", {len(report.failures)} failed" if report.failures else "")
@@ -362,7 +362,7 @@ def _documents(report: SweepReport, figures: list[tuple[str, str]], folder: Path
                   f"Bold: the best learner per column ({' and '.join(m.name for m in registry.methods() if m.skyline)}, which reads the truth, is a skyline and never bold).")
     t2_md, t2_html = table2(report, lambda s: f"**{s}**"), table2(report, lambda s: f"<b>{escape(s)}</b>")
     open_tasks = [(k, f"failed: {e}") for k, e in report.failures.items()] + [(k, "not run yet") for k in report.missing]
-    times, claims = wall_times(report), ordering(spec, report.cells)
+    times = wall_times(report)
     md = [f"# Sweep report: {spec.name}", "", about, "", paper_note, "", _md_table(report.table1), "", _md_table(t2_md), "",
           _md_table(claims), "", _md_table(times), ""]
     md += [f"![{caption}]({name})\n\n*{caption}*\n" for name, caption in figures]
