@@ -25,6 +25,7 @@ from vpil_data.errors import InputError
 from vpil_data.kinds import Demonstrators, Policy, Pool
 from vpil_data.kinds.alpha_estimate import ERROR_COST as ALPHA_ERROR_COST
 from vpil_data.report import inspect as inspect_report
+from vpil_data.sweeps import carry as sweep_carry
 from vpil_data.sweeps import report as sweep_report
 from vpil_data.sweeps.report import plan_table, tasks_table
 from vpil_data.report.tables import RowTable, artifacts_table, demonstrators_table, table1, tier_detail_table
@@ -626,10 +627,16 @@ def demo_command(store: Store, **options) -> None:
 @click.option("--one-cell-per-process", "cells", is_flag=True,
               help="train each cell (one method at one α, its seeds) in a process of its own, not an env's cells "
                    "together as rows: for comparison and debugging")
+@click.option("--row-members", type=int, default=None,
+              help="members a row holds at most (default: what memory allows): smaller rows end sooner")
+@click.option("--hours", type=float, default=None,
+              help="start no training that would end past this many hours from now (at the rate the dry run "
+                   "prices): what is left waits for the next run")
 @pass_store
 @handle_errors
 def sweep_command(store: Store, spec_file: str | None, example_name: str | None, dry_run: bool, backend: str,
-                  address: str | None, workers: int | None, cells: bool) -> None:
+                  address: str | None, workers: int | None, cells: bool, row_members: int | None,
+                  hours: float | None) -> None:
     """Run a grid of cells (TOML spec, docs/guide.md "Sweeps"): shared upstream work once, an
     env's cells trained together as rows (every method, α and seed in one learner), resumable;
     the sweep's name is the last line."""
@@ -647,17 +654,21 @@ def sweep_command(store: Store, spec_file: str | None, example_name: str | None,
         return
     if workers is not None and workers < 1:
         raise InputError(f"--workers must be positive, got {workers}")
+    sweep_runner.check_limits(row_members, hours)
     runner = (sweep_runner.LocalBackend(workers) if backend == "local"
               else sweep_runner.RayBackend(address, workers))
     try:
         with RichProgress() as progress:
-            result = sweep_runner.run(spec, store, runner, progress, rows=not cells)
+            result = sweep_runner.run(spec, store, runner, progress, rows=not cells, row_members=row_members,
+                                      hours=hours)
     except KeyboardInterrupt:
         fail(f"interrupted: the finished tasks are in the store (journal {store.root / 'sweeps' / spec.name}); "
              "run the sweep again to continue", INTERRUPTED)
     render(plan_table(result.tasks, result.outcomes))
     if result.failed:
         render(tasks_table(result.tasks, result.outcomes, only_open=True))
+    if result.postponed:
+        err.print(f"{len(result.postponed)} train tasks left for the next run (--hours {hours:g}): run the sweep again")
     err.print(f"journal: {result.journal / 'journal.jsonl'}; report: vpil report {spec.name}")
     out.print(spec.name)
     if result.failed:
@@ -679,3 +690,31 @@ def report_command(store: Store, sweep: str, out_dir: str | None) -> None:
         err.print(f"the sweep is not complete: {len(report.missing)} tasks not run yet, {len(report.failures)} failed "
                   "(listed in the report)")
     out.print(str((folder / "report.html").absolute()))
+
+
+@cli.command("pack")
+@click.argument("sweep")
+@click.argument("folder", type=click.Path(file_okay=False))
+@pass_store
+@handle_errors
+def pack_command(store: Store, sweep: str, folder: str) -> None:
+    """Carry a sweep's results to another store: add its finished artifacts, what they were
+    made from, its spec and its journal to the pack FOLDER (made, or grown). Pools travel as
+    their manifests alone: `vpil unpack` collects them again and checks every byte."""
+    carried = sweep_carry.pack(store, sweep, Path(folder))
+    out.print(f"{len(carried.placed)} artifacts packed, {len(carried.present)} already in the pack, "
+              f"{carried.journal_lines} journal lines added: {Path(folder).absolute()}")
+
+
+@cli.command("unpack")
+@click.argument("folder", type=click.Path(file_okay=False, exists=True))
+@pass_store
+@handle_errors
+def unpack_command(store: Store, folder: str) -> None:
+    """Place a pack's artifacts in this store (its pools collected again, and placed only where
+    every file is byte for byte the packed one), and its sweeps' specs and journals; then
+    `vpil sweep` goes on where the packed store left off and `vpil report` sees it all."""
+    with RichProgress() as progress:
+        carried = sweep_carry.unpack(store, Path(folder), progress)
+    out.print(f"{len(carried.placed)} artifacts placed ({len(carried.rebuilt)} pools collected again and identical), "
+              f"{len(carried.present)} already in the store, {carried.journal_lines} journal lines added: {store.root}")

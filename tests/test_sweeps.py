@@ -665,3 +665,128 @@ def test_a_sweep_starting_beside_another_never_takes_its_new_marker_for_a_dead_r
     young.touch(), old.touch()
     os.utime(old, (time.time() - 2 * runner.PENDING_MARKER_AGE_S,) * 2)
     assert runner.remove_stale_markers(store) == [old] and young.exists()
+
+
+def _all_manifests(store):
+    return {(a.kind, a.ref): a.manifest_sha256 for a in store.list() if not a.name.startswith("builtin-")}
+
+
+@pytest.mark.slow
+def test_a_sweep_carried_by_a_pack_is_the_same_sweep_in_a_fresh_store(reported, tmp_path):
+    """pack -> unpack: every artifact the sweep made (and its demonstrators) lands with its
+    manifest, the pool collected again byte for byte; the report is the same and a rerun of the
+    sweep finds everything done. A second unpack and a second pack add nothing."""
+    from vpil_data.sweeps import carry
+
+    store, spec, report, _ = reported
+    folder = tmp_path / "pack"
+    packed = in_process(store.root, "pack", "reported", str(folder))
+    assert packed.returncode == 0, packed.stderr
+    pool, = [p for p in (folder / "pool").glob("*/*")]
+    assert [p.name for p in pool.iterdir()] == ["manifest.json"]  # a pool travels as its manifest alone
+    fresh = Store(tmp_path / "fresh")
+    unpacked = in_process(fresh.root, "unpack", str(folder))
+    assert unpacked.returncode == 0, unpacked.stderr
+    assert "1 pools collected again" in unpacked.stdout
+    carried = _all_manifests(fresh)
+    assert carried and all(store.resolve(ref, kind).manifest_sha256 == sha for (kind, ref), sha in carried.items())
+    assert {kind for kind, _ in carried} >= {"demonstrators", "pool", "annotation", "alpha-estimate", "policy"}
+    assert all(not fresh.verify(fresh.resolve(ref, kind)) for kind, ref in carried)
+    again = sweep_report.gather(fresh, "reported")
+    assert not again.missing and not again.failures
+    assert [(c.method, c.alpha, c.returns) for c in again.cells] == [(c.method, c.alpha, c.returns) for c in report.cells]
+    tasks, outcomes = runner.lookup(spec, fresh, runner.Journal(fresh, "reported"))
+    assert all(outcomes[t.key].status == "done" for t in tasks)
+    assert runner.Journal(fresh, "reported").entries() == runner.Journal(store, "reported").entries()
+    second = carry.unpack(fresh, folder)
+    assert not second.placed and not second.rebuilt and second.journal_lines == 0
+    repacked = carry.pack(fresh, "reported", folder)
+    assert not repacked.placed and repacked.journal_lines == 0 and repacked.present
+
+
+@pytest.mark.slow
+def test_a_damaged_or_foreign_pack_is_one_line_and_places_nothing(reported, tmp_path):
+    from vpil_data.sweeps import carry
+
+    store, _, _, _ = reported
+    folder = tmp_path / "pack"
+    carry.pack(store, "reported", folder)
+    policy = next((folder / "policy").glob("*/*"))
+    target = policy / "policy.pt"
+    target.write_bytes(target.read_bytes()[:-1] + bytes([target.read_bytes()[-1] ^ 1]))
+    fresh = tmp_path / "fresh"
+    assert_bad_input(in_process(fresh, "unpack", str(folder)), "policy.pt", "has changed")
+    assert not (fresh / "policy").exists() and not (fresh / "pool").exists()
+    # a pool that comes out otherwise here (its packed file records edited: other physics, as far as
+    # the check can tell) is refused, and nothing made from it is placed
+    clean = tmp_path / "clean"
+    carry.pack(store, "reported", clean)
+    pool_manifest = next((clean / "pool").glob("*/*")) / "manifest.json"
+    manifest = json.loads(pool_manifest.read_text())
+    name = next(iter(manifest["files"]))
+    manifest["files"][name]["sha256"] = "0" * 64
+    pool_manifest.write_text(json.dumps(manifest))
+    result = in_process(fresh, "unpack", str(clean))
+    assert_bad_input(result, "collected here differs from the packed one", name)
+    assert not list((fresh / "pool").glob("*/*")) and not (fresh / "annotation").exists()
+    assert not list((fresh / ".tmp").iterdir())  # the scratch store is gone
+    assert_bad_input(in_process(fresh, "unpack", str(tmp_path)), "is not a pack")
+    inside = store.root / "sweeps" / "reported" / "pack"
+    assert_bad_input(in_process(store.root, "pack", "reported", str(inside)), "inside the store")
+    assert not inside.exists()
+
+
+@pytest.mark.slow
+def test_unpacking_never_overwrites_another_artifact_at_the_same_version(reported, tmp_path):
+    from vpil_data.sweeps import carry
+
+    store, _, _, _ = reported
+    folder = tmp_path / "pack"
+    carry.pack(store, "reported", folder)
+    demonstrators = next((folder / "demonstrators").glob("*/*"))
+    fresh = Store(tmp_path / "fresh")
+    # this store made its own artifact of that name first: another manifest at the packed version
+    other = fresh.create("demonstrators", demonstrators.parent.name, {"other": True}, [],
+                         lambda draft: (draft.path / "x.txt").write_text("x"))
+    assert other.version == int(demonstrators.name)
+    before = (other.path / "manifest.json").read_bytes()
+    with pytest.raises(InputError, match="never overwritten"):
+        carry.unpack(fresh, folder)
+    assert (other.path / "manifest.json").read_bytes() == before and not (fresh.root / "pool").exists()
+
+
+class RecordingBackend(InlineBackend):
+    """Records each unit it is given and fails it at once (nothing trains)."""
+
+    def __init__(self):
+        self.units = []
+
+    def submit(self, unit, spec, store_root, token, parents):
+        from concurrent.futures import Future
+
+        if unit[0].stage != "train":
+            return super().submit(unit, spec, store_root, token, parents)
+        self.units.append([task.key for task in unit])
+        future = Future()
+        future.set_result([grid.Outcome(task.key, "failed", errors={"": "recorded"}) for task in unit])
+        return future
+
+
+@pytest.mark.slow
+def test_row_members_and_hours_bound_what_one_run_trains(pipeline):
+    store, trained, _ = pipeline
+    spec = _spec(name="bounded", demonstrators=trained.ref, methods=["compiler", "gail"], alphas=[0.5, 0.25],
+                 method_options={"compiler": {"eval_episodes": 2}, "gail": {"eval_episodes": 2}})
+    backend = RecordingBackend()
+    runner.run(spec, store, backend, row_members=2)  # 2 seeds a cell: a cell a row
+    assert sorted(map(len, backend.units)) == [1, 1, 1, 1]
+    backend = RecordingBackend()
+    runner.run(spec, store, backend)
+    assert sorted(map(len, backend.units)) == [4]
+    backend = RecordingBackend()
+    # 4 cells x 2 seeds x 1,024 steps: 8,192 steps; an hour's limit of 1 s starts none of them
+    result = runner.run(spec, store, backend, hours=1 / 3600)
+    assert backend.units == [] and len(result.postponed) == 4
+    assert all(result.outcomes[key].status == "missing" for key in result.postponed)
+    assert all(result.outcomes[t.key].status == "done" for t in result.tasks if t.stage != "train")
+    assert_bad_input(in_process(store.root, "sweep", "--hours", "0", "--example", "small"), "--hours")

@@ -444,6 +444,88 @@ class Store:
             _draft_lock(draft_dir).unlink(missing_ok=True)
             holder.close()
 
+    def adopt(self, source: Path, files_from: Path | None = None) -> tuple[Artifact, bool]:
+        """Place an artifact made in another store, as it is: the same kind, name, version and
+        manifest (so what was made from it elsewhere still names it, and still verifies).
+
+        ``source`` holds its ``manifest.json``; its files are read from ``files_from`` (default
+        ``source``). Everything is checked before anything is written: the manifest against
+        the schema and its fingerprint, every file against its record (no file unlisted), and
+        every input present here with the manifest it was made from. Return the artifact and
+        whether it was placed now (``False``: this store held the same one already).
+
+        Raises:
+            InputError: any of the checks fails, or this store holds another artifact at that
+                version (a version is never overwritten).
+        """
+        if self.looking_only:
+            raise NotInStore(f"{source}: not in the store")
+        files_from = files_from or source
+        try:
+            manifest = json.loads((source / MANIFEST).read_text())
+            vpil_schemas.validate("manifest", manifest)
+        except FileNotFoundError:
+            raise InputError(f"{source} has no {MANIFEST}: not an artifact") from None
+        except (ValueError, jsonschema.ValidationError) as error:
+            raise InputError(f"corrupt manifest in {source}: {str(error).splitlines()[0]}") from None
+        kind, name, version = manifest["kind"], manifest["name"], manifest["version"]
+        what = f"{kind} {name}@{version} (from {source})"
+        if kind not in KINDS or not _NAME.fullmatch(name):
+            raise InputError(f"{what}: not a kind and name this store holds")
+        if not fingerprint_matches(manifest):
+            raise InputError(f"{what}: the manifest's config or inputs were edited: they no longer give its fingerprint")
+        for relative, record in sorted(manifest["files"].items()):
+            problem = file_problem(files_from / relative, record, files_from)
+            if problem:
+                raise InputError(f"{what}: {relative} {problem}")
+        unlisted = [str(p.relative_to(files_from)) for p in sorted(files_from.rglob("*"))
+                    if (p.is_file() or p.is_symlink()) and str(p.relative_to(files_from)) not in manifest["files"]
+                    and str(p.relative_to(files_from)) != MANIFEST]
+        if unlisted:
+            raise InputError(f"{what}: unlisted file {unlisted[0]}")
+        for entry in manifest["inputs"]:
+            parent = self.resolve(entry["ref"], entry["kind"])
+            if parent.manifest_sha256 != entry["manifest_sha256"]:
+                raise InputError(f"{what}: its input {entry['kind']}/{entry['ref']} in this store is another "
+                                 "artifact than the one it was made from")
+        wanted = sha256_file(source / MANIFEST)
+        target = self.root / kind / name / str(version)
+        if (target / MANIFEST).exists():
+            held = self._load(kind, name, version)
+            if held.manifest_sha256 != wanted:
+                raise InputError(f"{what}: this store holds another {kind} {name}@{version}; a version is never "
+                                 "overwritten (unpack into a store that lacks it)")
+            return held, False
+        tmp_root = self.root / ".tmp"
+        try:
+            tmp_root.mkdir(parents=True, exist_ok=True)
+            draft = Path(tempfile.mkdtemp(prefix=f"{kind}-{name}-{_HOST}+{os.getpid()}-", dir=tmp_root))
+        except OSError as error:
+            raise InputError(f"cannot write to store {self.root}: {error.strerror}") from None
+        try:
+            for relative in manifest["files"]:
+                (draft / relative).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(files_from / relative, draft / relative)
+            shutil.copyfile(source / MANIFEST, draft / MANIFEST)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            staging = target.parent / f".{_HOST}+{os.getpid()}-{uuid.uuid4().hex}"
+            os.rename(draft, staging)
+            try:
+                os.rename(staging, target)
+            except OSError:  # placed meanwhile by another process: the same one, or an error
+                shutil.rmtree(staging, ignore_errors=True)
+                if not (target / MANIFEST).exists():
+                    raise
+                return self.adopt(source, files_from)
+        except OSError as error:
+            if out_of_space(error, tmp_root):
+                raise full_disk_error(self.root) from None
+            raise
+        finally:
+            shutil.rmtree(draft, ignore_errors=True)
+        _read_only(target)
+        return self._load(kind, name, version), True
+
     def _commit(self, kind, name, config, inputs, draft, files, environment) -> Artifact:
         parent = self.root / kind / name
         parent.mkdir(parents=True, exist_ok=True)

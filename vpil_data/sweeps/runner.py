@@ -27,7 +27,7 @@ import time
 import uuid
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -108,6 +108,10 @@ class Journal:
         entry = {"key": outcome.key, "status": outcome.status, "refs": outcome.refs, "errors": outcome.errors,
                  "reused": outcome.reused, "env_steps": outcome.env_steps, "seconds": outcome.seconds,
                  "backend": backend, "host": socket.gethostname(), "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        self.append(entry)
+
+    def append(self, entry: dict[str, Any]) -> None:
+        """Add one line (a :meth:`record`, or a line carried from another store's journal)."""
         vpil_schemas.validate("sweep-journal", entry)
         line = (json.dumps(entry, sort_keys=True, ensure_ascii=False) + "\n").encode()
         fd = os.open(self.path, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o644)
@@ -380,6 +384,7 @@ class SweepResult:
     outcomes: dict[str, Outcome]
     journal: Path
     seconds: float = 0.0
+    postponed: list[str] = field(default_factory=list)  # keys of the train tasks ``hours`` left for the next run
 
     @property
     def failed(self) -> list[Outcome]:
@@ -428,8 +433,13 @@ def estimate_seconds(spec: SweepSpec, tasks: list[Task], outcomes: dict[str, Out
                      rows: bool = True) -> float:
     """Training time of the missing train tasks at :func:`training_rate`."""
     rate, _ = training_rate(store, rows)
+    return _seconds([t for t in tasks if outcomes[t.key].status != "done"], spec, rate)
+
+
+def _seconds(tasks: list[Task], spec: SweepSpec, rate: float) -> float:
+    """Training time of ``tasks`` (their env steps, every seed) at ``rate`` env steps per second."""
     return sum(spec.steps_for(t.env_id) * len(t.seeds) / rate for t in tasks
-               if t.stage == "train" and registry.get(t.method).takes_env_steps and outcomes[t.key].status != "done")
+               if t.stage == "train" and registry.get(t.method).takes_env_steps)
 
 
 def _steps_per_s(artifact: Artifact) -> tuple[float | None, bool]:
@@ -490,14 +500,29 @@ def _modified(path: Path) -> float:
         return time.time()  # gone meanwhile: not stale
 
 
-def run(spec: SweepSpec, store: Store, backend: Backend, progress: Progress = no_progress, rows: bool = True
-        ) -> SweepResult:
+def check_limits(row_members: int | None, hours: float | None) -> None:
+    """A one-line error unless the limits :func:`run` takes are positive."""
+    if row_members is not None and row_members < 1:
+        raise InputError(f"--row-members must be positive, got {row_members}")
+    if hours is not None and not (0 < hours < float("inf")):
+        raise InputError(f"--hours must be a positive number of hours, got {hours}")
+
+
+def run(spec: SweepSpec, store: Store, backend: Backend, progress: Progress = no_progress, rows: bool = True,
+        row_members: int | None = None, hours: float | None = None) -> SweepResult:
     """Run every task that the store does not hold yet; return all outcomes.
 
     ``rows``: the train cells of an env run together, as rows (:func:`~vpil_data.sweeps.grid.row_units`),
     each row in one process; ``False`` runs one cell per process (for comparison and debugging).
+    ``row_members``: the members a row holds at most (default: what memory allows), so that
+    each row ends sooner. ``hours``: start no training whose estimated time (its env steps at
+    :func:`training_rate`) would end it past this many hours from now; what it leaves is
+    :attr:`SweepResult.postponed`, for the next run. With both, a sweep fits a session whose
+    store is carried to the next one (:mod:`vpil_data.sweeps.carry`).
     """
+    check_limits(row_members, hours)
     start = time.perf_counter()
+    rate, _ = training_rate(store, rows)
     journal = Journal(store, spec.name)
     journal.start(spec)
     token = uuid.uuid4().hex
@@ -510,7 +535,8 @@ def run(spec: SweepSpec, store: Store, backend: Backend, progress: Progress = no
         left = [t for t in tasks if outcomes[t.key].status != "done"]
         for task in left:  # what a lookup said of them no longer holds once they run
             outcomes[task.key] = Outcome(task.key, "missing")
-        waiting = row_units(left, spec) if rows else [[t] for t in left]
+        waiting = row_units(left, spec, row_members) if rows else [[t] for t in left]
+        postponed: list[str] = []
         running: dict[Future, list[Task]] = {}
         attempts: dict[str, int] = {}
         trained_steps = 0
@@ -540,6 +566,9 @@ def run(spec: SweepSpec, store: Store, backend: Backend, progress: Progress = no
                 parents = [outcomes.get(task.depends) if task.depends else None for task in unit]
                 if not unit:
                     waiting.remove(unit)
+                elif hours is not None and time.perf_counter() - start + _seconds(unit, spec, rate) > hours * 3600:
+                    waiting.remove(unit)
+                    postponed += [task.key for task in unit]
                 elif all(p is None or p.status == "done" for p in parents) and len(running) < backend.slots:
                     waiting.remove(unit)
                     key = unit[0].key
@@ -565,7 +594,8 @@ def run(spec: SweepSpec, store: Store, backend: Backend, progress: Progress = no
                                                                    f"start(s): {type(error).__name__}: {error}"}))
         report()
         finished_cleanly = True
-        return SweepResult([by_key[t.key] for t in tasks], outcomes, journal.folder, time.perf_counter() - start)
+        return SweepResult([by_key[t.key] for t in tasks], outcomes, journal.folder, time.perf_counter() - start,
+                           postponed)
     finally:
         marker.unlink(missing_ok=True)
         holder.close()
