@@ -162,3 +162,46 @@ def test_store_root_from_environment(tmp_path, monkeypatch):
 def test_invalid_name_rejected(store):
     with pytest.raises(InputError, match="invalid artifact name"):
         store.create("pool", "Bad Name", {}, [], write_file("a"))
+
+
+def _copy_out(artifact, folder):
+    """An artifact's folder as another store would hand it over (writable, outside this store)."""
+    import shutil
+
+    shutil.copytree(artifact.path, folder)
+    for path in [folder, *folder.rglob("*")]:
+        path.chmod(0o755 if path.is_dir() else 0o644)
+    return folder
+
+
+def test_adopt_places_an_artifact_as_it_is_and_checks_it_first(store, tmp_path):
+    parent = store.create("pool", "p", {"a": 1}, [], write_file("one"))
+    child = store.create("annotation", "c", {"b": 2}, [parent], write_file("two"))
+    other = Store(tmp_path / "other")
+    with pytest.raises(InputError, match="unknown pool"):  # its input is not there yet
+        other.adopt(_copy_out(child, tmp_path / "child"))
+    placed, new = other.adopt(_copy_out(parent, tmp_path / "parent"))
+    assert new and placed.manifest_sha256 == parent.manifest_sha256 and not other.verify(placed)
+    placed, new = other.adopt(tmp_path / "child")
+    assert new and placed.ref == child.ref and not other.verify(placed)
+    assert other.adopt(tmp_path / "child")[1] is False  # the same one again: nothing to do
+    extra = _copy_out(child, tmp_path / "extra")
+    (extra / "notes.txt").write_text("x")
+    with pytest.raises(InputError, match="unlisted file notes.txt"):
+        Store(tmp_path / "third").adopt(extra)
+    edited = _copy_out(parent, tmp_path / "edited")
+    manifest = json.loads((edited / "manifest.json").read_text())
+    manifest["config"]["a"] = 2
+    (edited / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(InputError, match="no longer give its fingerprint"):
+        Store(tmp_path / "third").adopt(edited)
+    changed = _copy_out(parent, tmp_path / "changed")
+    (changed / "data.txt").write_text("eno")
+    with pytest.raises(InputError, match="data.txt has changed"):
+        Store(tmp_path / "third").adopt(changed)
+    assert not (tmp_path / "third" / "pool").exists()
+    clash = Store(tmp_path / "clash")
+    clash.create("pool", "p", {"a": 9}, [], write_file("nine"))
+    with pytest.raises(InputError, match="never overwritten"):
+        clash.adopt(tmp_path / "parent")
+    assert (clash.resolve("pool/p@1").path / "data.txt").read_text() == "nine"
