@@ -151,6 +151,7 @@ def _pack_one(artifact: Artifact, folder: Path) -> bool:
         return False
     staging = Path(tempfile.mkdtemp(prefix=".packing-", dir=_mkdir(target.parent)))
     try:
+        staging.chmod(0o755)  # mkdtemp's 0700 would keep the pack from others who read it
         (staging / MANIFEST).write_bytes(manifest)
         if artifact.kind not in REBUILT:
             for relative in artifact.manifest["files"]:
