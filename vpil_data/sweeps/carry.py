@@ -32,7 +32,7 @@ from vpil_data.errors import InputError
 from vpil_data.api import CollectConfig, McapScene
 from vpil_data.stages.base import Progress
 from vpil_data.sweeps.runner import Journal, lookup
-from vpil_data.sweeps.spec import check_name
+from vpil_data.sweeps.spec import SweepSpec, check_name
 
 INDEX = "pack.json"
 REBUILT = ("pool",)
@@ -84,13 +84,7 @@ def pack(store: Store, sweep: str, folder: Path) -> Carried:
         for artifact in artifacts.values():
             placed = _pack_one(artifact, folder)
             (carried.placed if placed else carried.present).append(f"{artifact.kind}/{artifact.ref}")
-        target = Journal(Store(folder), sweep)
-        target.start(spec)  # refuses another spec under the name
-        held = {_line(entry) for entry in target.entries()}
-        for entry in journal.entries():
-            if _line(entry) not in held:
-                target.append(entry)
-                carried.journal_lines += 1
+        carried.journal_lines += _merge_journal(journal, Journal(Store(folder), sweep), spec)
         if sweep not in index["sweeps"]:
             index["sweeps"].append(sweep)
             _write_atomically(folder / INDEX, json.dumps(index, indent=1) + "\n")
@@ -130,14 +124,19 @@ def unpack(store: Store, folder: Path, progress: Progress | None = None) -> Carr
             (carried.placed if placed else carried.present).append(f"{key[0]}/{key[1]}")
     for sweep in index["sweeps"]:
         source = Journal(Store(folder), sweep)
-        target = Journal(store, sweep)
-        target.start(source.spec())
-        held = {_line(entry) for entry in target.entries()}
-        for entry in source.entries():
-            if _line(entry) not in held:
-                target.append(entry)
-                carried.journal_lines += 1
+        carried.journal_lines += _merge_journal(source, Journal(store, sweep), source.spec())
     return carried
+
+
+def _merge_journal(source: Journal, target: Journal, spec: SweepSpec) -> int:
+    """Append to ``target`` the lines of ``source`` it lacks, after recording ``spec`` there
+    (another spec under the name is refused); return how many were added."""
+    target.start(spec)
+    held = {_line(entry) for entry in target.entries()}
+    added = [entry for entry in source.entries() if _line(entry) not in held]
+    for entry in added:
+        target.append(entry)
+    return len(added)
 
 
 def _pack_one(artifact: Artifact, folder: Path) -> bool:
