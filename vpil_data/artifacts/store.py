@@ -461,13 +461,7 @@ class Store:
         if self.looking_only:
             raise NotInStore(f"{source}: not in the store")
         files_from = files_from or source
-        try:
-            manifest = json.loads((source / MANIFEST).read_text())
-            vpil_schemas.validate("manifest", manifest)
-        except FileNotFoundError:
-            raise InputError(f"{source} has no {MANIFEST}: not an artifact") from None
-        except (ValueError, jsonschema.ValidationError) as error:
-            raise InputError(f"corrupt manifest in {source}: {str(error).splitlines()[0]}") from None
+        manifest = read_manifest(source, "not an artifact")
         kind, name, version = manifest["kind"], manifest["name"], manifest["version"]
         what = f"{kind} {name}@{version} (from {source})"
         if kind not in KINDS or not _NAME.fullmatch(name):
@@ -562,6 +556,19 @@ class Store:
             draft.path.mkdir()  # so the caller's cleanup finds a folder to remove
             _read_only(parent / str(version))
             return self._load(kind, name, version)
+
+
+def read_manifest(folder: Path, missing: str) -> dict[str, Any]:
+    """The schema-valid manifest of an artifact folder outside a store; a one-line
+    :class:`InputError` (``missing`` says what a folder without one is) otherwise."""
+    try:
+        manifest = json.loads((folder / MANIFEST).read_text())
+        vpil_schemas.validate("manifest", manifest)
+    except FileNotFoundError:
+        raise InputError(f"{folder} has no {MANIFEST}: {missing}") from None
+    except (ValueError, jsonschema.ValidationError) as error:
+        raise InputError(f"corrupt manifest in {folder}: {str(error).splitlines()[0]}") from None
+    return manifest
 
 
 def _read_only(folder: Path) -> None:

@@ -27,7 +27,8 @@ import jsonschema
 
 import vpil_schemas
 from vpil_data import api, builtin
-from vpil_data.artifacts.store import KINDS, MANIFEST, Artifact, Store, file_problem, fingerprint_matches
+from vpil_data.artifacts.store import (KINDS, MANIFEST, Artifact, Store, file_problem, fingerprint_matches,
+                                       read_manifest)
 from vpil_data.errors import InputError
 from vpil_data.api import CollectConfig, McapScene
 from vpil_data.stages.base import Progress
@@ -108,9 +109,9 @@ def unpack(store: Store, folder: Path, progress: Progress | None = None) -> Carr
     packed = _packed(folder, index)
     carried = Carried()
     left = dict(packed)
+    inputs = {key: [(e["kind"], e["ref"]) for e in _manifest(path)["inputs"]] for key, path in packed.items()}
     while left:
-        ready = [key for key, path in left.items()
-                 if not any((e["kind"], e["ref"]) in left for e in _manifest(path)["inputs"])]
+        ready = [key for key in left if not any(parent in left for parent in inputs[key])]
         if not ready:
             raise InputError(f"the pack {folder} has artifacts whose inputs form a loop: it is damaged")
         for key in sorted(ready, key=lambda k: KINDS.index(k[0])):
@@ -229,14 +230,7 @@ def _packed(folder: Path, index: dict[str, Any]) -> dict[tuple[str, str], Path]:
 
 
 def _manifest(path: Path) -> dict[str, Any]:
-    try:
-        manifest = json.loads((path / MANIFEST).read_text())
-        vpil_schemas.validate("manifest", manifest)
-    except FileNotFoundError:
-        raise InputError(f"{path} has no {MANIFEST}: the pack is damaged") from None
-    except (ValueError, jsonschema.ValidationError) as error:
-        raise InputError(f"corrupt manifest in {path}: {str(error).splitlines()[0]}") from None
-    return manifest
+    return read_manifest(path, "the pack is damaged")
 
 
 def _read_index(folder: Path) -> dict[str, Any]:
