@@ -88,6 +88,31 @@ def test_grid_expands_as_written():
     assert config.alpha == pytest.approx(0.5 + noisy[0].epsilon) and config.eval_every == spec.steps // 10
 
 
+def test_env_options_set_one_envs_learners_and_a_spec_without_them_reads_as_before():
+    """[env_options."Walker2d-v5"] reaches every method's TrainConfig on that env (the adversarial
+    learner's discriminator included) and no other env's; a method's own option goes on top."""
+    data = {"name": "per-env", "envs": ["Hopper-v5", "Walker2d-v5"], "alphas": [0.1], "methods": ["gail", "compiler"],
+            "ppo": {"n_envs": 4},
+            "env_options": {"Walker2d-v5": {"adversarial": {"discriminator": {"gradient_penalty": 10.0}},
+                                            "eval_episodes": 7}},
+            "method_options": {"compiler": {"eval_episodes": 3}}}
+    spec = sweep_spec.from_dict(data)
+    configs = {(t.env_id, t.method): grid.train_config(spec, t, "a@1") for t in grid.expand(spec) if t.stage == "train"}
+    penalty = {cell: c.adversarial.discriminator.gradient_penalty for cell, c in configs.items()}
+    assert penalty == {("Hopper-v5", "gail"): 0.0, ("Hopper-v5", "compiler"): 0.0,
+                       ("Walker2d-v5", "gail"): 10.0, ("Walker2d-v5", "compiler"): 10.0}
+    assert all(c.adversarial.ppo.n_envs == 4 for c in configs.values())  # [ppo] stays under the env's options
+    assert configs["Walker2d-v5", "gail"].eval_episodes == 7 and configs["Walker2d-v5", "compiler"].eval_episodes == 3
+    stored = runner._spec_tables(json.loads(json.dumps(spec.to_dict())))  # as the journal's spec.json holds it
+    assert sweep_spec.from_dict(stored) == spec
+    # a spec.json written before env_options existed is the same grid as its spec read now
+    del data["env_options"]
+    plain = sweep_spec.from_dict(data)
+    older = {k: v for k, v in plain.to_dict().items() if k != "env_options"}
+    assert sweep_spec.from_dict(runner._spec_tables(json.loads(json.dumps(older)))).same_grid(plain)
+    assert not plain.same_grid(spec)
+
+
 def test_figure3_estimates_many_annotation_seeds_per_alpha():
     """[figure3] seeds = 3: per α the training annotation (data_seed) and two more, each with
     every estimator; ``pairs`` is one; the spec survives its journal's round trip."""
@@ -125,6 +150,14 @@ def test_figure3_estimates_many_annotation_seeds_per_alpha():
     ({"methods": ["gail"], "figure4": {"noise": [0.1]}}, "add compiler"),
     ({"methods": ["gail"], "method_options": {"gail": {"objective": "reference"}}}, "applies to compiler"),
     ({"method_options": {"compiler": {"eval_episodes": 0}}}, "must be positive"),
+    ({"env_options": {"Swimmer-v5": {"eval_episodes": 2}}}, "env_options names 'Swimmer-v5', which is not among envs"),
+    ({"env_options": {"Hopper-v5": {"seed": 2}}}, "env_options.Hopper-v5.'seed' is not a setting a sweep may change"),
+    ({"env_options": {"Hopper-v5": {"adversarial": {"discriminator": {"gradient_penalty": "lots"}}}}},
+     r"compiler on Hopper-v5 \(env_options\): adversarial.discriminator.gradient_penalty = 'lots' is not a finite"),
+    ({"env_options": {"Hopper-v5": {"adversarial": {"discriminator": {"gradient_penalty": -1.0}}}}},
+     r"on Hopper-v5 \(env_options\): discriminator .* penalty and entropy weights non-negative"),
+    ({"method_options": {"compiler": {"adversarial": {"discriminator": {"gradient_penalty": 1.0}}}}},
+     "not a setting a sweep may change"),
     ({"alphas": [0.1, 0.99], "n_trajectories": 4}, "need between 1 and N"),
     # values of the wrong type are refused, never coerced: 1.9 is not 1, "8192" is not 8192
     ({"steps": float("inf")}, "steps must be a whole number"),

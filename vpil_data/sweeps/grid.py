@@ -114,7 +114,7 @@ def train_config(spec: SweepSpec, task: Task, annotation: str) -> api.TrainConfi
     steps = spec.steps_for(task.env_id)
     alpha = task.alpha + task.epsilon if registry.get(task.method).alpha == GIVEN else None
     adversarial = AdversarialConfig(ppo=spec.ppo_config())
-    return spec_train_config(spec, annotation, task.method, steps, adversarial, alpha=alpha,
+    return spec_train_config(spec, annotation, task.method, steps, adversarial, task.env_id, alpha=alpha,
                              eval_every=max(1, steps // spec.eval_points))
 
 

@@ -23,6 +23,9 @@ Figure 4's α noise), read from TOML into a frozen dataclass.
     [method_options.compiler-e]    # TrainConfig fields per method
     alpha_protocol = "paper"
 
+    [env_options."Walker2d-v5"]    # TrainConfig fields for every method on one env
+    adversarial.discriminator.gradient_penalty = 10.0
+
     [ppo]                          # PPO settings of every adversarial method (the default preset's otherwise)
     n_envs = 8
 
@@ -58,6 +61,9 @@ MAX_ESTIMATE_SEEDS = 200
 # TrainConfig fields a spec may set per method (the rest the sweep sets itself).
 _TRAIN_OPTIONS = {f.name for f in dataclasses.fields(TrainConfig)} - {
     "annotation", "method", "alpha", "alpha_estimate", "steps", "seed", "name", "env_id", "adversarial", "bc"}
+# ... and per env: those, and the adversarial learner's (its discriminator, its PPO over [ppo]), which every
+# method of an env shares, so an env's comparison stays like with like.
+_ENV_OPTIONS = _TRAIN_OPTIONS | {"adversarial"}
 
 
 @dataclass(frozen=True)
@@ -84,6 +90,10 @@ class SweepSpec:
         noise: Figure 4: ε of COMPILER trained with α + ε.
         noise_alphas: the α that Figure 4's runs use (the paper: 0.5); default every α.
         method_options: per method, :class:`TrainConfig` fields (``alpha_protocol``, ``objective``, ...).
+        env_options: per env, :class:`TrainConfig` fields for every method of that env, the
+            adversarial learner's included (``adversarial.discriminator.gradient_penalty``):
+            settings that one env needs (its learners do not converge otherwise) and the others
+            do not. A method's own options go on top.
         ppo: :class:`~vpil_data.rl.ppo.PPOConfig` fields over the ``default`` preset, for every
             adversarial method alike.
         demonstrators: per env, the demonstrators ref to use (default: the shipped ones, or
@@ -109,6 +119,7 @@ class SweepSpec:
     noise: tuple[float, ...] = ()
     noise_alphas: tuple[float, ...] = ()
     method_options: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = field(default=())
+    env_options: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = field(default=())
     ppo: tuple[tuple[str, Any], ...] = ()
     demonstrators: tuple[tuple[str, str], ...] = ()
     eval_points: int = 10
@@ -118,8 +129,9 @@ class SweepSpec:
     def steps_for(self, env_id: str) -> int:
         return dict(self.steps_per_env).get(env_id, self.steps)
 
-    def options_for(self, method: str) -> dict[str, Any]:
-        return dict(dict(self.method_options).get(method, ()))
+    def options_for(self, method: str, env_id: str | None = None) -> dict[str, Any]:
+        """The TrainConfig fields the spec sets for ``method`` on ``env_id``: the env's, then the method's."""
+        return {**dict(dict(self.env_options).get(env_id, ())), **dict(dict(self.method_options).get(method, ()))}
 
     def same_grid(self, other: "SweepSpec") -> bool:
         """Whether ``other`` makes the same tasks: equal but for the order of its lists (methods,
@@ -189,7 +201,8 @@ class SweepSpec:
             for epsilon in self.noise:
                 if not 0 < alpha + epsilon <= 1:
                     raise InputError(f"sweep {self.name}: α + ε = {alpha + epsilon:g} is outside (0, 1]")
-        for table, pairs in (("steps_per_env", self.steps_per_env), ("demonstrators", self.demonstrators)):
+        for table, pairs in (("steps_per_env", self.steps_per_env), ("demonstrators", self.demonstrators),
+                             ("env_options", self.env_options)):
             for env_id, _ in pairs:
                 if env_id not in self.envs:
                     raise InputError(f"sweep {self.name}: {table} names {env_id!r}, which is not among envs")
@@ -207,6 +220,11 @@ class SweepSpec:
                 if key.partition(".")[0] not in _TRAIN_OPTIONS:
                     raise InputError(f"sweep {self.name}: method_options.{method}.{key!r} is not a setting a sweep "
                                      f"may change (choose from {', '.join(sorted(_TRAIN_OPTIONS))})")
+        for env_id, options in self.env_options:
+            for key, _ in options:
+                if key.partition(".")[0] not in _ENV_OPTIONS:
+                    raise InputError(f"sweep {self.name}: env_options.{env_id}.{key!r} is not a setting a sweep "
+                                     f"may change (choose from {', '.join(sorted(_ENV_OPTIONS))})")
         # every cell's stage configs checked now, not after hours of upstream work
         for alpha in self.alphas:
             try:
@@ -215,20 +233,23 @@ class SweepSpec:
                 annotate.validate()
             except InputError as error:
                 raise InputError(f"sweep {self.name}: {error}") from None
-        for method in self.methods:
-            try:
-                config = train_config(self, "annotation", method, self.steps, adversarial)
-                check_types(config)
-                config.validate()
-            except TypeError as error:
-                raise InputError(f"sweep {self.name}: method_options.{method}: {error}") from None
-            except InputError as error:
-                raise InputError(f"sweep {self.name}: {method}: {error}") from None
+        for env_id in self.envs:
+            for method in self.methods:
+                on_env = f" on {env_id} (env_options)" if env_id in dict(self.env_options) else ""
+                try:
+                    config = train_config(self, "annotation", method, self.steps, adversarial, env_id)
+                    check_types(config)
+                    config.validate()
+                except TypeError as error:
+                    raise InputError(f"sweep {self.name}: method_options.{method}{on_env}: {error}") from None
+                except InputError as error:
+                    raise InputError(f"sweep {self.name}: {method}{on_env}: {error}") from None
 
     def to_dict(self) -> dict[str, Any]:  # noqa: D102 - its inverse is from_dict
         data = dataclasses.asdict(self)
         data["steps_per_env"] = dict(self.steps_per_env)
         data["method_options"] = {m: dict(o) for m, o in self.method_options}
+        data["env_options"] = {e: dict(o) for e, o in self.env_options}
         data["ppo"], data["demonstrators"] = dict(self.ppo), dict(self.demonstrators)
         return data
 
@@ -270,6 +291,7 @@ def from_dict(data: dict[str, Any], origin: str = "spec") -> SweepSpec:
     try:
         figure3, figure4 = _table(data.get("figure3", {}), "figure3"), _table(data.get("figure4", {}), "figure4")
         method_options = _table(data.get("method_options", {}), "method_options")
+        env_options = _table(data.get("env_options", {}), "env_options")
         spec = SweepSpec(
             name=_string(data["name"], "name"), envs=_strings(data["envs"], "envs"),
             alphas=_floats(data["alphas"], "alphas"),
@@ -287,6 +309,8 @@ def from_dict(data: dict[str, Any], origin: str = "spec") -> SweepSpec:
             noise_alphas=_floats(figure4.get("alphas", []), "figure4.alphas"),
             method_options=tuple(sorted((m, tuple(sorted(_dotted(_table(o, f"method_options.{m}")).items())))
                                         for m, o in method_options.items())),
+            env_options=tuple(sorted((e, tuple(sorted(_dotted(_table(o, f"env_options.{e}")).items())))
+                                     for e, o in env_options.items())),
             ppo=tuple(sorted(_table(data.get("ppo", {}), "ppo").items())),
             demonstrators=tuple(sorted((e, _string(r, f"demonstrators.{e}"))
                                        for e, r in _table(data.get("demonstrators", {}), "demonstrators").items())),
@@ -300,11 +324,11 @@ def from_dict(data: dict[str, Any], origin: str = "spec") -> SweepSpec:
 
 
 def train_config(spec: SweepSpec, annotation: str, method: str, steps: int, adversarial: AdversarialConfig,
-                 **settings: Any) -> TrainConfig:
-    """The :class:`TrainConfig` of one method's cells: the sweep's settings, then the method's
-    options (dotted paths into nested configs) on top."""
+                 env_id: str | None = None, **settings: Any) -> TrainConfig:
+    """The :class:`TrainConfig` of one method's cells on ``env_id``: the sweep's settings, then the
+    env's and the method's options (dotted paths into nested configs) on top."""
     return build(TrainConfig, {"annotation": annotation, "method": method, "steps": steps, "adversarial": adversarial,
-                               **settings, **spec.options_for(method)})
+                               **settings, **spec.options_for(method, env_id)})
 
 
 def _dotted(options: dict[str, Any], prefix: str = "") -> dict[str, Any]:
