@@ -632,17 +632,20 @@ def demo_command(store: Store, **options) -> None:
 @click.option("--hours", type=float, default=None,
               help="start no training that would end past this many hours from now (at the rate the dry run "
                    "prices): what is left waits for the next run")
+@click.option("--amend", is_flag=True,
+              help="the spec replaces the one the store holds under its name, where the change leaves every "
+                   "finished task as it is (new settings for cells not run yet); otherwise refused")
 @pass_store
 @handle_errors
 def sweep_command(store: Store, spec_file: str | None, example_name: str | None, dry_run: bool, backend: str,
                   address: str | None, workers: int | None, cells: bool, row_members: int | None,
-                  hours: float | None) -> None:
+                  hours: float | None, amend: bool) -> None:
     """Run a grid of cells (TOML spec, docs/guide.md "Sweeps"): shared upstream work once, an
     env's cells trained together as rows (every method, α and seed in one learner), resumable;
     the sweep's name is the last line."""
     spec = sweep_spec.choose(spec_file, example_name)
     if dry_run:
-        tasks, outcomes = sweep_runner.lookup(spec, store, sweep_runner.Journal(store, spec.name))
+        tasks, outcomes = sweep_runner.lookup(spec, store, sweep_runner.Journal(store, spec.name), amend=amend)
         render(tasks_table(tasks, outcomes), to_stdout=True)
         render(plan_table(tasks, outcomes), to_stdout=True)
         seconds = sweep_runner.estimate_seconds(spec, tasks, outcomes, store, rows=not cells)
@@ -660,7 +663,7 @@ def sweep_command(store: Store, spec_file: str | None, example_name: str | None,
     try:
         with RichProgress() as progress:
             result = sweep_runner.run(spec, store, runner, progress, rows=not cells, row_members=row_members,
-                                      hours=hours)
+                                      hours=hours, amend=amend)
     except KeyboardInterrupt:
         fail(f"interrupted: the finished tasks are in the store (journal {store.root / 'sweeps' / spec.name}); "
              "run the sweep again to continue", INTERRUPTED)
@@ -692,6 +695,10 @@ def report_command(store: Store, sweep: str, out_dir: str | None) -> None:
     out.print(str((folder / "report.html").absolute()))
 
 
+def _amended(carried: sweep_carry.Carried) -> str:
+    return f", the spec of {', '.join(carried.amended)} amended" if carried.amended else ""
+
+
 @cli.command("pack")
 @click.argument("sweep")
 @click.argument("folder", type=click.Path(file_okay=False))
@@ -703,7 +710,7 @@ def pack_command(store: Store, sweep: str, folder: str) -> None:
     their manifests alone: `vpil unpack` collects them again and checks every byte."""
     carried = sweep_carry.pack(store, sweep, Path(folder))
     out.print(f"{len(carried.placed)} artifacts packed, {len(carried.present)} already in the pack, "
-              f"{carried.journal_lines} journal lines added: {Path(folder).absolute()}")
+              f"{carried.journal_lines} journal lines added{_amended(carried)}: {Path(folder).absolute()}")
 
 
 @cli.command("unpack")
@@ -717,4 +724,5 @@ def unpack_command(store: Store, folder: str) -> None:
     with RichProgress() as progress:
         carried = sweep_carry.unpack(store, Path(folder), progress)
     out.print(f"{len(carried.placed)} artifacts placed ({len(carried.rebuilt)} pools collected again and identical), "
-              f"{len(carried.present)} already in the store, {carried.journal_lines} journal lines added: {store.root}")
+              f"{len(carried.present)} already in the store, {carried.journal_lines} journal lines added"
+              f"{_amended(carried)}: {store.root}")

@@ -285,6 +285,10 @@ def test_a_dry_run_refuses_what_the_run_would_and_the_order_of_methods_is_not_a_
     changed = tmp_path / "c.toml"
     changed.write_text(body.replace("steps = 1024", "steps = 2048") + 'methods = ["gail", "bc"]\n')
     assert_bad_input(in_process(store, "sweep", str(changed), "--dry-run"), "another spec")
+    recorded = (store / "sweeps" / "order" / "spec.json").read_bytes()
+    # nothing of it has run, so --amend may change anything; a dry run still writes nothing
+    assert in_process(store, "sweep", str(changed), "--dry-run", "--amend").returncode == 0
+    assert (store / "sweeps" / "order" / "spec.json").read_bytes() == recorded
     assert_bad_input(in_process(store, "report", "../pool"), "ASCII letters")  # a name, not a path
 
 
@@ -735,6 +739,41 @@ def test_a_sweep_carried_by_a_pack_is_the_same_sweep_in_a_fresh_store(reported, 
     assert not second.placed and not second.rebuilt and second.journal_lines == 0
     repacked = carry.pack(fresh, "reported", folder)
     assert not repacked.placed and repacked.journal_lines == 0 and repacked.present
+
+
+@pytest.mark.slow
+def test_an_amended_spec_may_add_what_has_not_run_never_change_what_has(reported, tmp_path):
+    """A spec that adds a method to a finished sweep amends it (its finished tasks stay done, with
+    the same artifacts); one that changes a finished task's settings is refused, and the store's
+    spec stays. A pack of the old spec follows the amendment, and so does a store it is unpacked in."""
+    from vpil_data.sweeps import carry
+
+    store, spec, _, _ = reported
+    old_pack = tmp_path / "old-pack"
+    carry.pack(store, "reported", old_pack)
+    copied = Store(shutil.copytree(store.root, tmp_path / "copied"))  # the fixture's store stays as it is
+    journal = runner.Journal(copied, "reported")
+    added = dataclasses.replace(spec, methods=("compiler", "bc", "gail"))
+    with pytest.raises(InputError, match="another spec"):
+        runner.lookup(added, copied, journal)
+    tasks, outcomes = runner.lookup(added, copied, journal, amend=True)  # as --dry-run --amend sees it
+    assert journal.spec() == spec  # a lookup writes nothing
+    _, before = runner.lookup(spec, copied, journal)
+    assert all(outcomes[key].refs == o.refs for key, o in before.items() if o.status == "done")
+    assert {t.key for t in tasks if outcomes[t.key].status != "done"} == {
+        t.key for t in tasks if t.method == "gail"}
+    journal.start(added, amend_on=copied)
+    assert journal.spec() == added
+    changed = dataclasses.replace(added, method_options=(("compiler", (("eval_episodes", 3),)),) + tuple(
+        (m, o) for m, o in added.method_options if m != "compiler"))
+    with pytest.raises(InputError, match="would change the finished task 'train InvertedPendulum-v5 α=0.5 compiler"):
+        journal.start(changed, amend_on=copied)
+    assert journal.spec() == added
+    repacked = carry.pack(copied, "reported", old_pack)
+    assert repacked.amended == ["reported"] and runner.Journal(Store(old_pack), "reported").spec() == added
+    behind = Store(shutil.copytree(store.root, tmp_path / "behind"))  # still on the old spec
+    assert carry.unpack(behind, old_pack).amended == ["reported"]
+    assert runner.Journal(behind, "reported").spec() == added
 
 
 @pytest.mark.slow

@@ -50,6 +50,8 @@ class Carried:
     present: list[str] = field(default_factory=list)
     rebuilt: list[str] = field(default_factory=list)
     journal_lines: int = 0
+    amended: list[str] = field(default_factory=list)
+    """Sweeps whose spec at the destination was replaced by an amendment of it (:func:`~vpil_data.sweeps.runner.check_amendment`)."""
 
 
 def pack(store: Store, sweep: str, folder: Path) -> Carried:
@@ -85,7 +87,7 @@ def pack(store: Store, sweep: str, folder: Path) -> Carried:
         for artifact in artifacts.values():
             placed = _pack_one(artifact, folder)
             (carried.placed if placed else carried.present).append(f"{artifact.kind}/{artifact.ref}")
-        carried.journal_lines += _merge_journal(journal, Journal(Store(folder), sweep), spec)
+        _merge_journal(journal, Journal(Store(folder), sweep), spec, store, carried)
         if sweep not in index["sweeps"]:
             index["sweeps"].append(sweep)
             _write_atomically(folder / INDEX, json.dumps(index, indent=1) + "\n")
@@ -125,19 +127,23 @@ def unpack(store: Store, folder: Path, progress: Progress | None = None) -> Carr
             (carried.placed if placed else carried.present).append(f"{key[0]}/{key[1]}")
     for sweep in index["sweeps"]:
         source = Journal(Store(folder), sweep)
-        carried.journal_lines += _merge_journal(source, Journal(store, sweep), source.spec())
+        _merge_journal(source, Journal(store, sweep), source.spec(), store, carried)
     return carried
 
 
-def _merge_journal(source: Journal, target: Journal, spec: SweepSpec) -> int:
-    """Append to ``target`` the lines of ``source`` it lacks, after recording ``spec`` there
-    (another spec under the name is refused); return how many were added."""
-    target.start(spec)
+def _merge_journal(source: Journal, target: Journal, spec: SweepSpec, store: Store, carried: Carried) -> None:
+    """Append to ``target`` the lines of ``source`` it lacks, after recording ``spec`` there: another
+    spec under the name is refused unless ``spec`` amends it, judged on ``store`` (the one that
+    holds every artifact of both: the source when packing, the destination when unpacking)."""
+    amended = target.spec_path.exists() and not target.spec().same_grid(spec)
+    target.start(spec, amend_on=store)
+    if amended:
+        carried.amended.append(spec.name)
     held = {_line(entry) for entry in target.entries()}
     added = [entry for entry in source.entries() if _line(entry) not in held]
     for entry in added:
         target.append(entry)
-    return len(added)
+    carried.journal_lines += len(added)
 
 
 def _pack_one(artifact: Artifact, folder: Path) -> bool:

@@ -72,20 +72,27 @@ class Journal:
         self.path = self.folder / "journal.jsonl"
         self.spec_path = self.folder / "spec.json"
 
-    def check(self, spec: SweepSpec) -> None:
+    def check(self, spec: SweepSpec, amend_on: Store | None = None) -> None:
         """A one-line error if this store holds a sweep of the same name with another grid (the
-        order of its lists aside): what :meth:`start` refuses, said by a dry run too."""
+        order of its lists aside): what :meth:`start` refuses, said by a dry run too. With
+        ``amend_on``, the store whose artifacts the sweep's finished tasks are, another grid is
+        refused only where it would change one of them (:func:`check_amendment`)."""
         # compared as specs: a field added later keeps its default
-        if self.spec_path.exists() and not self.spec().same_grid(spec):
-            raise InputError(f"this store has a sweep named {spec.name} with another spec "
-                             f"({self.spec_path}): give the new one another name")
-
-    def start(self, spec: SweepSpec) -> None:
-        """Record the spec; refuse a different spec under the same name."""
-        wanted = json.dumps(spec.to_dict(), indent=1, sort_keys=True) + "\n"
-        self.check(spec)
-        if self.spec_path.exists():
+        if not self.spec_path.exists() or self.spec().same_grid(spec):
             return
+        if amend_on is None:
+            raise InputError(f"this store has a sweep named {spec.name} with another spec "
+                             f"({self.spec_path}): give the new one another name, or --amend it where "
+                             "the change leaves every finished task as it is")
+        check_amendment(self.spec(), spec, amend_on, self.entries())
+
+    def start(self, spec: SweepSpec, amend_on: Store | None = None) -> None:
+        """Record the spec; refuse a different spec under the same name (with ``amend_on``,
+        record it in place of the old one where :meth:`check` allows it)."""
+        self.check(spec, amend_on)
+        if self.spec_path.exists() and self.spec().same_grid(spec):
+            return
+        wanted = json.dumps(spec.to_dict(), indent=1, sort_keys=True) + "\n"
         staged = self.folder / f".spec.{os.getpid()}.json"
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
@@ -391,17 +398,23 @@ class SweepResult:
         return [self.outcomes[t.key] for t in self.tasks if self.outcomes[t.key].status == "failed"]
 
 
-def lookup(spec: SweepSpec, store: Store, journal: Journal | None = None) -> tuple[list[Task], dict[str, Outcome]]:
+def lookup(spec: SweepSpec, store: Store, journal: Journal | None = None,
+           amend: bool = False) -> tuple[list[Task], dict[str, Outcome]]:
     """Each task's outcome as the store holds it now (``done`` or ``missing``); runs nothing.
 
     A train cell whose missing seeds the ``journal`` recorded as diverged is done: the seed
     would diverge again the same way (same seed, same config), so it is a result, not work left.
+    ``amend``: the journal may hold another spec of the name that ``spec`` amends (:func:`check_amendment`).
     """
     if journal is not None:
-        journal.check(spec)
+        journal.check(spec, store if amend else None)
+    return _lookup(spec, store, journal.entries() if journal else [])
+
+
+def _lookup(spec: SweepSpec, store: Store, entries: list[dict[str, Any]]) -> tuple[list[Task], dict[str, Outcome]]:
     tasks = expand(spec)
     looking = store.lookup_only()
-    latest = {entry["key"]: entry for entry in journal.entries()} if journal else {}
+    latest = {entry["key"]: entry for entry in entries}
     outcomes: dict[str, Outcome] = {}
     for task in tasks:
         parent = outcomes.get(task.depends) if task.depends else None
@@ -416,6 +429,24 @@ def lookup(spec: SweepSpec, store: Store, journal: Journal | None = None) -> tup
                 outcome.status, outcome.errors = "done", diverged
         outcomes[task.key] = outcome
     return tasks, outcomes
+
+
+def check_amendment(old: SweepSpec, new: SweepSpec, store: Store, entries: list[dict[str, Any]]) -> None:
+    """A one-line error unless spec ``new`` may replace ``old`` under the sweep's name: every task
+    finished under ``old`` in ``store`` is a task of ``new`` with the same artifacts (so a study
+    can change what it has not run yet, such as the settings of an env whose cells wait, and
+    never what it reported). A task that finished with every seed diverged has no artifact to
+    compare: it stops the amendment."""
+    old_tasks, old_outcomes = _lookup(old, store, entries)
+    _, new_outcomes = _lookup(new, store, entries)
+    for task in old_tasks:
+        before = old_outcomes[task.key]
+        if before.status != "done":
+            continue
+        after = new_outcomes.get(task.key)
+        if after is None or after.status != "done" or after.refs != before.refs or not before.refs:
+            raise InputError(f"sweep {new.name}: the new spec would change the finished task {task.key!r}: "
+                             "give it another name (a spec may be amended only where nothing it holds was run)")
 
 
 def training_rate(store: Store, rows: bool = True) -> tuple[float, str]:
@@ -509,7 +540,7 @@ def check_limits(row_members: int | None, hours: float | None) -> None:
 
 
 def run(spec: SweepSpec, store: Store, backend: Backend, progress: Progress = no_progress, rows: bool = True,
-        row_members: int | None = None, hours: float | None = None) -> SweepResult:
+        row_members: int | None = None, hours: float | None = None, amend: bool = False) -> SweepResult:
     """Run every task that the store does not hold yet; return all outcomes.
 
     ``rows``: the train cells of an env run together, as rows (:func:`~vpil_data.sweeps.grid.row_units`),
@@ -518,13 +549,14 @@ def run(spec: SweepSpec, store: Store, backend: Backend, progress: Progress = no
     each row ends sooner. ``hours``: start no training whose estimated time (its env steps at
     :func:`training_rate`) would end it past this many hours from now; what it leaves is
     :attr:`SweepResult.postponed`, for the next run. With both, a sweep fits a session whose
-    store is carried to the next one (:mod:`vpil_data.sweeps.carry`).
+    store is carried to the next one (:mod:`vpil_data.sweeps.carry`). ``amend``: ``spec`` may
+    replace another spec of its name that the store holds, where :func:`check_amendment` allows.
     """
     check_limits(row_members, hours)
     start = time.perf_counter()
     rate, _ = training_rate(store, rows)
     journal = Journal(store, spec.name)
-    journal.start(spec)
+    journal.start(spec, store if amend else None)
     token = uuid.uuid4().hex
     remove_stale_markers(store)
     marker, holder = hold_marker(journal.folder, token)
