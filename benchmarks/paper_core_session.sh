@@ -18,7 +18,8 @@ echo "== $(date -u +%FT%TZ) unpack"
 if [ -f "$pack/pack.json" ]; then $vpil unpack "$pack"; fi
 echo "== $(date -u +%FT%TZ) sweep (--hours $hours)"
 status=0
-$vpil sweep benchmarks/sweeps/paper-core.toml --row-members "${ROW_MEMBERS:-10}" --hours "$hours" || status=$?
+# --amend: the spec in git may have moved on from the packed one where nothing finished changes (vpil sweep --help)
+$vpil sweep benchmarks/sweeps/paper-core.toml --amend --row-members "${ROW_MEMBERS:-10}" --hours "$hours" || status=$?
 echo "== $(date -u +%FT%TZ) sweep exit $status; pack"
 for sweep in "$store"/sweeps/paper-core*; do  # paper-core and its skyline checks: their cells are paper-core's
   $vpil pack "$(basename "$sweep")" "$pack"

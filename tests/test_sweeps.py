@@ -753,7 +753,8 @@ def test_an_amended_spec_may_add_what_has_not_run_never_change_what_has(reported
     carry.pack(store, "reported", old_pack)
     copied = Store(shutil.copytree(store.root, tmp_path / "copied"))  # the fixture's store stays as it is
     journal = runner.Journal(copied, "reported")
-    added = dataclasses.replace(spec, methods=("compiler", "bc", "gail"))
+    added = dataclasses.replace(spec, methods=("compiler", "bc", "gail"), envs=spec.envs + ("Hopper-v5",),
+                                env_options=(("Hopper-v5", (("adversarial.discriminator.gradient_penalty", 10.0),)),))
     with pytest.raises(InputError, match="another spec"):
         runner.lookup(added, copied, journal)
     tasks, outcomes = runner.lookup(added, copied, journal, amend=True)  # as --dry-run --amend sees it
@@ -761,9 +762,12 @@ def test_an_amended_spec_may_add_what_has_not_run_never_change_what_has(reported
     _, before = runner.lookup(spec, copied, journal)
     assert all(outcomes[key].refs == o.refs for key, o in before.items() if o.status == "done")
     assert {t.key for t in tasks if outcomes[t.key].status != "done"} == {
-        t.key for t in tasks if t.method == "gail"}
+        t.key for t in tasks if t.method == "gail" or t.env_id == "Hopper-v5"} - {"demonstrators Hopper-v5"}  # shipped
     journal.start(added, amend_on=copied)
     assert journal.spec() == added
+    amended_report = sweep_report.gather(copied, "reported")
+    about = (sweep_report.write(amended_report, tmp_path / "amended-report") / "report.md").read_text()
+    assert "on Hopper-v5, for every method: adversarial.discriminator.gradient_penalty = 10.0" in about
     changed = dataclasses.replace(added, method_options=(("compiler", (("eval_episodes", 3),)),) + tuple(
         (m, o) for m, o in added.method_options if m != "compiler"))
     with pytest.raises(InputError, match="would change the finished task 'train InvertedPendulum-v5 α=0.5 compiler"):

@@ -354,6 +354,8 @@ def _documents(report: SweepReport, claims: RowTable, figures: list[tuple[str, s
              f"methods {', '.join(spec.methods)}; seeds {', '.join(map(str, spec.seeds))}; "
              f"{spec.steps:,} env steps per adversarial learner"
              + (f" ({', '.join(f'{e}: {s:,}' for e, s in spec.steps_per_env)})" if spec.steps_per_env else "")
+             + "".join(f"; on {env}, for every method: {', '.join(f'{k} = {v}' for k, v in options)}"
+                       for env, options in spec.env_options)
              + f"; N = {spec.n_trajectories}, {spec.episodes} pool episodes per tier. {status}.")
     paper_note = ("The paper's figures (in brackets) are from its Table 1 and Table 2 (`paper_tables.json`, "
                   "transcribed from the published text; it lists the cells whose digits were uncertain). "
