@@ -633,8 +633,9 @@ def demo_command(store: Store, **options) -> None:
               help="start no training that would end past this many hours from now (at the rate the dry run "
                    "prices): what is left waits for the next run")
 @click.option("--amend", is_flag=True,
-              help="the spec replaces the one the store holds under its name, where the change leaves every "
-                   "finished task as it is (new settings for cells not run yet); otherwise refused")
+              help="the spec replaces another one the store holds under its name (a budget raised, an env's "
+                   "settings changed, a method added): the finished tasks it changes run again, their "
+                   "artifacts stay in the store; without it another spec is refused")
 @pass_store
 @handle_errors
 def sweep_command(store: Store, spec_file: str | None, example_name: str | None, dry_run: bool, backend: str,
@@ -644,6 +645,11 @@ def sweep_command(store: Store, spec_file: str | None, example_name: str | None,
     env's cells trained together as rows (every method, α and seed in one learner), resumable;
     the sweep's name is the last line."""
     spec = sweep_spec.choose(spec_file, example_name)
+    if amend:
+        changed = sweep_runner.Journal(store, spec.name).check(spec, amend_on=store)
+        if changed:
+            err.print(f"--amend: {len(changed)} finished tasks change and run again (their artifacts stay in the "
+                      f"store), the first: {changed[0]}")
     if dry_run:
         tasks, outcomes = sweep_runner.lookup(spec, store, sweep_runner.Journal(store, spec.name), amend=amend)
         render(tasks_table(tasks, outcomes), to_stdout=True)

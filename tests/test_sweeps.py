@@ -742,10 +742,12 @@ def test_a_sweep_carried_by_a_pack_is_the_same_sweep_in_a_fresh_store(reported, 
 
 
 @pytest.mark.slow
-def test_an_amended_spec_may_add_what_has_not_run_never_change_what_has(reported, tmp_path):
-    """A spec that adds a method to a finished sweep amends it (its finished tasks stay done, with
-    the same artifacts); one that changes a finished task's settings is refused, and the store's
-    spec stays. A pack of the old spec follows the amendment, and so does a store it is unpacked in."""
+def test_an_amended_spec_keeps_what_it_leaves_and_runs_again_what_it_changes(reported, tmp_path):
+    """--amend on a finished sweep: a spec that adds a method and an env (with its own learner
+    settings) keeps every finished task done with the same artifacts; one that changes a finished
+    task's settings names it, and the task is work left while its old artifacts stay in the store.
+    A task whose every seed diverged stops an amendment. A pack of the old spec follows the
+    amendment, and so does a store it is unpacked in."""
     from vpil_data.sweeps import carry
 
     store, spec, _, _ = reported
@@ -763,21 +765,32 @@ def test_an_amended_spec_may_add_what_has_not_run_never_change_what_has(reported
     assert all(outcomes[key].refs == o.refs for key, o in before.items() if o.status == "done")
     assert {t.key for t in tasks if outcomes[t.key].status != "done"} == {
         t.key for t in tasks if t.method == "gail" or t.env_id == "Hopper-v5"} - {"demonstrators Hopper-v5"}  # shipped
-    journal.start(added, amend_on=copied)
+    assert journal.start(added, amend_on=copied) == []  # nothing finished changes
     assert journal.spec() == added
     amended_report = sweep_report.gather(copied, "reported")
     about = (sweep_report.write(amended_report, tmp_path / "amended-report") / "report.md").read_text()
     assert "on Hopper-v5, for every method: adversarial.discriminator.gradient_penalty = 10.0" in about
+
     changed = dataclasses.replace(added, method_options=(("compiler", (("eval_episodes", 3),)),) + tuple(
         (m, o) for m, o in added.method_options if m != "compiler"))
-    with pytest.raises(InputError, match="would change the finished task 'train InvertedPendulum-v5 α=0.5 compiler"):
-        journal.start(changed, amend_on=copied)
-    assert journal.spec() == added
+    compiler_tasks = [t.key for t in tasks if t.stage == "train" and t.method == "compiler"]  # ε cells too
+    assert len(compiler_tasks) == 3 and journal.start(changed, amend_on=copied) == compiler_tasks
+    assert journal.spec() == changed
+    _, after = runner.lookup(changed, copied, journal)
+    assert all(after[key].status == "missing" for key in compiler_tasks)
+    assert all(copied.resolve(ref, "policy") for key in compiler_tasks for ref in before[key].refs.values())
+
+    gail = next(t for t in tasks if t.method == "gail" and t.env_id == spec.envs[0])
+    journal.record(runner.Outcome(gail.key, "done", errors={"0": "diverged", "1": "diverged"}), "inline")
+    with pytest.raises(InputError, match="every seed diverged"):
+        journal.start(dataclasses.replace(changed, methods=("compiler", "gail")), amend_on=copied)
+    assert journal.spec() == changed
+
     repacked = carry.pack(copied, "reported", old_pack)
-    assert repacked.amended == ["reported"] and runner.Journal(Store(old_pack), "reported").spec() == added
+    assert repacked.amended == ["reported"] and runner.Journal(Store(old_pack), "reported").spec() == changed
     behind = Store(shutil.copytree(store.root, tmp_path / "behind"))  # still on the old spec
     assert carry.unpack(behind, old_pack).amended == ["reported"]
-    assert runner.Journal(behind, "reported").spec() == added
+    assert runner.Journal(behind, "reported").spec() == changed
 
 
 @pytest.mark.slow

@@ -132,9 +132,10 @@ def unpack(store: Store, folder: Path, progress: Progress | None = None) -> Carr
 
 
 def _merge_journal(source: Journal, target: Journal, spec: SweepSpec, store: Store, carried: Carried) -> None:
-    """Append to ``target`` the lines of ``source`` it lacks, after recording ``spec`` there: another
-    spec under the name is refused unless ``spec`` amends it, judged on ``store`` (the one that
-    holds every artifact of both: the source when packing, the destination when unpacking)."""
+    """Append to ``target`` the lines of ``source`` it lacks, after recording ``spec`` there; another
+    spec under the name there takes ``spec`` as its amendment (made at the source with ``vpil sweep
+    --amend``), judged on ``store``, the one that holds every artifact of both (the source when
+    packing, the destination when unpacking)."""
     amended = target.spec_path.exists() and not target.spec().same_grid(spec)
     target.start(spec, amend_on=store)
     if amended:

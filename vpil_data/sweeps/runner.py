@@ -72,26 +72,25 @@ class Journal:
         self.path = self.folder / "journal.jsonl"
         self.spec_path = self.folder / "spec.json"
 
-    def check(self, spec: SweepSpec, amend_on: Store | None = None) -> None:
+    def check(self, spec: SweepSpec, amend_on: Store | None = None) -> list[str]:
         """A one-line error if this store holds a sweep of the same name with another grid (the
         order of its lists aside): what :meth:`start` refuses, said by a dry run too. With
-        ``amend_on``, the store whose artifacts the sweep's finished tasks are, another grid is
-        refused only where it would change one of them (:func:`check_amendment`)."""
+        ``amend_on``, the store that holds the sweep's artifacts, another grid is an amendment:
+        return the finished tasks it changes (:func:`check_amendment`), which run again."""
         # compared as specs: a field added later keeps its default
         if not self.spec_path.exists() or self.spec().same_grid(spec):
-            return
+            return []
         if amend_on is None:
             raise InputError(f"this store has a sweep named {spec.name} with another spec "
-                             f"({self.spec_path}): give the new one another name, or --amend it where "
-                             "the change leaves every finished task as it is")
-        check_amendment(self.spec(), spec, amend_on, self.entries())
+                             f"({self.spec_path}): give the new one another name, or --amend it")
+        return check_amendment(self.spec(), spec, amend_on, self.entries())
 
-    def start(self, spec: SweepSpec, amend_on: Store | None = None) -> None:
+    def start(self, spec: SweepSpec, amend_on: Store | None = None) -> list[str]:
         """Record the spec; refuse a different spec under the same name (with ``amend_on``,
-        record it in place of the old one where :meth:`check` allows it)."""
-        self.check(spec, amend_on)
+        record it in place of the old one, and return the finished tasks it changes)."""
+        changed = self.check(spec, amend_on)
         if self.spec_path.exists() and self.spec().same_grid(spec):
-            return
+            return changed
         wanted = json.dumps(spec.to_dict(), indent=1, sort_keys=True) + "\n"
         staged = self.folder / f".spec.{os.getpid()}.json"
         try:
@@ -102,6 +101,7 @@ class Journal:
             with contextlib.suppress(OSError):
                 staged.unlink(missing_ok=True)
             raise InputError(f"cannot write to store {self.folder.parent.parent}: {error.strerror}") from None
+        return changed
 
     def spec(self) -> SweepSpec:
         try:
@@ -423,7 +423,10 @@ def _lookup(spec: SweepSpec, store: Store, entries: list[dict[str, Any]]) -> tup
             continue
         outcome = execute(task, spec, looking, parent.ref if parent else None)
         recorded = latest.get(task.key)
-        if task.stage == "train" and outcome.status == "missing" and recorded and recorded["status"] == "done":
+        # the record speaks for this task only where its seeds that trained are the ones found (an
+        # amended spec may have changed the task since)
+        if (task.stage == "train" and outcome.status == "missing" and recorded and recorded["status"] == "done"
+                and all(outcome.refs.get(seed) == ref for seed, ref in recorded["refs"].items())):
             diverged = {seed: why for seed, why in recorded["errors"].items() if seed not in outcome.refs}
             if set(outcome.refs) | set(diverged) == {str(seed) for seed in task.seeds}:
                 outcome.status, outcome.errors = "done", diverged
@@ -431,22 +434,25 @@ def _lookup(spec: SweepSpec, store: Store, entries: list[dict[str, Any]]) -> tup
     return tasks, outcomes
 
 
-def check_amendment(old: SweepSpec, new: SweepSpec, store: Store, entries: list[dict[str, Any]]) -> None:
-    """A one-line error unless spec ``new`` may replace ``old`` under the sweep's name: every task
-    finished under ``old`` in ``store`` is a task of ``new`` with the same artifacts (so a study
-    can change what it has not run yet, such as the settings of an env whose cells wait, and
-    never what it reported). A task that finished with every seed diverged has no artifact to
-    compare: it stops the amendment."""
+def check_amendment(old: SweepSpec, new: SweepSpec, store: Store, entries: list[dict[str, Any]]) -> list[str]:
+    """The tasks finished under spec ``old`` in ``store`` that spec ``new`` changes (another config,
+    or no longer in the grid): an amendment runs them again under ``new``, and their artifacts stay
+    in the store. A task that finished with every seed diverged has no artifact to tell whether it
+    changed: it stops the amendment (one line)."""
     old_tasks, old_outcomes = _lookup(old, store, entries)
     _, new_outcomes = _lookup(new, store, entries)
+    changed = []
     for task in old_tasks:
         before = old_outcomes[task.key]
         if before.status != "done":
             continue
+        if not before.refs:
+            raise InputError(f"sweep {new.name}: the finished task {task.key!r} has every seed diverged, so "
+                             "whether the new spec changes it cannot be told: give the new spec another name")
         after = new_outcomes.get(task.key)
-        if after is None or after.status != "done" or after.refs != before.refs or not before.refs:
-            raise InputError(f"sweep {new.name}: the new spec would change the finished task {task.key!r}: "
-                             "give it another name (a spec may be amended only where nothing it holds was run)")
+        if after is None or after.status != "done" or after.refs != before.refs:
+            changed.append(task.key)
+    return changed
 
 
 def training_rate(store: Store, rows: bool = True) -> tuple[float, str]:
