@@ -88,6 +88,31 @@ def test_grid_expands_as_written():
     assert config.alpha == pytest.approx(0.5 + noisy[0].epsilon) and config.eval_every == spec.steps // 10
 
 
+def test_env_options_set_one_envs_learners_and_a_spec_without_them_reads_as_before():
+    """[env_options."Walker2d-v5"] reaches every method's TrainConfig on that env (the adversarial
+    learner's discriminator included) and no other env's; a method's own option goes on top."""
+    data = {"name": "per-env", "envs": ["Hopper-v5", "Walker2d-v5"], "alphas": [0.1], "methods": ["gail", "compiler"],
+            "ppo": {"n_envs": 4},
+            "env_options": {"Walker2d-v5": {"adversarial": {"discriminator": {"gradient_penalty": 10.0}},
+                                            "eval_episodes": 7}},
+            "method_options": {"compiler": {"eval_episodes": 3}}}
+    spec = sweep_spec.from_dict(data)
+    configs = {(t.env_id, t.method): grid.train_config(spec, t, "a@1") for t in grid.expand(spec) if t.stage == "train"}
+    penalty = {cell: c.adversarial.discriminator.gradient_penalty for cell, c in configs.items()}
+    assert penalty == {("Hopper-v5", "gail"): 0.0, ("Hopper-v5", "compiler"): 0.0,
+                       ("Walker2d-v5", "gail"): 10.0, ("Walker2d-v5", "compiler"): 10.0}
+    assert all(c.adversarial.ppo.n_envs == 4 for c in configs.values())  # [ppo] stays under the env's options
+    assert configs["Walker2d-v5", "gail"].eval_episodes == 7 and configs["Walker2d-v5", "compiler"].eval_episodes == 3
+    stored = runner._spec_tables(json.loads(json.dumps(spec.to_dict())))  # as the journal's spec.json holds it
+    assert sweep_spec.from_dict(stored) == spec
+    # a spec.json written before env_options existed is the same grid as its spec read now
+    del data["env_options"]
+    plain = sweep_spec.from_dict(data)
+    older = {k: v for k, v in plain.to_dict().items() if k != "env_options"}
+    assert sweep_spec.from_dict(runner._spec_tables(json.loads(json.dumps(older)))).same_grid(plain)
+    assert not plain.same_grid(spec)
+
+
 def test_figure3_estimates_many_annotation_seeds_per_alpha():
     """[figure3] seeds = 3: per α the training annotation (data_seed) and two more, each with
     every estimator; ``pairs`` is one; the spec survives its journal's round trip."""
@@ -125,6 +150,14 @@ def test_figure3_estimates_many_annotation_seeds_per_alpha():
     ({"methods": ["gail"], "figure4": {"noise": [0.1]}}, "add compiler"),
     ({"methods": ["gail"], "method_options": {"gail": {"objective": "reference"}}}, "applies to compiler"),
     ({"method_options": {"compiler": {"eval_episodes": 0}}}, "must be positive"),
+    ({"env_options": {"Swimmer-v5": {"eval_episodes": 2}}}, "env_options names 'Swimmer-v5', which is not among envs"),
+    ({"env_options": {"Hopper-v5": {"seed": 2}}}, "env_options.Hopper-v5.'seed' is not a setting a sweep may change"),
+    ({"env_options": {"Hopper-v5": {"adversarial": {"discriminator": {"gradient_penalty": "lots"}}}}},
+     r"compiler on Hopper-v5 \(env_options\): adversarial.discriminator.gradient_penalty = 'lots' is not a finite"),
+    ({"env_options": {"Hopper-v5": {"adversarial": {"discriminator": {"gradient_penalty": -1.0}}}}},
+     r"on Hopper-v5 \(env_options\): discriminator .* penalty and entropy weights non-negative"),
+    ({"method_options": {"compiler": {"adversarial": {"discriminator": {"gradient_penalty": 1.0}}}}},
+     "not a setting a sweep may change"),
     ({"alphas": [0.1, 0.99], "n_trajectories": 4}, "need between 1 and N"),
     # values of the wrong type are refused, never coerced: 1.9 is not 1, "8192" is not 8192
     ({"steps": float("inf")}, "steps must be a whole number"),
@@ -252,6 +285,10 @@ def test_a_dry_run_refuses_what_the_run_would_and_the_order_of_methods_is_not_a_
     changed = tmp_path / "c.toml"
     changed.write_text(body.replace("steps = 1024", "steps = 2048") + 'methods = ["gail", "bc"]\n')
     assert_bad_input(in_process(store, "sweep", str(changed), "--dry-run"), "another spec")
+    recorded = (store / "sweeps" / "order" / "spec.json").read_bytes()
+    # nothing of it has run, so --amend may change anything; a dry run still writes nothing
+    assert in_process(store, "sweep", str(changed), "--dry-run", "--amend").returncode == 0
+    assert (store / "sweeps" / "order" / "spec.json").read_bytes() == recorded
     assert_bad_input(in_process(store, "report", "../pool"), "ASCII letters")  # a name, not a path
 
 
@@ -702,6 +739,58 @@ def test_a_sweep_carried_by_a_pack_is_the_same_sweep_in_a_fresh_store(reported, 
     assert not second.placed and not second.rebuilt and second.journal_lines == 0
     repacked = carry.pack(fresh, "reported", folder)
     assert not repacked.placed and repacked.journal_lines == 0 and repacked.present
+
+
+@pytest.mark.slow
+def test_an_amended_spec_keeps_what_it_leaves_and_runs_again_what_it_changes(reported, tmp_path):
+    """--amend on a finished sweep: a spec that adds a method and an env (with its own learner
+    settings) keeps every finished task done with the same artifacts; one that changes a finished
+    task's settings names it, and the task is work left while its old artifacts stay in the store.
+    A task whose every seed diverged stops an amendment. A pack of the old spec follows the
+    amendment, and so does a store it is unpacked in."""
+    from vpil_data.sweeps import carry
+
+    store, spec, _, _ = reported
+    old_pack = tmp_path / "old-pack"
+    carry.pack(store, "reported", old_pack)
+    copied = Store(shutil.copytree(store.root, tmp_path / "copied"))  # the fixture's store stays as it is
+    journal = runner.Journal(copied, "reported")
+    added = dataclasses.replace(spec, methods=("compiler", "bc", "gail"), envs=spec.envs + ("Hopper-v5",),
+                                env_options=(("Hopper-v5", (("adversarial.discriminator.gradient_penalty", 10.0),)),))
+    with pytest.raises(InputError, match="another spec"):
+        runner.lookup(added, copied, journal)
+    tasks, outcomes = runner.lookup(added, copied, journal, amend=True)  # as --dry-run --amend sees it
+    assert journal.spec() == spec  # a lookup writes nothing
+    _, before = runner.lookup(spec, copied, journal)
+    assert all(outcomes[key].refs == o.refs for key, o in before.items() if o.status == "done")
+    assert {t.key for t in tasks if outcomes[t.key].status != "done"} == {
+        t.key for t in tasks if t.method == "gail" or t.env_id == "Hopper-v5"} - {"demonstrators Hopper-v5"}  # shipped
+    assert journal.start(added, amend_on=copied) == []  # nothing finished changes
+    assert journal.spec() == added
+    amended_report = sweep_report.gather(copied, "reported")
+    about = (sweep_report.write(amended_report, tmp_path / "amended-report") / "report.md").read_text()
+    assert "on Hopper-v5, for every method: adversarial.discriminator.gradient_penalty = 10.0" in about
+
+    changed = dataclasses.replace(added, method_options=(("compiler", (("eval_episodes", 3),)),) + tuple(
+        (m, o) for m, o in added.method_options if m != "compiler"))
+    compiler_tasks = [t.key for t in tasks if t.stage == "train" and t.method == "compiler"]  # ε cells too
+    assert len(compiler_tasks) == 3 and journal.start(changed, amend_on=copied) == compiler_tasks
+    assert journal.spec() == changed
+    _, after = runner.lookup(changed, copied, journal)
+    assert all(after[key].status == "missing" for key in compiler_tasks)
+    assert all(copied.resolve(ref, "policy") for key in compiler_tasks for ref in before[key].refs.values())
+
+    gail = next(t for t in tasks if t.method == "gail" and t.env_id == spec.envs[0])
+    journal.record(runner.Outcome(gail.key, "done", errors={"0": "diverged", "1": "diverged"}), "inline")
+    with pytest.raises(InputError, match="every seed diverged"):
+        journal.start(dataclasses.replace(changed, methods=("compiler", "gail")), amend_on=copied)
+    assert journal.spec() == changed
+
+    repacked = carry.pack(copied, "reported", old_pack)
+    assert repacked.amended == ["reported"] and runner.Journal(Store(old_pack), "reported").spec() == changed
+    behind = Store(shutil.copytree(store.root, tmp_path / "behind"))  # still on the old spec
+    assert carry.unpack(behind, old_pack).amended == ["reported"]
+    assert runner.Journal(behind, "reported").spec() == changed
 
 
 @pytest.mark.slow

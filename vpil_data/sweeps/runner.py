@@ -72,20 +72,26 @@ class Journal:
         self.path = self.folder / "journal.jsonl"
         self.spec_path = self.folder / "spec.json"
 
-    def check(self, spec: SweepSpec) -> None:
+    def check(self, spec: SweepSpec, amend_on: Store | None = None) -> list[str]:
         """A one-line error if this store holds a sweep of the same name with another grid (the
-        order of its lists aside): what :meth:`start` refuses, said by a dry run too."""
+        order of its lists aside): what :meth:`start` refuses, said by a dry run too. With
+        ``amend_on``, the store that holds the sweep's artifacts, another grid is an amendment:
+        return the finished tasks it changes (:func:`check_amendment`), which run again."""
         # compared as specs: a field added later keeps its default
-        if self.spec_path.exists() and not self.spec().same_grid(spec):
+        if not self.spec_path.exists() or self.spec().same_grid(spec):
+            return []
+        if amend_on is None:
             raise InputError(f"this store has a sweep named {spec.name} with another spec "
-                             f"({self.spec_path}): give the new one another name")
+                             f"({self.spec_path}): give the new one another name, or --amend it")
+        return check_amendment(self.spec(), spec, amend_on, self.entries())
 
-    def start(self, spec: SweepSpec) -> None:
-        """Record the spec; refuse a different spec under the same name."""
+    def start(self, spec: SweepSpec, amend_on: Store | None = None) -> list[str]:
+        """Record the spec; refuse a different spec under the same name (with ``amend_on``,
+        record it in place of the old one, and return the finished tasks it changes)."""
+        changed = self.check(spec, amend_on)
+        if self.spec_path.exists() and self.spec().same_grid(spec):
+            return changed
         wanted = json.dumps(spec.to_dict(), indent=1, sort_keys=True) + "\n"
-        self.check(spec)
-        if self.spec_path.exists():
-            return
         staged = self.folder / f".spec.{os.getpid()}.json"
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
@@ -95,6 +101,7 @@ class Journal:
             with contextlib.suppress(OSError):
                 staged.unlink(missing_ok=True)
             raise InputError(f"cannot write to store {self.folder.parent.parent}: {error.strerror}") from None
+        return changed
 
     def spec(self) -> SweepSpec:
         try:
@@ -391,17 +398,23 @@ class SweepResult:
         return [self.outcomes[t.key] for t in self.tasks if self.outcomes[t.key].status == "failed"]
 
 
-def lookup(spec: SweepSpec, store: Store, journal: Journal | None = None) -> tuple[list[Task], dict[str, Outcome]]:
+def lookup(spec: SweepSpec, store: Store, journal: Journal | None = None,
+           amend: bool = False) -> tuple[list[Task], dict[str, Outcome]]:
     """Each task's outcome as the store holds it now (``done`` or ``missing``); runs nothing.
 
     A train cell whose missing seeds the ``journal`` recorded as diverged is done: the seed
     would diverge again the same way (same seed, same config), so it is a result, not work left.
+    ``amend``: the journal may hold another spec of the name that ``spec`` amends (:func:`check_amendment`).
     """
     if journal is not None:
-        journal.check(spec)
+        journal.check(spec, store if amend else None)
+    return _lookup(spec, store, journal.entries() if journal else [])
+
+
+def _lookup(spec: SweepSpec, store: Store, entries: list[dict[str, Any]]) -> tuple[list[Task], dict[str, Outcome]]:
     tasks = expand(spec)
     looking = store.lookup_only()
-    latest = {entry["key"]: entry for entry in journal.entries()} if journal else {}
+    latest = {entry["key"]: entry for entry in entries}
     outcomes: dict[str, Outcome] = {}
     for task in tasks:
         parent = outcomes.get(task.depends) if task.depends else None
@@ -410,12 +423,36 @@ def lookup(spec: SweepSpec, store: Store, journal: Journal | None = None) -> tup
             continue
         outcome = execute(task, spec, looking, parent.ref if parent else None)
         recorded = latest.get(task.key)
-        if task.stage == "train" and outcome.status == "missing" and recorded and recorded["status"] == "done":
+        # the record speaks for this task only where its seeds that trained are the ones found (an
+        # amended spec may have changed the task since)
+        if (task.stage == "train" and outcome.status == "missing" and recorded and recorded["status"] == "done"
+                and all(outcome.refs.get(seed) == ref for seed, ref in recorded["refs"].items())):
             diverged = {seed: why for seed, why in recorded["errors"].items() if seed not in outcome.refs}
             if set(outcome.refs) | set(diverged) == {str(seed) for seed in task.seeds}:
                 outcome.status, outcome.errors = "done", diverged
         outcomes[task.key] = outcome
     return tasks, outcomes
+
+
+def check_amendment(old: SweepSpec, new: SweepSpec, store: Store, entries: list[dict[str, Any]]) -> list[str]:
+    """The tasks finished under spec ``old`` in ``store`` that spec ``new`` changes (another config,
+    or no longer in the grid): an amendment runs them again under ``new``, and their artifacts stay
+    in the store. A task that finished with every seed diverged has no artifact to tell whether it
+    changed: it stops the amendment (one line)."""
+    old_tasks, old_outcomes = _lookup(old, store, entries)
+    _, new_outcomes = _lookup(new, store, entries)
+    changed = []
+    for task in old_tasks:
+        before = old_outcomes[task.key]
+        if before.status != "done":
+            continue
+        if not before.refs:
+            raise InputError(f"sweep {new.name}: the finished task {task.key!r} has every seed diverged, so "
+                             "whether the new spec changes it cannot be told: give the new spec another name")
+        after = new_outcomes.get(task.key)
+        if after is None or after.status != "done" or after.refs != before.refs:
+            changed.append(task.key)
+    return changed
 
 
 def training_rate(store: Store, rows: bool = True) -> tuple[float, str]:
@@ -509,7 +546,7 @@ def check_limits(row_members: int | None, hours: float | None) -> None:
 
 
 def run(spec: SweepSpec, store: Store, backend: Backend, progress: Progress = no_progress, rows: bool = True,
-        row_members: int | None = None, hours: float | None = None) -> SweepResult:
+        row_members: int | None = None, hours: float | None = None, amend: bool = False) -> SweepResult:
     """Run every task that the store does not hold yet; return all outcomes.
 
     ``rows``: the train cells of an env run together, as rows (:func:`~vpil_data.sweeps.grid.row_units`),
@@ -518,13 +555,14 @@ def run(spec: SweepSpec, store: Store, backend: Backend, progress: Progress = no
     each row ends sooner. ``hours``: start no training whose estimated time (its env steps at
     :func:`training_rate`) would end it past this many hours from now; what it leaves is
     :attr:`SweepResult.postponed`, for the next run. With both, a sweep fits a session whose
-    store is carried to the next one (:mod:`vpil_data.sweeps.carry`).
+    store is carried to the next one (:mod:`vpil_data.sweeps.carry`). ``amend``: ``spec`` may
+    replace another spec of its name that the store holds, where :func:`check_amendment` allows.
     """
     check_limits(row_members, hours)
     start = time.perf_counter()
     rate, _ = training_rate(store, rows)
     journal = Journal(store, spec.name)
-    journal.start(spec)
+    journal.start(spec, store if amend else None)
     token = uuid.uuid4().hex
     remove_stale_markers(store)
     marker, holder = hold_marker(journal.folder, token)
