@@ -771,19 +771,27 @@ def test_an_amended_spec_keeps_what_it_leaves_and_runs_again_what_it_changes(rep
     about = (sweep_report.write(amended_report, tmp_path / "amended-report") / "report.md").read_text()
     assert "on Hopper-v5, for every method: adversarial.discriminator.gradient_penalty = 10.0" in about
 
-    changed = dataclasses.replace(added, method_options=(("compiler", (("eval_episodes", 3),)),) + tuple(
-        (m, o) for m, o in added.method_options if m != "compiler"))
-    compiler_tasks = [t.key for t in tasks if t.stage == "train" and t.method == "compiler"]  # ε cells too
+    changed = dataclasses.replace(added, method_options=tuple(sorted(  # in the order a spec reads back in
+        [("compiler", (("eval_episodes", 3),))] + [(m, o) for m, o in added.method_options if m != "compiler"])))
+    compiler_tasks = [t.key for t in tasks  # the finished ones, ε cells too; Hopper's have not run
+                      if t.stage == "train" and t.method == "compiler" and t.env_id in spec.envs]
     assert len(compiler_tasks) == 3 and journal.start(changed, amend_on=copied) == compiler_tasks
     assert journal.spec() == changed
     _, after = runner.lookup(changed, copied, journal)
     assert all(after[key].status == "missing" for key in compiler_tasks)
     assert all(copied.resolve(ref, "policy") for key in compiler_tasks for ref in before[key].refs.values())
+    # a record of the old settings (seed 1 diverged there) does not speak for the changed task, even
+    # once its seed 0 has trained again under the new ones: seed 1 is work left, not a divergence
+    cell = next(t for t in tasks if t.key == compiler_tasks[0])
+    journal.record(runner.Outcome(cell.key, "done", {"0": before[cell.key].refs["0"]}, {"1": "diverged"}), "inline")
+    assert grid.execute(dataclasses.replace(cell, seeds=(0,)), changed, copied, after[cell.depends].refs[""]).refs
+    _, again = runner.lookup(changed, copied, journal)
+    assert again[cell.key].status == "missing" and list(again[cell.key].refs) == ["0"]
 
     gail = next(t for t in tasks if t.method == "gail" and t.env_id == spec.envs[0])
     journal.record(runner.Outcome(gail.key, "done", errors={"0": "diverged", "1": "diverged"}), "inline")
     with pytest.raises(InputError, match="every seed diverged"):
-        journal.start(dataclasses.replace(changed, methods=("compiler", "gail")), amend_on=copied)
+        journal.start(dataclasses.replace(changed, methods=("compiler", "bc")), amend_on=copied)
     assert journal.spec() == changed
 
     repacked = carry.pack(copied, "reported", old_pack)
