@@ -645,13 +645,9 @@ def sweep_command(store: Store, spec_file: str | None, example_name: str | None,
     env's cells trained together as rows (every method, α and seed in one learner), resumable;
     the sweep's name is the last line."""
     spec = sweep_spec.choose(spec_file, example_name)
-    if amend:
-        changed = sweep_runner.Journal(store, spec.name).check(spec, amend_on=store)
-        if changed:
-            err.print(f"--amend: {len(changed)} finished tasks change and run again (their artifacts stay in the "
-                      f"store), the first: {changed[0]}")
     if dry_run:
-        tasks, outcomes = sweep_runner.lookup(spec, store, sweep_runner.Journal(store, spec.name), amend=amend)
+        tasks, outcomes, changed = sweep_runner.plan(spec, store, amend)
+        _print_amendment(changed)
         render(tasks_table(tasks, outcomes), to_stdout=True)
         render(plan_table(tasks, outcomes), to_stdout=True)
         seconds = sweep_runner.estimate_seconds(spec, tasks, outcomes, store, rows=not cells)
@@ -664,6 +660,8 @@ def sweep_command(store: Store, spec_file: str | None, example_name: str | None,
     if workers is not None and workers < 1:
         raise InputError(f"--workers must be positive, got {workers}")
     sweep_runner.check_limits(row_members, hours)
+    if amend:  # recorded before the run starts, so that it is said before hours of training (run() finds it so)
+        _print_amendment(sweep_runner.Journal(store, spec.name).start(spec, amend_on=store))
     runner = (sweep_runner.LocalBackend(workers) if backend == "local"
               else sweep_runner.RayBackend(address, workers))
     try:
@@ -682,6 +680,12 @@ def sweep_command(store: Store, spec_file: str | None, example_name: str | None,
     out.print(spec.name)
     if result.failed:
         raise SystemExit(1)
+
+
+def _print_amendment(changed: list[str]) -> None:
+    if changed:
+        err.print(f"--amend: {len(changed)} finished tasks change and run again (their artifacts stay in the "
+                  f"store), the first: {changed[0]}")
 
 
 @cli.command("report")

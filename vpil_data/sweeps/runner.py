@@ -77,19 +77,14 @@ class Journal:
         order of its lists aside): what :meth:`start` refuses, said by a dry run too. With
         ``amend_on``, the store that holds the sweep's artifacts, another grid is an amendment:
         return the finished tasks it changes (:func:`check_amendment`), which run again."""
-        # compared as specs: a field added later keeps its default
-        if not self.spec_path.exists() or self.spec().same_grid(spec):
-            return []
-        if amend_on is None:
-            raise InputError(f"this store has a sweep named {spec.name} with another spec "
-                             f"({self.spec_path}): give the new one another name, or --amend it")
-        return check_amendment(self.spec(), spec, amend_on, self.entries())
+        return self._changes(self._recorded(), spec, amend_on)
 
     def start(self, spec: SweepSpec, amend_on: Store | None = None) -> list[str]:
         """Record the spec; refuse a different spec under the same name (with ``amend_on``,
         record it in place of the old one, and return the finished tasks it changes)."""
-        changed = self.check(spec, amend_on)
-        if self.spec_path.exists() and self.spec().same_grid(spec):
+        recorded = self._recorded()
+        changed = self._changes(recorded, spec, amend_on)
+        if recorded is not None and recorded.same_grid(spec):
             return changed
         wanted = json.dumps(spec.to_dict(), indent=1, sort_keys=True) + "\n"
         staged = self.folder / f".spec.{os.getpid()}.json"
@@ -102,6 +97,18 @@ class Journal:
                 staged.unlink(missing_ok=True)
             raise InputError(f"cannot write to store {self.folder.parent.parent}: {error.strerror}") from None
         return changed
+
+    def _recorded(self) -> SweepSpec | None:
+        return self.spec() if self.spec_path.exists() else None
+
+    def _changes(self, recorded: SweepSpec | None, spec: SweepSpec, amend_on: Store | None) -> list[str]:
+        # compared as specs: a field added later keeps its default
+        if recorded is None or recorded.same_grid(spec):
+            return []
+        if amend_on is None:
+            raise InputError(f"this store has a sweep named {spec.name} with another spec "
+                             f"({self.spec_path}): give the new one another name, or --amend it")
+        return check_amendment(recorded, spec, amend_on, self.entries())
 
     def spec(self) -> SweepSpec:
         try:
@@ -409,6 +416,14 @@ def lookup(spec: SweepSpec, store: Store, journal: Journal | None = None,
     if journal is not None:
         journal.check(spec, store if amend else None)
     return _lookup(spec, store, journal.entries() if journal else [])
+
+
+def plan(spec: SweepSpec, store: Store, amend: bool = False) -> tuple[list[Task], dict[str, Outcome], list[str]]:
+    """What :func:`run` would find, running and writing nothing: each task's outcome
+    (:func:`lookup`) and, with ``amend``, the finished tasks the spec changes (:meth:`Journal.check`)."""
+    journal = Journal(store, spec.name)
+    changed = journal.check(spec, store if amend else None)
+    return (*_lookup(spec, store, journal.entries()), changed)
 
 
 def _lookup(spec: SweepSpec, store: Store, entries: list[dict[str, Any]]) -> tuple[list[Task], dict[str, Outcome]]:
