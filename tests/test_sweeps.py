@@ -742,6 +742,34 @@ def test_a_sweep_carried_by_a_pack_is_the_same_sweep_in_a_fresh_store(reported, 
 
 
 @pytest.mark.slow
+def test_a_skyline_trains_once_where_its_demonstrations_are_the_same_at_every_alpha(pipeline, tmp_path):
+    """With an annotator whose Γ+ size does not depend on α (mode expected), GAIL_expert's cell is
+    one per env, at the smallest α; trained at another α it gives the same policy, so the report
+    shows that cell at every α (its wall time once). With pairwise annotation it is one per α."""
+    store, _, _ = pipeline
+    options = {"eval_episodes": 2}
+    spec = _spec(name="skyline-once", mode="expected", methods=["gail-expert", "gail"], seeds=[0],
+                 method_options={"gail-expert": options, "gail": options})
+    assert [t.alpha for t in grid.expand(dataclasses.replace(spec, mode="pairwise")) if t.method == "gail-expert"] == [0.5, 0.25]
+    trains = [t for t in grid.expand(spec) if t.stage == "train"]
+    (skyline,) = [t for t in trains if t.method == "gail-expert"]
+    assert (skyline.alpha, skyline.also_at) == (0.25, (0.5,))
+    assert sorted(t.alpha for t in trains if t.method == "gail") == [0.25, 0.5]
+    result = runner.run(spec, store, InlineBackend())
+    assert not result.failed
+    at_half = dataclasses.replace(skyline, key="the skyline at 0.5", alpha=0.5, also_at=())
+    trained = grid.execute(at_half, spec, store, result.outcomes["annotation InvertedPendulum-v5 α=0.5"].refs[""])
+    alone = store.resolve(trained.refs["0"], "policy").metrics["final_return_mean"]
+    report = sweep_report.gather(store, "skyline-once")
+    cells = {(c.alpha, c.method): c for c in report.cells}
+    assert cells[(0.25, "gail-expert")].returns == cells[(0.5, "gail-expert")].returns == [alone]
+    assert cells[(0.25, "gail-expert")].wall_time_s and cells[(0.5, "gail-expert")].wall_time_s is None
+    assert cells[(0.25, "gail")].returns != cells[(0.5, "gail")].returns  # Γ+ does depend on α
+    about = (sweep_report.write(report, tmp_path / "report") / "report.md").read_text()
+    assert "gail-expert trained once per env, at α = 0.25, and stands for every α" in about
+
+
+@pytest.mark.slow
 def test_an_amended_spec_keeps_what_it_leaves_and_runs_again_what_it_changes(reported, tmp_path):
     """--amend on a finished sweep: a spec that adds a method and an env (with its own learner
     settings) keeps every finished task done with the same artifacts; one that changes a finished

@@ -50,6 +50,8 @@ from vpil_data.kinds.annotation import GAMMA_FILE, PAIRS_FILE, TRUTH_FILE
 from vpil_data.stages.base import Progress, StageResult, config_dict, find_or_create, no_progress
 
 MODES = ("pairwise", "expected", "expected-split")
+FIXED_SIZE_MODES = ("expected", "expected-split")
+"""The modes whose Γ+ holds the same number of trajectories at every α (N, N/2)."""
 
 
 @dataclass(frozen=True)

@@ -3,6 +3,8 @@
     demonstrators(env) -> pool(env) -> annotation(env, α) -> estimate(env, α, estimator)   Figure 3
                                                          -> train(env, α, method[, ε]; seeds)
 
+(a skyline's train task is one per env where its data are the same at every α: :func:`trains_once`).
+
 Each task runs stages through :mod:`vpil_data.api`, so work that two tasks (or two sweeps, or
 ``vpil demo``) share is made once: a stage with the same config and inputs finds the artifact
 it made before. :func:`execute` runs one task; on a lookup-only store it finds instead of
@@ -24,6 +26,7 @@ from vpil_data.imitation.adversarial import AdversarialConfig
 from vpil_data.imitation.method import GIVEN
 from vpil_data.kinds import Demonstrators
 from vpil_data.mpe.algorithm1 import DIRECTIONS
+from vpil_data.stages.annotate import FIXED_SIZE_MODES
 from vpil_data.stages.base import Diverged, no_progress
 from vpil_data.stages.estimate_alpha import protocol_config
 from vpil_data.stages.train import row_capacity
@@ -44,6 +47,7 @@ class Task:
         env_id, alpha, method, estimator, epsilon, seeds: the cell's coordinates that apply.
         annotation_seed: an annotation's (and its estimates') seed, where it is not the spec's
             ``data_seed`` (Figure 3's further annotations).
+        also_at: the further α whose cell this train task is (:func:`trains_once`).
     """
 
     key: str
@@ -56,6 +60,7 @@ class Task:
     epsilon: float = 0.0
     seeds: tuple[int, ...] = ()
     annotation_seed: int | None = None
+    also_at: tuple[float, ...] = ()
 
 
 @dataclass
@@ -79,11 +84,19 @@ class Outcome:
         return self.refs[""]
 
 
+def trains_once(spec: SweepSpec, method: str) -> bool:
+    """Whether ``method``'s cell is one per env, trained at the smallest α and standing for every
+    α: a skyline's demonstrations are as many of the env's pool's expert-tier episodes as Γ+ has
+    trajectories, and with an annotator whose Γ+ size does not depend on α the draws are the same."""
+    return registry.get(method).skyline and spec.mode in FIXED_SIZE_MODES
+
+
 def expand(spec: SweepSpec) -> list[Task]:
     """Every task of the grid, each after the task it depends on."""
     spec.validate()
     tasks: list[Task] = []
     seeds = tuple(spec.seeds)
+    first = min(spec.alphas)  # not the spec's order, which a journal's spec compares without
     for env_id in spec.envs:
         made_by = Task(f"demonstrators {env_id}", "demonstrators", None, env_id)
         pool = Task(f"pool {env_id}", "pool", made_by.key, env_id)
@@ -99,13 +112,15 @@ def expand(spec: SweepSpec) -> list[Task]:
                 tasks += [drawn] + [Task(f"estimate {env_id} α={alpha:g} {estimator} seed={seed}", "estimate", drawn.key,
                                          env_id, alpha, estimator=estimator, annotation_seed=seed)
                                     for estimator in spec.estimators]
-            cells = [(method, 0.0) for method in spec.methods]
+            cells = [(method, 0.0) for method in spec.methods if alpha == first or not trains_once(spec, method)]
             if alpha in spec.figure4_alphas:
                 cells += [(registry.NOISY_ALPHA, epsilon) for epsilon in spec.noise if epsilon != 0.0]
             for method, epsilon in cells:
                 noise = f" ε={epsilon:+g}" if epsilon else ""
+                also_at = tuple(a for a in spec.alphas if a != first) if trains_once(spec, method) else ()
                 tasks.append(Task(f"train {env_id} α={alpha:g} {method}{noise} seeds={','.join(map(str, seeds))}",
-                                  "train", annotation.key, env_id, alpha, method, epsilon=epsilon, seeds=seeds))
+                                  "train", annotation.key, env_id, alpha, method, epsilon=epsilon, seeds=seeds,
+                                  also_at=also_at))
     return tasks
 
 

@@ -141,13 +141,15 @@ def gather(store: Store, name: str) -> SweepReport:
             continue
         found = policies[t.key]
         if not t.epsilon:
-            value = paper["table2"].get(t.env_id, {}).get(t.method, {}).get(f"{t.alpha:g}")
-            cells.append(Cell(t.env_id, t.alpha, t.method, [p.metrics.final_return_mean for p in found],
-                              len(t.seeds), tuple(value) if value else None, tuple(outcomes[t.key].errors),
-                              _wall_time(found), [p.metrics.final_normalised_return for p in found]))
-            if found:
-                tiers = {tier["tier"]: tier["deterministic_return_mean"] for tier in demonstrators[t.env_id].tiers()}
-                curves.setdefault((t.env_id, t.alpha), ({}, tiers))[0][t.method] = [p.curve() for p in found]
+            for alpha in (t.alpha, *t.also_at):  # a cell trained once stands at each α; its time counts once
+                value = paper["table2"].get(t.env_id, {}).get(t.method, {}).get(f"{alpha:g}")
+                cells.append(Cell(t.env_id, alpha, t.method, [p.metrics.final_return_mean for p in found],
+                                  len(t.seeds), tuple(value) if value else None, tuple(outcomes[t.key].errors),
+                                  _wall_time(found) if alpha == t.alpha else None,
+                                  [p.metrics.final_normalised_return for p in found]))
+                if found:
+                    tiers = {tier["tier"]: tier["deterministic_return_mean"] for tier in demonstrators[t.env_id].tiers()}
+                    curves.setdefault((t.env_id, alpha), ({}, tiers))[0][t.method] = [p.curve() for p in found]
         elif found:
             noise.setdefault((t.env_id, t.alpha), []).append((t.epsilon, _normalised(found)))
     compiler_at = {(t.env_id, t.alpha): policies[t.key] for t in tasks
@@ -350,13 +352,17 @@ def _documents(report: SweepReport, claims: RowTable, figures: list[tuple[str, s
     done = sum(report.outcomes[t.key].status == "done" for t in report.tasks)
     status = (f"{done} of {len(report.tasks)} tasks done" + (f", {len(report.failures)} failed" if report.failures else "")
               + (f", {len(report.missing)} not run yet" if report.missing else ""))
+    once = sorted({t.method for t in report.tasks if t.also_at})
     about = (f"Sweep **{spec.name}**: {', '.join(spec.envs)}; α {', '.join(f'{a:g}' for a in spec.alphas)}; "
              f"methods {', '.join(spec.methods)}; seeds {', '.join(map(str, spec.seeds))}; "
              f"{spec.steps:,} env steps per adversarial learner"
              + (f" ({', '.join(f'{e}: {s:,}' for e, s in spec.steps_per_env)})" if spec.steps_per_env else "")
              + "".join(f"; on {env}, for every method: {', '.join(f'{k} = {v}' for k, v in options)}"
                        for env, options in spec.env_options)
-             + f"; N = {spec.n_trajectories}, {spec.episodes} pool episodes per tier. {status}.")
+             + f"; N = {spec.n_trajectories}, {spec.episodes} pool episodes per tier. {status}."
+             + (f" {', '.join(once)} trained once per env, at α = {min(spec.alphas):g}, and stands for every α: "
+                f"with mode {spec.mode} its demonstrations (as many expert-tier episodes as Γ+ has trajectories) "
+                "do not depend on α." if once else ""))
     paper_note = ("The paper's figures (in brackets) are from its Table 1 and Table 2 (`paper_tables.json`, "
                   "transcribed from the published text; it lists the cells whose digits were uncertain). "
                   f"The paper ran every method for {PAPER_STEPS:,} env steps with DDPG demonstrators, so its "
