@@ -22,6 +22,8 @@ from vpil_data.kinds import Policy, Transitions
 from vpil_data.mpe import ESTIMATORS, km
 from vpil_data.stages import annotate, train
 
+pytestmark = pytest.mark.xdist_group("methods")  # one worker builds the module's fixtures, not both
+
 # What each method reads beyond what every method has, written out here rather than read from
 # the registry: a record that drops a setting it reads (its fingerprint then ignores it) fails.
 READS = {

@@ -20,6 +20,8 @@ from vpil_data.nn import threads
 from vpil_data.rl import ppo
 from vpil_data.stages import annotate, train
 
+pytestmark = pytest.mark.xdist_group("preferences")  # one worker builds the module's fixtures, not both
+
 SMALL_REWARD = PreferenceConfig(ensemble=2, hidden=(32, 32), pairs=200, iterations=150)
 TINY = AdversarialConfig(ppo=ppo.preset("default", **TINY_PPO))
 
