@@ -22,7 +22,7 @@ from vpil_data.errors import InputError
 from vpil_data.sweeps import report as sweep_report
 from vpil_data.sweeps import grid, runner
 from vpil_data.sweeps import spec as sweep_spec
-from vpil_data.stages import collect
+from vpil_data.stages import collect, estimate_alpha
 
 
 def _spec(name="tiny", demonstrators="tiny@1", **overrides):
@@ -33,7 +33,12 @@ def _spec(name="tiny", demonstrators="tiny@1", **overrides):
             "demonstrators": demonstrators if isinstance(demonstrators, dict) else {"InvertedPendulum-v5": demonstrators},
             "method_options": {"compiler": {"eval_episodes": 2}, "bc": {"eval_episodes": 2}}}
     data.update(overrides)
+    if "figure3" in overrides:  # the measured protocol's classifier, smaller: each estimate in about a second
+        data["figure3"] = {"options": SMALL_ESTIMATES, **overrides["figure3"]}
     return sweep_spec.from_dict(data)
+
+
+SMALL_ESTIMATES = {"hidden": [64, 64], "max_epochs": 5}
 
 
 class InlineBackend:
@@ -117,7 +122,8 @@ def test_figure3_estimates_many_annotation_seeds_per_alpha():
     """[figure3] seeds = 3: per α the training annotation (data_seed) and two more, each with
     every estimator; ``pairs`` is one; the spec survives its journal's round trip."""
     spec = sweep_spec.from_dict({"name": "f3", "envs": ["Hopper-v5"], "alphas": [0.1, 0.3], "methods": ["compiler"],
-                                 "data_seed": 4, "figure3": {"estimators": ["bbe", "pairs"], "seeds": 3}})
+                                 "data_seed": 4, "figure3": {"estimators": ["bbe", "pairs"], "seeds": 3,
+                                                             "options": {"hidden": [64, 32], "folds": 3}}})
     tasks = grid.expand(spec)
     annotations = [t for t in tasks if t.stage == "annotation"]
     estimates = [t for t in tasks if t.stage == "estimate"]
@@ -128,8 +134,11 @@ def test_figure3_estimates_many_annotation_seeds_per_alpha():
     train, = [t for t in tasks if t.stage == "train" and t.alpha == 0.1]
     assert by_key[train.depends].annotation_seed is None  # learners train on the data_seed annotation
     stored = runner._spec_tables(json.loads(json.dumps(spec.to_dict())))  # as the journal's spec.json holds it
-    assert stored["figure3"] == {"estimators": ["bbe", "pairs"], "seeds": 3}
+    assert stored["figure3"] == {"estimators": ["bbe", "pairs"], "seeds": 3, "options": {"hidden": [64, 32], "folds": 3}}
     assert sweep_spec.from_dict(stored) == spec
+    estimate = spec.estimate_config("a@1", "bbe", 5)  # the measured protocol, both directions, the options on top
+    assert (estimate.classifier.hidden, estimate.folds, estimate.directions) == ((64, 32), 3, ("under", "over"))
+    assert estimate.classifier.max_epochs == estimate_alpha.protocol_config("measured", "a@1").classifier.max_epochs
     with pytest.raises(InputError, match="figure3.seeds must be from 1"):
         sweep_spec.from_dict({"name": "f3", "envs": ["Hopper-v5"], "alphas": [0.1], "figure3": {"seeds": 0}})
 
@@ -140,6 +149,10 @@ def test_figure3_estimates_many_annotation_seeds_per_alpha():
     ({"alphas": [0.1, 1.2]}, r"α must be in \(0, 1\)"),
     ({"figure4": {"alphas": [0.5], "noise": [0.6]}}, "outside"),
     ({"figure3": {"estimators": ["magic"]}}, "unknown estimator"),
+    ({"figure3": {"estimators": ["bbe"], "options": {"hidden_size": 3}}}, "figure3.options: unknown estimate-alpha setting"),
+    ({"figure3": {"estimators": ["bbe"], "options": {"estimator": "km1"}}}, "figure3.options.estimator is the grid's"),
+    ({"figure3": {"estimators": ["bbe"], "options": {"max_epochs": 0}}}, "figure3.options: classifier needs positive"),
+    ({"figure3": {"estimators": ["bbe"], "options": {"folds": "2"}}}, "figure3.options: folds"),
     ({"ppo": {"n_envz": 3}}, "ppo.n_envz"),
     ({"method_options": {"compiler": {"steps": 3}}}, "not a setting a sweep may change"),
     ({"seeds": [1, 1]}, "repeats"),
@@ -424,6 +437,10 @@ def test_journal_ignores_a_torn_last_line_and_refuses_damage(tmp_path):
         journal.start(_spec(name="j", seeds=[5]))
 
 
+REPORTED = pytest.mark.xdist_group("reported")
+"""The tests of the ``reported`` sweep: on one worker, which builds it once (pytest -n 2 --dist loadgroup)."""
+
+
 @pytest.fixture(scope="module")
 def reported(pipeline, tmp_path_factory):
     """A finished sweep (two α, two methods, two seeds, Figure 3 and 4 cells) and its report."""
@@ -436,6 +453,7 @@ def reported(pipeline, tmp_path_factory):
 
 
 @pytest.mark.slow
+@REPORTED
 def test_report_of_a_sweep_from_the_store_alone(reported, tmp_path):
     store, spec, report, folder = reported
     assert not report.missing and not report.failures
@@ -453,6 +471,8 @@ def test_report_of_a_sweep_from_the_store_alone(reported, tmp_path):
     assert sorted(report.estimates["InvertedPendulum-v5"]["bbe"]) == ["over", "under"]
     assert list(report.estimates["InvertedPendulum-v5"]["pairs"]) == ["count"]  # the pair count has no direction
     under = report.estimates["InvertedPendulum-v5"]["bbe"]["under"]
+    estimate = store.resolve(report.outcomes["estimate InvertedPendulum-v5 α=0.5 bbe"].ref, "alpha-estimate")
+    assert estimate.config["classifier"]["hidden"] == SMALL_ESTIMATES["hidden"]  # [figure3] options reach the stage
     assert sorted(a for a, _ in under) == [0.25, 0.25, 0.5, 0.5]  # two annotations per α
     assert [e for e, _, _ in report.noise["InvertedPendulum-v5 α=0.25"]] == [0.0, 0.1]
     (_, at_0, one), (_, at_eps, fraction) = report.noise["InvertedPendulum-v5 α=0.25"]
@@ -482,6 +502,7 @@ def test_report_of_a_sweep_from_the_store_alone(reported, tmp_path):
 
 
 @pytest.mark.slow
+@REPORTED
 def test_html_report_renders_in_headless_chromium_with_every_figure(reported):
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     if chromium is None:
@@ -636,6 +657,7 @@ def test_two_sweeps_over_one_store_make_each_artifact_once(pipeline):
 
 
 @pytest.mark.slow
+@REPORTED
 def test_a_seed_recorded_as_diverged_is_a_result_not_work_left(reported):
     store, spec, report, _ = reported
     wider = dataclasses.replace(spec, name="with-a-diverged-seed", seeds=(0, 1, 9))
@@ -709,6 +731,7 @@ def _all_manifests(store):
 
 
 @pytest.mark.slow
+@REPORTED
 def test_a_sweep_carried_by_a_pack_is_the_same_sweep_in_a_fresh_store(reported, tmp_path):
     """pack -> unpack: every artifact the sweep made (and its demonstrators) lands with its
     manifest, the pool collected again byte for byte; the report is the same and a rerun of the
@@ -770,6 +793,7 @@ def test_a_skyline_trains_once_where_its_demonstrations_are_the_same_at_every_al
 
 
 @pytest.mark.slow
+@REPORTED
 def test_an_amended_spec_keeps_what_it_leaves_and_runs_again_what_it_changes(reported, tmp_path):
     """--amend on a finished sweep: a spec that adds a method and an env (with its own learner
     settings) keeps every finished task done with the same artifacts; one that changes a finished
@@ -830,6 +854,7 @@ def test_an_amended_spec_keeps_what_it_leaves_and_runs_again_what_it_changes(rep
 
 
 @pytest.mark.slow
+@REPORTED
 def test_a_damaged_or_foreign_pack_is_one_line_and_places_nothing(reported, tmp_path):
     from vpil_data.sweeps import carry
 
@@ -862,6 +887,7 @@ def test_a_damaged_or_foreign_pack_is_one_line_and_places_nothing(reported, tmp_
 
 
 @pytest.mark.slow
+@REPORTED
 def test_unpacking_never_overwrites_another_artifact_at_the_same_version(reported, tmp_path):
     from vpil_data.sweeps import carry
 

@@ -25,10 +25,8 @@ from vpil_data.imitation import registry
 from vpil_data.imitation.adversarial import AdversarialConfig
 from vpil_data.imitation.method import GIVEN
 from vpil_data.kinds import Demonstrators
-from vpil_data.mpe.algorithm1 import DIRECTIONS
 from vpil_data.stages.annotate import FIXED_SIZE_MODES
 from vpil_data.stages.base import Diverged, no_progress
-from vpil_data.stages.estimate_alpha import protocol_config
 from vpil_data.stages.train import row_capacity
 from vpil_data.sweeps.spec import SweepSpec
 from vpil_data.sweeps.spec import train_config as spec_train_config
@@ -166,8 +164,7 @@ def _execute(task: Task, spec: SweepSpec, store: Store, parent: str | None) -> O
         result = api.run(api.AnnotateConfig(parent, task.alpha, spec.n_trajectories, mode=spec.mode,
                                             flip_rate=spec.flip_rate, seed=seed), store)
     elif task.stage == "estimate":
-        result = api.run(protocol_config("measured", parent, seed=seed, estimator=task.estimator,
-                                         directions=DIRECTIONS), store)
+        result = api.run(spec.estimate_config(parent, task.estimator, seed), store)
     elif task.stage == "train":
         config = train_config(spec, task, parent)
         if store.looking_only:  # seed by seed: a sweep still running has some of a cell's seeds

@@ -359,6 +359,8 @@ def _documents(report: SweepReport, claims: RowTable, figures: list[tuple[str, s
              + (f" ({', '.join(f'{e}: {s:,}' for e, s in spec.steps_per_env)})" if spec.steps_per_env else "")
              + "".join(f"; on {env}, for every method: {', '.join(f'{k} = {v}' for k, v in options)}"
                        for env, options in spec.env_options)
+             + (f"; Figure 3's estimates with {', '.join(f'{k} = {v}' for k, v in spec.estimate_options)}"
+                if spec.estimate_options else "")
              + f"; N = {spec.n_trajectories}, {spec.episodes} pool episodes per tier. {status}."
              + (f" {', '.join(once)} trained once per env, at α = {min(spec.alphas):g}, and stands for every α: "
                 f"with mode {spec.mode} its demonstrations (as many expert-tier episodes as Γ+ has trajectories) "

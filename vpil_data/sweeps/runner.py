@@ -170,7 +170,8 @@ def _torn(raw: bytes) -> bool:
 def _spec_tables(data: dict[str, Any]) -> dict[str, Any]:
     """A spec's :meth:`SweepSpec.to_dict` back in the TOML's shape."""
     data = dict(data)
-    data["figure3"] = {"estimators": data.pop("estimators"), "seeds": data.pop("estimate_seeds", 1)}
+    data["figure3"] = {"estimators": data.pop("estimators"), "seeds": data.pop("estimate_seeds", 1),
+                       "options": data.pop("estimate_options", {})}
     data["figure4"] = {"noise": data.pop("noise"), "alphas": data.pop("noise_alphas")}
     return data
 

@@ -15,6 +15,7 @@ Figure 4's α noise), read from TOML into a frozen dataclass.
     [figure3]                      # α̂ against α: each estimator, both directions, every α
     estimators = ["bbe", "km1"]
     seeds = 20                     # annotations per α (seeds data_seed, data_seed + 1, ...)
+    options = { max_epochs = 30 }  # estimate-alpha settings over the measured protocol (its classifier's too)
 
     [figure4]                      # COMPILER given α + ε
     alphas = [0.3]
@@ -53,7 +54,8 @@ from vpil_data.stages.annotate import MODES, AnnotateConfig
 from vpil_data.configs import build, check_types
 from vpil_data.imitation import registry
 from vpil_data.stages.train import TrainConfig
-from vpil_data.stages.estimate_alpha import PAIRS
+from vpil_data.mpe.algorithm1 import DIRECTIONS
+from vpil_data.stages.estimate_alpha import PAIRS, EstimateAlphaConfig, protocol_config
 
 MAX_ESTIMATE_SEEDS = 200
 """Figure 3's annotations per α at most (each an annotation and its estimates)."""
@@ -87,6 +89,10 @@ class SweepSpec:
         estimate_seeds: Figure 3: annotations per α it estimates (``[figure3] seeds``), with
             annotation seeds ``data_seed``, ``data_seed + 1``, …; the first is the one the
             learners train on. The figure shows their mean and spread.
+        estimate_options: Figure 3: ``vpil estimate-alpha`` settings for every estimate
+            (``[figure3] options``: :func:`~vpil_data.stages.estimate_alpha.protocol_config`
+            overrides of the ``measured`` protocol, the classifier's ``hidden``,
+            ``max_epochs``, … included); the estimator and both directions are the grid's.
         noise: Figure 4: ε of COMPILER trained with α + ε.
         noise_alphas: the α that Figure 4's runs use (the paper: 0.5); default every α.
         method_options: per method, :class:`TrainConfig` fields (``alpha_protocol``, ``objective``, ...).
@@ -116,6 +122,7 @@ class SweepSpec:
     flip_rate: float = 0.0
     estimators: tuple[str, ...] = ()
     estimate_seeds: int = 1
+    estimate_options: tuple[tuple[str, Any], ...] = ()
     noise: tuple[float, ...] = ()
     noise_alphas: tuple[float, ...] = ()
     method_options: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = field(default=())
@@ -132,6 +139,11 @@ class SweepSpec:
     def options_for(self, method: str, env_id: str | None = None) -> dict[str, Any]:
         """The TrainConfig fields the spec sets for ``method`` on ``env_id``: the env's, then the method's."""
         return {**dict(dict(self.env_options).get(env_id, ())), **dict(dict(self.method_options).get(method, ()))}
+
+    def estimate_config(self, annotation: str, estimator: str, seed: int) -> EstimateAlphaConfig:
+        """The config of one Figure-3 estimate: the measured protocol, both directions, ``estimate_options`` on top."""
+        options = {key: tuple(value) if isinstance(value, list) else value for key, value in self.estimate_options}
+        return protocol_config("measured", annotation, seed=seed, estimator=estimator, directions=DIRECTIONS, **options)
 
     def same_grid(self, other: "SweepSpec") -> bool:
         """Whether ``other`` makes the same tasks: equal but for the order of its lists (methods,
@@ -192,6 +204,17 @@ class SweepSpec:
         if not 1 <= self.estimate_seeds <= MAX_ESTIMATE_SEEDS:
             raise InputError(f"sweep {self.name}: figure3.seeds must be from 1 to {MAX_ESTIMATE_SEEDS}, "
                              f"got {self.estimate_seeds}")
+        taken = sorted(set(dict(self.estimate_options)) & {"estimator", "directions", "annotation", "seed", "protocol"})
+        if taken:
+            raise InputError(f"sweep {self.name}: figure3.options.{taken[0]} is the grid's to set (figure3.estimators, "
+                             "both directions, data_seed)")
+        for estimator in self.estimators if self.estimate_options else ():
+            try:
+                estimate = self.estimate_config("annotation", estimator, self.data_seed)
+                check_types(estimate)
+                estimate.validate()
+            except (InputError, TypeError) as error:
+                raise InputError(f"sweep {self.name}: figure3.options: {error}") from None
         if self.mode not in MODES:
             raise InputError(f"sweep {self.name}: unknown mode {self.mode!r}: choose from {', '.join(MODES)}")
         for alpha in self.noise_alphas:
@@ -250,6 +273,7 @@ class SweepSpec:
         data["steps_per_env"] = dict(self.steps_per_env)
         data["method_options"] = {m: dict(o) for m, o in self.method_options}
         data["env_options"] = {e: dict(o) for e, o in self.env_options}
+        data["estimate_options"] = dict(self.estimate_options)
         data["ppo"], data["demonstrators"] = dict(self.ppo), dict(self.demonstrators)
         return data
 
@@ -261,7 +285,8 @@ def _unordered(spec: SweepSpec) -> dict[str, Any]:
     return data
 
 
-_TOP = {f.name for f in dataclasses.fields(SweepSpec)} - {"estimators", "estimate_seeds", "noise", "noise_alphas"}
+_TOP = {f.name for f in dataclasses.fields(SweepSpec)} - {"estimators", "estimate_seeds", "estimate_options", "noise",
+                                                          "noise_alphas"}
 NAME_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,100}")
 """A sweep's name: it names a folder of the store (``sweeps/NAME``) and the artifacts' prefixes."""
 
@@ -273,7 +298,7 @@ def check_name(name: str) -> None:
         raise InputError(f"sweep name {shown!r}: use 1 to 100 ASCII letters, digits, '-' and '_'")
 
 
-_TABLES = {"figure3": {"estimators", "seeds"}, "figure4": {"alphas", "noise"}}
+_TABLES = {"figure3": {"estimators", "seeds", "options"}, "figure4": {"alphas", "noise"}}
 
 
 def from_dict(data: dict[str, Any], origin: str = "spec") -> SweepSpec:
@@ -305,6 +330,7 @@ def from_dict(data: dict[str, Any], origin: str = "spec") -> SweepSpec:
                                        for e, s in _table(data.get("steps_per_env", {}), "steps_per_env").items())),
             estimators=_strings(figure3.get("estimators", []), "figure3.estimators"),
             estimate_seeds=_integer(figure3.get("seeds", 1), "figure3.seeds"),
+            estimate_options=tuple(sorted(_table(figure3.get("options", {}), "figure3.options").items())),
             noise=_floats(figure4.get("noise", []), "figure4.noise"),
             noise_alphas=_floats(figure4.get("alphas", []), "figure4.alphas"),
             method_options=tuple(sorted((m, tuple(sorted(_dotted(_table(o, f"method_options.{m}")).items())))
