@@ -9,15 +9,21 @@ caller (a notebook's own backend stays as it is). PNGs are written without a
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 
 def figure(size: tuple[float, float]) -> Figure:
     """A figure of its own with an Agg canvas (what benchmarks draw on too)."""
+    # imported here, not with the module: every stage imports this one, and matplotlib is
+    # about a sixth of the CLI's start-up (python -X importtime), which most commands never draw
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     made = Figure(figsize=size)
     FigureCanvasAgg(made)
     return made
