@@ -1,7 +1,7 @@
 """Careless input, each a one-line error with exit status 2 and nothing written."""
 
 import pytest
-from test_cli import assert_bad_input, vpil
+from test_cli import assert_bad_input, in_process, vpil
 
 
 @pytest.mark.parametrize("args, words", [
@@ -12,7 +12,7 @@ from test_cli import assert_bad_input, vpil
 ])
 def test_bad_settings_anywhere(tmp_path, args, words):
     store = tmp_path / "store"
-    assert_bad_input(vpil(store, *args), *words)
+    assert_bad_input(in_process(store, *args), *words)
     assert not list(store.glob("*/*/*/manifest.json"))
 
 
@@ -29,7 +29,7 @@ def test_bad_settings_on_a_real_store(pipeline, args, words):
     store, _, pool = pipeline
     before = sorted(store.root.rglob("*"))
     filled = [a.format(pool=pool.ref, store=store.root) for a in args]
-    assert_bad_input(vpil(store.root, *filled), *words)
+    assert_bad_input(in_process(store.root, *filled), *words)
     assert sorted(store.root.rglob("*")) == before
 
 

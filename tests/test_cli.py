@@ -66,7 +66,7 @@ def test_collect_prints_ref_last(pipeline):
 ])
 def test_bad_input_exits_2_and_writes_nothing(tmp_path, args, words):
     store = tmp_path / "store"
-    assert_bad_input(vpil(store, *args), *words)
+    assert_bad_input(in_process(store, *args), *words)  # the process's own exit: test_negative_episodes and others
     assert not any(p.name == "manifest.json" for p in store.rglob("*")) if store.exists() else True
 
 
@@ -184,7 +184,7 @@ def test_annotate_cli_and_label_round_trip(pipeline, tmp_path):
 def test_annotate_bad_input(pipeline, args, words):
     store, _, pool = pipeline
     before = store.versions("annotation", "bad")
-    assert_bad_input(vpil(store.root, "annotate", "--pool", pool.ref, "--name", "bad", *args), *words)
+    assert_bad_input(in_process(store.root, "annotate", "--pool", pool.ref, "--name", "bad", *args), *words)
     assert store.versions("annotation", "bad") == before == []
 
 
