@@ -607,11 +607,10 @@ def test_ray_backend_on_a_local_multi_node_cluster_survives_a_killed_node(pipeli
         backend = runner.RayBackend(cluster.address)
         assert backend.slots == 2
 
-        killed = []
+        killed, finished = [], threading.Event()
 
         def kill_a_busy_node():  # as the trainings start (both slots busy), take a node and its workers away
-            deadline = time.monotonic() + 120
-            while time.monotonic() < deadline:
+            while not finished.is_set():  # no deadline: on a loaded machine the upstream tasks take minutes
                 if any(e["key"].startswith("annotation") for e in runner.Journal(store, spec.name).entries()):
                     time.sleep(1.0)
                     cluster.remove_node(nodes[0], allow_graceful=False)
@@ -621,8 +620,11 @@ def test_ray_backend_on_a_local_multi_node_cluster_survives_a_killed_node(pipeli
 
         killer = threading.Thread(target=kill_a_busy_node)
         killer.start()
-        result = runner.run(spec, store, backend)
-        killer.join()
+        try:
+            result = runner.run(spec, store, backend)
+        finally:
+            finished.set()
+            killer.join()
         assert killed  # a node went away with a training on it (Ray logs the task's retry)
         assert all(o.status == "done" for o in result.outcomes.values()), runner.Journal(store, spec.name).entries()
         train = [t for t in result.tasks if t.stage == "train"]
