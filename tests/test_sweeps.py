@@ -22,7 +22,7 @@ from vpil_data.errors import InputError
 from vpil_data.sweeps import report as sweep_report
 from vpil_data.sweeps import grid, runner
 from vpil_data.sweeps import spec as sweep_spec
-from vpil_data.stages import collect
+from vpil_data.stages import collect, estimate_alpha
 
 
 def _spec(name="tiny", demonstrators="tiny@1", **overrides):
@@ -33,7 +33,12 @@ def _spec(name="tiny", demonstrators="tiny@1", **overrides):
             "demonstrators": demonstrators if isinstance(demonstrators, dict) else {"InvertedPendulum-v5": demonstrators},
             "method_options": {"compiler": {"eval_episodes": 2}, "bc": {"eval_episodes": 2}}}
     data.update(overrides)
+    if "figure3" in overrides:  # the measured protocol's classifier, smaller: each estimate in about a second
+        data["figure3"] = {"options": SMALL_ESTIMATES, **overrides["figure3"]}
     return sweep_spec.from_dict(data)
+
+
+SMALL_ESTIMATES = {"hidden": [64, 64], "max_epochs": 5}
 
 
 class InlineBackend:
@@ -117,7 +122,8 @@ def test_figure3_estimates_many_annotation_seeds_per_alpha():
     """[figure3] seeds = 3: per α the training annotation (data_seed) and two more, each with
     every estimator; ``pairs`` is one; the spec survives its journal's round trip."""
     spec = sweep_spec.from_dict({"name": "f3", "envs": ["Hopper-v5"], "alphas": [0.1, 0.3], "methods": ["compiler"],
-                                 "data_seed": 4, "figure3": {"estimators": ["bbe", "pairs"], "seeds": 3}})
+                                 "data_seed": 4, "figure3": {"estimators": ["bbe", "pairs"], "seeds": 3,
+                                                             "options": {"hidden": [64, 32], "folds": 3}}})
     tasks = grid.expand(spec)
     annotations = [t for t in tasks if t.stage == "annotation"]
     estimates = [t for t in tasks if t.stage == "estimate"]
@@ -128,8 +134,11 @@ def test_figure3_estimates_many_annotation_seeds_per_alpha():
     train, = [t for t in tasks if t.stage == "train" and t.alpha == 0.1]
     assert by_key[train.depends].annotation_seed is None  # learners train on the data_seed annotation
     stored = runner._spec_tables(json.loads(json.dumps(spec.to_dict())))  # as the journal's spec.json holds it
-    assert stored["figure3"] == {"estimators": ["bbe", "pairs"], "seeds": 3}
+    assert stored["figure3"] == {"estimators": ["bbe", "pairs"], "seeds": 3, "options": {"hidden": [64, 32], "folds": 3}}
     assert sweep_spec.from_dict(stored) == spec
+    estimate = spec.estimate_config("a@1", "bbe", 5)  # the measured protocol, both directions, the options on top
+    assert (estimate.classifier.hidden, estimate.folds, estimate.directions) == ((64, 32), 3, ("under", "over"))
+    assert estimate.classifier.max_epochs == estimate_alpha.protocol_config("measured", "a@1").classifier.max_epochs
     with pytest.raises(InputError, match="figure3.seeds must be from 1"):
         sweep_spec.from_dict({"name": "f3", "envs": ["Hopper-v5"], "alphas": [0.1], "figure3": {"seeds": 0}})
 
@@ -140,6 +149,10 @@ def test_figure3_estimates_many_annotation_seeds_per_alpha():
     ({"alphas": [0.1, 1.2]}, r"α must be in \(0, 1\)"),
     ({"figure4": {"alphas": [0.5], "noise": [0.6]}}, "outside"),
     ({"figure3": {"estimators": ["magic"]}}, "unknown estimator"),
+    ({"figure3": {"estimators": ["bbe"], "options": {"hidden_size": 3}}}, "figure3.options: unknown estimate-alpha setting"),
+    ({"figure3": {"estimators": ["bbe"], "options": {"estimator": "km1"}}}, "figure3.options.estimator is the grid's"),
+    ({"figure3": {"estimators": ["bbe"], "options": {"max_epochs": 0}}}, "figure3.options: classifier needs positive"),
+    ({"figure3": {"estimators": ["bbe"], "options": {"folds": "2"}}}, "figure3.options: folds"),
     ({"ppo": {"n_envz": 3}}, "ppo.n_envz"),
     ({"method_options": {"compiler": {"steps": 3}}}, "not a setting a sweep may change"),
     ({"seeds": [1, 1]}, "repeats"),
@@ -424,6 +437,10 @@ def test_journal_ignores_a_torn_last_line_and_refuses_damage(tmp_path):
         journal.start(_spec(name="j", seeds=[5]))
 
 
+REPORTED = pytest.mark.xdist_group("reported")
+"""The tests of the ``reported`` sweep: on one worker, which builds it once (pytest -n 2 --dist loadgroup)."""
+
+
 @pytest.fixture(scope="module")
 def reported(pipeline, tmp_path_factory):
     """A finished sweep (two α, two methods, two seeds, Figure 3 and 4 cells) and its report."""
@@ -436,6 +453,7 @@ def reported(pipeline, tmp_path_factory):
 
 
 @pytest.mark.slow
+@REPORTED
 def test_report_of_a_sweep_from_the_store_alone(reported, tmp_path):
     store, spec, report, folder = reported
     assert not report.missing and not report.failures
@@ -453,6 +471,8 @@ def test_report_of_a_sweep_from_the_store_alone(reported, tmp_path):
     assert sorted(report.estimates["InvertedPendulum-v5"]["bbe"]) == ["over", "under"]
     assert list(report.estimates["InvertedPendulum-v5"]["pairs"]) == ["count"]  # the pair count has no direction
     under = report.estimates["InvertedPendulum-v5"]["bbe"]["under"]
+    estimate = store.resolve(report.outcomes["estimate InvertedPendulum-v5 α=0.5 bbe"].ref, "alpha-estimate")
+    assert estimate.config["classifier"]["hidden"] == SMALL_ESTIMATES["hidden"]  # [figure3] options reach the stage
     assert sorted(a for a, _ in under) == [0.25, 0.25, 0.5, 0.5]  # two annotations per α
     assert [e for e, _, _ in report.noise["InvertedPendulum-v5 α=0.25"]] == [0.0, 0.1]
     (_, at_0, one), (_, at_eps, fraction) = report.noise["InvertedPendulum-v5 α=0.25"]
@@ -482,6 +502,7 @@ def test_report_of_a_sweep_from_the_store_alone(reported, tmp_path):
 
 
 @pytest.mark.slow
+@REPORTED
 def test_html_report_renders_in_headless_chromium_with_every_figure(reported):
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     if chromium is None:
@@ -586,11 +607,10 @@ def test_ray_backend_on_a_local_multi_node_cluster_survives_a_killed_node(pipeli
         backend = runner.RayBackend(cluster.address)
         assert backend.slots == 2
 
-        killed = []
+        killed, finished = [], threading.Event()
 
         def kill_a_busy_node():  # as the trainings start (both slots busy), take a node and its workers away
-            deadline = time.monotonic() + 120
-            while time.monotonic() < deadline:
+            while not finished.is_set():  # no deadline: on a loaded machine the upstream tasks take minutes
                 if any(e["key"].startswith("annotation") for e in runner.Journal(store, spec.name).entries()):
                     time.sleep(1.0)
                     cluster.remove_node(nodes[0], allow_graceful=False)
@@ -600,8 +620,11 @@ def test_ray_backend_on_a_local_multi_node_cluster_survives_a_killed_node(pipeli
 
         killer = threading.Thread(target=kill_a_busy_node)
         killer.start()
-        result = runner.run(spec, store, backend)
-        killer.join()
+        try:
+            result = runner.run(spec, store, backend)
+        finally:
+            finished.set()
+            killer.join()
         assert killed  # a node went away with a training on it (Ray logs the task's retry)
         assert all(o.status == "done" for o in result.outcomes.values()), runner.Journal(store, spec.name).entries()
         train = [t for t in result.tasks if t.stage == "train"]
@@ -636,6 +659,7 @@ def test_two_sweeps_over_one_store_make_each_artifact_once(pipeline):
 
 
 @pytest.mark.slow
+@REPORTED
 def test_a_seed_recorded_as_diverged_is_a_result_not_work_left(reported):
     store, spec, report, _ = reported
     wider = dataclasses.replace(spec, name="with-a-diverged-seed", seeds=(0, 1, 9))
@@ -709,6 +733,7 @@ def _all_manifests(store):
 
 
 @pytest.mark.slow
+@REPORTED
 def test_a_sweep_carried_by_a_pack_is_the_same_sweep_in_a_fresh_store(reported, tmp_path):
     """pack -> unpack: every artifact the sweep made (and its demonstrators) lands with its
     manifest, the pool collected again byte for byte; the report is the same and a rerun of the
@@ -742,6 +767,35 @@ def test_a_sweep_carried_by_a_pack_is_the_same_sweep_in_a_fresh_store(reported, 
 
 
 @pytest.mark.slow
+def test_a_skyline_trains_once_where_its_demonstrations_are_the_same_at_every_alpha(pipeline, tmp_path):
+    """With an annotator whose Γ+ size does not depend on α (mode expected), GAIL_expert's cell is
+    one per env, at the smallest α; trained at another α it gives the same policy, so the report
+    shows that cell at every α (its wall time once). With pairwise annotation it is one per α."""
+    store, _, _ = pipeline
+    options = {"eval_episodes": 2}
+    spec = _spec(name="skyline-once", mode="expected", methods=["gail-expert", "gail"], seeds=[0],
+                 method_options={"gail-expert": options, "gail": options})
+    assert [t.alpha for t in grid.expand(dataclasses.replace(spec, mode="pairwise")) if t.method == "gail-expert"] == [0.5, 0.25]
+    trains = [t for t in grid.expand(spec) if t.stage == "train"]
+    (skyline,) = [t for t in trains if t.method == "gail-expert"]
+    assert (skyline.alpha, skyline.also_at) == (0.25, (0.5,))
+    assert sorted(t.alpha for t in trains if t.method == "gail") == [0.25, 0.5]
+    result = runner.run(spec, store, InlineBackend())
+    assert not result.failed
+    at_half = dataclasses.replace(skyline, key="the skyline at 0.5", alpha=0.5, also_at=())
+    trained = grid.execute(at_half, spec, store, result.outcomes["annotation InvertedPendulum-v5 α=0.5"].refs[""])
+    alone = store.resolve(trained.refs["0"], "policy").metrics["final_return_mean"]
+    report = sweep_report.gather(store, "skyline-once")
+    cells = {(c.alpha, c.method): c for c in report.cells}
+    assert cells[(0.25, "gail-expert")].returns == cells[(0.5, "gail-expert")].returns == [alone]
+    assert cells[(0.25, "gail-expert")].wall_time_s and cells[(0.5, "gail-expert")].wall_time_s is None
+    assert cells[(0.25, "gail")].returns != cells[(0.5, "gail")].returns  # Γ+ does depend on α
+    about = (sweep_report.write(report, tmp_path / "report") / "report.md").read_text()
+    assert "gail-expert trained once per env, at α = 0.25, and stands for every α" in about
+
+
+@pytest.mark.slow
+@REPORTED
 def test_an_amended_spec_keeps_what_it_leaves_and_runs_again_what_it_changes(reported, tmp_path):
     """--amend on a finished sweep: a spec that adds a method and an env (with its own learner
     settings) keeps every finished task done with the same artifacts; one that changes a finished
@@ -771,19 +825,27 @@ def test_an_amended_spec_keeps_what_it_leaves_and_runs_again_what_it_changes(rep
     about = (sweep_report.write(amended_report, tmp_path / "amended-report") / "report.md").read_text()
     assert "on Hopper-v5, for every method: adversarial.discriminator.gradient_penalty = 10.0" in about
 
-    changed = dataclasses.replace(added, method_options=(("compiler", (("eval_episodes", 3),)),) + tuple(
-        (m, o) for m, o in added.method_options if m != "compiler"))
-    compiler_tasks = [t.key for t in tasks if t.stage == "train" and t.method == "compiler"]  # ε cells too
+    changed = dataclasses.replace(added, method_options=tuple(sorted(  # in the order a spec reads back in
+        [("compiler", (("eval_episodes", 3),))] + [(m, o) for m, o in added.method_options if m != "compiler"])))
+    compiler_tasks = [t.key for t in tasks  # the finished ones, ε cells too; Hopper's have not run
+                      if t.stage == "train" and t.method == "compiler" and t.env_id in spec.envs]
     assert len(compiler_tasks) == 3 and journal.start(changed, amend_on=copied) == compiler_tasks
     assert journal.spec() == changed
     _, after = runner.lookup(changed, copied, journal)
     assert all(after[key].status == "missing" for key in compiler_tasks)
     assert all(copied.resolve(ref, "policy") for key in compiler_tasks for ref in before[key].refs.values())
+    # a record of the old settings (seed 1 diverged there) does not speak for the changed task, even
+    # once its seed 0 has trained again under the new ones: seed 1 is work left, not a divergence
+    cell = next(t for t in tasks if t.key == compiler_tasks[0])
+    journal.record(runner.Outcome(cell.key, "done", {"0": before[cell.key].refs["0"]}, {"1": "diverged"}), "inline")
+    assert grid.execute(dataclasses.replace(cell, seeds=(0,)), changed, copied, after[cell.depends].refs[""]).refs
+    _, again = runner.lookup(changed, copied, journal)
+    assert again[cell.key].status == "missing" and list(again[cell.key].refs) == ["0"]
 
     gail = next(t for t in tasks if t.method == "gail" and t.env_id == spec.envs[0])
     journal.record(runner.Outcome(gail.key, "done", errors={"0": "diverged", "1": "diverged"}), "inline")
     with pytest.raises(InputError, match="every seed diverged"):
-        journal.start(dataclasses.replace(changed, methods=("compiler", "gail")), amend_on=copied)
+        journal.start(dataclasses.replace(changed, methods=("compiler", "bc")), amend_on=copied)
     assert journal.spec() == changed
 
     repacked = carry.pack(copied, "reported", old_pack)
@@ -794,6 +856,7 @@ def test_an_amended_spec_keeps_what_it_leaves_and_runs_again_what_it_changes(rep
 
 
 @pytest.mark.slow
+@REPORTED
 def test_a_damaged_or_foreign_pack_is_one_line_and_places_nothing(reported, tmp_path):
     from vpil_data.sweeps import carry
 
@@ -826,6 +889,7 @@ def test_a_damaged_or_foreign_pack_is_one_line_and_places_nothing(reported, tmp_
 
 
 @pytest.mark.slow
+@REPORTED
 def test_unpacking_never_overwrites_another_artifact_at_the_same_version(reported, tmp_path):
     from vpil_data.sweeps import carry
 
