@@ -133,7 +133,7 @@ def test_pool_replays_exactly_from_seed_and_actions(pipeline):
 def test_same_seed_gives_byte_identical_pool(pipeline):
     store, trained, pool = pipeline
     again = collect.run(collect.CollectConfig(trained.ref, episodes=3, seed=4, mcap=True, n_envs=3), store, force=True)
-    assert again.artifact.version == pool.version + 1
+    assert again.artifact.version > pool.version  # a version of its own (other tests of the shared store add theirs)
     for name in ("trajectories.h5", "episodes.parquet", "trajectories.mcap"):
         assert again.artifact.manifest["files"][name]["sha256"] == pool.manifest["files"][name]["sha256"], name
     other = collect.run(collect.CollectConfig(trained.ref, episodes=3, seed=5, n_envs=3), store).artifact
