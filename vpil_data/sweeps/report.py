@@ -141,15 +141,17 @@ def gather(store: Store, name: str) -> SweepReport:
             continue
         found = policies[t.key]
         if not t.epsilon:
-            for alpha in (t.alpha, *t.also_at):  # a cell trained once stands at each α; its time counts once
+            returns, normalised = [p.metrics.final_return_mean for p in found], [p.metrics.final_normalised_return for p in found]
+            learned = [p.curve() for p in found]  # read once: a cell trained once stands at each α
+            tiers = ({tier["tier"]: tier["deterministic_return_mean"] for tier in demonstrators[t.env_id].tiers()}
+                     if found else {})
+            for alpha in (t.alpha, *t.also_at):  # its wall time counts once
                 value = paper["table2"].get(t.env_id, {}).get(t.method, {}).get(f"{alpha:g}")
-                cells.append(Cell(t.env_id, alpha, t.method, [p.metrics.final_return_mean for p in found],
-                                  len(t.seeds), tuple(value) if value else None, tuple(outcomes[t.key].errors),
-                                  _wall_time(found) if alpha == t.alpha else None,
-                                  [p.metrics.final_normalised_return for p in found]))
+                cells.append(Cell(t.env_id, alpha, t.method, returns, len(t.seeds), tuple(value) if value else None,
+                                  tuple(outcomes[t.key].errors), _wall_time(found) if alpha == t.alpha else None,
+                                  normalised))
                 if found:
-                    tiers = {tier["tier"]: tier["deterministic_return_mean"] for tier in demonstrators[t.env_id].tiers()}
-                    curves.setdefault((t.env_id, alpha), ({}, tiers))[0][t.method] = [p.curve() for p in found]
+                    curves.setdefault((t.env_id, alpha), ({}, tiers))[0][t.method] = learned
         elif found:
             noise.setdefault((t.env_id, t.alpha), []).append((t.epsilon, _normalised(found)))
     compiler_at = {(t.env_id, t.alpha): policies[t.key] for t in tasks
