@@ -268,16 +268,21 @@ def test_a_killed_sweep_leaves_no_process_and_gc_removes_its_marker(tmp_path):
     store = tmp_path / "s"
     sweep = subprocess.Popen([sys.executable, "-m", "vpil_cli", "--store", str(store), "sweep", str(spec)],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 120
-    workers = []
-    while time.monotonic() < deadline and not workers:  # the task's process, once it has started
-        workers = [c for c in psutil.Process(sweep.pid).children(recursive=True) if "spawn_main" in " ".join(c.cmdline())]
-        time.sleep(0.2)
-    assert workers, "the sweep started no task process"
-    time.sleep(2.0)
-    sweep.kill()
+    try:
+        deadline = time.monotonic() + 120
+        started = False
+        while time.monotonic() < deadline and not started:  # the task's process: the forkserver's child, or spawned
+            descendants = psutil.Process(sweep.pid).children(recursive=True)
+            started = any("spawn_main" in " ".join(c.cmdline()) or "forkserver" in " ".join(c.cmdline()) and c.children()
+                          for c in descendants)
+            time.sleep(0.2)
+        assert started, "the sweep started no task process"
+        time.sleep(2.0)
+        descendants = psutil.Process(sweep.pid).children(recursive=True)  # the task, its env workers, their servers
+    finally:
+        sweep.kill()
     sweep.wait(timeout=30)
-    alive = still_running(psutil, workers)
+    alive = still_running(psutil, descendants)
     assert not alive, [p.cmdline() for p in alive]  # none left behind with parent 1
     markers = list((store / "sweeps" / "killed").glob(".visible-*"))
     assert len(markers) == 1  # the killed run's: nobody holds it now

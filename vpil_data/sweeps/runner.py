@@ -18,6 +18,7 @@ import contextlib
 import fcntl
 import json
 import os
+import select
 import signal
 import socket
 import subprocess
@@ -40,7 +41,6 @@ from vpil_data.artifacts.store import Artifact, Store
 from vpil_data.errors import InputError
 from vpil_data.imitation import registry
 from vpil_data.kinds import Policy
-from vpil_data.rl.vec_env import die_with_parent
 from vpil_data.stages.base import Progress, no_progress
 from vpil_data.sweeps.grid import Outcome, Task, execute, execute_row, expand, row_units
 from vpil_data.sweeps.spec import SweepSpec, check_name, from_dict
@@ -206,9 +206,53 @@ def run_task(unit: list[Task], spec: SweepSpec, store_root: str, token: str, par
     return execute_row(unit, spec, Store(root), parents)
 
 
+def task_process_context() -> multiprocessing.context.BaseContext:
+    """Where each local task's process comes from: forked from a forkserver that has imported
+    this module (so torch, MuJoCo and every stage) once, where the platform has one; spawned
+    elsewhere. Either way the process starts clean (the server is a fresh single-threaded
+    interpreter that only imported); a forked one starts in a fraction of a second, where a
+    spawned one imports torch again (docs/benchmarks.md, "Starting a sweep's tasks")."""
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload([__name__])  # read when the server starts: the first task's submit
+    return context
+
+
+def die_with(pid: int) -> None:
+    """In a task's process: kill this process when process ``pid`` (the sweep) ends, even by
+    SIGKILL, which runs no cleanup. Its parent is the forkserver, which lives as long as a task
+    does, so the kernel's parent-death signal cannot do it; a thread waits on the sweep's pidfd
+    (Linux), or polls it elsewhere. The task's env workers die with it (their parent-death signal)."""
+    def watch() -> None:
+        try:
+            handle = os.pidfd_open(pid)
+        except ProcessLookupError:
+            handle = None  # already gone
+        except (AttributeError, OSError):  # no pidfd here: poll
+            while _alive(pid):
+                time.sleep(1.0)
+            handle = None
+        if handle is not None:
+            select.select([handle], [], [])
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    threading.Thread(target=watch, name="die-with-sweep", daemon=True).start()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 class LocalBackend:
-    """Processes on this machine: each task in a process of its own (spawned, so it starts
-    clean), so a process that dies takes only its own task with it."""
+    """Processes on this machine: each task in a process of its own (:func:`task_process_context`),
+    so a process that dies takes only its own task with it."""
 
     name = "local"
     retries = False
@@ -219,9 +263,10 @@ class LocalBackend:
         self._executors: dict[Future, ProcessPoolExecutor] = {}
 
     def submit(self, unit, spec, store_root, token, parents) -> Future:
-        # the unit's process dies with the sweep, even by SIGKILL (and with it multiprocessing's
-        # resource tracker, which waits for every process that holds its pipe)
-        executor = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=die_with_parent)
+        # the unit's process dies with the sweep, even by SIGKILL (and then the forkserver and
+        # multiprocessing's resource tracker, which wait for every process that holds their pipes)
+        executor = ProcessPoolExecutor(1, mp_context=task_process_context(), initializer=die_with,
+                                       initargs=(os.getpid(),))
         future = executor.submit(run_task, unit, spec, str(store_root), token, parents)
         self._executors[future] = executor
         future.add_done_callback(self._release)
