@@ -1,7 +1,7 @@
 """Careless input, each a one-line error with exit status 2 and nothing written."""
 
 import pytest
-from test_cli import assert_bad_input, in_process, vpil
+from test_cli import assert_bad_input, in_process
 
 
 @pytest.mark.parametrize("args, words", [
@@ -67,7 +67,7 @@ def test_a_store_path_with_brackets_is_printed_as_it_is(pipeline, tmp_path):
     store, trained, _ = pipeline
     odd = tmp_path / "st[/x]"
     shutil.copytree(store.root, odd)
-    result = vpil(odd, "collect", "--demonstrators", trained.ref, "--episodes", "1", "--name", "bracketed")
+    result = in_process(odd, "collect", "--demonstrators", trained.ref, "--episodes", "1", "--name", "bracketed")
     assert result.returncode == 0, result.stderr
     assert "st[/x]" in result.stderr and result.stdout.strip().splitlines()[-1] == "bracketed@1"
 
@@ -81,7 +81,7 @@ def test_ls_lists_the_rest_when_one_manifest_is_broken(pipeline, tmp_path):
     from test_faults import writable
 
     writable(copy / "pool" / pool.name / str(pool.version) / "manifest.json").write_text("{")
-    listing = vpil(copy, "ls")
+    listing = in_process(copy, "ls")
     assert listing.returncode == 0 and trained.ref in listing.stdout
     assert "broken:" in listing.stderr and "corrupt manifest" in listing.stderr
 

@@ -75,20 +75,20 @@ def test_a_pool_collected_from_a_builtin_ref_records_it_and_verifies(tmp_path):
 
 
 def test_the_cli_lists_the_shipped_demonstrators_and_collects_from_one(tmp_path):
-    from test_cli import vpil
+    from test_cli import in_process
 
     from vpil_data.report.tables import table1
 
-    listed = vpil(tmp_path / "store", "demonstrators", "list")
+    listed = in_process(tmp_path / "store", "demonstrators", "list")
     assert listed.returncode == 0 and "Table 1" in listed.stdout, listed.stderr
     rows = table1(Store(tmp_path / "store").list("demonstrators", shipped=True)).rows
     assert sorted(row[0] for row in rows) == sorted(f"builtin/{n.removeprefix(builtin.PREFIX)}@1" for n in SHIPPED)
-    collected = vpil(tmp_path / "store", "collect", "--demonstrators", "builtin/hopper", "--episodes", "1")
+    collected = in_process(tmp_path / "store", "collect", "--demonstrators", "builtin/hopper", "--episodes", "1")
     assert collected.returncode == 0, collected.stderr
     pool = collected.stdout.strip().splitlines()[-1]
-    lineage = vpil(tmp_path / "store", "lineage", pool)
+    lineage = in_process(tmp_path / "store", "lineage", pool)
     assert "builtin-hopper@1" in lineage.stdout
-    assert vpil(tmp_path / "store", "ls").stdout.count("builtin-hopper@1") == 1  # the pool's input, not a copy
+    assert in_process(tmp_path / "store", "ls").stdout.count("builtin-hopper@1") == 1  # the pool's input, not a copy
 
 
 ROOT = builtin.ROOT.parents[1]

@@ -10,6 +10,8 @@ import pytest
 
 
 def vpil(store, *args):
+    """The CLI as a user starts it, a process of its own: for what needs one (its entry point, signals);
+    the other tests call :func:`in_process`, which skips the interpreter's start (torch's import)."""
     command = [sys.executable, "-m", "vpil_cli", "--store", str(store), *args]
     return subprocess.run(command, capture_output=True, text=True, timeout=300)
 
@@ -26,31 +28,31 @@ def test_commands_on_a_real_store(pipeline):
     store, trained, pool = pipeline
     listing = vpil(store.root, "ls")
     assert listing.returncode == 0 and trained.ref in listing.stdout
-    shown = vpil(store.root, "show", f"pool/{pool.ref}", "--json")
+    shown = in_process(store.root, "show", f"pool/{pool.ref}", "--json")
     assert json.loads(shown.stdout)["ref"] == pool.ref
-    verified = vpil(store.root, "verify", f"pool/{pool.ref}")
+    verified = in_process(store.root, "verify", f"pool/{pool.ref}")
     assert verified.returncode == 0 and "intact" in verified.stdout
-    lineage = vpil(store.root, "lineage", f"pool/{pool.ref}")
+    lineage = in_process(store.root, "lineage", f"pool/{pool.ref}")
     assert "demonstrators" in lineage.stdout and trained.ref in lineage.stdout
-    table = vpil(store.root, "demonstrators", "show", trained.ref)
+    table = in_process(store.root, "demonstrators", "show", trained.ref)
     assert table.returncode == 0 and "non-expert-1" in table.stdout and "±" in table.stdout
 
 
 def test_inspect_mcap_pool_and_episode(pipeline):
     store, _, pool = pipeline
-    log = vpil(store.root, "inspect", str(pool.path / "trajectories.mcap"))
+    log = in_process(store.root, "inspect", str(pool.path / "trajectories.mcap"))
     assert log.returncode == 0
     for key in ("library:", "messages:", "duration:", "/observation", "/action", "/episode"):
         assert key in log.stdout
-    h5 = vpil(store.root, "inspect", str(pool.path / "trajectories.h5"), "--episode", "2")
+    h5 = in_process(store.root, "inspect", str(pool.path / "trajectories.h5"), "--episode", "2")
     assert h5.returncode == 0 and "observations" in h5.stdout and "episode 2" in h5.stdout
-    by_ref = vpil(store.root, "inspect", f"pool/{pool.ref}")
+    by_ref = in_process(store.root, "inspect", f"pool/{pool.ref}")
     assert by_ref.returncode == 0 and "returns per tier" in by_ref.stdout and "fingerprint" in by_ref.stdout
 
 
 def test_collect_prints_ref_last(pipeline):
     store, trained, _ = pipeline
-    result = vpil(store.root, "collect", "--demonstrators", f"demonstrators/{trained.ref}", "--episodes", "1",
+    result = in_process(store.root, "collect", "--demonstrators", f"demonstrators/{trained.ref}", "--episodes", "1",
                   "--name", "one-each")
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip().splitlines()[-1] == "one-each@1"
@@ -72,7 +74,7 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, args, words):
 
 def test_negative_episodes(pipeline):
     store, trained, _ = pipeline
-    assert_bad_input(vpil(store.root, "collect", "--demonstrators", trained.ref, "--episodes", "-1"), "--episodes")
+    assert_bad_input(in_process(store.root, "collect", "--demonstrators", trained.ref, "--episodes", "-1"), "--episodes")
 
 
 def test_truncated_files_are_bad_input(pipeline, tmp_path):
@@ -81,7 +83,7 @@ def test_truncated_files_are_bad_input(pipeline, tmp_path):
         cut = tmp_path / name
         data = (pool.path / name).read_bytes()
         cut.write_bytes(data[: len(data) // 2])
-        assert_bad_input(vpil(tmp_path / "s", "inspect", str(cut)), str(cut))
+        assert_bad_input(in_process(tmp_path / "s", "inspect", str(cut)), str(cut))
 
 
 def in_process(store, *args):
@@ -91,9 +93,9 @@ def in_process(store, *args):
     from click.testing import CliRunner
 
     from vpil_cli import commands  # noqa: F401  (registers the commands)
-    from vpil_cli.main import cli
+    from vpil_cli.main import cli, gather_variadic
 
-    result = CliRunner().invoke(cli, ["--store", str(store), *args])
+    result = CliRunner().invoke(cli, gather_variadic(["--store", str(store), *map(str, args)]))  # as main() reads argv
     return SimpleNamespace(returncode=result.exit_code, stderr=result.stderr, stdout=result.stdout)
 
 
@@ -145,33 +147,33 @@ def test_corrupt_and_tampered_artifacts(pipeline, tmp_path):
     shutil.copytree(store.root, copy)
     target = copy / "demonstrators" / trained.name / str(trained.version)
     (target / "tiers.parquet").write_bytes(b"garbage")
-    assert_bad_input(vpil(copy, "verify", f"demonstrators/{trained.ref}"), "failed verification")
+    assert_bad_input(in_process(copy, "verify", f"demonstrators/{trained.ref}"), "failed verification")
     (target / "manifest.json").write_text("{")
-    assert_bad_input(vpil(copy, "show", f"demonstrators/{trained.ref}"), "corrupt manifest")
+    assert_bad_input(in_process(copy, "show", f"demonstrators/{trained.ref}"), "corrupt manifest")
 
 
 def test_unwritable_store(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("x")
-    result = vpil(blocker / "store", "demonstrators", "train", "--env", "InvertedPendulum-v5", "--steps", "100")
+    result = in_process(blocker / "store", "demonstrators", "train", "--env", "InvertedPendulum-v5", "--steps", "100")
     assert_bad_input(result, "cannot write to store")
     assert result.stderr.startswith("error: ")  # no blank line (a progress bar's) before it
 
 
 def test_annotate_cli_and_label_round_trip(pipeline, tmp_path):
     store, _, pool = pipeline
-    made = vpil(store.root, "annotate", "--pool", pool.ref, "--alpha", "0.3333", "--n-trajectories", "6",
+    made = in_process(store.root, "annotate", "--pool", pool.ref, "--alpha", "0.3333", "--n-trajectories", "6",
                 "--name", "cli-ann")
     assert made.returncode == 0, made.stderr
     assert made.stdout.strip().splitlines()[-1] == "cli-ann@1"
-    shown = vpil(store.root, "show", "cli-ann")
+    shown = in_process(store.root, "show", "cli-ann")
     assert "expert fraction" in shown.stdout and "expected" in shown.stdout
-    exported = vpil(store.root, "annotate", "export-pairs", "--pool", pool.ref, "--n", "3")
+    exported = in_process(store.root, "annotate", "export-pairs", "--pool", pool.ref, "--n", "3")
     pairs = [json.loads(line) for line in exported.stdout.splitlines()]
     assert len(pairs) == 3 and all(set(p) == {"left", "right"} for p in pairs)
     labels = tmp_path / "labels.jsonl"
     labels.write_text("".join(json.dumps({**p, "verdict": "left"}) + "\n" for p in pairs))
-    human = vpil(store.root, "annotate", "--pool", pool.ref, "--labels", str(labels), "--name", "cli-human")
+    human = in_process(store.root, "annotate", "--pool", pool.ref, "--labels", str(labels), "--name", "cli-human")
     assert human.returncode == 0 and human.stdout.strip().splitlines()[-1] == "cli-human@1"
 
 
@@ -194,11 +196,11 @@ def test_every_stage_prints_a_ref_that_show_accepts(pipeline, tmp_path):
     copy = tmp_path / "store"
     shutil.copytree(store.root, copy)
     last = lambda result: result.stdout.strip().splitlines()[-1]  # noqa: E731
-    pool = vpil(copy, "collect", "--demonstrators", trained.ref, "--episodes", "3")
-    annotation = vpil(copy, "annotate", "--pool", last(pool), "--alpha", "0.3333", "--n-trajectories", "6")
-    occupancy = vpil(copy, "occupancy", "--annotation", last(annotation))
-    estimate = vpil(copy, "estimate-alpha", "--annotation", last(annotation), "--bootstrap", "5")
-    policy = vpil(copy, "train", "--annotation", last(annotation), "--method", "bc", "--eval-episodes", "2")
+    pool = in_process(copy, "collect", "--demonstrators", trained.ref, "--episodes", "3")
+    annotation = in_process(copy, "annotate", "--pool", last(pool), "--alpha", "0.3333", "--n-trajectories", "6")
+    occupancy = in_process(copy, "occupancy", "--annotation", last(annotation))
+    estimate = in_process(copy, "estimate-alpha", "--annotation", last(annotation), "--bootstrap", "5")
+    policy = in_process(copy, "train", "--annotation", last(annotation), "--method", "bc", "--eval-episodes", "2")
     refs = [last(r) for r in (pool, annotation, occupancy, estimate, policy)]
     assert [ref.split("@")[0] for ref in refs] == ["tiny-pool", "tiny-annotation", "tiny-occupancy", "tiny-alpha",
                                                    "tiny-bc"]
@@ -206,6 +208,6 @@ def test_every_stage_prints_a_ref_that_show_accepts(pipeline, tmp_path):
         assert in_process(copy, "show", ref).returncode == 0, ref
     assert in_process(copy, "verify", refs[-1]).returncode == 0 and in_process(copy, "lineage", refs[-1]).returncode == 0
     # a name two kinds share is printed kind-qualified, and that is accepted too
-    clash = vpil(copy, "collect", "--demonstrators", trained.ref, "--episodes", "1", "--name", trained.name)
+    clash = in_process(copy, "collect", "--demonstrators", trained.ref, "--episodes", "1", "--name", trained.name)
     assert last(clash) == f"pool/{trained.name}@1"
     assert in_process(copy, "show", last(clash)).returncode == 0

@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from test_cli import assert_bad_input, vpil
+from test_cli import assert_bad_input, in_process
 from vpil_data.agreement import cohen_kappa, pairwise_agreement
 from vpil_data.errors import InputError
 from vpil_data.formats.labels import combine_labels, read_label_files, read_labels
@@ -164,7 +164,7 @@ def two_annotators(pool, tmp_path):
 def test_two_files_make_one_annotation_with_kappa(pipeline, tmp_path):
     store, _, pool = pipeline
     e, alice, bob = two_annotators(pool, tmp_path)
-    made = vpil(store.root, "annotate", "--pool", pool.ref, "--labels", str(bob), "--labels", str(alice),
+    made = in_process(store.root, "annotate", "--pool", pool.ref, "--labels", str(bob), "--labels", str(alice),
                 "--name", "two-annotators")
     assert made.returncode == 0, made.stderr
     assert "κ" in made.stderr and "0.500" in made.stderr  # the annotate command prints the agreement too
@@ -178,7 +178,7 @@ def test_two_files_make_one_annotation_with_kappa(pipeline, tmp_path):
                                                                                           "pairs"))]
     assert table == [(e[0], e[1], "tie", "alice+bob"), (e[2], e[3], "left", "alice+bob"),
                      (e[4], e[5], "tie", "alice+bob"), (e[6], e[7], "right", "bob")]
-    shown = vpil(store.root, "show", "annotation/two-annotators")
+    shown = in_process(store.root, "show", "annotation/two-annotators")
     assert shown.returncode == 0, shown.stderr
     agreement_line = next(line for line in shown.stdout.splitlines() if "alice & bob" in line)
     assert "3" in agreement_line and "0.667" in agreement_line and "0.500" in agreement_line
@@ -191,7 +191,7 @@ def test_cross_file_conflict_writes_nothing(pipeline, tmp_path):
     e = sorted(r["id"] for r in pool.episodes())
     alice = write_labels(tmp_path / "alice.jsonl", [(e[0], e[1], "left")])
     bob = write_labels(tmp_path / "bob.jsonl", [(e[2], e[3], "left"), (e[0], e[4], "tie")])
-    result = vpil(store.root, "annotate", "--pool", pool.ref, "--labels", str(alice), "--labels", str(bob),
+    result = in_process(store.root, "annotate", "--pool", pool.ref, "--labels", str(alice), "--labels", str(bob),
                   "--name", "conflicting")
     assert_bad_input(result, f"episode {e[0]} is in pair ({e[0]}, {e[1]}) on {alice} line 1",
                      f"in pair ({e[0]}, {e[4]}) on {bob} line 2")

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from conftest import discriminator_trainer
-from test_cli import vpil
+from test_cli import in_process
 from test_train import Killed, kill_at, tiny_train
 from vpil_data import api
 from vpil_data.envs.spec import EnvSpec
@@ -196,14 +196,14 @@ def test_cli_trains_seeds_given_space_separated_or_as_a_range(pipeline, batch_an
     store, _, _ = pipeline
     common = ["train", "--annotation", batch_annotation.ref, "--method", "gail", "--steps", "512",
               "--eval-every", "512", "--eval-episodes", "2", "--name", "cli-seeds"]
-    result = vpil(store.root, *common, "--seeds", "3", "4")
+    result = in_process(store.root, *common, "--seeds", "3", "4")
     assert result.returncode == 0, result.stderr
     refs = result.stdout.split()[-2:]
     assert refs == ["cli-seeds@1", "cli-seeds@2"]
     assert [store.resolve(ref).config["seed"] for ref in refs] == [3, 4]
-    again = vpil(store.root, *common, "--seeds", "3-4")
+    again = in_process(store.root, *common, "--seeds", "3-4")
     assert again.returncode == 0 and again.stdout.split()[-2:] == refs and "found existing" in again.stderr
-    bad = vpil(store.root, *common, "--seeds", "x")
+    bad = in_process(store.root, *common, "--seeds", "x")
     assert bad.returncode == 2 and "--seeds" in bad.stderr
 
 

@@ -17,7 +17,7 @@ from mcap.reader import make_reader
 from PIL import Image
 
 import vpil_schemas
-from test_cli import assert_bad_input, vpil
+from test_cli import assert_bad_input, in_process
 from test_replay import live_episode
 from vpil_data.envs import replay as replay_module
 from vpil_data.envs.spec import EnvSpec
@@ -140,7 +140,7 @@ def test_scene_settings_stay_out_of_the_fingerprint_at_their_defaults(pipeline):
 
 def test_collect_with_poses_and_frames_end_to_end(pipeline):
     store, trained, _ = pipeline
-    result = vpil(store.root, "collect", "--demonstrators", f"demonstrators/{trained.ref}", "--episodes", "1",
+    result = in_process(store.root, "collect", "--demonstrators", f"demonstrators/{trained.ref}", "--episodes", "1",
                   "--mcap", "--mcap-poses", "--mcap-frames", "--mcap-frame-width", "64", "--mcap-frame-height", "48",
                   "--mcap-frame-stride", "5", "--name", "scene-pool")
     assert result.returncode == 0, result.stderr
@@ -148,7 +148,7 @@ def test_collect_with_poses_and_frames_end_to_end(pipeline):
     assert pool.manifest["config"]["mcap_scene"] == {"poses": True, "frames": True, "frame_width": 64,
                                                      "frame_height": 48, "frame_stride": 5}
     lengths = [row["length"] for row in Pool.of(pool).episodes()]
-    shown = vpil(store.root, "inspect", str(pool.path / "trajectories.mcap"))
+    shown = in_process(store.root, "inspect", str(pool.path / "trajectories.mcap"))
     assert shown.returncode == 0, shown.stderr
     lines = shown.stdout.splitlines()
     tf = next(line for line in lines if "/tf" in line and "msgs" in line)
@@ -161,14 +161,14 @@ def test_collect_with_poses_and_frames_end_to_end(pipeline):
 
 def test_export_puts_the_scene_in_its_mcap_log_and_refuses_it_for_minari(pipeline, tmp_path):
     store, _, pool = pipeline
-    result = vpil(store.root, "export", "mcap", f"pool/{pool.ref}", str(tmp_path / "logs"), "--mcap-poses")
+    result = in_process(store.root, "export", "mcap", f"pool/{pool.ref}", str(tmp_path / "logs"), "--mcap-poses")
     assert result.returncode == 0, result.stderr
     lengths = [row["length"] for row in Pool.of(pool).episodes()]
-    shown = vpil(store.root, "inspect", result.stdout.strip())
+    shown = in_process(store.root, "inspect", result.stdout.strip())
     assert shown.returncode == 0, shown.stderr
     tf = next(line for line in shown.stdout.splitlines() if "/tf" in line and "msgs" in line)
     assert f"{2 * sum(n + 1 for n in lengths)} msgs" in tf  # InvertedPendulum: cart and pole, every state
-    refused = vpil(store.root, "export", "minari", f"pool/{pool.ref}", str(tmp_path / "dataset"), "--mcap-frames")
+    refused = in_process(store.root, "export", "minari", f"pool/{pool.ref}", str(tmp_path / "dataset"), "--mcap-frames")
     assert_bad_input(refused, "--mcap-frames needs the mcap format")
     assert not (tmp_path / "dataset").exists()
 

@@ -141,20 +141,20 @@ def test_row_capacity_follows_the_memory_and_the_learners_envs():
 
 
 def test_cli_trains_several_methods_and_annotations_as_one_row(pipeline, annotations):
-    from test_cli import vpil
+    from test_cli import in_process
 
     store, _, _ = pipeline
     common = ["train", "--steps", "512", "--eval-every", "512", "--eval-episodes", "2", "--seeds", "0", "1",
               "--method", "compiler", "--method", "gail"]
-    result = vpil(store.root, *common, "--annotation", annotations[0].ref, "--annotation", annotations[1].ref)
+    result = in_process(store.root, *common, "--annotation", annotations[0].ref, "--annotation", annotations[1].ref)
     assert result.returncode == 0, result.stderr
     refs = result.stdout.split()[-8:]
     policies = [store.resolve(ref, "policy") for ref in refs]
     assert {(p.config["method"], p.config["seed"]) for p in policies} == {(m, s) for m in ("compiler", "gail") for s in (0, 1)}
     assert {p.metrics["members_together"] for p in policies} == {8}
-    again = vpil(store.root, *common, "--annotation", annotations[0].ref, "--annotation", annotations[1].ref)
+    again = in_process(store.root, *common, "--annotation", annotations[0].ref, "--annotation", annotations[1].ref)
     assert again.returncode == 0 and again.stdout.split()[-8:] == refs and "found existing" in again.stderr
-    bad = vpil(store.root, *common, "--annotation", annotations[0].ref, "--resume")
+    bad = in_process(store.root, *common, "--annotation", annotations[0].ref, "--resume")
     assert bad.returncode == 2 and "--resume applies to one annotation and method" in bad.stderr
 
 

@@ -16,7 +16,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from test_cli import assert_bad_input, in_process, vpil
+from test_cli import assert_bad_input, in_process
 from vpil_data.artifacts.store import NotInStore, Store
 from vpil_data.errors import InputError
 from vpil_data.sweeps import report as sweep_report
@@ -229,8 +229,8 @@ def test_a_malformed_spec_is_a_one_line_error_never_an_exception(changes):
 def test_cli_refuses_a_bad_spec_file(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "x"\nenvs = ["Hopper-v5"]\nalphas = [0.1]\nmethods = [\n')
-    assert_bad_input(vpil(tmp_path / "s", "sweep", str(bad)), "not valid TOML")
-    assert_bad_input(vpil(tmp_path / "s", "sweep"), "--example")
+    assert_bad_input(in_process(tmp_path / "s", "sweep", str(bad)), "not valid TOML")
+    assert_bad_input(in_process(tmp_path / "s", "sweep"), "--example")
     assert not (tmp_path / "s").exists()
 
 
@@ -286,7 +286,7 @@ def test_a_killed_sweep_leaves_no_process_and_gc_removes_its_marker(tmp_path):
     assert not alive, [p.cmdline() for p in alive]  # none left behind with parent 1
     markers = list((store / "sweeps" / "killed").glob(".visible-*"))
     assert len(markers) == 1  # the killed run's: nobody holds it now
-    gc = vpil(store, "gc")
+    gc = in_process(store, "gc")
     assert gc.returncode == 0 and "1 stale sweep marker removed" in gc.stdout
     assert not list((store / "sweeps" / "killed").glob(".visible-*"))
 
@@ -338,7 +338,7 @@ def test_a_killed_ray_sweep_leaves_no_ray_process(tmp_path):
 
 
 def test_the_examples_dry_run(tmp_path):
-    result = vpil(tmp_path / "s", "sweep", "--example", "paper", "--dry-run")
+    result = in_process(tmp_path / "s", "sweep", "--example", "paper", "--dry-run")
     assert result.returncode == 0, result.stderr
     lines = result.stdout.strip().splitlines()
     assert lines[-1] == "example-paper" and "hours" in lines[-2]

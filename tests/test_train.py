@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from conftest import TINY_PPO, discriminator_trainer
-from test_cli import assert_bad_input, vpil
+from test_cli import assert_bad_input, in_process
 from vpil_data import api
 from vpil_data.artifacts import Store
 from vpil_data.envs import replay
@@ -121,7 +121,7 @@ def test_compiler_e_refuses_a_guessed_alpha_unless_told(pipeline, monkeypatch):
     assert estimate.is_guess and estimate.metrics.clipped
     with pytest.raises(InputError, match=r"will not train on alpha-estimate .* is a guess \(no pair was decided"):
         train.run(tiny_train(tied, "compiler-e", alpha_estimate=estimate.ref), store)
-    assert_bad_input(vpil(store.root, "train", "--annotation", tied.ref, "--method", "compiler-e", "--alpha-estimate",
+    assert_bad_input(in_process(store.root, "train", "--annotation", tied.ref, "--method", "compiler-e", "--alpha-estimate",
                           estimate.ref, "--steps", "512"), "--accept-flagged-alpha")
     accepted = train.run(tiny_train(tied, "compiler-e", alpha_estimate=estimate.ref, accept_flagged_alpha=True),
                          store).artifact
@@ -266,20 +266,20 @@ def test_alpha_estimate_of_another_annotation(pipeline, annotation):
 
 def test_cli_train_evaluate_and_bad_input(pipeline, annotation, tmp_path, monkeypatch):
     store, _, _ = pipeline
-    result = vpil(store.root, "train", "--annotation", annotation.ref, "--method", "bc", "--eval-episodes", "2",
+    result = in_process(store.root, "train", "--annotation", annotation.ref, "--method", "bc", "--eval-episodes", "2",
                   "--name", "cli-bc")
     assert result.returncode == 0, result.stderr
     assert "cli-bc@1" in result.stdout.strip().splitlines()[-1] and "normalised" in result.stderr
     log = tmp_path / "eval.mcap"
-    shown = vpil(store.root, "evaluate", "cli-bc", "--episodes", "2", "--mcap", str(log))
+    shown = in_process(store.root, "evaluate", "cli-bc", "--episodes", "2", "--mcap", str(log))
     assert shown.returncode == 0, shown.stderr
     assert log.is_file() and "deterministic" in shown.stdout
-    inspected = vpil(store.root, "inspect", str(log))
+    inspected = in_process(store.root, "inspect", str(log))
     episode_channel = next(line for line in inspected.stdout.splitlines() if "/episode" in line)
     assert inspected.returncode == 0 and "2 msgs" in episode_channel
-    assert_bad_input(vpil(store.root, "evaluate", "cli-bc", "--mcap", str(log)), "already exists")
+    assert_bad_input(in_process(store.root, "evaluate", "cli-bc", "--mcap", str(log)), "already exists")
     drawn = tmp_path / "drawn.mcap"
-    shown = vpil(store.root, "evaluate", "cli-bc", "--episodes", "1", "--mcap", str(drawn), "--mcap-poses",
+    shown = in_process(store.root, "evaluate", "cli-bc", "--episodes", "1", "--mcap", str(drawn), "--mcap-poses",
                  "--mcap-frames", "--mcap-frame-width", "64", "--mcap-frame-height", "48")
     assert shown.returncode == 0, shown.stderr
     steps = mcap_log.read_episode(drawn, 0).length
@@ -293,9 +293,9 @@ def test_cli_train_evaluate_and_bad_input(pipeline, annotation, tmp_path, monkey
     with pytest.raises(InputError, match="cannot replay InvertedPendulum-v5 episodes"):
         api.evaluate(store, "cli-bc", mcap=tmp_path / "refused.mcap", mcap_scene=api.McapScene(poses=True))
     assert not (tmp_path / "refused.mcap").exists()
-    assert_bad_input(vpil(store.root, "train", "--annotation", annotation.ref, "--method", "compiler",
+    assert_bad_input(in_process(store.root, "train", "--annotation", annotation.ref, "--method", "compiler",
                           "--alpha", "2"), "(0, 1]")
-    assert_bad_input(vpil(store.root, "train", "--annotation", annotation.ref, "--method", "gail",
+    assert_bad_input(in_process(store.root, "train", "--annotation", annotation.ref, "--method", "gail",
                           "--env", "Walker2d-v5"), "Walker2d-v5")
 
 
@@ -405,7 +405,7 @@ def test_d_sampling_overrides_the_methods_own(pipeline, annotation):
         ppo=TINY.ppo, discriminator=DiscriminatorConfig(sampling="transition"))), store).artifact
     assert uniform.metrics.discriminator_sampling == "transition"
     assert uniform.manifest["files"]["policy.pt"]["sha256"] != balanced.manifest["files"]["policy.pt"]["sha256"]
-    result = vpil(store.root, "train", "--annotation", annotation.ref, "--method", "gail", "--d-sampling", "nope")
+    result = in_process(store.root, "train", "--annotation", annotation.ref, "--method", "gail", "--d-sampling", "nope")
     assert result.returncode == 2 and "nope" in result.stderr
 
 
