@@ -3,6 +3,11 @@ import os
 import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# One intra-op thread of torch per test process: the suite runs two workers on two cores, and
+# a second thread in each only spins against the other worker (test_stage4 and test_pair_count
+# on -n 2: 305 s with torch's default of a thread per core, 166 s with one). Read when torch is
+# first imported, after this file; the processes the tests start inherit it.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 @pytest.fixture
