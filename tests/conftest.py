@@ -3,10 +3,12 @@ import os
 import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-# One intra-op thread of torch per test process: the suite runs two workers on two cores, and
-# a second thread in each only spins against the other worker (test_stage4 and test_pair_count
-# on -n 2: 305 s with torch's default of a thread per core, 166 s with one). Read when torch is
-# first imported, after this file; the processes the tests start inherit it.
+# The suite runs two workers on two cores. Where both train with two torch threads (the α̂
+# classifier's default), OpenMP's waiting threads spin against the other worker's: one
+# classifier test took 68 s beside another, 5 s with waiting threads asleep (PASSIVE) and 4 s
+# alone (docs/benchmarks.md, "The test suite's time"). Other torch work takes one thread.
+# Both are read when torch is first imported, after this file; processes the tests start inherit them.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 

@@ -271,10 +271,15 @@ def test_a_killed_sweep_leaves_no_process_and_gc_removes_its_marker(tmp_path):
     try:
         deadline = time.monotonic() + 120
         started = False
+        def command(process):  # "" for one that ended since it was listed
+            try:
+                return " ".join(process.cmdline()), process.children()
+            except psutil.NoSuchProcess:
+                return "", []
+
         while time.monotonic() < deadline and not started:  # the task's process: the forkserver's child, or spawned
-            descendants = psutil.Process(sweep.pid).children(recursive=True)
-            started = any("spawn_main" in " ".join(c.cmdline()) or "forkserver" in " ".join(c.cmdline()) and c.children()
-                          for c in descendants)
+            shown = [command(c) for c in psutil.Process(sweep.pid).children(recursive=True)]
+            started = any("spawn_main" in line or "forkserver" in line and children for line, children in shown)
             time.sleep(0.2)
         assert started, "the sweep started no task process"
         time.sleep(2.0)
