@@ -3,13 +3,12 @@ import os
 import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-# The suite runs two workers on two cores. Where both train with two torch threads (the α̂
-# classifier's default), OpenMP's waiting threads spin against the other worker's: one
-# classifier test took 68 s beside another, 5 s with waiting threads asleep (PASSIVE) and 4 s
-# alone (docs/benchmarks.md, "The test suite's time"). Other torch work takes one thread.
-# Both are read when torch is first imported, after this file; processes the tests start inherit them.
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# The suite runs two workers on two cores: torch work other than the α̂ classifier's (which
+# sets two threads) takes one thread, and vpil_data's OMP_WAIT_POLICY puts waiting threads to
+# sleep (docs/benchmarks.md, "Threads that wait"). Both are read when torch is first imported,
+# after this file; the processes the tests start inherit them.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+import vpil_data  # noqa: E402, F401
 
 
 @pytest.fixture

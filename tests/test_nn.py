@@ -2,6 +2,7 @@
 nn.Linear draws, the normalised-input MLP and the keep-the-best-epoch loop."""
 
 import io
+import os
 from dataclasses import replace
 
 import numpy as np
@@ -193,6 +194,19 @@ def test_fit_never_counts_a_nan_loss_and_bc_reports_divergence():
     info = PENDULUM.describe()
     with pytest.raises(ValueError, match="diverged"):
         train_bc(info, np.full((20, info.obs_dim), np.nan), np.zeros((20, info.act_dim)), BCConfig(epochs=1), seed=0)
+
+
+def test_importing_vpil_puts_waiting_openmp_threads_to_sleep_unless_the_user_chose():
+    import subprocess
+    import sys
+
+    probe = "import os, vpil_data; print(os.environ['OMP_WAIT_POLICY'])"
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    chosen = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
+    assert chosen.stdout.strip() == "PASSIVE"
+    kept = subprocess.run([sys.executable, "-c", probe], env={**env, "OMP_WAIT_POLICY": "ACTIVE"},
+                          capture_output=True, text=True, check=True)
+    assert kept.stdout.strip() == "ACTIVE"
 
 
 def test_use_threads_sets_torch_threads():
