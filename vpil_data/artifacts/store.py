@@ -376,7 +376,7 @@ class Store:
                 continue
             held = _writer_holds(path)  # the writer's lock: seen across PID namespaces, unlike its pid
             if held is None:  # a staging folder, or a draft of a version before the locks
-                held = match["host"] not in (None, _HOST) or _process_alive(int(match["pid"]))
+                held = match["host"] not in (None, _HOST) or process_alive(int(match["pid"]))
             if not held:
                 stale.append(path)
         return sorted(stale)
@@ -606,7 +606,7 @@ def _writer_holds(draft: Path) -> bool | None:
         return False
 
 
-def _process_alive(pid: int) -> bool:
+def process_alive(pid: int) -> bool:
     if pid == os.getpid():
         return True
     try:

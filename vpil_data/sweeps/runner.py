@@ -37,7 +37,7 @@ import multiprocessing
 import jsonschema
 
 import vpil_schemas
-from vpil_data.artifacts.store import Artifact, Store
+from vpil_data.artifacts.store import Artifact, Store, process_alive
 from vpil_data.errors import InputError
 from vpil_data.imitation import registry
 from vpil_data.kinds import Policy
@@ -230,7 +230,7 @@ def die_with(pid: int) -> None:
         except ProcessLookupError:
             handle = None  # already gone
         except (AttributeError, OSError):  # no pidfd here: poll
-            while _alive(pid):
+            while process_alive(pid):
                 time.sleep(1.0)
             handle = None
         if handle is not None:
@@ -238,16 +238,6 @@ def die_with(pid: int) -> None:
         os.kill(os.getpid(), signal.SIGKILL)
 
     threading.Thread(target=watch, name="die-with-sweep", daemon=True).start()
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 class LocalBackend:
